@@ -1,0 +1,70 @@
+"""Behaviour cloning: MSE regression of the shared actor onto dataset actions."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import ml_collections
+import optax
+from flax import struct
+
+from dockjax.agents.networks import Actor
+from dockjax.agents.offline_data import Transitions
+
+
+def default_config() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.batch_size = 4096
+    c.lr = 3e-4
+    c.hidden_sizes = (512, 256)
+    return c
+
+
+@struct.dataclass
+class TrainState:
+    actor_params: dict
+    actor_opt_state: optax.OptState
+    step: jnp.ndarray  # int32 scalar: number of updates applied
+    rng: jax.Array  # raw uint32 PRNG key; consumed by batch sampling in offline_train
+
+
+def _actor(config, act_dim) -> Actor:
+    return Actor(action_dim=act_dim, hidden_sizes=tuple(config.hidden_sizes))
+
+
+def _optimizer(config) -> optax.GradientTransformation:
+    return optax.adam(config.lr)
+
+
+def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action_high=None):
+    """`normalizer` and the action range are unused by BC; accepted for a common signature."""
+    del normalizer, action_low, action_high
+    key, k_actor = jax.random.split(key)
+    actor_params = _actor(config, act_dim).init(k_actor, jnp.zeros((1, obs_dim)))["params"]
+    return TrainState(
+        actor_params=actor_params,
+        actor_opt_state=_optimizer(config).init(actor_params),
+        step=jnp.zeros((), jnp.int32),
+        rng=key,
+    )
+
+
+def update(config, state: TrainState, batch: Transitions):
+    act_dim = batch.actions.shape[-1]
+    chex.assert_rank([batch.observations, batch.actions], 2)
+    actor = _actor(config, act_dim)
+
+    def loss_fn(params):
+        pred = actor.apply({"params": params}, batch.observations)
+        chex.assert_equal_shape([pred, batch.actions])
+        return jnp.mean(jnp.square(pred - batch.actions))
+
+    loss, grads = jax.value_and_grad(loss_fn)(state.actor_params)
+    updates, opt_state = _optimizer(config).update(grads, state.actor_opt_state, state.actor_params)
+    state = state.replace(
+        actor_params=optax.apply_updates(state.actor_params, updates),
+        actor_opt_state=opt_state,
+        step=state.step + 1,
+    )
+    return state, {"actor_loss": loss, "bc_mse": loss}

@@ -1,0 +1,174 @@
+"""Implicit Q-Learning (Kostrikov et al., 2022) with a deterministic actor.
+
+V is an upper expectile of the (min, target) Q over dataset actions, Q regresses onto
+r + gamma (1 - terminated) V(s'), and the actor does advantage-weighted regression. The paper's
+actor is the shared deterministic `Actor`, so AWR's weighted log-likelihood becomes a weighted
+MSE (a Gaussian with fixed variance up to constants).
+"""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import ml_collections
+import optax
+from flax import struct
+
+from dockjax.agents.networks import Actor, EnsembleCritic, ValueMLP
+from dockjax.agents.offline_data import Transitions
+
+
+def default_config() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.batch_size = 1024
+    c.expectile = 0.7
+    c.beta = 3.0  # AWR inverse temperature
+    c.max_weight = 100.0
+    c.actor_lr = 3e-4
+    c.critic_lr = 3e-4
+    c.value_lr = 3e-4
+    c.tau = 0.005
+    c.gamma = 0.99
+    c.hidden_sizes = (512, 256)
+    return c
+
+
+@struct.dataclass
+class TrainState:
+    actor_params: dict
+    critic_params: dict
+    critic_target_params: dict
+    value_params: dict
+    actor_opt_state: optax.OptState
+    critic_opt_state: optax.OptState
+    value_opt_state: optax.OptState
+    step: jnp.ndarray
+    rng: jax.Array
+
+
+def _actor(config, act_dim) -> Actor:
+    return Actor(action_dim=act_dim, hidden_sizes=tuple(config.hidden_sizes))
+
+
+def _critic(config) -> EnsembleCritic:
+    return EnsembleCritic(hidden_sizes=tuple(config.hidden_sizes), num_critics=2)
+
+
+def _value(config) -> ValueMLP:
+    return ValueMLP(hidden_sizes=tuple(config.hidden_sizes), activation="relu")
+
+
+def expectile_loss(diff, expectile):
+    """mean(|tau - 1[diff < 0]| * diff^2) with diff = target - prediction."""
+    weight = jnp.where(diff < 0, 1.0 - expectile, expectile)
+    return jnp.mean(weight * jnp.square(diff))
+
+
+def awr_weights(advantage, beta, max_weight):
+    # Clip in log space: exp of a large advantage would overflow before a plain min().
+    return jnp.exp(jnp.minimum(beta * advantage, jnp.log(max_weight)))
+
+
+def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action_high=None):
+    """`normalizer` and the action range are unused by IQL; accepted for a common signature."""
+    del normalizer, action_low, action_high
+    key, k_a, k_q, k_v = jax.random.split(key, 4)
+    obs0, act0 = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
+    actor_params = _actor(config, act_dim).init(k_a, obs0)["params"]
+    critic_params = _critic(config).init(k_q, obs0, act0)["params"]
+    value_params = _value(config).init(k_v, obs0)["params"]
+    return TrainState(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        critic_target_params=critic_params,
+        value_params=value_params,
+        actor_opt_state=optax.adam(config.actor_lr).init(actor_params),
+        critic_opt_state=optax.adam(config.critic_lr).init(critic_params),
+        value_opt_state=optax.adam(config.value_lr).init(value_params),
+        step=jnp.zeros((), jnp.int32),
+        rng=key,
+    )
+
+
+def _adam_step(lr, loss_fn, params, opt_state):
+    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+    updates, opt_state = optax.adam(lr).update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, loss, aux
+
+
+def update(config, state: TrainState, batch: Transitions):
+    n, act_dim = batch.actions.shape
+    chex.assert_shape(batch.observations, (n, None))
+    chex.assert_shape([batch.rewards, batch.terminated], (n,))
+    actor, critic, value = _actor(config, act_dim), _critic(config), _value(config)
+
+    q_target = jnp.min(
+        critic.apply({"params": state.critic_target_params}, batch.observations, batch.actions),
+        axis=0,
+    )
+    q_target = jax.lax.stop_gradient(q_target)
+
+    def value_loss_fn(params):
+        v = value.apply({"params": params}, batch.observations)
+        chex.assert_shape(v, (n,))
+        return expectile_loss(q_target - v, config.expectile), v
+
+    value_params, value_opt_state, value_loss, v = _adam_step(
+        config.value_lr, value_loss_fn, state.value_params, state.value_opt_state
+    )
+
+    # The actor and the Q target both read the freshly updated V (same order as the reference).
+    v_new = value.apply({"params": value_params}, batch.observations)
+    adv = q_target - v_new
+    weights = jax.lax.stop_gradient(awr_weights(adv, config.beta, config.max_weight))
+
+    def actor_loss_fn(params):
+        pi = actor.apply({"params": params}, batch.observations)
+        chex.assert_equal_shape([pi, batch.actions])
+        mse = jnp.mean(jnp.square(pi - batch.actions), axis=-1)
+        return jnp.mean(weights * mse), jnp.mean(mse)
+
+    actor_params, actor_opt_state, actor_loss, bc_mse = _adam_step(
+        config.actor_lr, actor_loss_fn, state.actor_params, state.actor_opt_state
+    )
+
+    next_v = value.apply({"params": value_params}, batch.next_observations)
+    td_target = batch.rewards + config.gamma * (1.0 - batch.terminated) * next_v
+    td_target = jax.lax.stop_gradient(td_target)
+
+    def critic_loss_fn(params):
+        q = critic.apply({"params": params}, batch.observations, batch.actions)
+        chex.assert_shape(q, (2, n))
+        return jnp.sum(jnp.mean(jnp.square(q - td_target[None]), axis=1)), q
+
+    critic_params, critic_opt_state, critic_loss, q = _adam_step(
+        config.critic_lr, critic_loss_fn, state.critic_params, state.critic_opt_state
+    )
+    critic_target_params = jax.tree_util.tree_map(
+        lambda t, o: (1.0 - config.tau) * t + config.tau * o,
+        state.critic_target_params,
+        critic_params,
+    )
+
+    state = state.replace(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        critic_target_params=critic_target_params,
+        value_params=value_params,
+        actor_opt_state=actor_opt_state,
+        critic_opt_state=critic_opt_state,
+        value_opt_state=value_opt_state,
+        step=state.step + 1,
+    )
+    metrics = {
+        "value_loss": value_loss,
+        "critic_loss": critic_loss,
+        "actor_loss": actor_loss,
+        "bc_mse": bc_mse,
+        "q_mean": jnp.mean(q),
+        "v_mean": jnp.mean(v),
+        "adv_mean": jnp.mean(adv),
+        "weight_mean": jnp.mean(weights),
+    }
+    return state, metrics

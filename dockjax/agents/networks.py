@@ -1,0 +1,126 @@
+"""Flax modules shared by the learners.
+
+The `Actor` is the one policy network of the whole pipeline: BC, TD3BC, IQL and PPO all create,
+read and write the same parameter pytree `{"hidden_0": ..., "hidden_1": ..., "out": ...}`, so an
+offline-trained actor can be handed to PPO unchanged. It maps normalised observations to
+normalised actions, with no squashing: the dataset's normalised actions are not confined to
+[-1, 1], and a tanh would bias the regression toward the bounds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+_ACTIVATIONS = {
+    "relu": nn.relu,
+    "leaky_relu": nn.leaky_relu,
+    "tanh": nn.tanh,
+    "elu": nn.elu,
+    "gelu": nn.gelu,
+    "silu": nn.silu,
+}
+
+
+def get_activation(name: str):
+    try:
+        return _ACTIVATIONS[name]
+    except KeyError:
+        raise ValueError(f"unknown activation {name!r}; known: {sorted(_ACTIVATIONS)}") from None
+
+
+class MLP(nn.Module):
+    """Dense stack; layers are named so that parameter paths are stable and readable."""
+
+    hidden_sizes: Sequence[int]
+    out_dim: int
+    activation: str = "relu"
+
+    @nn.compact
+    def __call__(self, x):
+        act = get_activation(self.activation)
+        for i, size in enumerate(self.hidden_sizes):
+            x = act(nn.Dense(size, name=f"hidden_{i}")(x))
+        return nn.Dense(self.out_dim, name="out")(x)
+
+
+class Actor(nn.Module):
+    """Deterministic policy: normalised obs -> normalised action (linear output)."""
+
+    action_dim: int
+    hidden_sizes: Sequence[int] = (512, 256)
+
+    @nn.compact
+    def __call__(self, obs):
+        x = obs
+        for i, size in enumerate(self.hidden_sizes):
+            x = nn.relu(nn.Dense(size, name=f"hidden_{i}")(x))
+        return nn.Dense(self.action_dim, name="out")(x)
+
+
+def actor_from_params(actor_params) -> Actor:
+    """Rebuild the `Actor` definition from its parameter shapes, so that a policy file or a
+    checkpoint does not need to carry the architecture separately."""
+    hidden = []
+    i = 0
+    while f"hidden_{i}" in actor_params:
+        hidden.append(int(actor_params[f"hidden_{i}"]["kernel"].shape[-1]))
+        i += 1
+    if "out" not in actor_params or len(actor_params) != i + 1:
+        raise ValueError(
+            f"not an Actor parameter tree: layers {sorted(actor_params)} "
+            f"(expected hidden_0..hidden_{{n-1}} and out)"
+        )
+    return Actor(action_dim=int(actor_params["out"]["kernel"].shape[-1]), hidden_sizes=tuple(hidden))
+
+
+class Critic(nn.Module):
+    """Q(s, a): concat(obs, action) -> scalar."""
+
+    hidden_sizes: Sequence[int] = (512, 256)
+
+    @nn.compact
+    def __call__(self, obs, action):
+        x = jnp.concatenate([obs, action], axis=-1)
+        return MLP(self.hidden_sizes, 1, name="mlp")(x)[..., 0]
+
+
+class EnsembleCritic(nn.Module):
+    """`num_critics` independent critics evaluated in one vectorised call.
+
+    Output has a leading ensemble axis: shape (num_critics, *batch). Vectorising over parameters
+    (instead of two submodules) keeps one fused kernel per layer for the twin Q of TD3/IQL.
+    """
+
+    hidden_sizes: Sequence[int] = (512, 256)
+    num_critics: int = 2
+
+    @nn.compact
+    def __call__(self, obs, action):
+        ensemble = nn.vmap(
+            Critic,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=None,
+            out_axes=0,
+            axis_size=self.num_critics,
+        )
+        return ensemble(self.hidden_sizes, name="critics")(obs, action)
+
+
+class ValueMLP(nn.Module):
+    """State value V(s) -> scalar. IQL uses 512-256 ReLU; PPO uses 3x128 LeakyReLU."""
+
+    hidden_sizes: Sequence[int] = (512, 256)
+    activation: str = "relu"
+
+    @nn.compact
+    def __call__(self, obs):
+        return MLP(self.hidden_sizes, 1, self.activation, name="mlp")(obs)[..., 0]
+
+
+def ppo_value_net() -> ValueMLP:
+    """The paper's PPO critic."""
+    return ValueMLP(hidden_sizes=(128, 128, 128), activation="leaky_relu")

@@ -1,0 +1,346 @@
+"""Offline training driver shared by BC, TD3BC and IQL.
+
+`train_chunk` runs many updates as one jitted `lax.scan`, sampling minibatches on the device so
+the host is touched once per chunk. `run` is the resumable host loop around it: metrics as JSON
+lines (and TensorBoard when available), orbax checkpoints of the full TrainState together with
+the normaliser, the config and the seed, and a strict compatibility check on resume.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from types import ModuleType
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import orbax.checkpoint as ocp
+
+from dockjax.agents import bc, iql, td3bc
+from dockjax.agents import offline_data as od
+from dockjax.normalization import Normalizer
+
+ALGOS: dict[str, ModuleType] = {"bc": bc, "td3bc": td3bc, "iql": iql}
+CHECKPOINT_FORMAT = 1
+
+
+def _freeze(config) -> ml_collections.FrozenConfigDict:
+    # Frozen configs are hashable, so they can be static jit arguments and hit the compile cache.
+    if isinstance(config, ml_collections.FrozenConfigDict):
+        return config
+    return ml_collections.FrozenConfigDict(config)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 4))
+def _train_chunk(update_fn, config, state, transitions, num_updates):
+    def body(s, _):
+        rng, k_batch = jax.random.split(s.rng)
+        s = s.replace(rng=rng)
+        batch = od.sample(transitions, k_batch, config.batch_size)
+        return update_fn(config, s, batch)
+
+    state, metrics = jax.lax.scan(body, state, None, length=num_updates)
+    # nanmean: an update marks a metric it did not measure (e.g. TD3's delayed actor) with NaN.
+    return state, jax.tree_util.tree_map(lambda m: jnp.nanmean(m, axis=0), metrics)
+
+
+def train_chunk(update_fn, config, state, transitions: od.Transitions, num_updates: int):
+    """`num_updates` calls of `update_fn(config, state, batch)` with batches drawn from
+    `transitions` (already normalised) using the key in `state.rng`.
+
+    Returns (state, metrics averaged over the chunk).
+    """
+    return _train_chunk(update_fn, _freeze(config), state, transitions, int(num_updates))
+
+
+# --------------------------------------------------------------------------------------------
+# Checkpointing
+
+
+def _key_name(k) -> str:
+    for attr in ("name", "key", "idx"):
+        if hasattr(k, attr):
+            return str(getattr(k, attr))
+    return str(k)
+
+
+def flatten_with_names(tree) -> dict[str, object]:
+    """Pytree -> {'a/b/c': leaf}; the names identify leaves in error messages and on disk."""
+    leaves, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return {"/".join(_key_name(k) for k in path): leaf for path, leaf in leaves}
+
+
+def _config_json(config) -> dict:
+    return json.loads(json.dumps(config.to_dict()))
+
+
+def _flat_dict(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat_dict(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _diff_config(saved: dict, current: dict) -> list[str]:
+    a, b = _flat_dict(saved), _flat_dict(current)
+    msgs = []
+    for k in sorted(set(a) | set(b)):
+        if k not in a:
+            msgs.append(f"config field {k!r} not in checkpoint (current {b[k]!r})")
+        elif k not in b:
+            msgs.append(f"config field {k!r} missing from current config (checkpoint {a[k]!r})")
+        elif a[k] != b[k]:
+            msgs.append(f"config field {k!r}: checkpoint {a[k]!r} != current {b[k]!r}")
+    return msgs
+
+
+def _array_tree(state, normalizer: Normalizer) -> dict[str, np.ndarray]:
+    named = flatten_with_names({"state": state, "normalizer": normalizer})
+    return {k: np.asarray(v) for k, v in named.items()}
+
+
+def checkpoint_manager(workdir: str, max_to_keep: int = 3) -> ocp.CheckpointManager:
+    return ocp.CheckpointManager(
+        os.path.join(os.path.abspath(workdir), "checkpoints"),
+        options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
+        item_names=("arrays", "meta"),
+    )
+
+
+def save_checkpoint(mngr, algo: str, config, state, normalizer: Normalizer, seed: int) -> int:
+    step = int(state.step)
+    arrays = _array_tree(state, normalizer)
+    meta = {
+        "format": CHECKPOINT_FORMAT,
+        "algo": algo,
+        "seed": int(seed),
+        "step": step,
+        "config": _config_json(config),
+        "normalizer_eps": float(normalizer.eps),
+        "leaves": {k: [list(v.shape), str(v.dtype)] for k, v in arrays.items()},
+    }
+    mngr.save(
+        step,
+        args=ocp.args.Composite(arrays=ocp.args.StandardSave(arrays), meta=ocp.args.JsonSave(meta)),
+    )
+    return step
+
+
+def restore_checkpoint(
+    mngr, algo: str, config, template_state, normalizer: Normalizer, seed: int, step=None
+):
+    """Restore into the structure of `template_state`, refusing anything that does not match
+    the current run: algorithm, seed, config fields, leaf shapes/dtypes, normaliser."""
+    step = mngr.latest_step() if step is None else step
+    if step is None:
+        raise FileNotFoundError(f"no checkpoint in {mngr.directory}")
+    meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
+
+    problems = []
+    if meta.get("algo") != algo:
+        problems.append(f"algo: checkpoint {meta.get('algo')!r} != current {algo!r}")
+    if meta.get("seed") != int(seed):
+        problems.append(f"seed: checkpoint {meta.get('seed')!r} != current {int(seed)!r}")
+    problems += _diff_config(meta.get("config", {}), _config_json(config))
+    if meta.get("normalizer_eps") != float(normalizer.eps):
+        problems.append(
+            f"normalizer.eps: checkpoint {meta.get('normalizer_eps')!r} != current {normalizer.eps!r}"
+        )
+    template = _array_tree(template_state, normalizer)
+    saved_leaves = meta.get("leaves", {})
+    for k in sorted(set(template) | set(saved_leaves)):
+        if k not in saved_leaves:
+            problems.append(f"leaf {k!r} missing from checkpoint")
+        elif k not in template:
+            problems.append(f"checkpoint leaf {k!r} not in current state")
+        else:
+            shape, dtype = saved_leaves[k]
+            cur = template[k]
+            if tuple(shape) != cur.shape or dtype != str(cur.dtype):
+                problems.append(
+                    f"leaf {k!r}: checkpoint shape {tuple(shape)} {dtype} != current "
+                    f"{cur.shape} {cur.dtype}"
+                )
+    if problems:
+        raise ValueError(
+            f"checkpoint at step {step} in {mngr.directory} does not match this run: "
+            + "; ".join(problems)
+        )
+
+    arrays = mngr.restore(
+        step, args=ocp.args.Composite(arrays=ocp.args.StandardRestore(template))
+    ).arrays
+    for k in template:
+        if k.startswith("normalizer/") and not np.array_equal(arrays[k], template[k]):
+            raise ValueError(
+                f"checkpoint at step {step}: {k.replace('/', '.')} differs from the current "
+                "normaliser (the data or its statistics changed)"
+            )
+    names = list(flatten_with_names(template_state))
+    treedef = jax.tree_util.tree_structure(template_state)
+    leaves = [jnp.asarray(arrays[f"state/{k}"]) for k in names]
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+# --------------------------------------------------------------------------------------------
+# Logging
+
+
+def _open_tensorboard(logdir: str):
+    """TensorBoard is optional: use whichever writer imports, else log JSON lines only."""
+    try:
+        from tensorboardX import SummaryWriter
+
+        w = SummaryWriter(logdir)
+        return lambda tag, v, step: w.add_scalar(tag, v, step), w.close
+    except Exception:
+        pass
+    try:
+        from flax.metrics import tensorboard
+
+        w = tensorboard.SummaryWriter(logdir)
+        return lambda tag, v, step: w.scalar(tag, v, step), w.close
+    except Exception:
+        return None, None
+
+
+def _json_value(v):
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def _truncate_metrics(path: str, step: int) -> None:
+    """Drop records a killed run wrote after its last checkpoint; they will be recomputed."""
+    if not os.path.exists(path):
+        return
+    with open(path) as f:
+        lines = [ln for ln in f if ln.strip()]
+    kept = [ln for ln in lines if json.loads(ln).get("step", 0) <= step]
+    if len(kept) != len(lines):
+        tmp = path + ".tmp"
+        with open(tmp, "w") as f:
+            f.writelines(kept)
+        os.replace(tmp, path)
+
+
+def _resolve(algo) -> tuple[str, ModuleType]:
+    if isinstance(algo, str):
+        if algo not in ALGOS:
+            raise ValueError(f"unknown algo {algo!r}; known: {sorted(ALGOS)}")
+        return algo, ALGOS[algo]
+    return algo.__name__.rsplit(".", 1)[-1], algo
+
+
+def action_range(normalized_actions):
+    """Per-dimension min/max of the normalised dataset actions (the eq. (10) clip box)."""
+    return jnp.min(normalized_actions, axis=0), jnp.max(normalized_actions, axis=0)
+
+
+# --------------------------------------------------------------------------------------------
+# Host loop
+
+
+def run(
+    algo,
+    config,
+    transitions: od.Transitions,
+    normalizer: Normalizer,
+    workdir: str,
+    total_updates: int,
+    chunk_updates: int,
+    eval_fn: Callable | None = None,
+    log_every: int = 1,
+    eval_every: int = 10,
+    checkpoint_every: int = 1,
+    max_to_keep: int = 3,
+    seed: int = 0,
+    data_normalized: bool = False,
+    print_fn: Callable = print,
+):
+    """Train `algo` ('bc' | 'td3bc' | 'iql' or a module with init/update) until the state has
+    applied `total_updates` updates, resuming from the latest checkpoint in `workdir`.
+
+    `transitions` are in raw units unless `data_normalized`; they are normalised here with
+    `normalizer`. `log_every`, `eval_every` and `checkpoint_every` count chunks of
+    `chunk_updates` updates; the last chunk is always logged, evaluated and checkpointed.
+    `eval_fn(actor_params, normalizer) -> float` (success rate) is logged as `eval/success`.
+    Returns the final TrainState.
+    """
+    name, module = _resolve(algo)
+    config = _freeze(config)
+    chunk_updates = int(chunk_updates)
+    if chunk_updates <= 0:
+        raise ValueError("chunk_updates must be positive")
+    data = transitions if data_normalized else od.normalize(transitions, normalizer)
+    data = jax.device_put(data)
+    od.check(data, obs_dim=normalizer.obs_dim, act_dim=normalizer.act_dim)
+    low, high = action_range(data.actions)
+    state = module.init(
+        config, jax.random.PRNGKey(seed), data.obs_dim, data.act_dim, normalizer, low, high
+    )
+
+    os.makedirs(workdir, exist_ok=True)
+    metrics_path = os.path.join(workdir, "metrics.jsonl")
+    mngr = checkpoint_manager(workdir, max_to_keep)
+    scalar, close_tb = _open_tensorboard(os.path.join(workdir, "tb"))
+    try:
+        if mngr.latest_step() is not None:
+            state = restore_checkpoint(mngr, name, config, state, normalizer, seed)
+            print_fn(f"[{name}] resumed from step {int(state.step)} in {workdir}")
+        step = int(state.step)
+        _truncate_metrics(metrics_path, step)
+
+        rate, compiled = None, False
+        while step < total_updates:
+            n = min(chunk_updates, total_updates - step)
+            t0 = time.perf_counter()
+            state, metrics = train_chunk(module.update, config, state, data, n)
+            metrics = jax.device_get(metrics)
+            dt = time.perf_counter() - t0
+            step = int(state.step)
+            chunk_rate = n / max(dt, 1e-9)
+            # The first chunk of a process includes compilation; keep it out of the ETA.
+            if compiled:
+                rate = chunk_rate if rate is None else 0.5 * rate + 0.5 * chunk_rate
+            compiled = True
+            chunk_idx = math.ceil(step / chunk_updates)
+            last = step >= total_updates
+
+            record = {"step": step, **{k: _json_value(v) for k, v in metrics.items()}}
+            record["updates_per_s"] = chunk_rate
+            if eval_fn is not None and (chunk_idx % eval_every == 0 or last):
+                record["eval/success"] = float(eval_fn(state.actor_params, normalizer))
+            with open(metrics_path, "a") as f:
+                f.write(json.dumps(record) + "\n")
+            if scalar is not None:
+                for k, v in record.items():
+                    if k != "step" and v is not None:
+                        scalar(f"{name}/{k}", v, step)
+
+            if chunk_idx % log_every == 0 or last:
+                eta = "?" if rate is None else f"{(total_updates - step) / rate / 60:.1f}"
+                shown = " ".join(
+                    f"{k}={v:.4g}" for k, v in record.items()
+                    if k not in ("step", "updates_per_s") and v is not None
+                )
+                print_fn(
+                    f"[{name}] {step}/{total_updates} {chunk_rate:.0f} upd/s "
+                    f"eta {eta} min {shown}"
+                )
+            if chunk_idx % checkpoint_every == 0 or last:
+                save_checkpoint(mngr, name, config, state, normalizer, seed)
+    finally:
+        mngr.wait_until_finished()
+        mngr.close()
+        if close_tb is not None:
+            close_tb()
+    return state

@@ -1,0 +1,168 @@
+"""TD3+BC (Fujimoto & Gu, 2021) on normalised data, with the dataset-range target clip of eq. (10).
+
+One call of `update` is one critic step; the actor and both target networks move every
+`policy_delay` critic steps. The delayed branch sits behind `jax.lax.cond` so that a whole
+chunk of updates stays a single `lax.scan` without paying for the skipped actor passes.
+"""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import ml_collections
+import optax
+from flax import struct
+
+from dockjax.agents.networks import Actor, EnsembleCritic
+from dockjax.agents.offline_data import Transitions
+
+
+def default_config() -> ml_collections.ConfigDict:
+    """Table 2 of the paper."""
+    c = ml_collections.ConfigDict()
+    c.batch_size = 4096
+    c.tau = 0.005
+    c.policy_noise = 0.2
+    c.noise_clip = 0.5
+    c.policy_delay = 2
+    c.actor_lr = 3e-4
+    c.critic_lr = 3e-4
+    c.alpha = 2.5
+    c.gamma = 0.99
+    c.hidden_sizes = (512, 256)
+    return c
+
+
+@struct.dataclass
+class TrainState:
+    actor_params: dict
+    actor_target_params: dict
+    critic_params: dict
+    critic_target_params: dict
+    actor_opt_state: optax.OptState
+    critic_opt_state: optax.OptState
+    # Dataset min/max of the normalised actions: the box the target actions are clipped to.
+    action_low: jnp.ndarray
+    action_high: jnp.ndarray
+    step: jnp.ndarray  # int32 scalar: number of critic updates applied
+    rng: jax.Array
+
+
+def _actor(config, act_dim) -> Actor:
+    return Actor(action_dim=act_dim, hidden_sizes=tuple(config.hidden_sizes))
+
+
+def _critic(config) -> EnsembleCritic:
+    return EnsembleCritic(hidden_sizes=tuple(config.hidden_sizes), num_critics=2)
+
+
+def _polyak(target, online, tau):
+    return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
+
+
+def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action_high=None):
+    del normalizer  # the learner works in normalised space only
+    if action_low is None or action_high is None:
+        raise ValueError("TD3BC needs action_low/action_high (normalised dataset action range)")
+    action_low = jnp.broadcast_to(jnp.asarray(action_low, jnp.float32), (act_dim,))
+    action_high = jnp.broadcast_to(jnp.asarray(action_high, jnp.float32), (act_dim,))
+    key, k_actor, k_critic = jax.random.split(key, 3)
+    obs0, act0 = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
+    actor_params = _actor(config, act_dim).init(k_actor, obs0)["params"]
+    critic_params = _critic(config).init(k_critic, obs0, act0)["params"]
+    return TrainState(
+        actor_params=actor_params,
+        actor_target_params=actor_params,
+        critic_params=critic_params,
+        critic_target_params=critic_params,
+        actor_opt_state=optax.adam(config.actor_lr).init(actor_params),
+        critic_opt_state=optax.adam(config.critic_lr).init(critic_params),
+        action_low=action_low,
+        action_high=action_high,
+        step=jnp.zeros((), jnp.int32),
+        rng=key,
+    )
+
+
+def target_actions(config, actor_target_params, next_obs, action_low, action_high, key):
+    """Eq. (10): a' = clip(pi_target(s') + clip(eps, -c, c), a_min, a_max), eps ~ N(0, sigma)."""
+    act_dim = action_low.shape[-1]
+    pi = _actor(config, act_dim).apply({"params": actor_target_params}, next_obs)
+    noise = config.policy_noise * jax.random.normal(key, pi.shape, pi.dtype)
+    noise = jnp.clip(noise, -config.noise_clip, config.noise_clip)
+    return jnp.clip(pi + noise, action_low, action_high)
+
+
+def critic_targets(config, state: TrainState, batch: Transitions, key):
+    """r + gamma * (1 - terminated) * min(Q1', Q2')(s', a'); truncation still bootstraps."""
+    next_a = target_actions(
+        config, state.actor_target_params, batch.next_observations,
+        state.action_low, state.action_high, key,
+    )
+    q_next = _critic(config).apply(
+        {"params": state.critic_target_params}, batch.next_observations, next_a
+    )
+    q_next = jnp.min(q_next, axis=0)
+    return batch.rewards + config.gamma * (1.0 - batch.terminated) * q_next
+
+
+def update(config, state: TrainState, batch: Transitions):
+    n, act_dim = batch.actions.shape
+    chex.assert_shape(batch.observations, (n, None))
+    chex.assert_shape([batch.rewards, batch.terminated], (n,))
+    actor, critic = _actor(config, act_dim), _critic(config)
+    rng, k_noise = jax.random.split(state.rng)
+
+    target = jax.lax.stop_gradient(critic_targets(config, state, batch, k_noise))
+
+    def critic_loss_fn(params):
+        q = critic.apply({"params": params}, batch.observations, batch.actions)
+        chex.assert_shape(q, (2, n))
+        # Sum over the twins (as in TD3): each critic gets its own full-strength gradient.
+        return jnp.sum(jnp.mean(jnp.square(q - target[None]), axis=1)), q
+
+    (critic_loss, q), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(
+        state.critic_params
+    )
+    updates, critic_opt_state = optax.adam(config.critic_lr).update(
+        grads, state.critic_opt_state, state.critic_params
+    )
+    critic_params = optax.apply_updates(state.critic_params, updates)
+    state = state.replace(critic_params=critic_params, critic_opt_state=critic_opt_state)
+
+    def actor_loss_fn(params):
+        pi = actor.apply({"params": params}, batch.observations)
+        q1 = critic.apply({"params": state.critic_params}, batch.observations, pi)[0]
+        lmbda = jax.lax.stop_gradient(config.alpha / (jnp.mean(jnp.abs(q1)) + 1e-8))
+        bc = jnp.mean(jnp.square(pi - batch.actions))
+        return -lmbda * jnp.mean(q1) + bc, (bc, lmbda)
+
+    def delayed_update(s: TrainState):
+        (loss, (bc, lmbda)), g = jax.value_and_grad(actor_loss_fn, has_aux=True)(s.actor_params)
+        upd, opt = optax.adam(config.actor_lr).update(g, s.actor_opt_state, s.actor_params)
+        actor_params = optax.apply_updates(s.actor_params, upd)
+        s = s.replace(
+            actor_params=actor_params,
+            actor_opt_state=opt,
+            actor_target_params=_polyak(s.actor_target_params, actor_params, config.tau),
+            critic_target_params=_polyak(s.critic_target_params, s.critic_params, config.tau),
+        )
+        return s, jnp.stack([loss, bc, lmbda])
+
+    def skip(s: TrainState):
+        # NaN = "not measured this step"; offline_train averages chunk metrics with nanmean.
+        return s, jnp.full((3,), jnp.nan, jnp.float32)
+
+    do_actor = (state.step + 1) % config.policy_delay == 0
+    state, actor_metrics = jax.lax.cond(do_actor, delayed_update, skip, state)
+    state = state.replace(step=state.step + 1, rng=rng)
+    metrics = {
+        "critic_loss": critic_loss,
+        "q_mean": jnp.mean(q),
+        "target_q_mean": jnp.mean(target),
+        "actor_loss": actor_metrics[0],
+        "bc_mse": actor_metrics[1],
+        "lambda": actor_metrics[2],
+    }
+    return state, metrics

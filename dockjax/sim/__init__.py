@@ -1,0 +1,15 @@
+"""The docking world: MJCF builder, thrust-omega controller, and the MJX env."""
+
+from dockjax.sim.config import default_config, validate
+from dockjax.sim.env import ACTION_SIZE, FAILURE_NAMES, OBS_SIZE, DockingEnv, SimState, State
+
+__all__ = [
+    "ACTION_SIZE",
+    "FAILURE_NAMES",
+    "OBS_SIZE",
+    "DockingEnv",
+    "SimState",
+    "State",
+    "default_config",
+    "validate",
+]

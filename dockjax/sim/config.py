@@ -1,0 +1,200 @@
+"""Every number of the docking world (SPEC.md §1-§5) as one ml_collections config.
+
+Tags in comments give each value's source: [P] the paper, [R] the authors' RaiSim
+environment, [D] our decision. `validate` checks a config before anything compiles.
+"""
+
+from __future__ import annotations
+
+import math
+
+import ml_collections
+
+
+def default_config() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+
+    # World and integration.
+    c.gravity = 9.81  # [P]
+    c.ctrl_dt = 0.005  # 200 Hz control [P]
+    # [D] Two physics substeps per control step: contact time constant 0.01 s needs a
+    # physics step <= 0.005 s, and halving it keeps the docked wrench steady (BENCHMARKS.md).
+    c.substeps = 2
+    c.solver_iterations = 4  # [D] Newton converges in a few iterations for nv = 12
+    c.solver_ls_iterations = 6  # [D]
+
+    # Quadrotors, identical, X layout [R].
+    c.mass = 2.585
+    c.inertia = (0.0685, 0.0834, 0.1501)
+    c.arm_length = 0.225
+    c.thrust_to_weight = 1.939
+    c.torque_to_thrust = 0.0104
+    c.motor_tau_up = 0.05  # first-order lag time constant, rising thrust [R]
+    c.motor_tau_down = 0.0375  # falling thrust [R]
+    c.frame_radius = 0.02  # [D] radius of the two arm capsules that stand for the frame
+
+    # Docking device geometry, in each body frame [R] unless marked.
+    c.barrel_mouth = (0.0, -0.45, -0.03)  # on A, opening toward -y
+    c.barrel_depth = 0.14  # d_b
+    c.barrel_radius = 0.04  # inner radius [D]
+    c.guide_length = 0.02  # d_g, funnel length [P, Table 1]
+    c.funnel_angle_deg = 45.0  # [D] flare of the funnel staves from the barrel axis
+    c.barrel_staves = 8  # [D] capsule staves in the ring (and in the funnel)
+    c.stave_radius = 0.006  # [D]
+    c.tip_end = (0.0, 0.39, -0.03)  # on B, pointing +y
+    c.tip_length = 0.125  # d_s
+    c.tip_radius = 0.03  # [D] rounded (capsule) nose
+    c.docked_offset = 0.70  # B's centre sits this far from A's on -y when docked [R]
+
+    # Contact [D]: see tests/sim/test_contact.py for the penetration and steadiness checks.
+    c.contact_solref = (0.01, 1.0)
+    c.contact_solimp = (0.95, 0.99, 0.001, 0.5, 2.0)
+    c.contact_friction = 0.3
+    c.frame_solref = (0.01, 1.0)
+
+    # Thrust-omega controller [P eqs. 5-7, R gains].
+    c.rate_kp = 10.0
+    c.rate_ki = 2.0
+    c.rate_integral_limit = 1.0  # [D] clamp of each integral of e_Omega (rad)
+    c.az_min = -1.0
+    c.az_max = 0.939
+    c.omega_max = 2.0 * math.pi
+
+    # Episode [P §4.3, eq. 17].
+    c.a_target = (0.0, 0.0, 5.0)
+    c.b_start_low = (-0.15, -1.5, 4.85)
+    c.b_start_high = (0.15, -1.3, 5.15)
+    c.max_steps = 2000
+    c.success_depth = 0.115  # [R, tightened D]
+    c.success_lateral = 0.02
+    c.success_tilt_deg = 20.0
+    c.success_hold_steps = 200
+    c.fail_tilt_deg = 30.0  # [D]
+    c.fail_min_z = 0.5  # [R]
+    c.bounds_xy = 5.0  # |x|, |y| limit [R]
+    c.bounds_z = (0.2, 8.0)  # [R]
+    c.jam_steps = 200  # tip in contact with depth < 0 for longer than this fails [D]
+
+    # Observation noise [P §4.3, R].
+    c.noise = False
+    c.noise_pos_std = 0.005
+    c.noise_vel_std = 0.01
+
+    # Reward [P eqs. 12-16, Table 1].
+    c.alpha_rot = 0.1
+    c.alpha_pos = 1.02
+    c.alpha_guide = 1.0
+    c.alpha_force = 0.3
+    c.guide_r_max = 2.0
+    c.guide_r_min = 0.0
+    c.force_target = 1.0  # f_yd [R]
+    c.fail_penalty = -10.0  # [D]
+    return c
+
+
+def _positive(c, name):
+    v = c[name]
+    if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+        raise ValueError(f"config.{name} = {v!r}: must be a finite number > 0")
+
+
+def _nonneg(c, name):
+    v = c[name]
+    if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+        raise ValueError(f"config.{name} = {v!r}: must be a finite number >= 0")
+
+
+def _vector(c, name, n, positive=False):
+    v = c[name]
+    try:
+        vals = [float(x) for x in v]
+    except TypeError as e:
+        raise ValueError(f"config.{name} = {v!r}: must be a sequence of {n} numbers") from e
+    if len(vals) != n or not all(math.isfinite(x) for x in vals):
+        raise ValueError(f"config.{name} = {v!r}: must be {n} finite numbers")
+    if positive and not all(x > 0 for x in vals):
+        raise ValueError(f"config.{name} = {v!r}: every entry must be > 0")
+    return vals
+
+
+def validate(c: ml_collections.ConfigDict) -> None:
+    """Raise ValueError naming the first field outside its allowed range."""
+    for name in (
+        "gravity", "ctrl_dt", "mass", "arm_length", "thrust_to_weight", "torque_to_thrust",
+        "motor_tau_up", "motor_tau_down", "frame_radius", "barrel_depth", "barrel_radius",
+        "guide_length", "stave_radius", "tip_length", "tip_radius", "docked_offset",
+        "contact_friction", "rate_kp", "rate_integral_limit", "omega_max", "success_depth",
+        "success_lateral", "success_tilt_deg", "fail_tilt_deg",
+    ):
+        _positive(c, name)
+    for name in ("rate_ki", "noise_pos_std", "noise_vel_std", "alpha_rot", "alpha_pos",
+                 "alpha_guide", "alpha_force", "force_target"):
+        _nonneg(c, name)
+    for name in ("substeps", "solver_iterations", "solver_ls_iterations", "max_steps",
+                 "success_hold_steps", "jam_steps"):
+        v = c[name]
+        if not (isinstance(v, int) and v >= 1):
+            raise ValueError(f"config.{name} = {v!r}: must be an integer >= 1")
+    if not (isinstance(c.barrel_staves, int) and 3 <= c.barrel_staves <= 64):
+        raise ValueError(f"config.barrel_staves = {c.barrel_staves!r}: must be an integer in [3, 64]")
+    inertia = _vector(c, "inertia", 3, positive=True)
+    if max(inertia) > sum(inertia) - max(inertia) + 1e-12:
+        raise ValueError(f"config.inertia = {c.inertia!r}: violates the triangle inequality")
+    if c.thrust_to_weight <= 1.0:
+        raise ValueError(f"config.thrust_to_weight = {c.thrust_to_weight!r}: must be > 1 to hover")
+    if not 0.0 < c.funnel_angle_deg < 90.0:
+        raise ValueError(f"config.funnel_angle_deg = {c.funnel_angle_deg!r}: must be in (0, 90)")
+    if c.stave_radius >= c.barrel_radius:
+        raise ValueError(f"config.stave_radius = {c.stave_radius!r}: must be < barrel_radius")
+    if c.tip_radius >= c.barrel_radius:
+        raise ValueError(
+            f"config.tip_radius = {c.tip_radius!r}: must be < barrel_radius ({c.barrel_radius})"
+        )
+    if c.tip_length <= 2 * c.tip_radius:
+        raise ValueError(f"config.tip_length = {c.tip_length!r}: must exceed 2 * tip_radius")
+    if not c.az_min < c.az_max:
+        raise ValueError(f"config.az_min/az_max = {c.az_min}/{c.az_max}: need az_min < az_max")
+    if c.az_min < -1.0:
+        raise ValueError(f"config.az_min = {c.az_min!r}: must be >= -1 (no negative thrust)")
+    if not c.guide_r_min <= c.guide_r_max:
+        raise ValueError("config.guide_r_min must be <= config.guide_r_max")
+    if not (isinstance(c.fail_penalty, int | float) and c.fail_penalty <= 0):
+        raise ValueError(f"config.fail_penalty = {c.fail_penalty!r}: must be <= 0")
+    if c.success_tilt_deg > c.fail_tilt_deg or c.fail_tilt_deg >= 90:
+        raise ValueError(
+            "config.fail_tilt_deg must be in [success_tilt_deg, 90); "
+            f"got {c.fail_tilt_deg} with success_tilt_deg {c.success_tilt_deg}"
+        )
+    if c.success_depth > c.barrel_depth:
+        raise ValueError(
+            f"config.success_depth = {c.success_depth!r}: must be <= barrel_depth ({c.barrel_depth})"
+        )
+    # The physics step must resolve the contact time constant (MuJoCo: timeconst >= 2 dt).
+    phys_dt = c.ctrl_dt / c.substeps
+    for name in ("contact_solref", "frame_solref"):
+        ref = _vector(c, name, 2, positive=True)
+        if ref[0] < 2 * phys_dt - 1e-12:
+            raise ValueError(
+                f"config.{name}[0] = {ref[0]}: must be >= 2 * ctrl_dt / substeps = {2 * phys_dt}"
+            )
+    imp = _vector(c, "contact_solimp", 5)
+    if not (0 < imp[0] <= imp[1] < 1 and imp[2] > 0):
+        raise ValueError(
+            f"config.contact_solimp = {c.contact_solimp!r}: need 0 < d0 <= dwidth < 1, width > 0"
+        )
+    _vector(c, "a_target", 3)
+    _vector(c, "barrel_mouth", 3)
+    _vector(c, "tip_end", 3)
+    low = _vector(c, "b_start_low", 3)
+    high = _vector(c, "b_start_high", 3)
+    for i, axis in enumerate("xyz"):
+        if not low[i] <= high[i]:
+            raise ValueError(
+                f"config.b_start_low/high: empty start box on {axis} "
+                f"({low[i]} > {high[i]}); need low <= high"
+            )
+    zb = _vector(c, "bounds_z", 2)
+    if not zb[0] < zb[1]:
+        raise ValueError(f"config.bounds_z = {c.bounds_z!r}: need lower < upper")
+    if c.max_steps < c.success_hold_steps:
+        raise ValueError("config.max_steps must be >= config.success_hold_steps")

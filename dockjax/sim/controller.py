@@ -1,0 +1,123 @@
+"""The thrust-omega controller of the paper (eqs. 5-7) with first-order motor lag.
+
+Input per quadrotor: a = [a_z, w_x, w_y, w_z], a_z the normalized collective acceleration
+(V_zd = g (a_z + 1)), w the desired body rates. A PI loop on the body-rate error gives the
+desired angular acceleration; the control-efficiency matrix M of eq. (6) maps normalized
+rotor thrusts to [collective acceleration; angular acceleration], so its inverse gives the
+rotor commands, which the motors follow with a lag.
+"""
+
+from __future__ import annotations
+
+import math
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+
+@struct.dataclass
+class ControllerParams:
+    m_inv: jax.Array  # (4, 4) inverse of eq. (6)
+    f_max: float
+    g: float
+    kp: float
+    ki: float
+    integral_limit: float
+    dt: float
+    alpha_up: float  # 1 - exp(-dt / tau_up): exact discretization of the lag
+    alpha_down: float
+    action_low: jax.Array  # (4,)
+    action_high: jax.Array  # (4,)
+
+
+@struct.dataclass
+class ControllerState:
+    rate_integral: jax.Array  # (..., 3) integral of e_Omega
+    thrust: jax.Array  # (..., 4) rotor thrusts in N, after the motor lag
+
+
+def efficiency_matrix(config) -> np.ndarray:
+    """M of eq. (6): maps normalized rotor thrusts f_hat to [V_z; Omega_dot] (body frame)."""
+    f_max = config.mass * config.gravity * config.thrust_to_weight / 4.0
+    ixx, iyy, izz = config.inertia
+    l_ = config.arm_length / math.sqrt(2.0)
+    tt = config.torque_to_thrust
+    return np.array(
+        [
+            [f_max / config.mass] * 4,
+            [f_max * l_ / ixx * s for s in (1, 1, -1, -1)],
+            [f_max * l_ / iyy * s for s in (1, -1, -1, 1)],
+            [tt * f_max / izz * s for s in (-1, 1, -1, 1)],
+        ]
+    )
+
+
+def make_params(config) -> ControllerParams:
+    f_max = config.mass * config.gravity * config.thrust_to_weight / 4.0
+    m_inv = np.linalg.inv(efficiency_matrix(config))
+    w = config.omega_max
+    return ControllerParams(
+        m_inv=jnp.asarray(m_inv, jnp.float32),
+        f_max=float(f_max),
+        g=float(config.gravity),
+        kp=float(config.rate_kp),
+        ki=float(config.rate_ki),
+        integral_limit=float(config.rate_integral_limit),
+        dt=float(config.ctrl_dt),
+        alpha_up=float(1.0 - math.exp(-config.ctrl_dt / config.motor_tau_up)),
+        alpha_down=float(1.0 - math.exp(-config.ctrl_dt / config.motor_tau_down)),
+        action_low=jnp.array([config.az_min, -w, -w, -w], jnp.float32),
+        action_high=jnp.array([config.az_max, w, w, w], jnp.float32),
+    )
+
+
+def init_state(batch_shape=()) -> ControllerState:
+    return ControllerState(
+        rate_integral=jnp.zeros((*batch_shape, 3), jnp.float32),
+        thrust=jnp.zeros((*batch_shape, 4), jnp.float32),
+    )
+
+
+def hover_state(params: ControllerParams, batch_shape=()) -> ControllerState:
+    """Motors already at hover thrust, so a start at rest is in equilibrium."""
+    # f_hat = M^-1 [g; 0] gives each rotor's share of m g.
+    f_hat = params.m_inv @ jnp.array([params.g, 0.0, 0.0, 0.0], jnp.float32)
+    return ControllerState(
+        rate_integral=jnp.zeros((*batch_shape, 3), jnp.float32),
+        thrust=jnp.broadcast_to(params.f_max * f_hat, (*batch_shape, 4)),
+    )
+
+
+def clip_action(params: ControllerParams, action: jax.Array) -> jax.Array:
+    return jnp.clip(action, params.action_low, params.action_high)
+
+
+def normalized_command(
+    params: ControllerParams, state: ControllerState, body_rates: jax.Array, action: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """f_hat (clipped to [0, 1]) and the updated rate integral for one quadrotor."""
+    chex.assert_shape(action, (4,))
+    chex.assert_shape(body_rates, (3,))
+    a = clip_action(params, action)
+    error = body_rates - a[1:]
+    integral = jnp.clip(
+        state.rate_integral + error * params.dt, -params.integral_limit, params.integral_limit
+    )
+    omega_dot = -params.kp * error - params.ki * integral
+    v_z = params.g * (a[0] + 1.0)
+    f_hat = params.m_inv @ jnp.concatenate([v_z[None], omega_dot])
+    return jnp.clip(f_hat, 0.0, 1.0), integral
+
+
+def step(
+    params: ControllerParams, state: ControllerState, body_rates: jax.Array, action: jax.Array
+) -> ControllerState:
+    """One 200 Hz controller step: new integral and rotor thrusts after the motor lag."""
+    f_hat, integral = normalized_command(params, state, body_rates, action)
+    target = params.f_max * f_hat
+    alpha = jnp.where(target > state.thrust, params.alpha_up, params.alpha_down)
+    thrust = state.thrust + alpha * (target - state.thrust)
+    return ControllerState(rate_integral=integral, thrust=thrust)

@@ -1,0 +1,297 @@
+"""DockingEnv: two quadrotors docking in MJX, on Brax's `Env` contract.
+
+`reset(rng) -> State`, `reset_to(rng, b_position) -> State`, `step(state, action) -> State`;
+all jit and vmap. Everything carried from step to step lives in `State.pipeline_state`
+(a `SimState`), so Brax's `EpisodeWrapper` and `AutoResetWrapper` can drive the env as is.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import chex
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from dockjax.sim import controller, geometry, model, reward
+from dockjax.sim import config as env_config
+
+OBS_SIZE = 42
+ACTION_SIZE = 8
+
+# Failure causes reported in info["failure"] (0: none).
+FAIL_NONE, FAIL_TILT, FAIL_CRASH, FAIL_COLLISION, FAIL_JAM, FAIL_NONFINITE = range(6)
+FAILURE_NAMES = ("none", "tilt", "crash", "collision", "jam", "nonfinite")
+
+
+@struct.dataclass
+class State:
+    """Brax's env state: the fields its wrappers and trainers read and write."""
+
+    pipeline_state: Any
+    obs: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    metrics: dict[str, jax.Array] = struct.field(default_factory=dict)
+    info: dict[str, Any] = struct.field(default_factory=dict)
+
+
+@struct.dataclass
+class SimState:
+    data: mjx.Data
+    ctrl: controller.ControllerState  # batch shape (2,): quadrotor A, then B
+    step: jax.Array  # int32 control steps taken
+    hold: jax.Array  # int32 consecutive steps inside the success region
+    jam: jax.Array  # int32 consecutive steps with the tip in contact outside the barrel
+    wrench: jax.Array  # (6,) contact wrench of the last step
+    key: jax.Array  # PRNG key of the sensor noise
+
+
+class DockingEnv:
+    """The docking world of SPEC.md §1-§5."""
+
+    def __init__(self, config: ml_collections.ConfigDict | None = None):
+        cfg = env_config.default_config()
+        if config is not None:
+            unknown = sorted(set(config.keys()) - set(cfg.keys()))
+            if unknown:
+                raise ValueError(f"unknown env config field(s) {unknown}; known: {sorted(cfg)}")
+            cfg.update(config)
+        env_config.validate(cfg)
+        self.config = cfg
+        self.mj_model = model.build_model(cfg)
+        self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
+        self._data0 = mjx.make_data(self.mjx_model)
+        self.layout = geometry.contact_layout(self.mj_model, self._data0)
+        self.ctrl_params = controller.make_params(cfg)
+        self.reward_params = reward.make_params(cfg)
+        self._a_target = jnp.asarray(cfg.a_target, jnp.float32)
+        self._b_target = self._a_target - jnp.array([0.0, cfg.docked_offset, 0.0], jnp.float32)
+        self._mouth = jnp.asarray(cfg.barrel_mouth, jnp.float32)
+        self._tip_end = jnp.asarray(cfg.tip_end, jnp.float32)
+        self._start_low = jnp.asarray(cfg.b_start_low, jnp.float32)
+        self._start_high = jnp.asarray(cfg.b_start_high, jnp.float32)
+
+    # Brax's Env properties.
+    @property
+    def observation_size(self) -> int:
+        return OBS_SIZE
+
+    @property
+    def action_size(self) -> int:
+        return ACTION_SIZE
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    @property
+    def unwrapped(self) -> DockingEnv:
+        return self
+
+    @property
+    def dt(self) -> float:
+        return float(self.config.ctrl_dt)
+
+    @property
+    def action_low(self) -> jax.Array:
+        return jnp.tile(self.ctrl_params.action_low, 2)
+
+    @property
+    def action_high(self) -> jax.Array:
+        return jnp.tile(self.ctrl_params.action_high, 2)
+
+    def reset(self, rng: jax.Array) -> State:
+        rng, key = jax.random.split(rng)
+        b_pos = jax.random.uniform(key, (3,), minval=self._start_low, maxval=self._start_high)
+        return self.reset_to(rng, b_pos)
+
+    def reset_to(self, rng: jax.Array, b_position: jax.Array) -> State:
+        chex.assert_shape(b_position, (3,))
+        identity = jnp.array([1.0, 0.0, 0.0, 0.0], jnp.float32)
+        qpos = jnp.concatenate(
+            [self._a_target, identity, jnp.asarray(b_position, jnp.float32), identity]
+        )
+        data = self._data0.replace(qpos=qpos, qvel=jnp.zeros_like(self._data0.qvel))
+        ps = SimState(
+            data=data,
+            ctrl=controller.hover_state(self.ctrl_params, (2,)),
+            step=jnp.zeros((), jnp.int32),
+            hold=jnp.zeros((), jnp.int32),
+            jam=jnp.zeros((), jnp.int32),
+            wrench=jnp.zeros(6, jnp.float32),
+            key=rng,
+        )
+        kin = self._kinematics(data.qpos, data.qvel)
+        clean = self._observation(kin, ps.wrench)
+        obs, key = self._noisy(clean, ps.key)
+        ps = ps.replace(key=key)
+        zero = jnp.zeros((), jnp.float32)
+        metrics = {k: zero for k in ("r_rot", "r_pos", "r_guide", "r_force", "penalty")}
+        info = {
+            "clean_obs": clean,
+            "truncation": zero,
+            "success": zero,
+            "steps": zero,
+            "depth": kin["depth"],
+            "lateral": kin["lateral"],
+            "contact_wrench": ps.wrench,
+            "tilt_a": kin["tilt_a"],
+            "tilt_b": kin["tilt_b"],
+            "failure": jnp.zeros((), jnp.int32),
+            "penetration": zero,
+        }
+        return State(ps, obs, zero, zero, metrics, info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        chex.assert_shape(action, (ACTION_SIZE,))
+        c = self.config
+        ps: SimState = state.pipeline_state
+        action = action.astype(jnp.float32)
+        action_ok = jnp.all(jnp.isfinite(action))
+        action = jnp.where(jnp.isfinite(action), action, 0.0).reshape(2, 4)
+
+        qvel = ps.data.qvel
+        rates = jnp.stack([qvel[3:6], qvel[9:12]])  # free-joint angular velocity is local
+        ctrl = jax.vmap(controller.step, in_axes=(None, 0, 0, 0))(
+            self.ctrl_params, ps.ctrl, rates, action
+        )
+        data = ps.data.replace(ctrl=ctrl.thrust.reshape(8))
+        data = jax.lax.fori_loop(0, c.substeps, lambda _, d: mjx.step(self.mjx_model, d), data)
+
+        state_ok = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+        # A blown-up state never reaches an observation: keep the last good one, end there.
+        data = jax.tree.map(lambda new, old: jnp.where(state_ok, new, old), data, ps.data)
+        ctrl = jax.tree.map(lambda new, old: jnp.where(state_ok, new, old), ctrl, ps.ctrl)
+
+        kin = self._kinematics(data.qpos, data.qvel)
+        summary = geometry.contact_summary(self.layout, data, kin["mouth_world"])
+        wrench = jnp.where(state_ok, summary.wrench, 0.0)
+
+        steps = ps.step + 1
+        tilt_a, tilt_b = kin["tilt_a"], kin["tilt_b"]
+        in_region = (
+            (kin["depth"] >= c.success_depth)
+            & (kin["lateral"] <= c.success_lateral)
+            & (tilt_a <= c.success_tilt_deg)
+            & (tilt_b <= c.success_tilt_deg)
+        )
+        hold = jnp.where(in_region, ps.hold + 1, 0)
+        jam = jnp.where(summary.dock_contact & (kin["depth"] < 0.0), ps.jam + 1, 0)
+
+        pos = jnp.stack([kin["pos_a"], kin["pos_b"]])
+        out_of_box = (
+            jnp.any(jnp.abs(pos[:, :2]) > c.bounds_xy)
+            | jnp.any(pos[:, 2] < c.bounds_z[0])
+            | jnp.any(pos[:, 2] > c.bounds_z[1])
+            | jnp.any(pos[:, 2] < c.fail_min_z)
+        )
+        causes = jnp.array(
+            [
+                (tilt_a > c.fail_tilt_deg) | (tilt_b > c.fail_tilt_deg),
+                out_of_box,
+                summary.frame_contact,
+                jam > c.jam_steps,
+                ~(action_ok & state_ok),
+            ]
+        )
+        failed = jnp.any(causes)
+        # The most specific cause wins: non-finite, then jam, collision, crash, tilt.
+        failure = jnp.where(
+            failed, jnp.max(jnp.where(causes, jnp.arange(1, 6), 0)), 0
+        ).astype(jnp.int32)
+        success = (hold >= c.success_hold_steps) & ~failed
+        terminated = failed | success
+        truncation = (steps >= c.max_steps) & ~terminated
+
+        terms = reward.terms(
+            self.reward_params,
+            kin["angle_a"],
+            kin["angle_b"],
+            kin["pos_a"] - self._a_target,
+            kin["pos_b"] - self._b_target,
+            kin["depth"],
+            kin["lateral"],
+            wrench[1],
+            summary.dock_contact,
+        )
+        rew = reward.total(self.reward_params, terms, failed)
+
+        clean = self._observation(kin, wrench)
+        obs, key = self._noisy(clean, ps.key)
+        ps = SimState(data=data, ctrl=ctrl, step=steps, hold=hold, jam=jam, wrench=wrench, key=key)
+        f32 = lambda x: x.astype(jnp.float32)
+        metrics = dict(terms)
+        metrics["penalty"] = jnp.where(failed, self.reward_params.fail_penalty, 0.0)
+        info = dict(state.info)
+        info.update(
+            clean_obs=clean,
+            truncation=f32(truncation),
+            success=f32(success),
+            steps=f32(steps),
+            depth=kin["depth"],
+            lateral=kin["lateral"],
+            contact_wrench=wrench,
+            tilt_a=tilt_a,
+            tilt_b=tilt_b,
+            failure=failure,
+            penetration=summary.penetration,
+        )
+        return State(ps, obs, rew, f32(terminated | truncation), metrics, info)
+
+    # Helpers.
+    def _kinematics(self, qpos: jax.Array, qvel: jax.Array) -> dict[str, jax.Array]:
+        rot_a = geometry.quat_to_mat(qpos[3:7])
+        rot_b = geometry.quat_to_mat(qpos[10:14])
+        pos_a, pos_b = qpos[0:3], qpos[7:10]
+        tip = pos_b + rot_b @ self._tip_end
+        depth, lateral = geometry.depth_and_lateral(pos_a, rot_a, tip, self._mouth)
+        return {
+            "pos_a": pos_a,
+            "pos_b": pos_b,
+            "vel_a": qvel[0:3],
+            "vel_b": qvel[6:9],
+            "rate_a": qvel[3:6],
+            "rate_b": qvel[9:12],
+            "rot_a": rot_a,
+            "rot_b": rot_b,
+            "angle_a": geometry.rotation_angle(rot_a),
+            "angle_b": geometry.rotation_angle(rot_b),
+            "tilt_a": geometry.tilt_deg(rot_a),
+            "tilt_b": geometry.tilt_deg(rot_b),
+            "tip_world": tip,
+            "mouth_world": pos_a + rot_a @ self._mouth,
+            "depth": depth,
+            "lateral": lateral,
+        }
+
+    def _observation(self, kin: dict[str, jax.Array], wrench: jax.Array) -> jax.Array:
+        obs = jnp.concatenate(
+            [
+                kin["pos_a"] - self._a_target,
+                kin["vel_a"],
+                kin["rot_a"].reshape(9),
+                kin["rate_a"],
+                wrench,
+                kin["pos_b"] - self._b_target,
+                kin["vel_b"],
+                kin["rot_b"].reshape(9),
+                kin["rate_b"],
+            ]
+        ).astype(jnp.float32)
+        chex.assert_shape(obs, (OBS_SIZE,))
+        return obs
+
+    def _noisy(self, clean: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        if not self.config.noise:
+            return clean, key
+        key, sub = jax.random.split(key)
+        std = np.zeros(OBS_SIZE, np.float32)
+        for base in (0, 24):  # A's block starts at 0, B's at 24
+            std[base : base + 3] = self.config.noise_pos_std
+            std[base + 3 : base + 6] = self.config.noise_vel_std
+        return clean + jnp.asarray(std) * jax.random.normal(sub, (OBS_SIZE,)), key
