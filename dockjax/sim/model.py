@@ -69,9 +69,11 @@ def build_mjcf(config) -> str:
     yaw = rotor_yaw_signs()
     mouth = np.asarray(c.barrel_mouth, float)
     tip_end = np.asarray(c.tip_end, float)
-    # The cap is a sphere whose apex is the barrel bottom, wide enough to close the ring.
-    cap_r = c.barrel_radius + c.stave_radius
-    cap_center = mouth + np.array([0.0, c.barrel_depth + cap_r, 0.0])
+    # The bottom is a flat plate: a convex cap under the convex nose would be laterally
+    # unstable, so the tip would rattle between staves instead of resting.
+    plate_half = c.barrel_radius + 2 * c.stave_radius
+    plate_t = c.stave_radius
+    plate_center = mouth + np.array([0.0, c.barrel_depth + plate_t, 0.0])
     tip_a = tip_end - np.array([0.0, c.tip_length - c.tip_radius, 0.0])
     tip_b = tip_end - np.array([0.0, c.tip_radius, 0.0])
     arm = c.arm_length / math.sqrt(2.0)
@@ -96,8 +98,8 @@ def build_mjcf(config) -> str:
             for gname, p0, p1 in barrel_geoms(c):
                 lines.append(_capsule(f"{name}_{gname}", p0, p1, c.stave_radius, "0.9 0.5 0.1 1"))
             lines.append(
-                f'<geom name="{name}_cap" type="sphere" pos="{_fmt(cap_center)}" size="{cap_r:.9g}" '
-                'rgba="0.9 0.5 0.1 1"/>'
+                f'<geom name="{name}_cap" type="box" pos="{_fmt(plate_center)}" '
+                f'size="{plate_half:.9g} {plate_t:.9g} {plate_half:.9g}" rgba="0.9 0.5 0.1 1"/>'
             )
             # A hull for frame-against-barrel crashes: never paired with the tip.
             hull_r = c.barrel_radius + 2 * c.stave_radius
@@ -106,7 +108,7 @@ def build_mjcf(config) -> str:
                          "0.9 0.5 0.1 0.0")
             )
             lines.append(
-                f'<geom type="capsule" fromto="0 {-arm:.9g} {mouth[2]:.9g} {_fmt(cap_center)}" '
+                f'<geom type="capsule" fromto="0 {-arm:.9g} {mouth[2]:.9g} {_fmt(plate_center)}" '
                 'size="0.012" rgba="0.4 0.4 0.4 1" contype="0" conaffinity="0"/>'
             )
             lines.append(f'<site name="{name}_mouth" pos="{_fmt(mouth)}"/>')

@@ -1,0 +1,82 @@
+"""Session fixtures: one env, one compile of each scripted flight, shared by all sim tests."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dockjax.sim import DockingEnv
+
+from .scenarios import closed_loop, open_loop
+
+OPEN_STEPS = 200
+CLOSED_STEPS = 500
+
+
+@pytest.fixture(scope="session")
+def env():
+    return DockingEnv()
+
+
+@pytest.fixture(scope="session")
+def open_run(env):
+    """Constant-action flights, one env each (the rows of `cases`), 1 s long."""
+    c = env.config
+    hover = jnp.zeros(8)
+    cases = {
+        "hover": (hover, None),
+        "free_fall": (jnp.array([-1.0, 0, 0, 0, -1.0, 0, 0, 0]), "motors_off"),
+        "rate_x": (hover.at[5].set(1.0), None),
+        "rate_y": (hover.at[6].set(-1.0), None),
+        "rate_z": (hover.at[7].set(0.5), None),
+        "truncate": (hover, "near_limit"),
+        "nan_action": (hover.at[2].set(jnp.nan), None),
+        "mixed": (jnp.array([0.02, 0.3, -0.2, 0.5, -0.01, -0.4, 0.25, -0.6]), None),
+    }
+    names = list(cases)
+    b_start = jnp.array([0.0, -1.4, 5.0])
+    keys = jax.random.split(jax.random.PRNGKey(0), len(names))
+    states = jax.vmap(env.reset_to, in_axes=(0, None))(keys, b_start)
+    ps = states.pipeline_state
+    off = jnp.array([cases[n][1] == "motors_off" for n in names])
+    near = jnp.array([cases[n][1] == "near_limit" for n in names])
+    ps = ps.replace(
+        ctrl=ps.ctrl.replace(thrust=jnp.where(off[:, None, None], 0.0, ps.ctrl.thrust)),
+        step=jnp.where(near, c.max_steps - 10, ps.step),
+    )
+    states = states.replace(pipeline_state=ps)
+    actions = jnp.stack([cases[n][0] for n in names])
+    trace = open_loop(env, OPEN_STEPS)(states, actions)
+    trace = {k: np.asarray(v) for k, v in trace.items()}
+    return {"names": names, "initial": jax.tree.map(np.asarray, states), "trace": trace,
+            "actions": np.asarray(actions)}
+
+
+@pytest.fixture(scope="session")
+def closed_run(env):
+    """Flights under the position/attitude cascade, B's goal moving toward A."""
+    a = jnp.asarray(env.config.a_target)
+    dock = a - jnp.array([0.0, env.config.docked_offset, 0.0])
+    # Docked delta is barrel_depth; start B so that delta = -0.03 (outside the mouth).
+    back = env.config.barrel_depth + 0.03
+    scen = {
+        # name: (B start, B goal end, goal speed m/s, feed-forward push on B (N))
+        "dock": (dock + jnp.array([0.01, -back, 0.01]), dock + jnp.array([0, 0.01, 0]), 0.05, 1.0),
+        "rim": (dock + jnp.array([0.072, -back - 0.02, 0]), dock + jnp.array([0.072, 0, 0]), 0.05, 1.0),
+        "push1": (dock - jnp.array([0, 0.002, 0]), dock, 0.05, 1.0),
+        "push5": (dock - jnp.array([0, 0.002, 0]), dock, 0.05, 5.0),
+    }
+    names = list(scen)
+    starts = jnp.stack([scen[n][0] for n in names])
+    ends = jnp.stack([scen[n][1] for n in names])
+    speeds = jnp.array([scen[n][2] for n in names])
+    push = jnp.array([[0.0, scen[n][3], 0.0] for n in names])
+    keys = jax.random.split(jax.random.PRNGKey(1), len(names))
+    states = jax.vmap(env.reset_to)(keys, starts)
+    trace = closed_loop(env, CLOSED_STEPS)(states, jnp.tile(a, (len(names), 1)), ends, speeds, push)
+    return {"names": names, "trace": {k: np.asarray(v) for k, v in trace.items()}}
+
+
+def row(run, name):
+    i = run["names"].index(name)
+    return {k: v[i] for k, v in run["trace"].items()}

@@ -1,0 +1,95 @@
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+from dockjax.sim import controller, model
+
+from .conftest import OPEN_STEPS, row
+
+
+def test_efficiency_matrix_matches_mjx_applied_wrench(env):
+    """Eq. (6): M f_hat equals [collective accel; angular accel] that MJX produces from the
+    same rotor thrusts through the rotor sites and actuator gears (body at rest, level)."""
+    c = env.config
+    m_eq6 = controller.efficiency_matrix(c)
+    f_hat = jax.random.uniform(jax.random.PRNGKey(3), (6, 4))
+    f_max = env.ctrl_params.f_max
+    data0 = env.reset_to(jax.random.PRNGKey(0), jnp.array([0.0, -1.4, 5.0])).pipeline_state.data
+
+    def accel(fh):
+        d = data0.replace(ctrl=jnp.concatenate([fh * f_max, fh * f_max]))
+        return mjx.forward(env.mjx_model, d).qacc
+
+    qacc = np.asarray(jax.jit(jax.vmap(accel))(f_hat))
+    expected = np.asarray(f_hat, np.float64) @ m_eq6.T
+    for q in (0, 6):  # A's and B's free joints
+        np.testing.assert_allclose(qacc[:, q + 2] + c.gravity, expected[:, 0], rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(qacc[:, q + 3 : q + 6], expected[:, 1:], rtol=1e-4, atol=1e-3)
+        np.testing.assert_allclose(qacc[:, q : q + 2], 0.0, atol=1e-5)
+
+
+def test_rotor_layout_signs():
+    signs = model.ROTOR_XY_SIGNS
+    # Roll row of eq. (6) is sign(y_i), pitch row is -sign(x_i), yaw row is (-1)^i.
+    assert [s[1] for s in signs] == [1, 1, -1, -1]
+    assert [-s[0] for s in signs] == [1, -1, -1, 1]
+    assert model.rotor_yaw_signs() == (-1, 1, -1, 1)
+
+
+def test_hover_command_and_clipping(env):
+    p = env.ctrl_params
+    st = controller.init_state()
+    f_hat, _ = controller.normalized_command(p, st, jnp.zeros(3), jnp.zeros(4))
+    np.testing.assert_allclose(f_hat, 1.0 / env.config.thrust_to_weight, rtol=1e-5)
+    # Out-of-range actions are clipped to SPEC §2's ranges before use.
+    big = jnp.array([5.0, 100.0, -100.0, 100.0])
+    clipped = controller.clip_action(p, big)
+    np.testing.assert_allclose(clipped, [env.config.az_max, 2 * math.pi, -2 * math.pi, 2 * math.pi],
+                               rtol=1e-6)
+    f_hat, _ = controller.normalized_command(p, st, jnp.zeros(3), big)
+    assert np.all((np.asarray(f_hat) >= 0) & (np.asarray(f_hat) <= 1))
+
+
+def test_motor_lag_time_constants(env):
+    """First-order lag: after one time constant a step has covered 1 - 1/e of its way,
+    rising with tau_up and falling with tau_down."""
+    p, c = env.ctrl_params, env.config
+    full = controller.ControllerState(jnp.zeros(3), jnp.full(4, p.f_max))
+    empty = controller.ControllerState(jnp.zeros(3), jnp.zeros(4))
+    up_action = jnp.array([c.az_max, 0.0, 0.0, 0.0])
+    down_action = jnp.array([c.az_min, 0.0, 0.0, 0.0])
+    f_up = controller.normalized_command(p, empty, jnp.zeros(3), up_action)[0] * p.f_max
+
+    def run(state, action, n):
+        for _ in range(n):
+            state = controller.step(p, state, jnp.zeros(3), action)
+        return np.asarray(state.thrust)
+
+    for tau, start, action, end in ((c.motor_tau_up, empty, up_action, f_up),
+                                    (c.motor_tau_down, full, down_action, 0.0)):
+        n = max(1, round(tau / c.ctrl_dt))
+        f0 = np.asarray(start.thrust)
+        expected = end + (f0 - end) * math.exp(-n * c.ctrl_dt / tau)
+        np.testing.assert_allclose(run(start, action, n), expected, rtol=1e-4)
+    # Rising is slower than falling: one step covers less of the way up than down.
+    assert p.alpha_up < p.alpha_down
+
+
+def test_body_rate_steps_are_tracked(open_run):
+    """Commanded body-rate steps on B are reached within 10 % (roll, pitch after 0.3 s), other axes stay
+    near zero, and A (hovering) does not move."""
+    # Yaw authority comes from the small rotor drag torque, so its step is given longer.
+    for name, axis, target, seconds in (
+        ("rate_x", 0, 1.0, 0.3), ("rate_y", 1, -1.0, 0.3), ("rate_z", 2, 0.5, 0.8)
+    ):
+        k = round(seconds / 0.005)
+        tr = row(open_run, name)
+        rates_b = tr["qvel"][:, 9:12]
+        assert abs(rates_b[k, axis] - target) < 0.1 * abs(target), (name, rates_b[k])
+        others = [i for i in range(3) if i != axis]
+        assert np.all(np.abs(rates_b[: k + 1, others]) < 0.05 * abs(target) + 0.02), name
+        np.testing.assert_allclose(tr["qvel"][: k + 1, 3:6], 0.0, atol=1e-3)
+    assert OPEN_STEPS > k
