@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -37,11 +39,19 @@ def _optimizer(config) -> optax.GradientTransformation:
     return optax.adam(config.lr)
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _init_params(hidden_sizes, obs_dim, act_dim, key):
+    # Jitted and keyed on the architecture only: eager Flax init compiles every random op
+    # separately, and configs that differ in e.g. learning rate share one compiled init.
+    actor = Actor(action_dim=act_dim, hidden_sizes=hidden_sizes)
+    return actor.init(key, jnp.zeros((1, obs_dim)))["params"]
+
+
 def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action_high=None):
     """`normalizer` and the action range are unused by BC; accepted for a common signature."""
     del normalizer, action_low, action_high
     key, k_actor = jax.random.split(key)
-    actor_params = _actor(config, act_dim).init(k_actor, jnp.zeros((1, obs_dim)))["params"]
+    actor_params = _init_params(tuple(config.hidden_sizes), int(obs_dim), int(act_dim), k_actor)
     return TrainState(
         actor_params=actor_params,
         actor_opt_state=_optimizer(config).init(actor_params),

@@ -8,6 +8,8 @@ MSE (a Gaussian with fixed variance up to constants).
 
 from __future__ import annotations
 
+import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -70,14 +72,29 @@ def awr_weights(advantage, beta, max_weight):
     return jnp.exp(jnp.minimum(beta * advantage, jnp.log(max_weight)))
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _init_params(hidden_sizes, obs_dim, act_dim, key):
+    # Jitted and keyed on the architecture only: eager Flax init compiles every random op
+    # separately, and configs that differ in e.g. beta share one compiled init.
+    k_a, k_q, k_v = jax.random.split(key, 3)
+    obs0, act0 = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
+    actor = Actor(action_dim=act_dim, hidden_sizes=hidden_sizes)
+    critic = EnsembleCritic(hidden_sizes=hidden_sizes, num_critics=2)
+    value = ValueMLP(hidden_sizes=hidden_sizes, activation="relu")
+    return (
+        actor.init(k_a, obs0)["params"],
+        critic.init(k_q, obs0, act0)["params"],
+        value.init(k_v, obs0)["params"],
+    )
+
+
 def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action_high=None):
     """`normalizer` and the action range are unused by IQL; accepted for a common signature."""
     del normalizer, action_low, action_high
-    key, k_a, k_q, k_v = jax.random.split(key, 4)
-    obs0, act0 = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
-    actor_params = _actor(config, act_dim).init(k_a, obs0)["params"]
-    critic_params = _critic(config).init(k_q, obs0, act0)["params"]
-    value_params = _value(config).init(k_v, obs0)["params"]
+    key, k_params = jax.random.split(key)
+    actor_params, critic_params, value_params = _init_params(
+        tuple(config.hidden_sizes), int(obs_dim), int(act_dim), k_params
+    )
     return TrainState(
         actor_params=actor_params,
         critic_params=critic_params,

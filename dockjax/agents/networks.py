@@ -73,7 +73,8 @@ def actor_from_params(actor_params) -> Actor:
             f"not an Actor parameter tree: layers {sorted(actor_params)} "
             f"(expected hidden_0..hidden_{{n-1}} and out)"
         )
-    return Actor(action_dim=int(actor_params["out"]["kernel"].shape[-1]), hidden_sizes=tuple(hidden))
+    act_dim = int(actor_params["out"]["kernel"].shape[-1])
+    return Actor(action_dim=act_dim, hidden_sizes=tuple(hidden))
 
 
 class Critic(nn.Module):

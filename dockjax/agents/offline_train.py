@@ -135,6 +135,42 @@ def save_checkpoint(mngr, algo: str, config, state, normalizer: Normalizer, seed
     return step
 
 
+def _meta_problems(meta: dict, algo: str, config, normalizer: Normalizer, seed: int) -> list[str]:
+    problems = []
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        problems.append(f"format: checkpoint {meta.get('format')!r} != {CHECKPOINT_FORMAT}")
+    if meta.get("algo") != algo:
+        problems.append(f"algo: checkpoint {meta.get('algo')!r} != current {algo!r}")
+    if meta.get("seed") != int(seed):
+        problems.append(f"seed: checkpoint {meta.get('seed')!r} != current {int(seed)!r}")
+    problems += _diff_config(meta.get("config", {}), _config_json(config))
+    if meta.get("normalizer_eps") != float(normalizer.eps):
+        problems.append(
+            f"normalizer.eps: checkpoint {meta.get('normalizer_eps')!r} != current "
+            f"{normalizer.eps!r}"
+        )
+    return problems
+
+
+def _mismatch(mngr, step, problems):
+    return ValueError(
+        f"checkpoint at step {step} in {mngr.directory} does not match this run: "
+        + "; ".join(problems)
+    )
+
+
+def _read_meta(mngr, step):
+    return mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
+
+
+def check_checkpoint(mngr, algo: str, config, normalizer: Normalizer, seed: int, step=None):
+    """Cheap pre-flight check (no arrays read): algorithm, seed, config fields, normaliser eps."""
+    step = mngr.latest_step() if step is None else step
+    problems = _meta_problems(_read_meta(mngr, step), algo, config, normalizer, seed)
+    if problems:
+        raise _mismatch(mngr, step, problems)
+
+
 def restore_checkpoint(
     mngr, algo: str, config, template_state, normalizer: Normalizer, seed: int, step=None
 ):
@@ -143,18 +179,8 @@ def restore_checkpoint(
     step = mngr.latest_step() if step is None else step
     if step is None:
         raise FileNotFoundError(f"no checkpoint in {mngr.directory}")
-    meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
-
-    problems = []
-    if meta.get("algo") != algo:
-        problems.append(f"algo: checkpoint {meta.get('algo')!r} != current {algo!r}")
-    if meta.get("seed") != int(seed):
-        problems.append(f"seed: checkpoint {meta.get('seed')!r} != current {int(seed)!r}")
-    problems += _diff_config(meta.get("config", {}), _config_json(config))
-    if meta.get("normalizer_eps") != float(normalizer.eps):
-        problems.append(
-            f"normalizer.eps: checkpoint {meta.get('normalizer_eps')!r} != current {normalizer.eps!r}"
-        )
+    meta = _read_meta(mngr, step)
+    problems = _meta_problems(meta, algo, config, normalizer, seed)
     template = _array_tree(template_state, normalizer)
     saved_leaves = meta.get("leaves", {})
     for k in sorted(set(template) | set(saved_leaves)):
@@ -171,10 +197,7 @@ def restore_checkpoint(
                     f"{cur.shape} {cur.dtype}"
                 )
     if problems:
-        raise ValueError(
-            f"checkpoint at step {step} in {mngr.directory} does not match this run: "
-            + "; ".join(problems)
-        )
+        raise _mismatch(mngr, step, problems)
 
     arrays = mngr.restore(
         step, args=ocp.args.Composite(arrays=ocp.args.StandardRestore(template))
@@ -284,16 +307,20 @@ def run(
     data = jax.device_put(data)
     od.check(data, obs_dim=normalizer.obs_dim, act_dim=normalizer.act_dim)
     low, high = action_range(data.actions)
-    state = module.init(
-        config, jax.random.PRNGKey(seed), data.obs_dim, data.act_dim, normalizer, low, high
-    )
 
     os.makedirs(workdir, exist_ok=True)
     metrics_path = os.path.join(workdir, "metrics.jsonl")
     mngr = checkpoint_manager(workdir, max_to_keep)
-    scalar, close_tb = _open_tensorboard(os.path.join(workdir, "tb"))
+    scalar, close_tb = None, None
     try:
-        if mngr.latest_step() is not None:
+        resuming = mngr.latest_step() is not None
+        if resuming:  # fail fast, before building (and compiling) anything
+            check_checkpoint(mngr, name, config, normalizer, seed)
+        state = module.init(
+            config, jax.random.PRNGKey(seed), data.obs_dim, data.act_dim, normalizer, low, high
+        )
+        scalar, close_tb = _open_tensorboard(os.path.join(workdir, "tb"))
+        if resuming:
             state = restore_checkpoint(mngr, name, config, state, normalizer, seed)
             print_fn(f"[{name}] resumed from step {int(state.step)} in {workdir}")
         step = int(state.step)

@@ -7,6 +7,8 @@ chunk of updates stays a single `lax.scan` without paying for the skipped actor 
 
 from __future__ import annotations
 
+import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -61,16 +63,27 @@ def _polyak(target, online, tau):
     return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _init_params(hidden_sizes, obs_dim, act_dim, key):
+    # Jitted and keyed on the architecture only: eager Flax init compiles every random op
+    # separately, and configs that differ in e.g. alpha share one compiled init.
+    k_actor, k_critic = jax.random.split(key)
+    obs0, act0 = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
+    actor = Actor(action_dim=act_dim, hidden_sizes=hidden_sizes)
+    critic = EnsembleCritic(hidden_sizes=hidden_sizes, num_critics=2)
+    return actor.init(k_actor, obs0)["params"], critic.init(k_critic, obs0, act0)["params"]
+
+
 def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action_high=None):
     del normalizer  # the learner works in normalised space only
     if action_low is None or action_high is None:
         raise ValueError("TD3BC needs action_low/action_high (normalised dataset action range)")
     action_low = jnp.broadcast_to(jnp.asarray(action_low, jnp.float32), (act_dim,))
     action_high = jnp.broadcast_to(jnp.asarray(action_high, jnp.float32), (act_dim,))
-    key, k_actor, k_critic = jax.random.split(key, 3)
-    obs0, act0 = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
-    actor_params = _actor(config, act_dim).init(k_actor, obs0)["params"]
-    critic_params = _critic(config).init(k_critic, obs0, act0)["params"]
+    key, k_params = jax.random.split(key)
+    actor_params, critic_params = _init_params(
+        tuple(config.hidden_sizes), int(obs_dim), int(act_dim), k_params
+    )
     return TrainState(
         actor_params=actor_params,
         actor_target_params=actor_params,

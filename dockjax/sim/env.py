@@ -17,8 +17,8 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from dockjax.sim import controller, geometry, model, reward
 from dockjax.sim import config as env_config
+from dockjax.sim import controller, geometry, model, reward
 
 OBS_SIZE = 42
 ACTION_SIZE = 8

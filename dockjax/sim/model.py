@@ -129,7 +129,7 @@ def build_mjcf(config) -> str:
     mu = c.contact_friction
     pairs = []
     for gname, _, _ in barrel_geoms(c):
-        pairs.append((f"B_tip", f"A_{gname}", 3))
+        pairs.append(("B_tip", f"A_{gname}", 3))
     pairs.append(("B_tip", "A_cap", 3))
     contact_lines = [
         f'<pair geom1="{g1}" geom2="{g2}" condim="{dim}" friction="{mu:.9g} {mu:.9g} 0.005 0.0001 0.0001" '

@@ -1,0 +1,148 @@
+"""A trained policy as one small, pickle-free `.npz`: actor weights, normaliser and JSON meta.
+
+Layout: `actor/<layer>/<kernel|bias>` arrays, `normalizer/<field>` arrays (eps as a 0-d array),
+`meta` a 0-d unicode array holding JSON. The architecture is read back from the weight shapes.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+from collections import Counter
+
+import chex
+import jax.numpy as jnp
+import numpy as np
+
+from dockjax.agents.networks import actor_from_params
+from dockjax.normalization import Normalizer
+
+FORMAT = "dockjax-policy-v1"
+_NORMALIZER_FIELDS = ("obs_mean", "obs_std", "act_mean", "act_std")
+
+
+def save_policy(path: str, actor_params, normalizer: Normalizer, meta: dict | None = None) -> None:
+    arrays = {}
+    for layer, leaves in actor_params.items():
+        for name, value in leaves.items():
+            arrays[f"actor/{layer}/{name}"] = np.asarray(value, np.float32)
+    for field in _NORMALIZER_FIELDS:
+        arrays[f"normalizer/{field}"] = np.asarray(getattr(normalizer, field), np.float32)
+    arrays["normalizer/eps"] = np.asarray(normalizer.eps, np.float64)
+    arrays["meta"] = np.asarray(json.dumps({**(meta or {}), "format": FORMAT}))
+    _check(_unflatten(arrays), arrays)  # refuse to write a file load_policy would reject
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    # Write-then-rename: a reader never sees a half-written policy file.
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as f:
+        f.write(buf.getvalue())
+    os.replace(tmp, path)
+
+
+def _unflatten(arrays: dict) -> dict:
+    params: dict = {}
+    for key, value in arrays.items():
+        parts = key.split("/")
+        if parts[0] == "actor":
+            if len(parts) != 3:
+                raise ValueError(f"policy file key {key!r} is not actor/<layer>/<param>")
+            params.setdefault(parts[1], {})[parts[2]] = value
+    return params
+
+
+def _expect(arrays: dict, key: str, shape: tuple) -> None:
+    if key not in arrays:
+        raise ValueError(f"policy file is missing key {key!r}")
+    if tuple(arrays[key].shape) != shape:
+        raise ValueError(
+            f"policy file key {key!r} has shape {tuple(arrays[key].shape)}, expected {shape}"
+        )
+
+
+def _dim(arrays: dict, key: str, axis: int) -> int | None:
+    a = arrays.get(key)
+    return int(a.shape[axis]) if a is not None and a.ndim >= 1 else None
+
+
+def _vote(*dims: int | None) -> int | None:
+    """Each layer width is visible in three arrays; the majority wins, so the error names the
+    one array that disagrees rather than its innocent neighbours."""
+    seen = [d for d in dims if d is not None]
+    return Counter(seen).most_common(1)[0][0] if seen else None
+
+
+def _check(params: dict, arrays: dict, obs_dim: int | None = None, act_dim: int | None = None):
+    """Every kernel must chain from obs_dim to act_dim through the hidden layers, and the
+    normaliser must match both ends."""
+    for key in ("meta", "normalizer/eps", "actor/out/kernel"):
+        if key not in arrays:
+            raise ValueError(f"policy file is missing key {key!r}")
+    n_hidden = 0
+    while f"hidden_{n_hidden}" in params:
+        n_hidden += 1
+    layers = [f"hidden_{i}" for i in range(n_hidden)] + ["out"]
+    unknown = set(params) - set(layers)
+    if unknown:
+        raise ValueError(f"policy file has unexpected key 'actor/{sorted(unknown)[0]}/...'")
+
+    obs_dim = obs_dim or _vote(
+        _dim(arrays, "normalizer/obs_mean", 0),
+        _dim(arrays, "normalizer/obs_std", 0),
+        _dim(arrays, f"actor/{layers[0]}/kernel", 0),
+    )
+    act_dim = act_dim or _vote(
+        _dim(arrays, "normalizer/act_mean", 0),
+        _dim(arrays, "normalizer/act_std", 0),
+        _dim(arrays, "actor/out/kernel", -1),
+    )
+    widths = [
+        _vote(
+            _dim(arrays, f"actor/hidden_{i}/kernel", -1),
+            _dim(arrays, f"actor/hidden_{i}/bias", 0),
+            _dim(arrays, f"actor/{layers[i + 1]}/kernel", 0),
+        )
+        for i in range(n_hidden)
+    ]
+    sizes = [obs_dim, *widths, act_dim]
+    for i, layer in enumerate(layers):
+        _expect(arrays, f"actor/{layer}/kernel", (sizes[i], sizes[i + 1]))
+        _expect(arrays, f"actor/{layer}/bias", (sizes[i + 1],))
+        extra = set(params[layer]) - {"kernel", "bias"}
+        if extra:
+            raise ValueError(f"policy file has unexpected key 'actor/{layer}/{sorted(extra)[0]}'")
+    for field in ("obs_mean", "obs_std"):
+        _expect(arrays, f"normalizer/{field}", (obs_dim,))
+    for field in ("act_mean", "act_std"):
+        _expect(arrays, f"normalizer/{field}", (act_dim,))
+
+
+def load_policy(path: str, obs_dim: int | None = None, act_dim: int | None = None):
+    """-> (actor_params, normalizer, meta). `obs_dim`/`act_dim`, when given, are enforced."""
+    with np.load(path, allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    params = _unflatten(arrays)
+    _check(params, arrays, obs_dim, act_dim)
+    meta = json.loads(str(arrays["meta"]))
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"policy file key 'meta' has format {meta.get('format')!r}, not {FORMAT}")
+    actor_params = {
+        layer: {name: jnp.asarray(v) for name, v in leaves.items()}
+        for layer, leaves in params.items()
+    }
+    normalizer = Normalizer(
+        **{f: jnp.asarray(arrays[f"normalizer/{f}"]) for f in _NORMALIZER_FIELDS},
+        eps=float(arrays["normalizer/eps"]),
+    )
+    return actor_params, normalizer, meta
+
+
+def actor_apply(actor_params, normalizer: Normalizer, raw_obs):
+    """Raw observation(s) (..., obs_dim) -> raw action(s) (..., act_dim)."""
+    raw_obs = jnp.asarray(raw_obs, jnp.float32)
+    chex.assert_axis_dimension(raw_obs, -1, normalizer.obs_dim)
+    actor = actor_from_params(actor_params)
+    action_n = actor.apply({"params": actor_params}, normalizer.normalize_obs(raw_obs))
+    chex.assert_axis_dimension(action_n, -1, normalizer.act_dim)
+    return normalizer.denormalize_action(action_n)

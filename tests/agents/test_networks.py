@@ -1,0 +1,57 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dockjax import normalization
+from dockjax.agents import networks
+
+
+def test_normalizer_matches_eq9():
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(1000, 3)) * [1.0, 10.0, 0.0] + [5.0, -2.0, 7.0]
+    act = rng.normal(size=(1000, 2))
+    nz = normalization.Normalizer.from_data(obs, act, eps=1e-3)
+    expected = (obs - obs.mean(0)) / (obs.std(0) + 1e-3)
+    np.testing.assert_allclose(nz.normalize_obs(jnp.asarray(obs, jnp.float32)), expected,
+                               rtol=1e-4, atol=1e-4)
+    # A constant dimension must not blow up: eps keeps the divisor positive.
+    assert np.all(np.isfinite(np.asarray(nz.normalize_obs(jnp.asarray(obs, jnp.float32)))))
+    a = jnp.asarray(act[:10], jnp.float32)
+    np.testing.assert_allclose(nz.denormalize_action(nz.normalize_action(a)), a, atol=1e-5)
+
+
+def test_identity_normalizer_is_exact():
+    nz = normalization.identity(4, 2)
+    x = jnp.arange(8.0).reshape(2, 4)
+    np.testing.assert_array_equal(nz.normalize_obs(x), x)
+    np.testing.assert_array_equal(nz.denormalize_action(x[:, :2]), x[:, :2])
+
+
+def test_actor_is_linear_output_without_squashing():
+    actor = networks.Actor(action_dim=8, hidden_sizes=(16, 8))
+    params = jax.jit(actor.init)(jax.random.PRNGKey(0), jnp.zeros((1, 5)))["params"]
+    assert set(params) == {"hidden_0", "hidden_1", "out"}
+    assert params["hidden_0"]["kernel"].shape == (5, 16)
+    big = actor.apply({"params": params}, 1e3 * jnp.ones((3, 5)))
+    assert big.shape == (3, 8)
+    assert float(jnp.max(jnp.abs(big))) > 1.0  # a tanh head could never exceed 1
+    rebuilt = networks.actor_from_params(params)
+    assert rebuilt.hidden_sizes == (16, 8) and rebuilt.action_dim == 8
+
+
+def test_twin_critics_are_independent():
+    critic = networks.EnsembleCritic(hidden_sizes=(16, 16))
+    obs, act = jnp.ones((4, 5)), jnp.ones((4, 2))
+    params = jax.jit(critic.init)(jax.random.PRNGKey(0), obs, act)["params"]
+    q = critic.apply({"params": params}, obs, act)
+    assert q.shape == (2, 4)
+    assert not np.allclose(q[0], q[1])
+
+
+def test_value_nets():
+    v = networks.ValueMLP(hidden_sizes=(16, 16))
+    p = jax.jit(v.init)(jax.random.PRNGKey(0), jnp.zeros((1, 5)))["params"]
+    assert v.apply({"params": p}, jnp.zeros((7, 5))).shape == (7,)
+    ppo = networks.ppo_value_net()
+    p = jax.jit(ppo.init)(jax.random.PRNGKey(0), jnp.zeros((1, 5)))["params"]
+    assert [p["mlp"][f"hidden_{i}"]["kernel"].shape[1] for i in range(3)] == [128, 128, 128]

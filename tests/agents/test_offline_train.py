@@ -1,0 +1,158 @@
+import json
+import os
+import shutil
+
+import jax
+import numpy as np
+import pytest
+
+from dockjax import normalization
+from dockjax.agents import offline_data, offline_train, td3bc
+
+CHUNK, TOTAL = 20, 100
+
+
+def _config(**overrides):
+    c = td3bc.default_config()
+    c.hidden_sizes, c.batch_size = (32, 32), 64
+    c.update(overrides)
+    return c
+
+
+def _quiet(*_args, **_kwargs):
+    pass
+
+
+def _run(workdir, data, total, config=None, normalizer=None, transitions=None, **kw):
+    nz = normalizer or normalization.from_data(data.observations, data.actions)
+    return offline_train.run(
+        "td3bc", config or _config(), transitions or data.transitions(), nz, str(workdir),
+        total_updates=total, chunk_updates=CHUNK, print_fn=kw.pop("print_fn", _quiet), **kw,
+    )
+
+
+def _leaves(state):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
+
+
+def _assert_states_equal(a, b):
+    la, lb = _leaves(a), _leaves(b)
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb, strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def _steps(workdir):
+    with open(os.path.join(workdir, "metrics.jsonl")) as f:
+        return [json.loads(line)["step"] for line in f]
+
+
+@pytest.fixture(scope="module")
+def reference(linear_data, tmp_path_factory):
+    """An uninterrupted run, the baseline for every resume scenario."""
+    workdir = tmp_path_factory.mktemp("uninterrupted")
+    evals = []
+    state = _run(workdir, linear_data, TOTAL, eval_every=2,
+                 eval_fn=lambda p, nz: evals.append(1) or 0.25)
+    return workdir, state, len(evals)
+
+
+def test_run_logs_and_checkpoints(reference):
+    workdir, state, n_evals = reference
+    assert int(state.step) == TOTAL
+    assert _steps(workdir) == [20, 40, 60, 80, 100]
+    with open(os.path.join(workdir, "metrics.jsonl")) as f:
+        records = [json.loads(line) for line in f]
+    assert {"critic_loss", "actor_loss", "q_mean", "updates_per_s"} <= set(records[-1])
+    # Evaluated every 2nd chunk plus the final one.
+    assert n_evals == 3 and records[1]["eval/success"] == 0.25 and "eval/success" not in records[0]
+    mngr = offline_train.checkpoint_manager(str(workdir))
+    assert mngr.latest_step() == TOTAL and len(mngr.all_steps()) == 3
+    mngr.close()
+
+
+def test_checkpoint_roundtrip_restores_identical_actions(reference, linear_data):
+    workdir, state, _ = reference
+    nz = normalization.from_data(linear_data.observations, linear_data.actions)
+    tr = offline_data.normalize(linear_data.transitions(), nz)
+    low, high = offline_train.action_range(tr.actions)
+    template = td3bc.init(_config(), jax.random.PRNGKey(123), 6, 3, nz, low, high)
+    mngr = offline_train.checkpoint_manager(str(workdir))
+    restored = offline_train.restore_checkpoint(mngr, "td3bc", _config(), template, nz, seed=0)
+    mngr.close()
+    _assert_states_equal(restored, state)
+    actor = td3bc._actor(_config(), 3)
+    a = actor.apply({"params": state.actor_params}, tr.observations[:64])
+    b = actor.apply({"params": restored.actor_params}, tr.observations[:64])
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_resume_after_lost_checkpoint_matches_uninterrupted(reference, linear_data, tmp_path):
+    # Killed after the checkpoint of step 40 but before the one of step 60 became durable:
+    # metrics.jsonl has a record for step 60 whose state is lost.
+    _run(tmp_path, linear_data, 60, checkpoint_every=2)
+    shutil.rmtree(tmp_path / "checkpoints" / "60")
+    assert _steps(tmp_path) == [20, 40, 60]
+    messages = []
+    state = _run(tmp_path, linear_data, TOTAL, checkpoint_every=2, print_fn=messages.append)
+    assert any("resumed from step 40" in m for m in messages)
+    assert int(state.step) == TOTAL
+    assert _steps(tmp_path) == [20, 40, 60, 80, 100]  # no restart from 0, no duplicate 60
+    _assert_states_equal(state, reference[1])
+
+
+def test_resume_after_crash_matches_uninterrupted(reference, linear_data, tmp_path):
+    calls = []
+
+    def crashing_eval(actor_params, normalizer):
+        calls.append(1)
+        if len(calls) == 3:
+            raise RuntimeError("simulated kill")
+        return 0.0
+
+    with pytest.raises(RuntimeError, match="simulated kill"):
+        _run(tmp_path, linear_data, TOTAL, eval_fn=crashing_eval, eval_every=1)
+    assert offline_train.checkpoint_manager(str(tmp_path)).latest_step() == 40
+    state = _run(tmp_path, linear_data, TOTAL)
+    assert int(state.step) == TOTAL
+    _assert_states_equal(state, reference[1])
+    # Asking for no more updates than already done is a no-op returning the final state.
+    again = _run(tmp_path, linear_data, TOTAL)
+    _assert_states_equal(again, state)
+
+
+def _copy(reference, tmp_path):
+    dst = tmp_path / "copy"
+    shutil.copytree(reference[0], dst)
+    return dst
+
+
+def test_mismatched_config_is_refused(reference, linear_data, tmp_path):
+    workdir = _copy(reference, tmp_path)
+    with pytest.raises(ValueError, match="alpha"):
+        _run(workdir, linear_data, 2 * TOTAL, config=_config(alpha=1.0))
+    with pytest.raises(ValueError, match="hidden_sizes"):
+        _run(workdir, linear_data, 2 * TOTAL, config=_config(hidden_sizes=(32, 16)))
+    with pytest.raises(ValueError, match="seed"):
+        _run(workdir, linear_data, 2 * TOTAL, seed=1)
+
+
+def test_mismatched_normalizer_or_shapes_are_refused(reference, linear_data, tmp_path):
+    workdir = _copy(reference, tmp_path)
+    nz = normalization.from_data(linear_data.observations, linear_data.actions)
+    shifted = nz.replace(obs_mean=nz.obs_mean + 1.0)
+    with pytest.raises(ValueError, match=r"normalizer\.obs_mean"):
+        _run(workdir, linear_data, 2 * TOTAL, normalizer=shifted)
+    with pytest.raises(ValueError, match=r"normalizer\.eps"):
+        _run(workdir, linear_data, 2 * TOTAL,
+             normalizer=normalization.from_data(linear_data.observations, linear_data.actions,
+                                                eps=1e-2))
+    # One more observation dimension: same config, different parameter shapes.
+    tr = linear_data.transitions()
+    wider = offline_data.make(
+        np.pad(tr.observations, ((0, 0), (0, 1))), tr.actions, tr.rewards,
+        np.pad(tr.next_observations, ((0, 0), (0, 1))), tr.terminated,
+    )
+    nz_wide = normalization.from_data(wider.observations, wider.actions)
+    with pytest.raises(ValueError, match=r"state/actor_params/hidden_0/kernel.*shape"):
+        _run(workdir, linear_data, 2 * TOTAL, normalizer=nz_wide, transitions=wider)
