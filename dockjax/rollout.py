@@ -1,0 +1,107 @@
+"""One scan of any policy through the env for a batch of episodes.
+
+A policy is `(params, carry, env_state, key) -> (action, carry)`: a learned actor ignores
+`carry`, the expert keeps its phase and integrals there. Each env in the batch plays one
+episode; once it ends, its state is frozen and later steps are marked invalid, so the
+trajectory holds every transition exactly once, with the terminal one kept (no auto-reset
+that would drop it).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+Policy = Callable[[Any, Any, Any, jax.Array], tuple[jax.Array, Any]]
+
+REWARD_TERMS = ("r_rot", "r_pos", "r_guide", "r_force", "penalty")
+
+
+@struct.dataclass
+class Trajectory:
+    """Arrays shaped (T, B, ...) (time first, as `lax.scan` stacks them)."""
+
+    obs: jax.Array  # (T, B, 42) what the policy saw (noisy when noise is on)
+    clean_obs: jax.Array  # (T, B, 42)
+    action: jax.Array  # (T, B, 8) as emitted by the policy (the env clips it)
+    reward: jax.Array  # (T, B)
+    terms: dict[str, jax.Array]  # each (T, B)
+    next_obs: jax.Array  # (T, B, 42)
+    next_clean_obs: jax.Array  # (T, B, 42)
+    terminated: jax.Array  # (T, B) failure or success: no bootstrap past it
+    truncated: jax.Array  # (T, B) time limit: bootstrap past it
+    success: jax.Array  # (T, B)
+    failure: jax.Array  # (T, B) int32 cause, see dockjax.sim.env.FAILURE_NAMES
+    depth: jax.Array  # (T, B)
+    lateral: jax.Array  # (T, B)
+    contact_wrench: jax.Array  # (T, B, 6)
+    valid: jax.Array  # (T, B) bool: this step belongs to the episode (up to its end)
+
+
+def rollout(
+    env,
+    policy: Policy,
+    params: Any,
+    carry: Any,
+    state: Any,
+    key: jax.Array,
+    num_steps: int,
+) -> tuple[Any, Any, Trajectory]:
+    """Run `num_steps` steps of a batch (leading axis B of `state`, `carry`).
+
+    Returns the final (state, carry) and the trajectory. Jit it with `num_steps` static,
+    e.g. `jax.jit(functools.partial(rollout, env, policy), static_argnums=4)`.
+    """
+    batch = state.done.shape[0]
+
+    def one_env_step(p, c, s, k):
+        action, c_next = policy(p, c, s, k)
+        s_next = env.step(s, action)
+        return action, c_next, s_next
+
+    step_batch = jax.vmap(one_env_step, in_axes=(None, 0, 0, 0))
+
+    def body(loop, _):
+        s, c, k, live = loop
+        k, sub = jax.random.split(k)
+        action, c_next, s_next = step_batch(params, c, s, jax.random.split(sub, batch))
+        freeze = lambda new, old: jnp.where(
+            live.reshape((-1,) + (1,) * (new.ndim - 1)), new, old
+        )
+        s_out = jax.tree.map(freeze, s_next, s)
+        c_out = jax.tree.map(freeze, c_next, c)
+        done = s_next.done > 0
+        trunc = s_next.info["truncation"] > 0
+        out = Trajectory(
+            obs=s.obs,
+            clean_obs=s.info["clean_obs"],
+            action=action,
+            reward=s_next.reward,
+            terms={t: s_next.metrics[t] for t in REWARD_TERMS},
+            next_obs=s_next.obs,
+            next_clean_obs=s_next.info["clean_obs"],
+            terminated=(done & ~trunc).astype(jnp.float32),
+            truncated=trunc.astype(jnp.float32),
+            success=s_next.info["success"],
+            failure=s_next.info["failure"],
+            depth=s_next.info["depth"],
+            lateral=s_next.info["lateral"],
+            contact_wrench=s_next.info["contact_wrench"],
+            valid=live,
+        )
+        return (s_out, c_out, k, live & ~done), out
+
+    live0 = state.done == 0
+    (state, carry, _, _), traj = jax.lax.scan(
+        body, (state, carry, key, live0), None, length=num_steps
+    )
+    return state, carry, traj
+
+
+def episode_lengths(traj: Trajectory) -> jax.Array:
+    """(B,) number of valid steps of each episode."""
+    return traj.valid.sum(0)
