@@ -50,11 +50,14 @@ def rollout(
     state: Any,
     key: jax.Array,
     num_steps: int,
-) -> tuple[Any, Any, Trajectory]:
+    record: bool = True,
+) -> tuple[Any, Any, Trajectory | None]:
     """Run `num_steps` steps of a batch (leading axis B of `state`, `carry`).
 
-    Returns the final (state, carry) and the trajectory. Jit it with `num_steps` static,
-    e.g. `jax.jit(functools.partial(rollout, env, policy), static_argnums=4)`.
+    Returns the final (state, carry) and the trajectory (None when `record` is False: an
+    evaluation needs only the final states, which are frozen at each episode's end). Jit
+    it with `num_steps` and `record` static, e.g.
+    `jax.jit(functools.partial(rollout, env, policy), static_argnums=(4, 5))`.
     """
     batch = state.done.shape[0]
 
@@ -76,6 +79,8 @@ def rollout(
         c_out = jax.tree.map(freeze, c_next, c)
         done = s_next.done > 0
         trunc = s_next.info["truncation"] > 0
+        if not record:
+            return (s_out, c_out, k, live & ~done), None
         out = Trajectory(
             obs=s.obs,
             clean_obs=s.info["clean_obs"],

@@ -49,6 +49,8 @@ class SimState:
     jam: jax.Array  # int32 consecutive steps with the tip in contact outside the barrel
     wrench: jax.Array  # (6,) contact wrench of the last step
     key: jax.Array  # PRNG key of the sensor noise
+    noise_scale: jax.Array  # multiplies the configured sensor noise (0: off)
+    mass_scale: jax.Array  # true mass and inertia over the nominal ones the controller assumes
 
 
 class DockingEnv:
@@ -106,12 +108,35 @@ class DockingEnv:
         return jnp.tile(self.ctrl_params.action_high, 2)
 
     def reset(self, rng: jax.Array) -> State:
-        rng, key = jax.random.split(rng)
-        b_pos = jax.random.uniform(key, (3,), minval=self._start_low, maxval=self._start_high)
-        return self.reset_to(rng, b_pos)
+        return self.reset_with(rng)
 
-    def reset_to(self, rng: jax.Array, b_position: jax.Array) -> State:
+    def reset_with(
+        self,
+        rng: jax.Array,
+        box_scale: jax.Array | float = 1.0,
+        noise_scale: jax.Array | float | None = None,
+        mass_scale: jax.Array | float = 1.0,
+    ) -> State:
+        """Reset with B drawn from the start box scaled about its centre by `box_scale`;
+        the scales are traced, so one jitted sweep can vary them across the batch."""
+        rng, key = jax.random.split(rng)
+        centre = 0.5 * (self._start_low + self._start_high)
+        half = 0.5 * (self._start_high - self._start_low) * box_scale
+        b_pos = jax.random.uniform(key, (3,), minval=centre - half, maxval=centre + half)
+        return self.reset_to(rng, b_pos, noise_scale, mass_scale)
+
+    def reset_to(
+        self,
+        rng: jax.Array,
+        b_position: jax.Array,
+        noise_scale: jax.Array | float | None = None,
+        mass_scale: jax.Array | float = 1.0,
+    ) -> State:
+        """Start with B at `b_position` (world). `noise_scale` defaults to 1 when the config
+        turns noise on, else 0; `mass_scale` scales both bodies' true mass and inertia."""
         chex.assert_shape(b_position, (3,))
+        if noise_scale is None:
+            noise_scale = 1.0 if self.config.noise else 0.0
         identity = jnp.array([1.0, 0.0, 0.0, 0.0], jnp.float32)
         qpos = jnp.concatenate(
             [self._a_target, identity, jnp.asarray(b_position, jnp.float32), identity]
@@ -125,10 +150,12 @@ class DockingEnv:
             jam=jnp.zeros((), jnp.int32),
             wrench=jnp.zeros(6, jnp.float32),
             key=rng,
+            noise_scale=jnp.asarray(noise_scale, jnp.float32),
+            mass_scale=jnp.asarray(mass_scale, jnp.float32),
         )
         kin = self._kinematics(data.qpos, data.qvel)
         clean = self._observation(kin, ps.wrench)
-        obs, key = self._noisy(clean, ps.key)
+        obs, key = self._noisy(clean, ps.key, ps.noise_scale)
         ps = ps.replace(key=key)
         zero = jnp.zeros((), jnp.float32)
         metrics = {k: zero for k in ("r_rot", "r_pos", "r_guide", "r_force", "penalty")}
@@ -161,7 +188,8 @@ class DockingEnv:
             self.ctrl_params, ps.ctrl, rates, action
         )
         data = ps.data.replace(ctrl=ctrl.thrust.reshape(8))
-        data = jax.lax.fori_loop(0, c.substeps, lambda _, d: mjx.step(self.mjx_model, d), data)
+        mx = self._scaled_model(ps.mass_scale)
+        data = jax.lax.fori_loop(0, c.substeps, lambda _, d: mjx.step(mx, d), data)
 
         state_ok = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
         # A blown-up state never reaches an observation: keep the last good one, end there.
@@ -222,8 +250,8 @@ class DockingEnv:
         rew = reward.total(self.reward_params, terms, failed)
 
         clean = self._observation(kin, wrench)
-        obs, key = self._noisy(clean, ps.key)
-        ps = SimState(data=data, ctrl=ctrl, step=steps, hold=hold, jam=jam, wrench=wrench, key=key)
+        obs, key = self._noisy(clean, ps.key, ps.noise_scale)
+        ps = ps.replace(data=data, ctrl=ctrl, step=steps, hold=hold, jam=jam, wrench=wrench, key=key)
         f32 = lambda x: x.astype(jnp.float32)
         metrics = dict(terms)
         metrics["penalty"] = jnp.where(failed, self.reward_params.fail_penalty, 0.0)
@@ -244,6 +272,11 @@ class DockingEnv:
         return State(ps, obs, rew, f32(terminated | truncation), metrics, info)
 
     # Helpers.
+    def _scaled_model(self, mass_scale: jax.Array):
+        m = self.mjx_model
+        scale = jnp.ones(m.nbody).at[1:].set(mass_scale)
+        return m.replace(body_mass=m.body_mass * scale, body_inertia=m.body_inertia * scale[:, None])
+
     def _kinematics(self, qpos: jax.Array, qvel: jax.Array) -> dict[str, jax.Array]:
         rot_a = geometry.quat_to_mat(qpos[3:7])
         rot_b = geometry.quat_to_mat(qpos[10:14])
@@ -286,12 +319,13 @@ class DockingEnv:
         chex.assert_shape(obs, (OBS_SIZE,))
         return obs
 
-    def _noisy(self, clean: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        if not self.config.noise:
-            return clean, key
+    def _noisy(
+        self, clean: jax.Array, key: jax.Array, scale: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
         key, sub = jax.random.split(key)
         std = np.zeros(OBS_SIZE, np.float32)
         for base in (0, 24):  # A's block starts at 0, B's at 24
             std[base : base + 3] = self.config.noise_pos_std
             std[base + 3 : base + 6] = self.config.noise_vel_std
-        return clean + jnp.asarray(std) * jax.random.normal(sub, (OBS_SIZE,)), key
+        noise = scale * jnp.asarray(std) * jax.random.normal(sub, (OBS_SIZE,))
+        return clean + noise, key

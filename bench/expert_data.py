@@ -1,0 +1,93 @@
+"""Expert throughput and the offline dataset: episodes/s of the vectorized expert, the time
+to generate and write the 5000-episode dataset, its size on disk, the time to load it onto
+the device, peak host memory, and the expert's success over 1000 episodes, noise off and on.
+
+    python bench/expert_data.py [--episodes 5000] [--chunk 1000] [--eval 1000] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import tempfile
+import time
+
+import jax
+
+from dockjax import data, evaluate, expert_data
+from dockjax.sim import DockingEnv
+
+
+def _du(path: str) -> int:
+    return sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(path) for f in fs)
+
+
+def _rss_gb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--episodes", type=int, default=5000)
+    ap.add_argument("--chunk", type=int, default=1000)
+    ap.add_argument("--eval", type=int, default=1000)
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    card = jax.devices()[0].device_kind
+    print(f"device: {jax.default_backend()} {card}")
+    env = DockingEnv()
+    out = args.out or tempfile.mkdtemp(prefix="dockjax-ds-")
+    res = {"card": card}
+
+    # Compile once on a chunk of the real shape, outside the timed generation.
+    t0 = time.perf_counter()
+    collect = expert_data.make_collect(env, noise_scale=0.0)
+    jax.block_until_ready(collect(expert_data.episode_seeds(99, args.chunk).astype("int32"))[1].reward)
+    res["compile_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(collect(expert_data.episode_seeds(98, args.chunk).astype("int32"))[1].reward)
+    res["expert_episodes_per_s"] = args.chunk / (time.perf_counter() - t0)
+    res["expert_env_steps_per_s"] = res["expert_episodes_per_s"] * env.config.max_steps
+    rss0 = _rss_gb()
+    gen = expert_data.generate(env, out, args.episodes, args.chunk, seed=0, noise_scale=0.0)
+    res.update({f"generate_{k}": v for k, v in gen.items()})
+    res["disk_gb"] = _du(out) / 1e9
+    res["rss_after_write_gb"] = _rss_gb()
+    t0 = time.perf_counter()
+    ds = data.to_device(data.load_offline_dataset(out))
+    jax.block_until_ready(ds.transitions.observations)
+    res["load_s"] = time.perf_counter() - t0
+    res["steps"] = int(ds.transitions.observations.shape[0])
+    res["rss_peak_gb"] = _rss_gb()
+    res["rss_before_write_gb"] = rss0
+    del ds
+
+    t0 = time.perf_counter()
+    spec = evaluate.expert_spec(env)
+    off, on = evaluate.sweep(env, spec, [evaluate.condition(0.0), evaluate.condition(1.0)],
+                             args.eval, seed=1)
+    res["eval_s"] = time.perf_counter() - t0
+    res["expert_noise_off"], res["expert_noise_on"] = off, on
+    if not args.out:
+        shutil.rmtree(out, ignore_errors=True)
+
+    print("\n| measure | value |\n|---|---:|")
+    print(f"| expert episodes/s (batch {args.chunk}, 2000 steps each) | {res['expert_episodes_per_s']:,.0f} |")
+    print(f"| generate + write {args.episodes} episodes | {gen['seconds']:.1f} s "
+          f"(rollout {gen['rollout_seconds']:.1f} s, write {gen['write_seconds']:.1f} s) |")
+    print(f"| dataset on disk | {res['disk_gb']:.2f} GB, {res['steps']:,} steps |")
+    print(f"| load onto device | {res['load_s']:.1f} s |")
+    print(f"| peak host RSS | {res['rss_peak_gb']:.2f} GB |")
+    print(f"| compile (first chunk) | {res['compile_s']:.1f} s |")
+    print("\n" + evaluate.format_table([("expert, noise off", off), ("expert, noise on", on)]))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(res, f, indent=2, default=float)
+
+
+if __name__ == "__main__":
+    main()

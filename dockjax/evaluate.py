@@ -1,0 +1,207 @@
+"""Evaluation: success rate with a 95 % Wilson interval, steps of the successes, failure
+causes, for any policy; sweeps over conditions (noise, start-box scale, mass error) run in
+the same jitted, vmapped call.
+
+    python -m dockjax.evaluate --policy=expert --episodes=1000 [--noise] [--seed=S]
+                               [--checkpoint=FILE] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from dockjax import expert, rollout
+from dockjax.sim import FAILURE_NAMES, DockingEnv
+
+# Failure causes as reported (the env's codes, plus the time limit).
+CAUSES = ("tilt", "crash", "collision", "jam", "nonfinite", "timeout")
+
+
+@struct.dataclass
+class Condition:
+    """One evaluation condition; sweeps stack several along a leading axis."""
+
+    noise_scale: jax.Array
+    box_scale: jax.Array
+    mass_scale: jax.Array
+
+
+def condition(noise: float = 0.0, box_scale: float = 1.0, mass_scale: float = 1.0) -> Condition:
+    return Condition(jnp.float32(noise), jnp.float32(box_scale), jnp.float32(mass_scale))
+
+
+@struct.dataclass
+class PolicySpec:
+    """A policy and how to start its carry: what `evaluate` needs of any policy."""
+
+    fn: Any = struct.field(pytree_node=False)  # (params, carry, env_state, key) -> (action, carry)
+    init_carry: Any = struct.field(pytree_node=False)  # (params, env_state) -> carry
+    params: Any = None
+
+
+def expert_spec(env: DockingEnv, config=None) -> PolicySpec:
+    params = expert.make_params(config or expert.default_config(), env)
+    return PolicySpec(fn=expert.policy, init_carry=expert.init_carry, params=params)
+
+
+def actor_spec(actor_params, normalizer) -> PolicySpec:
+    """A deterministic actor (TD3BC, IQL, BC, PPO's mean) from a policy file's contents."""
+    from dockjax.agents.policy_io import actor_apply
+
+    def fn(params, carry, env_state, key):
+        del key
+        return actor_apply(params[0], params[1], env_state.obs), carry
+
+    return PolicySpec(fn=fn, init_carry=lambda params, s: jnp.zeros(()),
+                      params=(actor_params, normalizer))
+
+
+def outcomes(final_state) -> dict[str, jax.Array]:
+    """Per-episode outcome from the final (frozen) env states of a rollout."""
+    info = final_state.info
+    ended = final_state.done > 0
+    return {
+        "success": info["success"] > 0,
+        "steps": info["steps"].astype(jnp.int32),
+        "failure": jnp.where(ended, info["failure"], 0),
+        "timeout": (info["truncation"] > 0) | ~ended,
+    }
+
+
+def make_run(env: DockingEnv, spec: PolicySpec, num_steps: int | None = None):
+    """A jitted fn(params, keys (N,), conditions (N,)) -> per-episode outcomes (N,)."""
+    steps = int(num_steps or env.config.max_steps)
+
+    def run(params, keys, cond: Condition):
+        reset_keys, roll_key = keys, jax.random.fold_in(keys[0], 7)
+        states = jax.vmap(env.reset_with)(reset_keys, cond.box_scale, cond.noise_scale,
+                                          cond.mass_scale)
+        carry = jax.vmap(spec.init_carry, in_axes=(None, 0))(params, states)
+        final, _, _ = rollout.rollout(env, spec.fn, params, carry, states, roll_key, steps,
+                                      record=False)
+        return outcomes(final)
+
+    return jax.jit(run)
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def summarize(out: dict[str, Any]) -> dict[str, Any]:
+    success = np.asarray(out["success"], bool)
+    steps = np.asarray(out["steps"])
+    failure = np.asarray(out["failure"])
+    timeout = np.asarray(out["timeout"], bool)
+    n = int(success.size)
+    k = int(success.sum())
+    lo, hi = wilson_interval(k, n)
+    failures = {name: int(((failure == FAILURE_NAMES.index(name)) & ~success).sum())
+                for name in CAUSES[:-1]}
+    failures["timeout"] = int((timeout & ~success & (failure == 0)).sum())
+    return {
+        "success_rate": k / n if n else 0.0,
+        "ci_low": lo,
+        "ci_high": hi,
+        "mean_steps": float(steps[success].mean()) if k else None,
+        "median_steps": float(np.median(steps[success])) if k else None,
+        "episodes": n,
+        "failures": failures,
+    }
+
+
+def sweep(
+    env: DockingEnv,
+    spec: PolicySpec,
+    conditions: list[Condition],
+    episodes: int,
+    seed: int = 0,
+    num_steps: int | None = None,
+) -> list[dict[str, Any]]:
+    """Every condition's episodes in one jitted call; one summary per condition."""
+    n_cond = len(conditions)
+    cond = jax.tree.map(lambda *xs: jnp.repeat(jnp.stack(xs), episodes), *conditions)
+    keys = jax.random.split(jax.random.PRNGKey(seed), n_cond * episodes)
+    out = make_run(env, spec, num_steps)(spec.params, keys, cond)
+    out = jax.tree.map(lambda x: np.asarray(x).reshape(n_cond, episodes), out)
+    return [summarize({k: v[i] for k, v in out.items()}) for i in range(n_cond)]
+
+
+def format_table(rows: list[tuple[str, dict[str, Any]]]) -> str:
+    head = "| condition | success | 95% CI | mean steps | median steps | episodes | failures |"
+    lines = [head, "|---|---:|---|---:|---:|---:|---|"]
+    for name, r in rows:
+        ms = "-" if r["mean_steps"] is None else f"{r['mean_steps']:.0f}"
+        md = "-" if r["median_steps"] is None else f"{r['median_steps']:.0f}"
+        fails = ", ".join(f"{k} {v}" for k, v in r["failures"].items() if v) or "none"
+        lines.append(f"| {name} | {r['success_rate']:.1%} | [{r['ci_low']:.1%}, {r['ci_high']:.1%}] "
+                     f"| {ms} | {md} | {r['episodes']} | {fails} |")
+    return "\n".join(lines)
+
+
+def _parse(argv):
+    ap = argparse.ArgumentParser(prog="python -m dockjax.evaluate", description=__doc__.split("\n")[0])
+    ap.add_argument("--policy", default="expert", choices=("expert", "actor"),
+                    help="expert, or actor (a policy file given by --checkpoint)")
+    ap.add_argument("--episodes", type=int, default=1000)
+    ap.add_argument("--noise", action="store_true", help="sensor noise on (SPEC §4)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--checkpoint", default=None, help="policy file (.npz) of a trained actor")
+    ap.add_argument("--steps", type=int, default=None, help="episode horizon (default: max_steps)")
+    ap.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    args = ap.parse_args(argv)
+    if args.episodes < 1:
+        ap.error(f"--episodes={args.episodes}: must be >= 1")
+    if args.steps is not None and args.steps < 1:
+        ap.error(f"--steps={args.steps}: must be >= 1")
+    if args.checkpoint and args.policy == "expert":
+        args.policy = "actor"
+    if args.policy == "actor" and not args.checkpoint:
+        ap.error("--policy=actor needs --checkpoint=FILE")
+    return args
+
+
+def main(argv=None) -> int:
+    args = _parse(sys.argv[1:] if argv is None else argv)
+    env = DockingEnv()
+    if args.policy == "expert":
+        spec, label = expert_spec(env), "expert"
+    else:
+        from dockjax.agents.policy_io import load_policy
+
+        actor_params, normalizer, meta = load_policy(args.checkpoint, obs_dim=env.observation_size,
+                                                     act_dim=env.action_size)
+        spec, label = actor_spec(actor_params, normalizer), meta.get("algo", "actor")
+    t0 = time.time()
+    (result,) = sweep(env, spec, [condition(noise=1.0 if args.noise else 0.0)], args.episodes,
+                      args.seed, args.steps)
+    result["policy"] = label
+    result["noise"] = bool(args.noise)
+    result["seed"] = args.seed
+    result["seconds"] = round(time.time() - t0, 2)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(format_table([(f"{label}, noise {'on' if args.noise else 'off'}", result)]))
+        print(f"({args.episodes} episodes in {result['seconds']} s on {jax.devices()[0].device_kind})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

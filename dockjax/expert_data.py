@@ -1,0 +1,113 @@
+"""Generate the offline dataset: N complete expert episodes (successes and failures alike),
+rolled out in jitted batches on the device and streamed to disk in Minari's format.
+
+    python -m dockjax.expert_data --out=DIR [--episodes=5000] [--chunk=1000] [--seed=0] [--noise]
+
+Episode i's reset key is `PRNGKey(seeds[i])`, and the expert is deterministic, so one seed
+reproduces one episode exactly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import time
+
+import jax
+import numpy as np
+
+from dockjax import data, expert, rollout
+from dockjax.sim import DockingEnv
+
+
+def episode_seeds(seed: int, episodes: int) -> np.ndarray:
+    """Distinct per-episode seeds (int64, < 2^31 so that jax's int32 keys hold them)."""
+    rng = np.random.default_rng(seed)
+    return rng.choice(2**31 - 1, size=episodes, replace=False).astype(np.int64)
+
+
+def make_collect(env: DockingEnv, expert_config=None, noise_scale: float | None = None):
+    """A jitted fn(seeds (B,)) -> (final carry, Trajectory) of complete expert episodes."""
+    params = expert.make_params(expert_config or expert.default_config(), env)
+    noise = (1.0 if env.config.noise else 0.0) if noise_scale is None else noise_scale
+    steps = int(env.config.max_steps)
+    roll = functools.partial(rollout.rollout, env, expert.policy)
+
+    @jax.jit
+    def collect(seeds):
+        keys = jax.vmap(jax.random.PRNGKey)(seeds)
+        states = jax.vmap(lambda k: env.reset_with(k, 1.0, noise, 1.0))(keys)
+        carry = jax.vmap(expert.init_carry, in_axes=(None, 0))(params, states)
+        _, carry, traj = roll(params, carry, states, keys[0], steps, True)
+        return carry, traj
+
+    return collect
+
+
+def generate(
+    env: DockingEnv,
+    out_dir: str,
+    episodes: int = 5000,
+    chunk: int = 1000,
+    seed: int = 0,
+    expert_config=None,
+    noise_scale: float | None = None,
+    compression: str | None = "gzip",
+    progress=print,
+) -> dict:
+    """Roll out and write `episodes` expert episodes; returns timings and outcome counts."""
+    if episodes < 1 or chunk < 1:
+        raise ValueError(f"episodes = {episodes}, chunk = {chunk}: both must be >= 1")
+    seeds = episode_seeds(seed, episodes)
+    collect = make_collect(env, expert_config, noise_scale)
+    t0 = time.perf_counter()
+    roll_s = write_s = 0.0
+    successes = 0
+    with data.DatasetWriter(out_dir, env_config=env.config.to_dict(), overwrite=True,
+                            compression=compression,
+                            action_low=np.asarray(env.action_low),
+                            action_high=np.asarray(env.action_high)) as writer:
+        for start in range(0, episodes, chunk):
+            batch = seeds[start : start + chunk]
+            if len(batch) < chunk:  # keep one compiled shape: pad, then drop the padding
+                batch = np.concatenate([batch, seeds[: chunk - len(batch)]])
+            t1 = time.perf_counter()
+            _, traj = collect(np.asarray(batch, np.int32))
+            traj = jax.device_get(traj)
+            roll_s += time.perf_counter() - t1
+            keep = min(chunk, episodes - start)
+            traj = jax.tree.map(lambda x: x[:, :keep], traj)
+            successes += int(np.asarray(traj.success).max(0).sum())
+            t1 = time.perf_counter()
+            writer.append(traj, seeds[start : start + keep])
+            write_s += time.perf_counter() - t1
+            done = start + keep
+            el = time.perf_counter() - t0
+            progress(f"  expert data: {done}/{episodes} episodes, {done / el:.1f} episodes/s, "
+                     f"ETA {el / done * (episodes - done):.0f}s, success so far {successes / done:.1%}")
+    total = time.perf_counter() - t0
+    return {"episodes": episodes, "successes": successes, "seconds": total,
+            "rollout_seconds": roll_s, "write_seconds": write_s}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m dockjax.expert_data")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--episodes", type=int, default=5000)
+    ap.add_argument("--chunk", type=int, default=1000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--noise", action="store_true")
+    ap.add_argument("--compression", default="gzip", choices=("gzip", "lzf", "none"))
+    a = ap.parse_args(argv)
+    if a.episodes < 1 or a.chunk < 1:
+        ap.error(f"--episodes={a.episodes} and --chunk={a.chunk} must be >= 1")
+    env = DockingEnv()
+    r = generate(env, a.out, a.episodes, min(a.chunk, a.episodes), a.seed,
+                 noise_scale=1.0 if a.noise else 0.0,
+                 compression=None if a.compression == "none" else a.compression)
+    print(r)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,287 @@
+"""Minari round trip, flat loading, statistics and corruption detection of dockjax.data."""
+
+import json
+import shutil
+
+import h5py
+import jax
+import minari
+import numpy as np
+import pytest
+
+from dockjax import data, normalization
+from dockjax.rollout import REWARD_TERMS, Trajectory
+
+T, B, OBS, ACT = 12, 5, 42, 8
+# (length, terminated, truncated) at the last valid step. Env 0 is still running when the
+# buffer ends: the writer stores it as truncated there.
+EPISODES = [(12, 0, 0), (5, 1, 0), (8, 0, 1), (1, 1, 0), (12, 1, 0)]
+SEEDS = np.array([101, 7, 3_000_000_123, 0, 42], np.int64)
+DATASET_ID = "dockjax/test-expert-v0"
+
+
+def make_traj(rng, episodes=EPISODES, num_t=T):
+    """A numpy `Trajectory` whose next_obs[t] == obs[t+1] inside episodes, garbage after them."""
+    batch = len(episodes)
+    seq = rng.normal(size=(num_t + 1, batch, OBS)).astype(np.float32)
+    clean_seq = rng.normal(size=(num_t + 1, batch, OBS)).astype(np.float32)
+    lengths = np.array([e[0] for e in episodes])
+    valid = np.arange(num_t)[:, None] < lengths[None]
+    obs, nxt = seq[:-1].copy(), seq[1:].copy()
+    cobs, cnxt = clean_seq[:-1].copy(), clean_seq[1:].copy()
+    for a in (obs, nxt, cobs, cnxt):  # frozen-state padding must never reach the file
+        a[~valid] = rng.normal(size=(int((~valid).sum()), OBS))
+    terminated = np.zeros((num_t, batch), np.float32)
+    truncated = np.zeros((num_t, batch), np.float32)
+    for i, (length, term, trunc) in enumerate(episodes):
+        terminated[length - 1, i] = term
+        truncated[length - 1, i] = trunc
+    f32 = lambda *s: rng.normal(size=s).astype(np.float32)
+    return Trajectory(
+        obs=obs,
+        clean_obs=cobs,
+        action=f32(num_t, batch, ACT),
+        reward=f32(num_t, batch),
+        terms={t: f32(num_t, batch) for t in REWARD_TERMS},
+        next_obs=nxt,
+        next_clean_obs=cnxt,
+        terminated=terminated,
+        truncated=truncated,
+        success=(rng.random((num_t, batch)) < 0.3).astype(np.float32),
+        failure=rng.integers(0, 4, (num_t, batch)).astype(np.int32),
+        depth=f32(num_t, batch),
+        lateral=f32(num_t, batch),
+        contact_wrench=f32(num_t, batch, 6),
+        valid=valid,
+    )
+
+
+def expected_truncations(episodes=EPISODES, num_t=T):
+    out = []
+    for length, term, trunc in episodes:
+        tr = np.zeros(length, bool)
+        tr[-1] = bool(trunc) or (length == num_t and not term)
+        out.append(tr)
+    return out
+
+
+@pytest.fixture(scope="module")
+def traj():
+    return make_traj(np.random.default_rng(0))
+
+
+@pytest.fixture(scope="module")
+def written(traj, tmp_path_factory):
+    root = tmp_path_factory.mktemp("minari")
+    path = data.minari_dataset_path(DATASET_ID, root)
+    data.write_minari(path, traj, SEEDS, dataset_id=DATASET_ID, env_config={"noise": True, "dt": 0.01})
+    return root, path
+
+
+@pytest.fixture
+def copy(written, tmp_path):
+    """A private copy to corrupt."""
+    dst = tmp_path / "ds"
+    shutil.copytree(written[1], dst)
+    return dst
+
+
+def test_minari_load_dataset_round_trip_bit_for_bit(traj, written, monkeypatch):
+    root, path = written
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    ds = minari.load_dataset(DATASET_ID)
+    lengths = [e[0] for e in EPISODES]
+    assert ds.total_episodes == B and ds.total_steps == sum(lengths)
+    assert ds.spec.dataset_id == DATASET_ID and ds.env_spec is None
+    assert set(ds.observation_space.spaces) == {"noisy", "clean"}
+    assert ds.action_space.shape == (ACT,)
+    assert DATASET_ID in minari.list_local_datasets()
+    truncs = expected_truncations()
+    for i, ep in enumerate(ds.iterate_episodes()):
+        n = lengths[i]
+        for key, o, nx in (
+            ("noisy", traj.obs, traj.next_obs),
+            ("clean", traj.clean_obs, traj.next_clean_obs),
+        ):
+            want = np.concatenate([o[:n, i], nx[n - 1 : n, i]])
+            assert ep.observations[key].dtype == np.float32
+            np.testing.assert_array_equal(ep.observations[key], want)
+        np.testing.assert_array_equal(ep.actions, traj.action[:n, i])
+        np.testing.assert_array_equal(ep.rewards, traj.reward[:n, i])
+        assert ep.actions.dtype == ep.rewards.dtype == np.float32
+        np.testing.assert_array_equal(ep.terminations, traj.terminated[:n, i] > 0)
+        np.testing.assert_array_equal(ep.truncations, truncs[i])
+        for t in REWARD_TERMS:
+            np.testing.assert_array_equal(ep.infos[t], traj.terms[t][:n, i])
+        np.testing.assert_array_equal(ep.infos["contact_wrench"], traj.contact_wrench[:n, i])
+        np.testing.assert_array_equal(ep.infos["failure"], traj.failure[:n, i])
+        np.testing.assert_array_equal(ep.infos["success"], traj.success[:n, i] > 0)
+        np.testing.assert_array_equal(ep.infos["depth"], traj.depth[:n, i])
+        np.testing.assert_array_equal(ep.infos["lateral"], traj.lateral[:n, i])
+    metas = list(ds.storage.get_episode_metadata(range(B)))
+    assert [m["seed"] for m in metas] == SEEDS.tolist()
+    assert [int(m["total_steps"]) for m in metas] == lengths
+    # The data directory alone loads too (no MINARI_DATASETS_PATH needed).
+    assert minari.MinariDataset(path / "data").total_steps == sum(lengths)
+
+
+def test_load_transitions_flat(traj, written):
+    _, path = written
+    tr, norm, info = data.load_transitions(path, with_infos=True)
+    lengths = np.array([e[0] for e in EPISODES])
+    mask = traj.valid.T  # episode-major order, as stored
+    take = lambda a: np.swapaxes(a, 0, 1)[mask]
+    assert tr.size == lengths.sum()
+    np.testing.assert_array_equal(tr.observations, take(traj.obs))
+    np.testing.assert_array_equal(tr.next_observations, take(traj.next_obs))
+    np.testing.assert_array_equal(info["clean_observations"], take(traj.clean_obs))
+    np.testing.assert_array_equal(info["next_clean_observations"], take(traj.next_clean_obs))
+    np.testing.assert_array_equal(tr.actions, take(traj.action))
+    np.testing.assert_array_equal(tr.rewards, take(traj.reward))
+    np.testing.assert_array_equal(tr.terminated, take(traj.terminated))
+    np.testing.assert_array_equal(tr.truncated, np.concatenate(expected_truncations()).astype(np.float32))
+    np.testing.assert_array_equal(info["infos"]["contact_wrench"], take(traj.contact_wrench))
+    np.testing.assert_array_equal(info["seeds"], SEEDS)
+    np.testing.assert_array_equal(info["episode_lengths"], lengths)
+    for s, n in zip(info["episode_starts"], lengths, strict=True):
+        np.testing.assert_array_equal(tr.next_observations[s : s + n - 1], tr.observations[s + 1 : s + n])
+        assert tr.terminated[s : s + n - 1].sum() == tr.truncated[s : s + n - 1].sum() == 0
+        assert tr.terminated[s + n - 1] + tr.truncated[s + n - 1] == 1
+    assert tr.observations.dtype == tr.rewards.dtype == tr.terminated.dtype == np.float32
+    # Clean observations in the transitions, with their own statistics.
+    tr_c, norm_c, _ = data.load_transitions(path, observation="clean", verify=False)
+    np.testing.assert_array_equal(tr_c.observations, take(traj.clean_obs))
+    assert norm.eps == norm_c.eps == normalization.DEFAULT_EPS
+    # On the device.
+    ds = data.to_device(data.load_offline_dataset(path))
+    assert isinstance(ds.transitions.observations, jax.Array)
+    np.testing.assert_array_equal(np.asarray(ds.next_clean_observations), take(traj.next_clean_obs))
+
+
+def test_normalization_stats_match_numpy(traj, written):
+    _, path = written
+    _, norm, info = data.load_transitions(path, verify=False)
+    v = traj.valid
+    obs, act = traj.obs[v].astype(np.float64), traj.action[v].astype(np.float64)
+    stats = data.read_stats(path)
+    np.testing.assert_allclose(stats["obs_mean"], obs.mean(0), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(stats["obs_std"], obs.std(0), rtol=1e-12)
+    np.testing.assert_allclose(stats["act_mean"], act.mean(0), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(stats["act_std"], act.std(0), rtol=1e-12)
+    np.testing.assert_allclose(
+        stats["clean_obs_std"], traj.clean_obs[v].astype(np.float64).std(0), rtol=1e-12
+    )
+    np.testing.assert_allclose(np.asarray(norm.obs_std), obs.std(0).astype(np.float32), rtol=1e-6)
+    np.testing.assert_array_equal(info["action_min"], traj.action[v].min(0))
+    np.testing.assert_array_equal(info["action_max"], traj.action[v].max(0))
+    ref = normalization.from_data(traj.obs[v], traj.action[v])
+    got = data.compute_normalizer(traj.obs, traj.action, traj.valid)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_writer_streams_several_batches(tmp_path):
+    rng = np.random.default_rng(1)
+    first, second = make_traj(rng), make_traj(rng, [(3, 1, 0), (7, 0, 1)], num_t=7)
+    path = tmp_path / "two"
+    with data.DatasetWriter(path, compression=None) as w:
+        w.append(first, SEEDS)
+        w.append(second, np.array([5, 6]))
+    tr, norm, info = data.load_transitions(path)
+    assert tr.size == sum(e[0] for e in EPISODES) + 10
+    np.testing.assert_array_equal(info["seeds"], np.concatenate([SEEDS, [5, 6]]))
+    all_obs = np.concatenate([first.obs[first.valid], second.obs[second.valid]]).astype(np.float64)
+    np.testing.assert_allclose(data.read_stats(path)["obs_std"], all_obs.std(0), rtol=1e-12)
+
+
+def test_writer_rejects_inconsistent_trajectories(traj, tmp_path):
+    holes = traj.valid.copy()
+    holes[2, 0] = False
+    with pytest.raises(ValueError, match="prefix"):
+        data.write_minari(tmp_path / "a", traj.replace(valid=holes), SEEDS)
+    bad_next = traj.next_obs.copy()
+    bad_next[0, 1] += 1.0
+    with pytest.raises(ValueError, match="next_obs"):
+        data.write_minari(tmp_path / "b", traj.replace(next_obs=bad_next), SEEDS)
+    with pytest.raises(ValueError, match="seeds"):
+        data.write_minari(tmp_path / "c", traj, SEEDS[:3])
+    with pytest.raises(ValueError, match="exists"):
+        data.write_minari(tmp_path / "d", traj, SEEDS)
+        data.write_minari(tmp_path / "d", traj, SEEDS)
+
+
+def _truncate_hdf5(p):
+    f = p / "data" / "main_data.hdf5"
+    f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+
+
+def _alter_value(p):
+    with h5py.File(p / "data" / "main_data.hdf5", "r+") as f:
+        f["episode_2/actions"][3, 1] += 1.0
+
+
+def _alter_info(p):
+    with h5py.File(p / "data" / "main_data.hdf5", "r+") as f:
+        f["episode_4/infos/depth"][0] += 1.0
+
+
+def _short_rewards(p):
+    with h5py.File(p / "data" / "main_data.hdf5", "r+") as f:
+        r = f["episode_1/rewards"][()]
+        del f["episode_1/rewards"]
+        f["episode_1"].create_dataset("rewards", data=r[:-1])
+
+
+def _edit_metadata(p):
+    m = p / "data" / "metadata.json"
+    meta = json.loads(m.read_text())
+    meta["total_steps"] += 1
+    m.write_text(json.dumps(meta))
+
+
+def _bad_stats_shape(p):
+    s = p / data.STATS_FILE
+    with np.load(s) as z:
+        stats = dict(z)
+    stats["obs_mean"] = stats["obs_mean"][:40]
+    np.savez(s, **stats)
+
+
+@pytest.mark.parametrize(
+    "corrupt, kwargs, match",
+    [
+        (_truncate_hdf5, {}, r"main_data\.hdf5.*(truncated|corrupt)"),
+        (lambda p: (p / "data" / "metadata.json").unlink(), {}, r"metadata\.json.*missing"),
+        (lambda p: (p / "data" / "main_data.hdf5").unlink(), {}, r"main_data\.hdf5: missing"),
+        (_alter_value, {}, r"main_data\.hdf5:/episode_2: content checksum mismatch"),
+        (_alter_info, {"with_infos": True}, r"episode_4: content checksum mismatch .*episode_infos_sha256"),
+        (_short_rewards, {}, r"episode_1/rewards: 4 rows, expected 5"),
+        (
+            _edit_metadata,
+            {},
+            r"dockjax_stats\.npz: describes 5 episodes / 38 steps but .*metadata\.json says 5 / 39",
+        ),
+        (lambda p: (p / data.STATS_FILE).unlink(), {}, r"dockjax_stats\.npz: missing"),
+        (_bad_stats_shape, {}, r"dockjax_stats\.npz: field 'obs_mean' has shape \(40,\)"),
+        (lambda p: None, {"obs_dim": 40}, r"metadata\.json: observation_space\['clean'\] has shape \[42\]"),
+        (lambda p: None, {"act_dim": 4}, r"metadata\.json: action_space has shape \[8\]"),
+    ],
+    ids=[
+        "truncated-hdf5",
+        "no-metadata",
+        "no-hdf5",
+        "altered-value",
+        "altered-info",
+        "length-mismatch",
+        "total-steps",
+        "no-stats",
+        "stats-shape",
+        "obs-dim",
+        "act-dim",
+    ],
+)
+def test_corruption_is_reported(copy, corrupt, kwargs, match):
+    corrupt(copy)
+    with pytest.raises(data.DatasetError, match=match) as err:
+        data.load_transitions(copy, **kwargs)
+    assert str(copy) in str(err.value)

@@ -1,0 +1,108 @@
+import functools
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dockjax import evaluate, rollout
+from dockjax.sim import FAILURE_NAMES, DockingEnv
+
+STEPS = 150
+
+
+def _spinning_policy():
+    """Hover, plus a constant body-rate command on B drawn per episode from its start: some
+    episodes tip over (tilt failures), the rest time out at the horizon."""
+
+    def init_carry(params, state):
+        b = state.info["clean_obs"][24:27]
+        return jnp.stack([jnp.sin(97.0 * b[0] + 13.0 * b[1]), jnp.cos(71.0 * b[2] + b[1])]) * 1.6
+
+    def fn(params, carry, state, key):
+        action = jnp.zeros(8).at[5].set(carry[0]).at[6].set(carry[1])
+        return action, carry
+
+    return evaluate.PolicySpec(fn=fn, init_carry=init_carry, params=None)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return DockingEnv()
+
+
+def test_counts_match_python_loop(env):
+    spec = _spinning_policy()
+    n = 12
+    keys = jax.random.split(jax.random.PRNGKey(4), n)
+    cond = jax.tree.map(lambda x: jnp.repeat(x[None], n), evaluate.condition())
+    out = evaluate.make_run(env, spec, STEPS)(None, keys, cond)
+    summary = evaluate.summarize(out)
+
+    one = jax.jit(functools.partial(rollout.rollout, env, spec.fn), static_argnums=(4, 5))
+    counts = {name: 0 for name in evaluate.CAUSES}
+    successes = 0
+    for i in range(n):
+        s = env.reset_with(keys[i])
+        batch = jax.tree.map(lambda x: x[None], s)
+        carry = spec.init_carry(None, s)[None]
+        _, _, tr = one(None, carry, batch, jax.random.fold_in(keys[0], 7), STEPS, True)
+        done = np.asarray(tr.terminated[:, 0] + tr.truncated[:, 0]) > 0
+        if not done.any():
+            counts["timeout"] += 1
+            continue
+        t = int(np.argmax(done))
+        if tr.success[t, 0]:
+            successes += 1
+        elif tr.truncated[t, 0]:
+            counts["timeout"] += 1
+        else:
+            counts[FAILURE_NAMES[int(tr.failure[t, 0])]] += 1
+    assert summary["episodes"] == n
+    assert summary["failures"] == counts
+    assert round(summary["success_rate"] * n) == successes
+    assert counts["tilt"] > 0 and counts["timeout"] > 0  # the test sees both kinds
+
+
+def test_wilson_interval_known_values():
+    lo, hi = evaluate.wilson_interval(8, 10)
+    assert math.isclose(lo, 0.4902, abs_tol=1e-3) and math.isclose(hi, 0.9433, abs_tol=1e-3)
+    lo, hi = evaluate.wilson_interval(0, 50)
+    assert lo == 0.0 and math.isclose(hi, 0.0713, abs_tol=1e-3)
+    lo, hi = evaluate.wilson_interval(1000, 1000)
+    assert hi == 1.0 and lo > 0.996
+
+
+def test_sweep_conditions_in_one_call(env):
+    spec = _spinning_policy()
+    conds = [evaluate.condition(), evaluate.condition(noise=1.0, box_scale=0.0, mass_scale=1.2)]
+    res = evaluate.sweep(env, spec, conds, episodes=4, seed=0, num_steps=STEPS)
+    assert len(res) == 2 and all(r["episodes"] == 4 for r in res)
+    # box_scale 0 puts every B at the box centre: all four spin identically.
+    cnt = res[1]["failures"]
+    assert max(cnt.values()) == 4
+    s = env.reset_with(jax.random.PRNGKey(0), 0.0, 1.0, 1.2)
+    np.testing.assert_allclose(np.asarray(s.pipeline_state.data.qpos[7:10]),
+                               0.5 * (np.asarray(env.config.b_start_low) +
+                                      np.asarray(env.config.b_start_high)), atol=1e-6)
+    assert float(jnp.abs(s.obs - s.info["clean_obs"]).max()) > 0
+
+
+def test_cli_rejects_bad_flags(capsys):
+    with pytest.raises(SystemExit):
+        evaluate.main(["--episodes=0"])
+    assert "--episodes=0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        evaluate.main(["--policy=actor"])
+
+
+def test_summary_json_keys():
+    out = {"success": np.array([1, 0, 1, 0]), "steps": np.array([900, 40, 1100, 2000]),
+           "failure": np.array([0, 1, 0, 0]), "timeout": np.array([0, 0, 0, 1])}
+    r = evaluate.summarize(out)
+    assert set(r) >= {"success_rate", "ci_low", "ci_high", "mean_steps", "episodes", "failures"}
+    assert r["success_rate"] == 0.5 and r["mean_steps"] == 1000.0
+    assert r["failures"]["tilt"] == 1 and r["failures"]["timeout"] == 1
+    json.dumps(r)
