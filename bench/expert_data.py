@@ -76,7 +76,8 @@ def main() -> None:
         shutil.rmtree(out, ignore_errors=True)
 
     print("\n| measure | value |\n|---|---:|")
-    print(f"| expert episodes/s (batch {args.chunk}, 2000 steps each) | {res['expert_episodes_per_s']:,.0f} |")
+    eps = res["expert_episodes_per_s"]
+    print(f"| expert episodes/s (batch {args.chunk}, 2000 steps each) | {eps:,.0f} |")
     print(f"| generate + write {args.episodes} episodes | {gen['seconds']:.1f} s "
           f"(rollout {gen['rollout_seconds']:.1f} s, write {gen['write_seconds']:.1f} s) |")
     print(f"| dataset on disk | {res['disk_gb']:.2f} GB, {res['steps']:,} steps |")

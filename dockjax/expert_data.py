@@ -76,7 +76,7 @@ def generate(
             traj = jax.device_get(traj)
             roll_s += time.perf_counter() - t1
             keep = min(chunk, episodes - start)
-            traj = jax.tree.map(lambda x: x[:, :keep], traj)
+            traj = jax.tree.map(lambda x, k=keep: x[:, :k], traj)
             successes += int(np.asarray(traj.success).max(0).sum())
             t1 = time.perf_counter()
             writer.append(traj, seeds[start : start + keep])
