@@ -79,7 +79,7 @@ def main() -> None:
     eps = res["expert_episodes_per_s"]
     print(f"| expert episodes/s (batch {args.chunk}, 2000 steps each) | {eps:,.0f} |")
     print(f"| generate + write {args.episodes} episodes | {gen['seconds']:.1f} s "
-          f"(rollout {gen['rollout_seconds']:.1f} s, write {gen['write_seconds']:.1f} s) |")
+          f"(device wait {gen['rollout_wait_seconds']:.1f} s, write {gen['write_seconds']:.1f} s) |")
     print(f"| dataset on disk | {res['disk_gb']:.2f} GB, {res['steps']:,} steps |")
     print(f"| load onto device | {res['load_s']:.1f} s |")
     print(f"| peak host RSS | {res['rss_peak_gb']:.2f} GB |")

@@ -52,7 +52,7 @@ def generate(
     seed: int = 0,
     expert_config=None,
     noise_scale: float | None = None,
-    compression: str | None = "gzip",
+    compression: str | None = "lzf",
     progress=print,
 ) -> dict:
     """Roll out and write `episodes` expert episodes; returns timings and outcome counts."""
@@ -67,14 +67,21 @@ def generate(
                             compression=compression,
                             action_low=np.asarray(env.action_low),
                             action_high=np.asarray(env.action_high)) as writer:
-        for start in range(0, episodes, chunk):
+        starts = list(range(0, episodes, chunk))
+
+        def launch(start):
             batch = seeds[start : start + chunk]
             if len(batch) < chunk:  # keep one compiled shape: pad, then drop the padding
                 batch = np.concatenate([batch, seeds[: chunk - len(batch)]])
+            return collect(np.asarray(batch, np.int32))[1]
+
+        pending = launch(starts[0])
+        for i, start in enumerate(starts):
             t1 = time.perf_counter()
-            _, traj = collect(np.asarray(batch, np.int32))
-            traj = jax.device_get(traj)
+            traj = jax.device_get(pending)
             roll_s += time.perf_counter() - t1
+            if i + 1 < len(starts):  # the device rolls the next chunk while the host writes
+                pending = launch(starts[i + 1])
             keep = min(chunk, episodes - start)
             traj = jax.tree.map(lambda x, k=keep: x[:, :k], traj)
             successes += int(np.asarray(traj.success).max(0).sum())
@@ -87,7 +94,7 @@ def generate(
                      f"ETA {el / done * (episodes - done):.0f}s, success so far {successes / done:.1%}")
     total = time.perf_counter() - t0
     return {"episodes": episodes, "successes": successes, "seconds": total,
-            "rollout_seconds": roll_s, "write_seconds": write_s}
+            "rollout_wait_seconds": roll_s, "write_seconds": write_s}
 
 
 def main(argv=None) -> int:
@@ -97,7 +104,7 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--noise", action="store_true")
-    ap.add_argument("--compression", default="gzip", choices=("gzip", "lzf", "none"))
+    ap.add_argument("--compression", default="lzf", choices=("gzip", "lzf", "none"))
     a = ap.parse_args(argv)
     if a.episodes < 1 or a.chunk < 1:
         ap.error(f"--episodes={a.episodes} and --chunk={a.chunk} must be >= 1")

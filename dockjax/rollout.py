@@ -110,3 +110,68 @@ def rollout(
 def episode_lengths(traj: Trajectory) -> jax.Array:
     """(B,) number of valid steps of each episode."""
     return traj.valid.sum(0)
+
+
+def rollout_autoreset(
+    env,
+    policy: Policy,
+    params: Any,
+    carry: Any,
+    state: Any,
+    key: jax.Array,
+    num_steps: int,
+    reset_carry: Callable[[Any, Any], Any],
+) -> tuple[Any, Any, jax.Array, Trajectory]:
+    """`num_steps` steps of a batch for online RL: an env whose episode ends is reset at once
+    (`env.reset` with a fresh key, its carry by `reset_carry(params, new_state)`).
+
+    Unlike Playground's auto-reset, the recorded transition of an ending step keeps the
+    terminal `next_obs`/`next_clean_obs` (a time-out must bootstrap from it) with
+    `terminated`/`truncated` set; the next step starts from the reset state. Every step is
+    valid. Returns (state, carry, key, trajectory) so that rounds chain: pass the returned
+    state, carry and key to the next call. Jit it with `num_steps` static.
+    """
+    batch = state.done.shape[0]
+
+    def one_env_step(p, c, s, k):
+        k_act, k_reset = jax.random.split(k)
+        action, c_next = policy(p, c, s, k_act)
+        s_next = env.step(s, action)
+        # Reset unconditionally and select: under vmap a cond would run both branches anyway.
+        s_new = env.reset(k_reset)
+        c_new = reset_carry(p, s_new)
+        ended = s_next.done > 0
+        pick = lambda new, cont: jnp.where(ended, new, cont)
+        s_out = jax.tree.map(pick, s_new, s_next)
+        c_out = jax.tree.map(pick, c_new, c_next)
+        return action, s_next, s_out, c_out
+
+    step_batch = jax.vmap(one_env_step, in_axes=(None, 0, 0, 0))
+
+    def body(loop, _):
+        s, c, k = loop
+        k, sub = jax.random.split(k)
+        action, s_next, s_out, c_out = step_batch(params, c, s, jax.random.split(sub, batch))
+        done = s_next.done > 0
+        trunc = s_next.info["truncation"] > 0
+        out = Trajectory(
+            obs=s.obs,
+            clean_obs=s.info["clean_obs"],
+            action=action,
+            reward=s_next.reward,
+            terms={t: s_next.metrics[t] for t in REWARD_TERMS},
+            next_obs=s_next.obs,
+            next_clean_obs=s_next.info["clean_obs"],
+            terminated=(done & ~trunc).astype(jnp.float32),
+            truncated=trunc.astype(jnp.float32),
+            success=s_next.info["success"],
+            failure=s_next.info["failure"],
+            depth=s_next.info["depth"],
+            lateral=s_next.info["lateral"],
+            contact_wrench=s_next.info["contact_wrench"],
+            valid=jnp.ones((batch,), bool),
+        )
+        return (s_out, c_out, k), out
+
+    (state, carry, key), traj = jax.lax.scan(body, (state, carry, key), None, length=num_steps)
+    return state, carry, key, traj
