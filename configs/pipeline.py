@@ -1,19 +1,37 @@
-"""The main job's config at paper scale. Until the learners land, the job is a batched
-flight of the simulator: B approaches A under the position/attitude cascade."""
+"""The main job at paper scale: expert data -> offline learners -> evaluation -> report.
+Every number of SPEC.md is a field below (the env's in `env`, the expert's in `expert`)."""
 
 import ml_collections
 
-from dockjax import flight
+from dockjax import expert
+from dockjax.agents import bc, iql, td3bc
 from dockjax.sim.config import default_config as env_config
 
 
 def get_config():
     c = ml_collections.ConfigDict()
-    c.env = env_config()
-    c.flight = flight.default_config()
+    c.stages = "expert,offline,evaluate,report"
     c.seed = 0
-    c.num_envs = 4096  # episodes flown side by side in one vmapped scan
-    c.episode_steps = 2000  # control steps per flight (10 s at 200 Hz)
-    c.chunk_steps = 200  # steps per jitted chunk between progress lines
-    c.approach_speed = 0.25  # m/s: B's goal speed toward the docked pose (SPEC §6)
+    c.env = env_config()
+
+    c.expert = ml_collections.ConfigDict()
+    c.expert.policy = expert.default_config()
+    c.expert.episodes = 5000  # [P §4.2]
+    c.expert.chunk = 1000  # episodes rolled out per jitted call
+    c.expert.noise = True  # [D] collect with sensor noise, as the learners will be evaluated
+    c.expert.compression = "lzf"
+
+    c.offline = ml_collections.ConfigDict()
+    c.offline.algos = ("td3bc", "iql")
+    c.offline.td3bc = td3bc.default_config()  # Table 2
+    c.offline.iql = iql.default_config()
+    c.offline.bc = bc.default_config()
+    c.offline.updates = 1_000_000
+    c.offline.chunk_updates = 10_000
+    c.offline.eval_every = 10  # chunks between evaluations during training (0: none)
+    c.offline.eval_episodes = 256
+
+    c.eval = ml_collections.ConfigDict()
+    c.eval.episodes = 1000  # [P: 200; SPEC §9: >= 1000]
+    c.eval.noise_during_training = True
     return c

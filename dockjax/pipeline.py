@@ -1,0 +1,258 @@
+"""The stages of the main job, each writing its output into the workdir and skipped when
+that output is already there, so a killed run resumes where it stopped:
+
+    expert    -> WORKDIR/dataset/           (Minari format, eq. 9 statistics beside it)
+    offline   -> WORKDIR/offline/ALGO/      (orbax checkpoints, metrics.jsonl)
+                 WORKDIR/policies/ALGO.npz  (+ ALGO.json: config, commit, seed, evaluation)
+    evaluate  -> WORKDIR/eval.json          (every policy, noise off and on, one jitted sweep each)
+    report    -> WORKDIR/table4.md, table4.csv
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import time
+from typing import Any
+
+import jax
+import ml_collections
+import numpy as np
+
+STAGES = ("expert", "offline", "evaluate", "report")
+OFFLINE_ALGOS = ("bc", "td3bc", "iql")
+
+PAPER = {  # Table 4 of the paper: success rate, steps
+    "expert": (0.40, None),
+    "bc": (None, None),
+    "td3bc": (0.65, 980),
+    "iql": (0.60, 990),
+}
+ALGO_TYPE = {"expert": "rule-based", "bc": "offline", "td3bc": "offline", "iql": "offline"}
+
+
+def parse_stages(spec: str) -> list[str]:
+    names = [s.strip() for s in str(spec).split(",") if s.strip()]
+    bad = [s for s in names if s not in STAGES]
+    if bad or not names:
+        raise ValueError(f"config.stages = {spec!r}: each stage must be one of {', '.join(STAGES)}")
+    return names
+
+
+def validate(config: ml_collections.ConfigDict) -> None:
+    """Check the pipeline's own fields before anything compiles (the env checks its own)."""
+    from dockjax import expert
+    from dockjax.sim import config as env_config
+
+    parse_stages(config.stages)
+    env_config.validate(config.env)
+    expert.validate(config.expert.policy)
+    for path, v in (("expert.episodes", config.expert.episodes), ("expert.chunk", config.expert.chunk),
+                    ("offline.updates", config.offline.updates),
+                    ("offline.chunk_updates", config.offline.chunk_updates),
+                    ("eval.episodes", config.eval.episodes)):
+        if not (isinstance(v, int) and v >= 1):
+            raise ValueError(f"config.{path} = {v!r}: must be an integer >= 1")
+    algos = list(config.offline.algos)
+    bad = [a for a in algos if a not in OFFLINE_ALGOS]
+    if bad or not algos:
+        raise ValueError(f"config.offline.algos = {algos!r}: each must be one of {OFFLINE_ALGOS}")
+    if config.expert.compression not in ("gzip", "lzf", "none"):
+        raise ValueError(f"config.expert.compression = {config.expert.compression!r}: gzip, lzf or none")
+    for a in algos:
+        b = config.offline[a].batch_size
+        if not (isinstance(b, int) and b >= 1):
+            raise ValueError(f"config.offline.{a}.batch_size = {b!r}: must be an integer >= 1")
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                              cwd=os.path.dirname(__file__), check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _write_json(path: str, obj: Any) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+    os.replace(tmp, path)  # a kill never leaves a half-written marker
+
+
+def stage_expert(config, env, workdir, log) -> str:
+    from dockjax import data, expert_data
+
+    out = os.path.join(workdir, "dataset")
+    try:
+        data.read_metadata(out)
+        log(f"[expert] dataset found in {out}: skipped")
+        return out
+    except (data.DatasetError, FileNotFoundError, OSError):
+        pass
+    log(f"[expert] {config.expert.episodes} episodes -> {out}")
+    res = expert_data.generate(
+        env, out, config.expert.episodes, min(config.expert.chunk, config.expert.episodes),
+        seed=config.seed, expert_config=config.expert.policy,
+        noise_scale=1.0 if config.expert.noise else 0.0,
+        compression=None if config.expert.compression == "none" else config.expert.compression,
+        progress=log,
+    )
+    log(f"[expert] {res['successes']}/{res['episodes']} docked; {res['seconds']:.1f} s")
+    return out
+
+
+def _actor_eval_fn(env, episodes: int, seed: int, noise: float):
+    from dockjax import evaluate
+
+    spec = evaluate.actor_spec(None, None)
+    run = evaluate.make_run(env, spec)
+    keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
+    cond = jax.tree.map(lambda x: np.repeat(np.asarray(x)[None], episodes), evaluate.condition(noise))
+
+    def eval_fn(actor_params, normalizer):
+        return evaluate.summarize(run((actor_params, normalizer), keys, cond))["success_rate"]
+
+    return eval_fn
+
+
+def stage_offline(config, env, workdir, dataset_dir, log) -> dict[str, str]:
+    from dockjax import data
+    from dockjax.agents import offline_train, policy_io
+
+    os.makedirs(os.path.join(workdir, "policies"), exist_ok=True)
+    paths = {}
+    loaded = None
+    for algo in config.offline.algos:
+        policy_path = os.path.join(workdir, "policies", f"{algo}.npz")
+        paths[algo] = policy_path
+        if os.path.exists(policy_path):
+            log(f"[{algo}] policy found at {policy_path}: skipped")
+            continue
+        if loaded is None:
+            t0 = time.perf_counter()
+            loaded = data.load_transitions(dataset_dir, observation="noisy")
+            log(f"[offline] dataset loaded: {loaded[0].observations.shape[0]:,} transitions in "
+                f"{time.perf_counter() - t0:.1f} s")
+        transitions, normalizer, _ = loaded
+        eval_fn = None
+        if config.offline.eval_every > 0:
+            eval_fn = _actor_eval_fn(env, config.offline.eval_episodes, config.seed + 17,
+                                     1.0 if config.eval.noise_during_training else 0.0)
+        t0 = time.perf_counter()
+        state = offline_train.run(
+            algo, config.offline[algo], transitions, normalizer,
+            os.path.join(workdir, "offline", algo), config.offline.updates,
+            config.offline.chunk_updates, eval_fn=eval_fn,
+            eval_every=max(1, config.offline.eval_every), seed=config.seed, print_fn=log,
+        )
+        meta = {"algo": algo, "config": config.offline[algo].to_dict(), "commit": _commit(),
+                "seed": int(config.seed), "updates": int(state.step),
+                "dataset": os.path.abspath(dataset_dir), "train_seconds": time.perf_counter() - t0}
+        policy_io.save_policy(policy_path, state.actor_params, normalizer, meta)
+        _write_json(policy_path[:-4] + ".json", meta)
+        log(f"[{algo}] exported {policy_path}")
+    return paths
+
+
+def stage_evaluate(config, env, workdir, policies: dict[str, str], log) -> dict:
+    from dockjax import evaluate
+    from dockjax.agents import policy_io
+
+    out = os.path.join(workdir, "eval.json")
+    results = {}
+    if os.path.exists(out):
+        with open(out) as f:
+            results = json.load(f)
+    conds = [evaluate.condition(0.0), evaluate.condition(1.0)]
+    todo = [("expert", None)] + list(policies.items())
+    for name, path in todo:
+        if name in results:
+            log(f"[evaluate] {name}: found in {out}: skipped")
+            continue
+        if path is None:
+            spec = evaluate.expert_spec(env, config.expert.policy)
+        else:
+            params, norm, _ = policy_io.load_policy(path, obs_dim=env.observation_size,
+                                                    act_dim=env.action_size)
+            spec = evaluate.actor_spec(params, norm)
+        t0 = time.perf_counter()
+        off, on = evaluate.sweep(env, spec, conds, config.eval.episodes, seed=config.seed + 1000)
+        results[name] = {"noise_off": off, "noise_on": on, "seconds": time.perf_counter() - t0}
+        log(f"[evaluate] {name}: noise off {off['success_rate']:.1%}, on {on['success_rate']:.1%} "
+            f"({config.eval.episodes} episodes each, {results[name]['seconds']:.0f} s)")
+        _write_json(out, results)  # after each policy, so a kill loses at most one
+        if path is not None:
+            meta_path = path[:-4] + ".json"
+            if os.path.exists(meta_path):
+                with open(meta_path) as f:
+                    meta = json.load(f)
+                meta["evaluation"] = results[name]
+                _write_json(meta_path, meta)
+    return results
+
+
+def stage_report(config, workdir, results: dict, log) -> str:
+    rows = []
+    for name, res in results.items():
+        for key, noise in (("noise_off", False), ("noise_on", True)):
+            r = res[key]
+            paper = PAPER.get(name, (None, None))
+            rows.append({"type": ALGO_TYPE.get(name, "?"), "algorithm": name,
+                         "success_rate": r["success_rate"], "ci_low": r["ci_low"],
+                         "ci_high": r["ci_high"], "mean_steps": r["mean_steps"], "noise": noise,
+                         "episodes": r["episodes"], "paper_success": paper[0], "paper_steps": paper[1]})
+    md = ["| type | algorithm | noise | success | 95% CI | mean steps | episodes | paper success "
+          "| paper steps |", "|---|---|---|---:|---|---:|---:|---:|---:|"]
+    for r in rows:
+        ms = "-" if r["mean_steps"] is None else f"{r['mean_steps']:.0f}"
+        ps = "-" if r["paper_success"] is None else f"{r['paper_success']:.0%}"
+        pst = "-" if r["paper_steps"] is None else str(r["paper_steps"])
+        md.append(f"| {r['type']} | {r['algorithm']} | {'on' if r['noise'] else 'off'} | "
+                  f"{r['success_rate']:.1%} | [{r['ci_low']:.1%}, {r['ci_high']:.1%}] | {ms} | "
+                  f"{r['episodes']} | {ps} | {pst} |")
+    path = os.path.join(workdir, "table4.md")
+    with open(path, "w") as f:
+        f.write("\n".join(md) + "\n")
+    with open(os.path.join(workdir, "table4.csv"), "w") as f:
+        keys = list(rows[0]) if rows else []
+        f.write(",".join(keys) + "\n")
+        for r in rows:
+            f.write(",".join("" if r[k] is None else str(r[k]) for k in keys) + "\n")
+    log("\n".join(md))
+    return path
+
+
+def run(config: ml_collections.ConfigDict, workdir: str, log=print) -> dict:
+    """Run the configured stages in order; returns what each produced."""
+    from dockjax.sim import DockingEnv
+
+    validate(config)
+    stages = parse_stages(config.stages)
+    os.makedirs(workdir, exist_ok=True)
+    _write_json(os.path.join(workdir, "config.json"), config.to_dict())
+    env = DockingEnv(config.env)
+    out: dict[str, Any] = {}
+    timings = {}
+    dataset_dir = os.path.join(workdir, "dataset")
+    policies = {a: os.path.join(workdir, "policies", f"{a}.npz") for a in config.offline.algos}
+    results = None
+    for stage in stages:
+        t0 = time.perf_counter()
+        if stage == "expert":
+            dataset_dir = stage_expert(config, env, workdir, log)
+        elif stage == "offline":
+            policies = stage_offline(config, env, workdir, dataset_dir, log)
+        elif stage == "evaluate":
+            present = {a: p for a, p in policies.items() if os.path.exists(p)}
+            results = stage_evaluate(config, env, workdir, present, log)
+        elif stage == "report":
+            if results is None:
+                with open(os.path.join(workdir, "eval.json")) as f:
+                    results = json.load(f)
+            out["table4"] = stage_report(config, workdir, results, log)
+        timings[stage] = time.perf_counter() - t0
+    out.update(dataset=dataset_dir, policies=policies, results=results, timings=timings)
+    _write_json(os.path.join(workdir, "timings.json"), timings)
+    return out
