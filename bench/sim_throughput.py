@@ -21,6 +21,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import mujoco
 import numpy as np
 from mujoco import rollout
@@ -104,6 +105,10 @@ def main() -> None:
     ap.add_argument("--cpu-batch", type=int, default=2048)
     ap.add_argument("--cpu-steps", type=int, default=200)
     ap.add_argument("--skip-cpu", action="store_true")
+    ap.add_argument("--variants", default="",
+                    help="';'-separated env overrides measured at --variant-batch, e.g. "
+                         "'substeps=1;substeps=1,barrel_staves=6'")
+    ap.add_argument("--variant-batch", type=int, default=65536)
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
 
@@ -128,6 +133,22 @@ def main() -> None:
         print(f"  MJX batch {b:7d}: {r['env_steps_per_s']:14,.0f} env-steps/s  "
               f"(compile {r['compile_s']:.1f}s, contact {r['contact_fraction']:.0%}, "
               f"spread {r['spread']:.1%})", flush=True)
+    variants = []
+    for spec in [v for v in args.variants.split(";") if v.strip()]:
+        over = {}
+        for kv in spec.split(","):
+            k, v = kv.split("=")
+            over[k.strip()] = type(c[k.strip()])(float(v)) if not isinstance(c[k.strip()], bool) else v
+        venv = DockingEnv(ml_collections.ConfigDict(over))
+        try:
+            r = mjx_rate(venv, args.variant_batch, args.steps, args.reps)
+        except Exception as e:
+            print(f"  variant {spec}: stopped ({type(e).__name__})")
+            continue
+        r["variant"] = spec
+        variants.append(r)
+        print(f"  MJX variant {spec} batch {args.variant_batch}: {r['env_steps_per_s']:,.0f} env-steps/s "
+              f"(compile {r['compile_s']:.1f}s)", flush=True)
     cpu = None
     if not args.skip_cpu:
         cpu = c_engine_rate(env, args.cpu_batch, args.cpu_steps, cores)
@@ -140,13 +161,16 @@ def main() -> None:
     for r in rows:
         ratio = f"{r['env_steps_per_s'] / cpu['env_steps_per_s']:.2f}x" if cpu else "-"
         print(f"| MJX ({card}) | {r['batch']} | {r['env_steps_per_s']:,.0f} | {ratio} |")
+    for r in variants:
+        ratio = f"{r['env_steps_per_s'] / cpu['env_steps_per_s']:.2f}x" if cpu else "-"
+        print(f"| MJX {r['variant']} | {r['batch']} | {r['env_steps_per_s']:,.0f} | {ratio} |")
     if cpu:
         print(f"| MuJoCo C ({cores} cores) | {cpu['batch']} | {cpu['env_steps_per_s']:,.0f} | 1.00x |")
     if best and cpu:
         print(f"\nbest MJX / C engine = {best['env_steps_per_s'] / cpu['env_steps_per_s']:.2f}x")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"card": card, "cores": cores, "mjx": rows, "c_engine": cpu,
+            json.dump({"card": card, "cores": cores, "mjx": rows, "c_engine": cpu, "variants": variants,
                        "substeps": c.substeps, "iterations": c.solver_iterations,
                        "ls_iterations": c.solver_ls_iterations}, f, indent=2)
 

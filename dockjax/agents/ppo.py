@@ -1,0 +1,625 @@
+"""PPO fine-tuning (Table 3 of the paper), the whole round inside `jit`.
+
+A round: `rollout.rollout_autoreset` collects `num_envs x rollout_steps` transitions with the
+Gaussian policy N(actor(obs_n), exp(log_std)) in the normalised action space, GAE runs as a
+reverse scan, then `update_epochs` epochs of `num_minibatches` minibatches, each epoch behind
+a `lax.cond` so that the KL early stop skips work without leaving the jitted program. Many
+rounds are one `lax.scan` (a chunk); the host loop in `train` only logs, checkpoints (orbax,
+through the offline learners' helpers) and draws progress.
+
+The actor is the shared `networks.Actor` on NOISY observations, normalised with the
+dataset's `Normalizer` carried over from the TD3BC policy file; the critic (3x128 LeakyReLU)
+sees CLEAN observations, normalised with the same statistics. log sigma is a separate
+state-independent vector, so the exported actor is the same parameter tree TD3BC wrote.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+
+import chex
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+from flax import struct
+
+from dockjax import normalization, rollout
+from dockjax.agents import offline_train as ot
+from dockjax.agents import policy_io
+from dockjax.agents.networks import Actor, ValueMLP, actor_from_params
+from dockjax.normalization import Normalizer
+
+ALGO = "ppo"
+_LOG_2PI_E = math.log(2.0 * math.pi) + 1.0
+
+
+def default_config() -> ml_collections.ConfigDict:
+    """Table 3 of the paper; fields marked [D] are our choices where the paper is silent."""
+    c = ml_collections.ConfigDict()
+    c.gamma = 0.99
+    c.gae_lambda = 1.0
+    c.clip_eps = 0.05
+    c.target_kl = 0.05  # None: no early stop
+    c.entropy_coef = 0.005
+    c.value_coef = 0.5  # [D] separate optimisers, so this only rescales the critic's gradient
+    c.actor_lr = 2e-6
+    c.critic_lr = 2e-6
+    c.adam_eps = 1e-5  # [D] the common PPO choice
+    c.max_grad_norm = 0.5  # [D] per network (actor with log sigma, critic); None: off
+    c.num_minibatches = 4
+    c.update_epochs = 16
+    c.steps_per_round = 40_000
+    c.num_envs = 1000  # [D] x rollout_steps = steps_per_round
+    c.rollout_steps = 40
+    c.rounds = 842  # includes the critic warm-up rounds
+    c.critic_warmup_rounds = 0  # rounds that fit only the critic, on the frozen actor's rollouts
+    c.normalize_advantages = True  # [D] per minibatch
+    c.init_log_std = -1.2
+    c.actor_hidden_sizes = (512, 256)  # used only when starting from scratch
+    c.critic_hidden_sizes = (128, 128, 128)
+    c.critic_activation = "leaky_relu"
+    return c
+
+
+def validate(config) -> None:
+    if config.num_envs * config.rollout_steps != config.steps_per_round:
+        raise ValueError(
+            f"num_envs * rollout_steps = {config.num_envs} * {config.rollout_steps} != "
+            f"steps_per_round = {config.steps_per_round}"
+        )
+    if config.steps_per_round % config.num_minibatches:
+        raise ValueError(
+            f"steps_per_round {config.steps_per_round} is not divisible by num_minibatches "
+            f"{config.num_minibatches}"
+        )
+    if not 0 <= config.critic_warmup_rounds <= config.rounds:
+        raise ValueError("critic_warmup_rounds must be in [0, rounds]")
+
+
+@struct.dataclass
+class TrainState:
+    actor_params: dict  # the shared Actor's tree: exported unchanged
+    log_std: jax.Array  # (act_dim,) in the normalised action space
+    critic_params: dict
+    actor_opt_state: optax.OptState  # over {"actor": actor_params, "log_std": log_std}
+    critic_opt_state: optax.OptState
+    env_state: object  # batched env state (B,): rollouts chain across rounds
+    carry: jax.Array  # (B,) policy carry; the actor ignores it
+    ep_return: jax.Array  # (B,) return so far of each env's running episode
+    ep_length: jax.Array  # (B,) int32
+    step: jax.Array  # int32 rounds done (the checkpoint step)
+    rng: jax.Array
+
+
+@struct.dataclass
+class Batch:
+    """One round's transitions, flattened to (N, ...) and normalised."""
+
+    obs: jax.Array  # actor input (noisy)
+    clean_obs: jax.Array  # critic input
+    action: jax.Array  # normalised action as sampled
+    old_logp: jax.Array
+    advantages: jax.Array
+    returns: jax.Array
+
+
+# --------------------------------------------------------------------------------------------
+# Networks and the policy
+
+
+def _critic(config) -> ValueMLP:
+    return ValueMLP(tuple(config.critic_hidden_sizes), config.critic_activation)
+
+
+def _optimizer(config, lr) -> optax.GradientTransformation:
+    adam = optax.adam(lr, eps=config.adam_eps)
+    if config.max_grad_norm is None:
+        return adam
+    return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), adam)
+
+
+def gaussian_logp(mean, log_std, action):
+    """Log density of a diagonal Gaussian, summed over the last axis."""
+    z = (action - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z * z - log_std - 0.5 * math.log(2.0 * math.pi), axis=-1)
+
+
+def entropy(log_std):
+    return jnp.sum(log_std + 0.5 * _LOG_2PI_E)
+
+
+def _mean_n(actor_params, obs_n):
+    return actor_from_params(actor_params).apply({"params": actor_params}, obs_n)
+
+
+def make_policy(deterministic: bool = False) -> rollout.Policy:
+    """The rollout policy; its params are (actor_params, log_std, normalizer).
+
+    Sampling happens in the normalised action space (where sigma is meaningful for all eight
+    dimensions alike); the env gets the denormalised action.
+    """
+
+    def policy(params, carry, env_state, key):
+        actor_params, log_std, normalizer = params
+        mean = _mean_n(actor_params, normalizer.normalize_obs(env_state.obs))
+        if deterministic:
+            a_n = mean
+        else:
+            a_n = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
+        return normalizer.denormalize_action(a_n), carry
+
+    return policy
+
+
+def _reset_carry(params, env_state):
+    del params, env_state
+    return jnp.zeros((), jnp.float32)
+
+
+def mean_action(state: TrainState, normalizer: Normalizer, raw_obs):
+    """The policy's mean in raw action units, (..., obs_dim) -> (..., act_dim)."""
+    return policy_io.actor_apply(state.actor_params, normalizer, raw_obs)
+
+
+# --------------------------------------------------------------------------------------------
+# Init
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _fresh_actor(hidden_sizes, obs_dim, act_dim, key):
+    actor = Actor(action_dim=act_dim, hidden_sizes=hidden_sizes)
+    return actor.init(key, jnp.zeros((1, obs_dim)))["params"]
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _init_state(config, env, key, actor_params) -> TrainState:
+    # One jitted program keyed on (config, env, actor shapes): eager init would compile every
+    # random and optimiser op on its own, and a fresh run and a resumed one share it.
+    obs_dim = int(env.observation_size)
+    key, k_critic, k_reset = jax.random.split(key, 3)
+    critic_params = _critic(config).init(k_critic, jnp.zeros((1, obs_dim)))["params"]
+    log_std = jnp.full((int(env.action_size),), config.init_log_std, jnp.float32)
+    env_state = jax.vmap(env.reset)(jax.random.split(k_reset, config.num_envs))
+    n = config.num_envs
+    return TrainState(
+        actor_params=actor_params,
+        log_std=log_std,
+        critic_params=critic_params,
+        actor_opt_state=_optimizer(config, config.actor_lr).init(
+            {"actor": actor_params, "log_std": log_std}
+        ),
+        critic_opt_state=_optimizer(config, config.critic_lr).init(critic_params),
+        env_state=env_state,
+        carry=jnp.zeros((n,), jnp.float32),
+        ep_return=jnp.zeros((n,), jnp.float32),
+        ep_length=jnp.zeros((n,), jnp.int32),
+        step=jnp.zeros((), jnp.int32),
+        rng=key,
+    )
+
+
+def init(config, env, key, actor_params=None) -> TrainState:
+    """A fresh run: `actor_params` (e.g. from TD3BC) or a new actor, a new critic, and
+    `num_envs` freshly reset envs."""
+    config = ot._freeze(config)
+    validate(config)
+    obs_dim, act_dim = int(env.observation_size), int(env.action_size)
+    key, k_actor = jax.random.split(key)
+    if actor_params is None:
+        actor_params = _fresh_actor(tuple(config.actor_hidden_sizes), obs_dim, act_dim, k_actor)
+    actor_params = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), actor_params)
+    chex.assert_shape(actor_params["hidden_0"]["kernel"], (obs_dim, None))
+    chex.assert_shape(actor_params["out"]["kernel"], (None, act_dim))
+    return _init_state(config, env, key, actor_params)
+
+
+def load_init_policy(path: str, env):
+    """(actor_params, normalizer, meta) of a TD3BC/IQL/BC policy file, checked against env."""
+    return policy_io.load_policy(path, obs_dim=env.observation_size, act_dim=env.action_size)
+
+
+def init_from_policy(path: str, config, env, key) -> tuple[TrainState, Normalizer]:
+    """Start from an exported offline policy: its actor as the PPO mean, its normaliser for
+    everything (so the first rollout's mean action is exactly the offline actor's)."""
+    actor_params, normalizer, _ = load_init_policy(path, env)
+    return init(config, env, key, actor_params), normalizer
+
+
+# --------------------------------------------------------------------------------------------
+# Advantages and losses
+
+
+def gae(rewards, values, next_values, terminated, truncated, gamma: float, lam: float):
+    """Generalised advantage estimation over (T, B) arrays -> (advantages, returns).
+
+    `next_values[t]` = V(next_clean_obs[t]), the terminal observation where an episode ended
+    (auto-reset keeps it). A termination bootstraps nothing; a time-out bootstraps from that
+    terminal value; either way the recursion stops at the boundary, because step t+1 already
+    belongs to the next episode. The last step bootstraps from V of its next observation.
+    """
+    chex.assert_rank(rewards, 2)
+    chex.assert_equal_shape([rewards, values, next_values, terminated, truncated])
+    deltas = rewards + gamma * (1.0 - terminated) * next_values - values
+    cont = 1.0 - jnp.maximum(terminated, truncated)
+
+    def body(adv_next, x):
+        delta, c = x
+        adv = delta + gamma * lam * c * adv_next
+        return adv, adv
+
+    _, adv = jax.lax.scan(body, jnp.zeros_like(values[0]), (deltas, cont), reverse=True)
+    return adv, adv + values
+
+
+def clipped_surrogate(ratio, advantages, clip_eps):
+    """Per-sample PPO objective (to maximise): min(r A, clip(r, 1-e, 1+e) A). Its gradient in
+    r vanishes where the clip is active on the pessimistic side."""
+    return jnp.minimum(ratio * advantages, jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps) * advantages)
+
+
+def loss(config, policy_params, critic_params, batch: Batch):
+    """-> (total loss, metrics). `policy_params` = {"actor": ..., "log_std": ...}."""
+    n = batch.obs.shape[0]
+    chex.assert_shape([batch.old_logp, batch.advantages, batch.returns], (n,))
+    mean = _mean_n(policy_params["actor"], batch.obs)
+    chex.assert_equal_shape([mean, batch.action])
+    log_std = policy_params["log_std"]
+    logp = gaussian_logp(mean, log_std, batch.action)
+    log_ratio = logp - batch.old_logp
+    ratio = jnp.exp(log_ratio)
+    adv = batch.advantages
+    if config.normalize_advantages:
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    pg_loss = -jnp.mean(clipped_surrogate(ratio, adv, config.clip_eps))
+    ent = entropy(log_std)
+    v = _critic(config).apply({"params": critic_params}, batch.clean_obs)
+    chex.assert_shape(v, (n,))
+    v_loss = 0.5 * jnp.mean(jnp.square(v - batch.returns))
+    total = pg_loss - config.entropy_coef * ent + config.value_coef * v_loss
+    metrics = {
+        "pg_loss": pg_loss,
+        "v_loss": v_loss,
+        "entropy": ent,
+        # k3 estimator of KL(old || new): unbiased and never negative.
+        "approx_kl": jnp.mean(ratio - 1.0 - log_ratio),
+        "clip_frac": jnp.mean((jnp.abs(ratio - 1.0) > config.clip_eps).astype(jnp.float32)),
+    }
+    return total, jax.tree.map(jax.lax.stop_gradient, metrics)
+
+
+def _tree_where(pred, new, old):
+    return jax.tree.map(lambda a, b: jnp.where(pred, a, b), new, old)
+
+
+def update(config, state: TrainState, batch: Batch, key, train_actor):
+    """All epochs of one round on `batch`; returns (state, metrics).
+
+    Once an epoch's mean approximate KL exceeds `target_kl`, the remaining epochs are skipped
+    (`lax.cond`, so no work and no update). While `train_actor` is False (critic warm-up)
+    the actor and its optimiser state stay as they are.
+    """
+    n = batch.obs.shape[0]
+    num_mb = config.num_minibatches
+    mb_size = n // num_mb
+    chex.assert_equal(mb_size * num_mb, n)
+    actor_opt = _optimizer(config, config.actor_lr)
+    critic_opt = _optimizer(config, config.critic_lr)
+    grad_fn = jax.grad(functools.partial(loss, config), argnums=(0, 1), has_aux=True)
+
+    def minibatch(params, mb):
+        pp, cp, a_opt, c_opt = params
+        (g_pp, g_cp), m = grad_fn(pp, cp, mb)
+        upd, a_opt_new = actor_opt.update(g_pp, a_opt, pp)
+        pp_new = optax.apply_updates(pp, upd)
+        pp, a_opt = _tree_where(train_actor, (pp_new, a_opt_new), (pp, a_opt))
+        upd, c_opt = critic_opt.update(g_cp, c_opt, cp)
+        cp = optax.apply_updates(cp, upd)
+        return (pp, cp, a_opt, c_opt), m
+
+    def run_epoch(params, k):
+        perm = jax.random.permutation(k, n)
+        mbs = jax.tree.map(lambda x: x[perm].reshape((num_mb, mb_size) + x.shape[1:]), batch)
+        params, m = jax.lax.scan(minibatch, params, mbs)
+        return params, jax.tree.map(jnp.mean, m)
+
+    metric_shape = jax.eval_shape(
+        lambda p: run_epoch(p, key)[1],
+        ({"actor": state.actor_params, "log_std": state.log_std}, state.critic_params,
+         state.actor_opt_state, state.critic_opt_state),
+    )
+
+    def skip_epoch(params, k):
+        del k
+        return params, jax.tree.map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), metric_shape)
+
+    target_kl = config.target_kl
+
+    def epoch(carry, k):
+        params, stopped = carry
+        params, m = jax.lax.cond(stopped, skip_epoch, run_epoch, params, k)
+        active = ~stopped
+        if target_kl is not None:
+            # NaN (a skipped epoch) compares False, so `stopped` never flips back.
+            stopped = stopped | (m["approx_kl"] > target_kl)
+        return (params, stopped), (m, active)
+
+    params0 = (
+        {"actor": state.actor_params, "log_std": state.log_std},
+        state.critic_params, state.actor_opt_state, state.critic_opt_state,
+    )
+    keys = jax.random.split(key, config.update_epochs)
+    ((pp, cp, a_opt, c_opt), _), (m, active) = jax.lax.scan(
+        epoch, (params0, jnp.zeros((), bool)), keys
+    )
+    state = state.replace(
+        actor_params=pp["actor"], log_std=pp["log_std"], critic_params=cp,
+        actor_opt_state=a_opt, critic_opt_state=c_opt,
+    )
+    metrics = {k: jnp.nanmean(v) for k, v in m.items()}
+    metrics["epochs_run"] = active.sum().astype(jnp.float32)
+    metrics["epoch_kl"] = m["approx_kl"]  # (E,) NaN where skipped
+    metrics["epoch_active"] = active  # (E,)
+    return state, metrics
+
+
+# --------------------------------------------------------------------------------------------
+# One round, chunks of rounds
+
+
+def collect(config, env, normalizer: Normalizer, state: TrainState, deterministic: bool = False):
+    """One rollout of `rollout_steps` from the state's envs -> (state, trajectory)."""
+    policy = make_policy(deterministic)
+    k_roll, rng = jax.random.split(state.rng)
+    env_state, carry, _, traj = rollout.rollout_autoreset(
+        env, policy, (state.actor_params, state.log_std, normalizer), state.carry,
+        state.env_state, k_roll, config.rollout_steps, _reset_carry,
+    )
+    return state.replace(env_state=env_state, carry=carry, rng=rng), traj
+
+
+def make_batch(config, normalizer: Normalizer, state: TrainState, traj: rollout.Trajectory):
+    """Normalise, evaluate the critic and the behaviour log-probs, run GAE, flatten."""
+    t, b = traj.reward.shape
+    obs_n = normalizer.normalize_obs(traj.obs)
+    clean_n = normalizer.normalize_obs(traj.clean_obs)
+    next_clean_n = normalizer.normalize_obs(traj.next_clean_obs)
+    # The policy emitted denormalised actions; recover the sampled normalised ones and score
+    # them with the (unchanged) behaviour params, so the first epoch's ratio is exactly 1.
+    act_n = normalizer.normalize_action(traj.action)
+    old_logp = gaussian_logp(_mean_n(state.actor_params, obs_n), state.log_std, act_n)
+    critic = _critic(config)
+    values = critic.apply({"params": state.critic_params}, clean_n)
+    next_values = critic.apply({"params": state.critic_params}, next_clean_n)
+    adv, ret = gae(traj.reward, values, next_values, traj.terminated, traj.truncated,
+                   config.gamma, config.gae_lambda)
+    flat = lambda x: x.reshape((t * b,) + x.shape[2:])
+    batch = Batch(obs=flat(obs_n), clean_obs=flat(clean_n), action=flat(act_n),
+                  old_logp=flat(old_logp), advantages=flat(adv), returns=flat(ret))
+    batch = jax.tree.map(jax.lax.stop_gradient, batch)
+    resid = ret - values
+    explained_var = 1.0 - jnp.var(resid) / (jnp.var(ret) + 1e-8)
+    return batch, {"value_mean": values.mean(), "explained_var": explained_var,
+                   "adv_std": adv.std()}
+
+
+def _episode_stats(state: TrainState, traj: rollout.Trajectory):
+    """Carry each env's running return across the round; sum up the episodes that ended."""
+
+    def body(c, x):
+        ret, length, sums = c
+        r, term, trunc, succ = x
+        ret, length = ret + r, length + 1
+        done = jnp.maximum(term, trunc) > 0
+        d = done.astype(jnp.float32)
+        sums = sums + jnp.stack([
+            d.sum(), (d * ret).sum(), (d * length).sum(), (d * (succ > 0)).sum(),
+        ])
+        return (jnp.where(done, 0.0, ret), jnp.where(done, 0, length), sums), None
+
+    (ret, length, sums), _ = jax.lax.scan(
+        body, (state.ep_return, state.ep_length, jnp.zeros(4)),
+        (traj.reward, traj.terminated, traj.truncated, traj.success),
+    )
+    stats = {"episodes": sums[0], "return_sum": sums[1], "length_sum": sums[2],
+             "success_sum": sums[3]}
+    return state.replace(ep_return=ret, ep_length=length), stats
+
+
+def train_round(config, env, normalizer: Normalizer, state: TrainState):
+    """Collect, estimate advantages, update: one round -> (state, metrics)."""
+    state, traj = collect(config, env, normalizer, state)
+    state, ep = _episode_stats(state, traj)
+    # `collect` moved only the envs: the params are still the behaviour policy's.
+    batch, value_stats = make_batch(config, normalizer, state, traj)
+    rng, k_update = jax.random.split(state.rng)
+    train_actor = state.step >= config.critic_warmup_rounds
+    state, m = update(config, state.replace(rng=rng), batch, k_update, train_actor)
+    state = state.replace(step=state.step + 1)
+    m.pop("epoch_kl")
+    m.pop("epoch_active")
+    metrics = {**m, **value_stats, **ep,
+               "reward_mean": traj.reward.mean(),
+               "sigma_mean": jnp.exp(state.log_std).mean(),
+               "actor_trained": train_actor.astype(jnp.float32)}
+    metrics.update({f"terms/{k}": v.mean() for k, v in traj.terms.items()})
+    return state, metrics
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 4))
+def _train_chunk(config, env, normalizer, state, num_rounds):
+    return jax.lax.scan(lambda s, _: train_round(config, env, normalizer, s), state, None,
+                        length=num_rounds)
+
+
+def train_chunk(config, env, normalizer: Normalizer, state: TrainState, num_rounds: int):
+    """`num_rounds` rounds as one jitted scan -> (state, per-round metrics stacked (R,))."""
+    return _train_chunk(ot._freeze(config), env, normalizer, state, int(num_rounds))
+
+
+def summarize_chunk(metrics: dict) -> dict[str, float | None]:
+    """Per-round metrics of a chunk -> one record: episode statistics pooled over the
+    episodes that ended in the chunk, the rest averaged over rounds."""
+    m = {k: np.asarray(v, np.float64) for k, v in metrics.items()}
+    episodes = m.pop("episodes").sum()
+    sums = {k: m.pop(k).sum() for k in ("return_sum", "length_sum", "success_sum")}
+    out = {k: ot._json_value(np.nanmean(v)) if np.isfinite(v).any() else None for k, v in m.items()}
+    out["episodes"] = float(episodes)
+    per = (lambda s: float(s / episodes)) if episodes > 0 else (lambda s: None)
+    out["episode_return"] = per(sums["return_sum"])
+    out["episode_length"] = per(sums["length_sum"])
+    out["success_rate"] = per(sums["success_sum"])
+    return out
+
+
+def export_policy(path: str, state: TrainState, normalizer: Normalizer, meta: dict | None = None):
+    """The fine-tuned mean actor as a policy file (log sigma kept in the meta only)."""
+    meta = {"algo": ALGO, "rounds": int(state.step),
+            "log_std": [float(x) for x in np.asarray(state.log_std)], **(meta or {})}
+    policy_io.save_policy(path, state.actor_params, normalizer, meta)
+
+
+# --------------------------------------------------------------------------------------------
+# Host loop
+
+
+def _checkpoint_view(state: TrainState) -> TrainState:
+    # Orbax refuses zero-size arrays, and MJX's Data holds some: leave them out (None is an
+    # empty subtree) and take them back from the freshly built template on restore.
+    return state.replace(env_state=jax.tree.map(
+        lambda x: x if np.size(x) else None, state.env_state))
+
+
+def _from_checkpoint_view(view: TrainState, template: TrainState) -> TrainState:
+    env_state = jax.tree.map(lambda t, v: t if v is None else v, template.env_state,
+                             view.env_state)
+    return view.replace(env_state=env_state)
+
+
+def _fmt(record: dict, key: str) -> str:
+    return "n/a" if record.get(key) is None else f"{record[key]:.4g}"
+
+
+def _checkpoint_config(config) -> ml_collections.ConfigDict:
+    # `rounds` only says where to stop: a run may be extended without refusing its checkpoint.
+    c = ml_collections.ConfigDict(config.to_dict())
+    del c["rounds"]
+    return c
+
+
+def train(
+    config,
+    env,
+    workdir: str,
+    init_policy_file: str | None = None,
+    normalizer: Normalizer | None = None,
+    seed: int = 0,
+    chunk_rounds: int = 10,
+    log_every: int = 1,
+    checkpoint_every: int = 1,
+    max_to_keep: int = 3,
+    eval_fn: Callable | None = None,
+    eval_every: int = 10,
+    export_path: str | None = None,
+    print_fn: Callable = print,
+) -> tuple[TrainState, Normalizer]:
+    """Run PPO until `config.rounds` rounds are done, resuming from `workdir`'s latest
+    checkpoint (same round count, same RNG stream, same env states).
+
+    The actor starts from `init_policy_file` (with its normaliser) when given, else fresh
+    (with `normalizer`, or an identity one). `log_every`, `checkpoint_every`, `eval_every`
+    count chunks of `chunk_rounds` rounds; the last chunk is always logged, checkpointed and
+    evaluated. `eval_fn(actor_params, normalizer) -> success rate` is logged as
+    `eval/success`. The final mean actor is exported to `export_path` (default
+    `workdir/policy.npz`). Returns (state, normalizer).
+    """
+    config = ot._freeze(config)
+    validate(config)
+    chunk_rounds = int(chunk_rounds)
+    if chunk_rounds <= 0:
+        raise ValueError("chunk_rounds must be positive")
+    total = int(config.rounds)
+    if init_policy_file is not None:
+        if normalizer is not None:
+            raise ValueError("init_policy_file brings its own normalizer; pass one or the other")
+        actor_params, normalizer, _ = load_init_policy(init_policy_file, env)
+    else:
+        actor_params = None
+        if normalizer is None:
+            normalizer = normalization.identity(env.observation_size, env.action_size)
+    ckpt_config = _checkpoint_config(config)
+
+    os.makedirs(workdir, exist_ok=True)
+    metrics_path = os.path.join(workdir, "metrics.jsonl")
+    mngr = ot.checkpoint_manager(workdir, max_to_keep)
+    scalar, close_tb = None, None
+    try:
+        resuming = mngr.latest_step() is not None
+        if resuming:  # fail fast, before resetting (and compiling) the envs
+            ot.check_checkpoint(mngr, ALGO, ckpt_config, normalizer, seed)
+        state = init(config, env, jax.random.PRNGKey(seed), actor_params)
+        scalar, close_tb = ot._open_tensorboard(os.path.join(workdir, "tb"))
+        if resuming:
+            view = ot.restore_checkpoint(mngr, ALGO, ckpt_config, _checkpoint_view(state),
+                                         normalizer, seed)
+            state = _from_checkpoint_view(view, state)
+            print_fn(f"[{ALGO}] resumed from round {int(state.step)} in {workdir}")
+        step = int(state.step)
+        ot._truncate_metrics(metrics_path, step)
+
+        rate, compiled, t_start = None, False, time.perf_counter()
+        while step < total:
+            n = min(chunk_rounds, total - step)
+            t0 = time.perf_counter()
+            state, metrics = train_chunk(config, env, normalizer, state, n)
+            metrics = jax.device_get(metrics)
+            dt = time.perf_counter() - t0
+            step = int(state.step)
+            chunk_rate = n * config.steps_per_round / max(dt, 1e-9)
+            # The first chunk of a process includes compilation; keep it out of the ETA.
+            if compiled:
+                rate = chunk_rate if rate is None else 0.5 * rate + 0.5 * chunk_rate
+            compiled = True
+            chunk_idx = math.ceil(step / chunk_rounds)
+            last = step >= total
+
+            record = {"step": step, "env_steps": step * config.steps_per_round,
+                      **summarize_chunk(metrics), "env_steps_per_s": chunk_rate,
+                      "wall_s": time.perf_counter() - t_start}
+            if eval_fn is not None and (chunk_idx % eval_every == 0 or last):
+                record["eval/success"] = float(eval_fn(state.actor_params, normalizer))
+            with open(metrics_path, "a") as f:
+                f.write(json.dumps(record) + "\n")
+            if scalar is not None:
+                for k, v in record.items():
+                    if k != "step" and v is not None:
+                        scalar(f"{ALGO}/{k}", v, step)
+
+            if chunk_idx % log_every == 0 or last:
+                eta = "?" if rate is None else (
+                    f"{(total - step) * config.steps_per_round / rate / 60:.1f}")
+                fmt = functools.partial(_fmt, record)
+                print_fn(
+                    f"[{ALGO}] round {step}/{total} {record['env_steps'] / 1e6:.2f}M steps "
+                    f"{chunk_rate:.0f} steps/s eta {eta} min return {fmt('episode_return')} "
+                    f"success {fmt('success_rate')} entropy {fmt('entropy')} "
+                    f"kl {fmt('approx_kl')} epochs {fmt('epochs_run')}"
+                    + (f" eval {record['eval/success']:.3f}" if "eval/success" in record else "")
+                )
+            if chunk_idx % checkpoint_every == 0 or last:
+                ot.save_checkpoint(mngr, ALGO, ckpt_config, _checkpoint_view(state), normalizer,
+                                   seed)
+    finally:
+        mngr.wait_until_finished()
+        mngr.close()
+        if close_tb is not None:
+            close_tb()
+    export_policy(export_path or os.path.join(workdir, "policy.npz"), state, normalizer,
+                  {"seed": int(seed), "init_policy_file": init_policy_file})
+    return state, normalizer

@@ -1,0 +1,335 @@
+"""PPO on a tiny pure-JAX point-mass env (tests/agents/toy_env.py): no MJX compile.
+
+Most tests share one config and one env instance, so the jitted init and training chunk
+compile once for the module.
+"""
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from dockjax import normalization
+from dockjax.agents import policy_io, ppo
+from dockjax.agents.networks import Actor
+
+from .toy_env import PointMassEnv
+
+ENV = PointMassEnv()
+CHUNK = 10
+
+
+def _config(**overrides):
+    c = ppo.default_config()
+    c.num_envs, c.rollout_steps = 32, 32
+    c.steps_per_round = 32 * 32
+    c.num_minibatches, c.update_epochs = 4, 4
+    c.actor_lr = c.critic_lr = 3e-3  # the paper's 2e-6 would need millions of steps
+    c.actor_hidden_sizes = (64, 64)
+    c.init_log_std = -0.5
+    c.rounds = 40
+    c.update(overrides)
+    return c
+
+
+CFG = _config()
+
+
+class Killed(Exception):
+    pass
+
+
+def _quiet(*_args, **_kwargs):
+    pass
+
+
+def _records(workdir):
+    with open(os.path.join(workdir, "metrics.jsonl")) as f:
+        return [json.loads(line) for line in f]
+
+
+def _leaves(tree):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+def _adam_counts(opt_state):
+    adam = lambda x: isinstance(x, optax.ScaleByAdamState)
+    return [int(s.count) for s in jax.tree_util.tree_leaves(opt_state, is_leaf=adam) if adam(s)]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """An uninterrupted run from scratch: the learning test and the resume baseline."""
+    workdir = str(tmp_path_factory.mktemp("ppo_ref"))
+    lines = []
+    state, nz = ppo.train(CFG, ENV, workdir, chunk_rounds=CHUNK, print_fn=lines.append)
+    return workdir, state, nz, lines
+
+
+# --------------------------------------------------------------------------------------------
+# GAE, the clipped objective, the KL early stop
+
+
+def _gae_reference(r, v, nv, term, trunc, gamma, lam):
+    t_len, b = r.shape
+    adv = np.zeros_like(r)
+    for i in range(b):
+        nxt = 0.0
+        for t in reversed(range(t_len)):
+            if term[t, i]:
+                adv[t, i] = r[t, i] - v[t, i]
+            elif trunc[t, i]:
+                adv[t, i] = r[t, i] + gamma * nv[t, i] - v[t, i]
+            else:
+                later = nxt if t < t_len - 1 else 0.0
+                adv[t, i] = r[t, i] + gamma * nv[t, i] - v[t, i] + gamma * lam * later
+            nxt = adv[t, i]
+    return adv, adv + v
+
+
+@pytest.mark.parametrize("lam", [1.0, 0.9])
+def test_gae_matches_reference_loop(lam):
+    rng = np.random.default_rng(0)
+    shape = (17, 6)
+    r, v, nv = (rng.normal(size=shape).astype(np.float32) for _ in range(3))
+    u = rng.uniform(size=shape)
+    term = (u < 0.15).astype(np.float32)
+    trunc = ((u >= 0.15) & (u < 0.3)).astype(np.float32)
+    adv, ret = ppo.gae(r, v, nv, term, trunc, 0.95, lam)
+    ref_adv, ref_ret = _gae_reference(r, v, nv, term, trunc, 0.95, lam)
+    np.testing.assert_allclose(adv, ref_adv, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(ret, ref_ret, rtol=1e-5, atol=1e-5)
+    # A time-out bootstraps from the terminal value; a termination does not.
+    t, i = np.argwhere(trunc > 0)[0]
+    nv2 = nv.copy()
+    nv2[t, i] += 1.0
+    adv2, _ = ppo.gae(r, v, nv2, term, trunc, 0.95, lam)
+    assert adv2[t, i] - adv[t, i] == pytest.approx(0.95, abs=1e-5)
+    t, i = np.argwhere(term > 0)[0]
+    nv2 = nv.copy()
+    nv2[t, i] += 1.0
+    np.testing.assert_array_equal(ppo.gae(r, v, nv2, term, trunc, 0.95, lam)[0], adv)
+
+
+def test_clipped_surrogate_gradient_vanishes_outside_clip():
+    eps = 0.05
+    grad = jax.vmap(jax.grad(lambda r, a: ppo.clipped_surrogate(r, a, eps)))
+    ratios = jnp.array([0.5, 0.94, 1.0, 1.04, 1.06, 2.0])
+    g_pos = np.asarray(grad(ratios, jnp.ones_like(ratios)))
+    g_neg = np.asarray(grad(ratios, -jnp.ones_like(ratios)))
+    # A > 0: clipped (zero gradient) only above 1 + eps; below 1 - eps the min keeps r A.
+    np.testing.assert_array_equal(g_pos, [1, 1, 1, 1, 0, 0])
+    # A < 0: clipped only below 1 - eps.
+    np.testing.assert_array_equal(g_neg, [0, 0, -1, -1, -1, -1])
+
+
+def _synthetic_batch(actor_params, log_std, n=128, seed=0, logp_shift=0.0, adv_sign=None):
+    rng = np.random.default_rng(seed)
+    obs = jnp.asarray(rng.normal(size=(n, ENV.observation_size)), jnp.float32)
+    action = jnp.asarray(rng.normal(size=(n, ENV.action_size)), jnp.float32)
+    mean = Actor(ENV.action_size, (64, 64)).apply({"params": actor_params}, obs)
+    logp = ppo.gaussian_logp(mean, log_std, action)
+    adv = rng.normal(size=n) if adv_sign is None else np.full(n, adv_sign)
+    return ppo.Batch(obs=obs, clean_obs=obs, action=action, old_logp=logp - logp_shift,
+                     advantages=jnp.asarray(adv, jnp.float32),
+                     returns=jnp.asarray(rng.normal(size=n), jnp.float32))
+
+
+@pytest.mark.parametrize("adv_sign,shift,zero", [(1.0, 0.5, True), (-1.0, -0.5, True),
+                                                 (1.0, 0.0, False), (1.0, -0.5, False)])
+def test_actor_gradient_zero_when_clipped(adv_sign, shift, zero):
+    """ratio = exp(shift) for every sample: outside the clip box on the pessimistic side the
+    whole actor gradient (log sigma included) vanishes."""
+    config = _config(normalize_advantages=False, entropy_coef=0.0)
+    state = ppo.init(CFG, ENV, jax.random.PRNGKey(0))
+    batch = _synthetic_batch(state.actor_params, state.log_std, logp_shift=shift, adv_sign=adv_sign)
+    pp = {"actor": state.actor_params, "log_std": state.log_std}
+    g_pp, g_cp = jax.grad(ppo.loss, argnums=(1, 2), has_aux=True)(
+        config, pp, state.critic_params, batch)[0]
+    norm = sum(float(jnp.sum(jnp.abs(x))) for x in jax.tree_util.tree_leaves(g_pp))
+    assert (norm == 0.0) == zero
+    assert sum(float(jnp.sum(jnp.abs(x))) for x in jax.tree_util.tree_leaves(g_cp)) > 0
+
+
+@pytest.fixture(scope="module")
+def huge_lr_update():
+    config = _config(actor_lr=1.0, critic_lr=1e-3)
+    state = ppo.init(CFG, ENV, jax.random.PRNGKey(0))
+    batch = _synthetic_batch(state.actor_params, state.log_std, n=256)
+    fn = jax.jit(lambda s, b, train_actor: ppo.update(config, s, b, jax.random.PRNGKey(1),
+                                                      train_actor))
+    return config, state, batch, fn
+
+
+def test_kl_early_stop_skips_later_epochs(huge_lr_update):
+    config, state, batch, fn = huge_lr_update
+    new, m = fn(state, batch, True)
+    kl, active = np.asarray(m["epoch_kl"]), np.asarray(m["epoch_active"])
+    over = np.flatnonzero(kl > config.target_kl)
+    assert over.size, f"the KL never exceeded the target: {kl}"
+    first = over[0]
+    assert first < config.update_epochs - 1, "the stop fired in the last epoch: nothing to skip"
+    np.testing.assert_array_equal(active, np.arange(config.update_epochs) <= first)
+    assert np.all(np.isnan(kl[first + 1:]))
+    # Adam counts the updates actually applied: only those of epochs 0..first.
+    applied = (first + 1) * config.num_minibatches
+    assert _adam_counts(new.actor_opt_state) == [applied]
+    assert _adam_counts(new.critic_opt_state) == [applied]
+    assert float(m["epochs_run"]) == first + 1
+
+
+def test_critic_warmup_freezes_actor_and_never_stops(huge_lr_update):
+    config, state, batch, fn = huge_lr_update
+    new, m = fn(state, batch, False)
+    # With the actor frozen the KL stays zero, so no epoch is skipped.
+    assert np.all(np.asarray(m["epoch_active"]))
+    np.testing.assert_allclose(np.asarray(m["epoch_kl"]), 0.0, atol=1e-6)
+    for a, b in zip(_leaves((new.actor_params, new.log_std, new.actor_opt_state)),
+                    _leaves((state.actor_params, state.log_std, state.actor_opt_state)),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert _adam_counts(new.critic_opt_state) == [config.update_epochs * config.num_minibatches]
+    assert any(not np.array_equal(a, b) for a, b in
+               zip(_leaves(new.critic_params), _leaves(state.critic_params), strict=True))
+
+
+# --------------------------------------------------------------------------------------------
+# Starting from an offline policy, the auto-reset rollout
+
+
+@pytest.fixture(scope="module")
+def offline_policy(tmp_path_factory):
+    rng = np.random.default_rng(3)
+    obs_dim, act_dim = ENV.observation_size, ENV.action_size
+    actor_params = Actor(act_dim, (64, 64)).init(jax.random.PRNGKey(7), jnp.zeros((1, obs_dim)))
+    # Gentle pushes, so that some episodes leave the box and others run into the time limit.
+    actor_params = jax.tree_util.tree_map(lambda x: 0.1 * x, actor_params)
+    nz = normalization.Normalizer(
+        obs_mean=jnp.asarray(rng.normal(size=obs_dim) * 0.2, jnp.float32),
+        obs_std=jnp.asarray(rng.uniform(0.5, 2.0, size=obs_dim), jnp.float32),
+        act_mean=jnp.asarray(rng.normal(size=act_dim) * 0.1, jnp.float32),
+        act_std=jnp.asarray(rng.uniform(0.5, 1.5, size=act_dim), jnp.float32),
+    )
+    path = str(tmp_path_factory.mktemp("offline") / "td3bc.npz")
+    policy_io.save_policy(path, actor_params["params"], nz, {"algo": "td3bc"})
+    return path
+
+
+def test_init_from_policy_first_mean_action_is_the_offline_actor(offline_policy):
+    params, nz_file, _ = policy_io.load_policy(offline_policy)
+    state, nz = ppo.init_from_policy(offline_policy, CFG, ENV, jax.random.PRNGKey(0))
+    for a, b in zip(_leaves((nz.obs_mean, nz.obs_std, nz.act_mean, nz.act_std)),
+                    _leaves((nz_file.obs_mean, nz_file.obs_std, nz_file.act_mean,
+                             nz_file.act_std)), strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(state.log_std, np.full(ENV.action_size, CFG.init_log_std))
+
+    collect = jax.jit(lambda s: ppo.collect(ppo.ot._freeze(CFG), ENV, nz, s, deterministic=True))
+    _, traj = collect(state)
+    expected = policy_io.actor_apply(params, nz_file, traj.obs)
+    np.testing.assert_allclose(traj.action, expected, rtol=1e-5, atol=1e-5)
+
+    # The sampling policy is that mean plus sigma * N(0, 1) in the normalised action space.
+    policy = ppo.make_policy()
+    env_state = state.env_state
+    keys = jax.random.split(jax.random.PRNGKey(5), 200)
+    actions = jax.vmap(lambda k: policy((state.actor_params, state.log_std, nz), None,
+                                        env_state, k)[0])(keys)
+    mean_n = nz.normalize_action(policy_io.actor_apply(params, nz_file, env_state.obs))
+    z = (nz.normalize_action(actions) - mean_n) / np.exp(CFG.init_log_std)
+    assert abs(float(z.mean())) < 0.05
+    assert float(z.std()) == pytest.approx(1.0, abs=0.05)
+    _check_autoreset(traj)
+
+
+def _check_autoreset(traj):
+    """The terminal transition is kept, the step after it starts a fresh episode."""
+    ended = np.asarray(np.maximum(traj.terminated, traj.truncated)[:-1] > 0)
+    assert ended.any() and np.asarray(traj.truncated).any() and np.asarray(traj.terminated).any()
+    assert np.all(np.asarray(traj.valid))
+    nxt, cur = np.asarray(traj.next_clean_obs[:-1]), np.asarray(traj.clean_obs[1:])
+    np.testing.assert_array_equal(nxt[~ended], cur[~ended])
+    # Fresh episodes start at rest inside the start box; terminal states are elsewhere.
+    np.testing.assert_array_equal(cur[ended][:, 2:], 0.0)
+    assert np.all(np.abs(cur[ended][:, :2]) <= ENV.start)
+    assert not np.array_equal(nxt[ended], cur[ended])
+    # Nothing but a time-out truncates, and only at the time limit (episodes start at t = 0).
+    trunc_t = np.argwhere(np.asarray(traj.truncated) > 0)[:, 0]
+    assert np.all(trunc_t == ENV.max_steps - 1)
+
+
+# --------------------------------------------------------------------------------------------
+# The host loop: learning, logging, export, resume
+
+
+def test_ppo_learns_the_toy_task(reference):
+    workdir, state, nz, lines = reference
+    records = _records(workdir)
+    assert [r["step"] for r in records] == list(range(CHUNK, CFG.rounds + 1, CHUNK))
+    assert records[-1]["env_steps"] == CFG.rounds * CFG.steps_per_round
+    first, last = records[0]["episode_return"], records[-1]["episode_return"]
+    assert last > first + 8.0, (first, last)
+    assert records[-1]["success_rate"] > records[0]["success_rate"] + 0.2
+    # At this lr the KL stays under the paper's 0.05: the early stop must not fire.
+    assert all(r["epochs_run"] == CFG.update_epochs for r in records)
+    assert all(r["actor_trained"] == 1.0 for r in records)
+    assert len(lines) == len(records) and "steps/s" in lines[-1] and "eta" in lines[-1]
+    # The exported policy is the final mean actor with its normaliser.
+    params, nz_file, meta = policy_io.load_policy(os.path.join(workdir, "policy.npz"))
+    assert meta["algo"] == "ppo" and meta["rounds"] == CFG.rounds
+    for a, b in zip(_leaves(params), _leaves(state.actor_params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(nz_file.obs_std, nz.obs_std)
+
+
+def test_resume_after_kill_is_bitwise_identical(reference, tmp_path):
+    ref_workdir, ref_state, _, _ = reference
+    workdir = str(tmp_path / "killed")
+    calls = []
+
+    def dies_on_third_progress_line(line):
+        calls.append(line)
+        if len(calls) == 3:  # after the round-30 metrics line, before its checkpoint
+            raise Killed
+
+    with pytest.raises(Killed):
+        ppo.train(CFG, ENV, workdir, chunk_rounds=CHUNK, print_fn=dies_on_third_progress_line)
+    assert [r["step"] for r in _records(workdir)] == [10, 20, 30]
+
+    lines = []
+    state, _ = ppo.train(CFG, ENV, workdir, chunk_rounds=CHUNK, print_fn=lines.append)
+    assert lines[0].startswith("[ppo] resumed from round 20")
+    assert int(state.step) == int(ref_state.step) == CFG.rounds
+    assert [r["step"] for r in _records(workdir)] == [10, 20, 30, 40]
+    for a, b in zip(_leaves(state), _leaves(ref_state), strict=True):
+        np.testing.assert_array_equal(a, b)
+    ref, got = _records(ref_workdir), _records(workdir)
+    for r, g in zip(ref, got, strict=True):
+        assert r["episode_return"] == g["episode_return"]
+
+
+def test_resume_refuses_a_different_config(reference):
+    workdir = reference[0]
+    before = _records(workdir)
+    # Refused from the checkpoint's metadata alone, before anything is built or compiled.
+    with pytest.raises(ValueError, match="clip_eps"):
+        ppo.train(_config(clip_eps=0.2), ENV, workdir, chunk_rounds=CHUNK, print_fn=_quiet)
+    with pytest.raises(ValueError, match="seed"):
+        ppo.train(CFG, ENV, workdir, seed=1, chunk_rounds=CHUNK, print_fn=_quiet)
+    assert _records(workdir) == before
+
+
+def test_config_product_is_checked():
+    with pytest.raises(ValueError, match="steps_per_round"):
+        ppo.validate(_config(num_envs=10))
+    c = ppo.default_config()
+    ppo.validate(c)
+    assert (c.gamma, c.gae_lambda, c.clip_eps, c.target_kl, c.entropy_coef) == (
+        0.99, 1.0, 0.05, 0.05, 0.005)
+    assert (c.actor_lr, c.critic_lr, c.num_minibatches, c.update_epochs) == (2e-6, 2e-6, 4, 16)
+    assert c.num_envs * c.rollout_steps == c.steps_per_round == 40_000
+    assert c.init_log_std == -1.2 and c.rounds == 842
