@@ -4,13 +4,13 @@ Every number of SPEC.md is a field below (the env's in `env`, the expert's in `e
 import ml_collections
 
 from dockjax import expert
-from dockjax.agents import bc, iql, td3bc
+from dockjax.agents import bc, iql, ppo, td3bc
 from dockjax.sim.config import default_config as env_config
 
 
 def get_config():
     c = ml_collections.ConfigDict()
-    c.stages = "expert,offline,evaluate,report"
+    c.stages = "expert,offline,finetune,evaluate,report"
     c.seed = 0
     c.env = env_config()
 
@@ -30,6 +30,11 @@ def get_config():
     c.offline.chunk_updates = 10_000
     c.offline.eval_every = 10  # chunks between evaluations during training (0: none)
     c.offline.eval_episodes = 256
+
+    c.finetune = ml_collections.ConfigDict()
+    c.finetune.init_from = "td3bc"  # [P]
+    c.finetune.ppo = ppo.default_config()  # Table 3: 842 rounds of 40 000 steps
+    c.finetune.chunk_rounds = 10  # rounds per jitted chunk between progress lines
 
     c.eval = ml_collections.ConfigDict()
     c.eval.episodes = 1000  # [P: 200; SPEC §9: >= 1000]

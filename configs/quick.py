@@ -14,5 +14,9 @@ def get_config():
     for algo in ("td3bc", "iql", "bc"):
         c.offline[algo].batch_size = 256
         c.offline[algo].hidden_sizes = (64, 64)
+    p = c.finetune.ppo
+    p.num_envs, p.rollout_steps, p.steps_per_round = 16, 25, 400
+    p.rounds, p.update_epochs = 2, 2
+    c.finetune.chunk_rounds = 1
     c.eval.episodes = 16
     return c

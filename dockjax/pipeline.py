@@ -4,6 +4,7 @@ that output is already there, so a killed run resumes where it stopped:
     expert    -> WORKDIR/dataset/           (Minari format, eq. 9 statistics beside it)
     offline   -> WORKDIR/offline/ALGO/      (orbax checkpoints, metrics.jsonl)
                  WORKDIR/policies/ALGO.npz  (+ ALGO.json: config, commit, seed, evaluation)
+    finetune  -> WORKDIR/ppo/ (orbax checkpoints, metrics.jsonl), WORKDIR/policies/td3bc_ppo.npz
     evaluate  -> WORKDIR/eval.json          (every policy, noise off and on, one jitted sweep each)
     report    -> WORKDIR/table4.md, table4.csv
 """
@@ -20,7 +21,7 @@ import jax
 import ml_collections
 import numpy as np
 
-STAGES = ("expert", "offline", "evaluate", "report")
+STAGES = ("expert", "offline", "finetune", "evaluate", "report")
 OFFLINE_ALGOS = ("bc", "td3bc", "iql")
 
 PAPER = {  # Table 4 of the paper: success rate, steps
@@ -28,8 +29,10 @@ PAPER = {  # Table 4 of the paper: success rate, steps
     "bc": (None, None),
     "td3bc": (0.65, 980),
     "iql": (0.60, 990),
+    "td3bc_ppo": (0.95, 890),
 }
-ALGO_TYPE = {"expert": "rule-based", "bc": "offline", "td3bc": "offline", "iql": "offline"}
+ALGO_TYPE = {"expert": "rule-based", "bc": "offline", "td3bc": "offline", "iql": "offline",
+             "td3bc_ppo": "offline-to-online"}
 
 
 def parse_stages(spec: str) -> list[str]:
@@ -54,6 +57,13 @@ def validate(config: ml_collections.ConfigDict) -> None:
                     ("eval.episodes", config.eval.episodes)):
         if not (isinstance(v, int) and v >= 1):
             raise ValueError(f"config.{path} = {v!r}: must be an integer >= 1")
+    from dockjax.agents import ppo
+
+    ppo.validate(config.finetune.ppo)
+    if config.finetune.init_from not in OFFLINE_ALGOS:
+        raise ValueError(f"config.finetune.init_from = {config.finetune.init_from!r}: one of {OFFLINE_ALGOS}")
+    if not (isinstance(config.finetune.chunk_rounds, int) and config.finetune.chunk_rounds >= 1):
+        raise ValueError(f"config.finetune.chunk_rounds = {config.finetune.chunk_rounds!r}: an integer >= 1")
     algos = list(config.offline.algos)
     bad = [a for a in algos if a not in OFFLINE_ALGOS]
     if bad or not algos:
@@ -156,6 +166,30 @@ def stage_offline(config, env, workdir, dataset_dir, log) -> dict[str, str]:
     return paths
 
 
+def stage_finetune(config, env, workdir, policies: dict[str, str], log) -> str:
+    """PPO from the exported offline actor and its normalization [P §3.2]."""
+    from dockjax.agents import ppo
+
+    src = config.finetune.init_from
+    out = os.path.join(workdir, "policies", f"{src}_ppo.npz")
+    if os.path.exists(out):
+        log(f"[finetune] policy found at {out}: skipped")
+        return out
+    if src not in policies or not os.path.exists(policies[src]):
+        raise ValueError(f"config.finetune.init_from = {src!r}: no exported policy at "
+                         f"{policies.get(src)}; run the offline stage with it first")
+    t0 = time.perf_counter()
+    ppo.train(config.finetune.ppo, env, os.path.join(workdir, "ppo"),
+              init_policy_file=policies[src], seed=config.seed,
+              chunk_rounds=config.finetune.chunk_rounds, export_path=out, print_fn=log)
+    meta = {"algo": f"{src}_ppo", "config": config.finetune.ppo.to_dict(), "commit": _commit(),
+            "seed": int(config.seed), "init_from": os.path.abspath(policies[src]),
+            "train_seconds": time.perf_counter() - t0}
+    _write_json(out[:-4] + ".json", meta)
+    log(f"[finetune] exported {out}")
+    return out
+
+
 def stage_evaluate(config, env, workdir, policies: dict[str, str], log) -> dict:
     from dockjax import evaluate
     from dockjax.agents import policy_io
@@ -237,6 +271,9 @@ def run(config: ml_collections.ConfigDict, workdir: str, log=print) -> dict:
     timings = {}
     dataset_dir = os.path.join(workdir, "dataset")
     policies = {a: os.path.join(workdir, "policies", f"{a}.npz") for a in config.offline.algos}
+    if "finetune" in stages or os.path.exists(os.path.join(workdir, "policies", "td3bc_ppo.npz")):
+        name = f"{config.finetune.init_from}_ppo"
+        policies[name] = os.path.join(workdir, "policies", f"{name}.npz")
     results = None
     for stage in stages:
         t0 = time.perf_counter()
@@ -244,6 +281,9 @@ def run(config: ml_collections.ConfigDict, workdir: str, log=print) -> dict:
             dataset_dir = stage_expert(config, env, workdir, log)
         elif stage == "offline":
             policies = stage_offline(config, env, workdir, dataset_dir, log)
+        elif stage == "finetune":
+            name = f"{config.finetune.init_from}_ppo"
+            policies = {**policies, name: stage_finetune(config, env, workdir, policies, log)}
         elif stage == "evaluate":
             present = {a: p for a, p in policies.items() if os.path.exists(p)}
             results = stage_evaluate(config, env, workdir, present, log)
