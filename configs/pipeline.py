@@ -35,6 +35,7 @@ def get_config():
     c.finetune.init_from = "td3bc"  # [P]
     c.finetune.ppo = ppo.default_config()  # Table 3: 842 rounds of 40 000 steps
     c.finetune.chunk_rounds = 10  # rounds per jitted chunk between progress lines
+    c.finetune.noise = True  # [P §4.3] fine-tune with sensor noise on
 
     c.eval = ml_collections.ConfigDict()
     c.eval.episodes = 1000  # [P: 200; SPEC §9: >= 1000]

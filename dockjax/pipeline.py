@@ -178,6 +178,13 @@ def stage_finetune(config, env, workdir, policies: dict[str, str], log) -> str:
     if src not in policies or not os.path.exists(policies[src]):
         raise ValueError(f"config.finetune.init_from = {src!r}: no exported policy at "
                          f"{policies.get(src)}; run the offline stage with it first")
+    if config.finetune.noise and not env.config.noise:
+        # PPO's actor learns on noisy observations, its critic on clean ones [P §3.2].
+        from dockjax.sim import DockingEnv
+
+        env_cfg = env.config.copy_and_resolve_references()
+        env_cfg.noise = True
+        env = DockingEnv(env_cfg)
     t0 = time.perf_counter()
     ppo.train(config.finetune.ppo, env, os.path.join(workdir, "ppo"),
               init_policy_file=policies[src], seed=config.seed,
