@@ -42,6 +42,29 @@ class Trajectory:
     valid: jax.Array  # (T, B) bool: this step belongs to the episode (up to its end)
 
 
+def transition(s, action: jax.Array, s_next, valid: jax.Array) -> Trajectory:
+    """One step's record (batched): what the policy saw, did, and what followed."""
+    done = s_next.done > 0
+    trunc = s_next.info["truncation"] > 0
+    return Trajectory(
+        obs=s.obs,
+        clean_obs=s.info["clean_obs"],
+        action=action,
+        reward=s_next.reward,
+        terms={t: s_next.metrics[t] for t in REWARD_TERMS},
+        next_obs=s_next.obs,
+        next_clean_obs=s_next.info["clean_obs"],
+        terminated=(done & ~trunc).astype(jnp.float32),
+        truncated=trunc.astype(jnp.float32),
+        success=s_next.info["success"],
+        failure=s_next.info["failure"],
+        depth=s_next.info["depth"],
+        lateral=s_next.info["lateral"],
+        contact_wrench=s_next.info["contact_wrench"],
+        valid=valid,
+    )
+
+
 def rollout(
     env,
     policy: Policy,
@@ -78,27 +101,9 @@ def rollout(
         s_out = jax.tree.map(freeze, s_next, s)
         c_out = jax.tree.map(freeze, c_next, c)
         done = s_next.done > 0
-        trunc = s_next.info["truncation"] > 0
         if not record:
             return (s_out, c_out, k, live & ~done), None
-        out = Trajectory(
-            obs=s.obs,
-            clean_obs=s.info["clean_obs"],
-            action=action,
-            reward=s_next.reward,
-            terms={t: s_next.metrics[t] for t in REWARD_TERMS},
-            next_obs=s_next.obs,
-            next_clean_obs=s_next.info["clean_obs"],
-            terminated=(done & ~trunc).astype(jnp.float32),
-            truncated=trunc.astype(jnp.float32),
-            success=s_next.info["success"],
-            failure=s_next.info["failure"],
-            depth=s_next.info["depth"],
-            lateral=s_next.info["lateral"],
-            contact_wrench=s_next.info["contact_wrench"],
-            valid=live,
-        )
-        return (s_out, c_out, k, live & ~done), out
+        return (s_out, c_out, k, live & ~done), transition(s, action, s_next, live)
 
     live0 = state.done == 0
     (state, carry, _, _), traj = jax.lax.scan(
@@ -152,26 +157,7 @@ def rollout_autoreset(
         s, c, k = loop
         k, sub = jax.random.split(k)
         action, s_next, s_out, c_out = step_batch(params, c, s, jax.random.split(sub, batch))
-        done = s_next.done > 0
-        trunc = s_next.info["truncation"] > 0
-        out = Trajectory(
-            obs=s.obs,
-            clean_obs=s.info["clean_obs"],
-            action=action,
-            reward=s_next.reward,
-            terms={t: s_next.metrics[t] for t in REWARD_TERMS},
-            next_obs=s_next.obs,
-            next_clean_obs=s_next.info["clean_obs"],
-            terminated=(done & ~trunc).astype(jnp.float32),
-            truncated=trunc.astype(jnp.float32),
-            success=s_next.info["success"],
-            failure=s_next.info["failure"],
-            depth=s_next.info["depth"],
-            lateral=s_next.info["lateral"],
-            contact_wrench=s_next.info["contact_wrench"],
-            valid=jnp.ones((batch,), bool),
-        )
-        return (s_out, c_out, k), out
+        return (s_out, c_out, k), transition(s, action, s_next, jnp.ones((batch,), bool))
 
     (state, carry, key), traj = jax.lax.scan(body, (state, carry, key), None, length=num_steps)
     return state, carry, key, traj
