@@ -40,4 +40,11 @@ def get_config():
     c.eval = ml_collections.ConfigDict()
     c.eval.episodes = 1000  # [P: 200; SPEC §9: >= 1000]
     c.eval.noise_during_training = True
+
+    c.report = ml_collections.ConfigDict()
+    c.report.figures = True  # Figs. 6-9, the robustness heat-map
+    c.report.video = True  # an MP4/GIF of one docking (needs EGL or OSMesa; skipped without)
+    c.report.box_scales = (0.5, 1.0, 1.5)
+    c.report.noise_scales = (0.0, 1.0, 2.0)
+    c.report.heatmap_episodes = 200  # per cell
     return c

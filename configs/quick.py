@@ -19,4 +19,6 @@ def get_config():
     p.rounds, p.update_epochs = 2, 2
     c.finetune.chunk_rounds = 1
     c.eval.episodes = 16
+    c.report.heatmap_episodes = 4
+    c.report.video = False
     return c

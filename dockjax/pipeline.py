@@ -24,13 +24,6 @@ import numpy as np
 STAGES = ("expert", "offline", "finetune", "evaluate", "report")
 OFFLINE_ALGOS = ("bc", "td3bc", "iql")
 
-PAPER = {  # Table 4 of the paper: success rate, steps
-    "expert": (0.40, None),
-    "bc": (None, None),
-    "td3bc": (0.65, 980),
-    "iql": (0.60, 990),
-    "td3bc_ppo": (0.95, 890),
-}
 ALGO_TYPE = {"expert": "rule-based", "bc": "offline", "td3bc": "offline", "iql": "offline",
              "td3bc_ppo": "offline-to-online"}
 
@@ -54,7 +47,8 @@ def validate(config: ml_collections.ConfigDict) -> None:
     for path, v in (("expert.episodes", config.expert.episodes), ("expert.chunk", config.expert.chunk),
                     ("offline.updates", config.offline.updates),
                     ("offline.chunk_updates", config.offline.chunk_updates),
-                    ("eval.episodes", config.eval.episodes)):
+                    ("eval.episodes", config.eval.episodes),
+                 ("report.heatmap_episodes", config.report.heatmap_episodes)):
         if not (isinstance(v, int) and v >= 1):
             raise ValueError(f"config.{path} = {v!r}: must be an integer >= 1")
     from dockjax.agents import ppo
@@ -234,35 +228,103 @@ def stage_evaluate(config, env, workdir, policies: dict[str, str], log) -> dict:
     return results
 
 
-def stage_report(config, workdir, results: dict, log) -> str:
-    rows = []
-    for name, res in results.items():
-        for key, noise in (("noise_off", False), ("noise_on", True)):
-            r = res[key]
-            paper = PAPER.get(name, (None, None))
-            rows.append({"type": ALGO_TYPE.get(name, "?"), "algorithm": name,
-                         "success_rate": r["success_rate"], "ci_low": r["ci_low"],
-                         "ci_high": r["ci_high"], "mean_steps": r["mean_steps"], "noise": noise,
-                         "episodes": r["episodes"], "paper_success": paper[0], "paper_steps": paper[1]})
-    md = ["| type | algorithm | noise | success | 95% CI | mean steps | episodes | paper success "
-          "| paper steps |", "|---|---|---|---:|---|---:|---:|---:|---:|"]
-    for r in rows:
-        ms = "-" if r["mean_steps"] is None else f"{r['mean_steps']:.0f}"
-        ps = "-" if r["paper_success"] is None else f"{r['paper_success']:.0%}"
-        pst = "-" if r["paper_steps"] is None else str(r["paper_steps"])
-        md.append(f"| {r['type']} | {r['algorithm']} | {'on' if r['noise'] else 'off'} | "
-                  f"{r['success_rate']:.1%} | [{r['ci_low']:.1%}, {r['ci_high']:.1%}] | {ms} | "
-                  f"{r['episodes']} | {ps} | {pst} |")
-    path = os.path.join(workdir, "table4.md")
-    with open(path, "w") as f:
-        f.write("\n".join(md) + "\n")
-    with open(os.path.join(workdir, "table4.csv"), "w") as f:
-        keys = list(rows[0]) if rows else []
-        f.write(",".join(keys) + "\n")
-        for r in rows:
-            f.write(",".join("" if r[k] is None else str(r[k]) for k in keys) + "\n")
-    log("\n".join(md))
-    return path
+DISPLAY = {"expert": "Expert", "bc": "BC", "td3bc": "TD3BC", "iql": "IQL", "td3bc_ppo": "TD3BC+PPO",
+           "iql_ppo": "IQL+PPO"}
+
+
+def _figures(config, env, workdir, policies: dict[str, str], log) -> list[str]:
+    """Figs. 7-9 and a video from one noisy expert docking; Fig. 6 from the PPO log; the
+    robustness heat-map from one sweep of the best policy over start-box scale x noise."""
+    import functools
+
+    from dockjax import evaluate, expert, render, report, rollout
+    from dockjax.agents import policy_io
+
+    fig_dir = os.path.join(workdir, "figures")
+    os.makedirs(fig_dir, exist_ok=True)
+    written = []
+    params = expert.make_params(config.expert.policy, env)
+    centre = 0.5 * (np.asarray(env.config.b_start_low) + np.asarray(env.config.b_start_high))
+    s = env.reset_to(jax.random.PRNGKey(config.seed), jax.numpy.asarray(centre), 1.0)
+    batch = jax.tree.map(lambda x: x[None], s)
+    carry = jax.tree.map(lambda x: x[None], expert.init_carry(params, s))
+    roll = jax.jit(functools.partial(rollout.rollout, env, expert.policy), static_argnums=(4, 5))
+    _, _, traj = roll(params, carry, batch, jax.random.PRNGKey(0), int(env.config.max_steps), True)
+    traj = jax.device_get(traj)
+    c = env.config
+    written.append(report.fig7_noise(traj, 0, os.path.join(fig_dir, "fig7_noise.png"), dt=env.dt))
+    written.append(report.fig8_force(traj, 0, os.path.join(fig_dir, "fig8_force.png"),
+                                     f_target=c.force_target, dt=env.dt))
+    written.append(report.fig9_alignment(traj, 0, os.path.join(fig_dir, "fig9_alignment.png"),
+                                         success_depth=c.success_depth,
+                                         success_lateral=c.success_lateral, dt=env.dt))
+    if config.report.video:
+        try:
+            n = int(np.asarray(traj.valid[:, 0]).sum())
+            written.append(render.render_episode(env, _qpos_from_obs(env, traj.clean_obs[:n, 0]),
+                                                 os.path.join(fig_dir, "docking")))
+        except render.RenderUnavailable as e:
+            log(f"[report] no video: {e}")
+    ppo_log = os.path.join(workdir, "ppo", "metrics.jsonl")
+    if os.path.exists(ppo_log):
+        with open(ppo_log) as f:
+            recs = [json.loads(line) for line in f if line.strip()]
+        steps = [r.get("env_steps", r.get("step")) for r in recs]
+        reward = [r.get("reward_mean") for r in recs]
+        entropy = [r.get("entropy") for r in recs]
+        if all(v is not None for v in reward + entropy):
+            written.append(report.fig6_finetune(steps, reward, entropy,
+                                                os.path.join(fig_dir, "fig6_finetune.png")))
+    best = next((n for n in ("td3bc_ppo", "td3bc", "iql") if n in policies
+                 and os.path.exists(policies[n])), None)
+    if best is None:
+        spec, best = evaluate.expert_spec(env, config.expert.policy), "expert"
+    else:
+        actor, norm, _ = policy_io.load_policy(policies[best])
+        spec = evaluate.actor_spec(actor, norm)
+    boxes, noises = list(config.report.box_scales), list(config.report.noise_scales)
+    conds = [evaluate.condition(nz, bx) for nz in noises for bx in boxes]
+    res = evaluate.sweep(env, spec, conds, config.report.heatmap_episodes, seed=config.seed + 2000)
+    grid = np.array([r["success_rate"] for r in res]).reshape(len(noises), len(boxes))
+    written.append(report.robustness_heatmap(grid, [f"{b:g}" for b in boxes],
+                                             [f"{n:g}" for n in noises],
+                                             os.path.join(fig_dir, f"robustness_{best}.png")))
+    return written
+
+
+def _qpos_from_obs(env, clean_obs: np.ndarray) -> np.ndarray:
+    """qpos (T, 14) of both free joints, rebuilt from clean observations for rendering."""
+    import mujoco
+
+    c = env.config
+    a_t = np.asarray(c.a_target)
+    b_t = a_t - np.array([0.0, c.docked_offset, 0.0])
+    out = np.zeros((len(clean_obs), 14))
+    for t, o in enumerate(np.asarray(clean_obs, np.float64)):
+        for base, q0, target in ((0, 0, a_t), (24, 7, b_t)):
+            out[t, q0:q0 + 3] = o[base:base + 3] + target
+            quat = np.zeros(4)
+            mujoco.mju_mat2Quat(quat, o[base + 6:base + 15])
+            out[t, q0 + 3:q0 + 7] = quat
+    return out
+
+
+def stage_report(config, env, workdir, results: dict, policies: dict[str, str], log) -> str:
+    from dockjax import report
+
+    rows = [report.table4_row(ALGO_TYPE.get(name, "?"), DISPLAY.get(name, name), res[key], noise)
+            for name, res in results.items()
+            for key, noise in (("noise_off", False), ("noise_on", True))]
+    md, _ = report.write_table4(rows, os.path.join(workdir, "table4.md"),
+                                os.path.join(workdir, "table4.csv"))
+    with open(md) as f:
+        log(f.read())
+    if config.report.figures and os.path.exists(os.path.join(workdir, "figures", "fig9_alignment.png")):
+        log("[report] figures found: skipped (delete WORKDIR/figures to redraw)")
+    elif config.report.figures:
+        for path in _figures(config, env, workdir, policies, log):
+            log(f"[report] wrote {path}")
+    return md
 
 
 def run(config: ml_collections.ConfigDict, workdir: str, log=print) -> dict:
@@ -298,7 +360,7 @@ def run(config: ml_collections.ConfigDict, workdir: str, log=print) -> dict:
             if results is None:
                 with open(os.path.join(workdir, "eval.json")) as f:
                     results = json.load(f)
-            out["table4"] = stage_report(config, workdir, results, log)
+            out["table4"] = stage_report(config, env, workdir, results, policies, log)
         timings[stage] = time.perf_counter() - t0
     out.update(dataset=dataset_dir, policies=policies, results=results, timings=timings)
     _write_json(os.path.join(workdir, "timings.json"), timings)

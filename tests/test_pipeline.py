@@ -22,6 +22,8 @@ def _tiny():
     p = c.finetune.ppo
     p.num_envs, p.rollout_steps, p.steps_per_round, p.rounds, p.update_epochs = 4, 10, 40, 1, 1
     c.eval.episodes = 3
+    c.report.heatmap_episodes = 2
+    c.report.box_scales, c.report.noise_scales = (0.5, 1.0), (0.0, 1.0)
     return c
 
 
@@ -30,12 +32,14 @@ def test_pipeline_runs_and_resumes(tmp_path):
     out = pipeline.run(_tiny(), str(tmp_path), log=logs.append)
     for f in ("dataset/data/metadata.json", "policies/td3bc.npz", "policies/td3bc.json",
               "policies/td3bc_ppo.npz", "policies/td3bc_ppo.json",
-              "eval.json", "table4.md", "table4.csv", "config.json"):
+              "eval.json", "table4.md", "table4.csv", "config.json", "figures/fig7_noise.png",
+              "figures/fig8_force.png", "figures/fig9_alignment.png", "figures/fig6_finetune.png",
+              "figures/robustness_td3bc_ppo.png"):
         assert (tmp_path / f).exists(), f
     meta = json.loads((tmp_path / "policies/td3bc.json").read_text())
     assert meta["updates"] == 60 and meta["seed"] == 0 and "evaluation" in meta
     table = (tmp_path / "table4.md").read_text()
-    assert "td3bc" in table and "expert" in table and "65%" in table and "td3bc_ppo" in table
+    assert "TD3BC" in table and "Expert" in table and "65%" in table and "TD3BC+PPO" in table
     results = json.loads((tmp_path / "eval.json").read_text())
     assert results["expert"]["noise_on"]["episodes"] == 3
     assert set(out["timings"]) == set(pipeline.STAGES)
