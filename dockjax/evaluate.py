@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from dockjax import expert, rollout
+from dockjax import expert, rollout, sharding
 from dockjax.sim import FAILURE_NAMES, DockingEnv
 
 # Failure causes as reported (the env's codes, plus the time limit).
@@ -78,8 +78,15 @@ def outcomes(final_state) -> dict[str, jax.Array]:
     }
 
 
-def make_run(env: DockingEnv, spec: PolicySpec, num_steps: int | None = None):
-    """A jitted fn(params, keys (N,), conditions (N,)) -> per-episode outcomes (N,)."""
+def make_run(env: DockingEnv, spec: PolicySpec, num_steps: int | None = None, mesh=None):
+    """A jitted fn(params, keys (N,), conditions (N,)) -> per-episode outcomes (N,).
+
+    With a `mesh` (dockjax.sharding.data_mesh), episodes are split over its 'data' axis and
+    params replicated; N is padded up to a multiple of the device count (repeating the last
+    episode) and the padding dropped from the outcomes. A padded batch draws different
+    per-step policy keys (they are split over the whole batch), which only a stochastic
+    policy would notice.
+    """
     steps = int(num_steps or env.config.max_steps)
 
     def run(params, keys, cond: Condition):
@@ -91,7 +98,17 @@ def make_run(env: DockingEnv, spec: PolicySpec, num_steps: int | None = None):
                                       record=False)
         return outcomes(final)
 
-    return jax.jit(run)
+    if mesh is None:
+        return jax.jit(run)
+    sharded = sharding.sharded_jit(run, mesh, batch_argnums=(1, 2), replicated_argnums=(0,))
+
+    def run_padded(params, keys, cond: Condition):
+        n = keys.shape[0]
+        keys, cond = sharding.pad_batch((keys, cond), sharding.pad_to_multiple(n, mesh))
+        return jax.tree.map(lambda x: x[:n], sharded(params, keys, cond))
+
+    run_padded.jitted = sharded.jitted
+    return run_padded
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -133,12 +150,16 @@ def sweep(
     episodes: int,
     seed: int = 0,
     num_steps: int | None = None,
+    mesh=None,
 ) -> list[dict[str, Any]]:
-    """Every condition's episodes in one jitted call; one summary per condition."""
+    """Every condition's episodes in one jitted call; one summary per condition. With a
+    `mesh`, the episodes are split over its devices (see `make_run`)."""
     n_cond = len(conditions)
     cond = jax.tree.map(lambda *xs: jnp.repeat(jnp.stack(xs), episodes), *conditions)
     keys = jax.random.split(jax.random.PRNGKey(seed), n_cond * episodes)
-    out = make_run(env, spec, num_steps)(spec.params, keys, cond)
+    out = make_run(env, spec, num_steps, mesh)(spec.params, keys, cond)
+    if mesh is not None:
+        out = sharding.to_host(out)
     out = jax.tree.map(lambda x: np.asarray(x).reshape(n_cond, episodes), out)
     return [summarize({k: v[i] for k, v in out.items()}) for i in range(n_cond)]
 

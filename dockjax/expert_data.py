@@ -16,7 +16,7 @@ import time
 import jax
 import numpy as np
 
-from dockjax import data, expert, rollout
+from dockjax import data, expert, rollout, sharding
 from dockjax.sim import DockingEnv
 
 
@@ -26,14 +26,18 @@ def episode_seeds(seed: int, episodes: int) -> np.ndarray:
     return rng.choice(2**31 - 1, size=episodes, replace=False).astype(np.int64)
 
 
-def make_collect(env: DockingEnv, expert_config=None, noise_scale: float | None = None):
-    """A jitted fn(seeds (B,)) -> (final carry, Trajectory) of complete expert episodes."""
+def make_collect(env: DockingEnv, expert_config=None, noise_scale: float | None = None, mesh=None):
+    """A jitted fn(seeds (B,)) -> (final carry, Trajectory) of complete expert episodes.
+
+    With a `mesh` (dockjax.sharding.data_mesh), the episodes are split over its 'data' axis
+    (carry on its axis 0, the time-major trajectory on its axis 1); B must then be a multiple
+    of the device count (`sharding.pad_to_multiple`), as `generate` already keeps one shape.
+    """
     params = expert.make_params(expert_config or expert.default_config(), env)
     noise = (1.0 if env.config.noise else 0.0) if noise_scale is None else noise_scale
     steps = int(env.config.max_steps)
     roll = functools.partial(rollout.rollout, env, expert.policy)
 
-    @jax.jit
     def collect(seeds):
         keys = jax.vmap(jax.random.PRNGKey)(seeds)
         states = jax.vmap(lambda k: env.reset_with(k, 1.0, noise, 1.0))(keys)
@@ -41,7 +45,10 @@ def make_collect(env: DockingEnv, expert_config=None, noise_scale: float | None 
         _, carry, traj = roll(params, carry, states, keys[0], steps, True)
         return carry, traj
 
-    return collect
+    if mesh is None:
+        return jax.jit(collect)
+    out_shardings = (sharding.batch_sharding(mesh, 0), sharding.batch_sharding(mesh, 1))
+    return sharding.sharded_jit(collect, mesh, batch_argnums=(0,), out_shardings=out_shardings)
 
 
 def generate(

@@ -96,6 +96,9 @@ class TrainState:
     ep_length: jax.Array  # (B,) int32
     step: jax.Array  # int32 rounds done (the checkpoint step)
     rng: jax.Array
+    # A reward hook's own state (e.g. the AMP discriminator), checkpointed with the rest;
+    # None (an empty subtree) without a hook.
+    aux: object = None
 
 
 @struct.dataclass
@@ -205,9 +208,9 @@ def _init_state(config, env, key, actor_params) -> TrainState:
     )
 
 
-def init(config, env, key, actor_params=None) -> TrainState:
+def init(config, env, key, actor_params=None, aux=None) -> TrainState:
     """A fresh run: `actor_params` (e.g. from TD3BC) or a new actor, a new critic, and
-    `num_envs` freshly reset envs."""
+    `num_envs` freshly reset envs; `aux` is a reward hook's initial state."""
     config = ot._freeze(config)
     validate(config)
     obs_dim, act_dim = int(env.observation_size), int(env.action_size)
@@ -217,7 +220,7 @@ def init(config, env, key, actor_params=None) -> TrainState:
     actor_params = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), actor_params)
     chex.assert_shape(actor_params["hidden_0"]["kernel"], (obs_dim, None))
     chex.assert_shape(actor_params["out"]["kernel"], (None, act_dim))
-    return _init_state(config, env, key, actor_params)
+    return _init_state(config, env, key, actor_params).replace(aux=aux)
 
 
 def load_init_policy(path: str, env):
@@ -432,12 +435,26 @@ def _episode_stats(state: TrainState, traj: rollout.Trajectory):
     return state.replace(ep_return=ret, ep_length=length), stats
 
 
-def train_round(config, env, normalizer: Normalizer, state: TrainState):
-    """Collect, estimate advantages, update: one round -> (state, metrics)."""
+def train_round(config, env, normalizer: Normalizer, state: TrainState, reward_hook=None,
+                hook_data=None):
+    """Collect, estimate advantages, update: one round -> (state, metrics).
+
+    `reward_hook(state.aux, hook_data, traj, key) -> (aux, rewards (T, B), metrics)`, when
+    given, replaces the rewards that GAE sees (e.g. `amp.RewardHook`: task reward mixed with
+    a style reward, plus a discriminator update). Episode returns and `reward_mean` stay the
+    env's task reward, so runs with and without a hook compare on the same scale.
+    """
     state, traj = collect(config, env, normalizer, state)
     state, ep = _episode_stats(state, traj)
+    train_traj, hook_metrics = traj, {}
+    if reward_hook is not None:
+        rng, k_hook = jax.random.split(state.rng)
+        aux, rewards, hook_metrics = reward_hook(state.aux, hook_data, traj, k_hook)
+        chex.assert_equal_shape([rewards, traj.reward])
+        state = state.replace(aux=aux, rng=rng)
+        train_traj = traj.replace(reward=rewards)
     # `collect` moved only the envs: the params are still the behaviour policy's.
-    batch, value_stats = make_batch(config, normalizer, state, traj)
+    batch, value_stats = make_batch(config, normalizer, state, train_traj)
     rng, k_update = jax.random.split(state.rng)
     train_actor = state.step >= config.critic_warmup_rounds
     state, m = update(config, state.replace(rng=rng), batch, k_update, train_actor)
@@ -449,18 +466,23 @@ def train_round(config, env, normalizer: Normalizer, state: TrainState):
                "sigma_mean": jnp.exp(state.log_std).mean(),
                "actor_trained": train_actor.astype(jnp.float32)}
     metrics.update({f"terms/{k}": v.mean() for k, v in traj.terms.items()})
+    metrics.update(hook_metrics)
     return state, metrics
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 4))
-def _train_chunk(config, env, normalizer, state, num_rounds):
-    return jax.lax.scan(lambda s, _: train_round(config, env, normalizer, s), state, None,
-                        length=num_rounds)
+@functools.partial(jax.jit, static_argnums=(0, 1, 4, 5))
+def _train_chunk(config, env, normalizer, state, num_rounds, reward_hook, hook_data):
+    return jax.lax.scan(
+        lambda s, _: train_round(config, env, normalizer, s, reward_hook, hook_data), state, None,
+        length=num_rounds)
 
 
-def train_chunk(config, env, normalizer: Normalizer, state: TrainState, num_rounds: int):
-    """`num_rounds` rounds as one jitted scan -> (state, per-round metrics stacked (R,))."""
-    return _train_chunk(ot._freeze(config), env, normalizer, state, int(num_rounds))
+def train_chunk(config, env, normalizer: Normalizer, state: TrainState, num_rounds: int,
+                reward_hook=None, hook_data=None):
+    """`num_rounds` rounds as one jitted scan -> (state, per-round metrics stacked (R,)).
+    `reward_hook` must be hashable (it is static); `hook_data` is traced."""
+    return _train_chunk(ot._freeze(config), env, normalizer, state, int(num_rounds), reward_hook,
+                        hook_data)
 
 
 def summarize_chunk(metrics: dict) -> dict[str, float | None]:
@@ -528,6 +550,9 @@ def train(
     eval_every: int = 10,
     export_path: str | None = None,
     print_fn: Callable = print,
+    reward_hook: Callable | None = None,
+    hook_aux=None,
+    hook_data=None,
 ) -> tuple[TrainState, Normalizer]:
     """Run PPO until `config.rounds` rounds are done, resuming from `workdir`'s latest
     checkpoint (same round count, same RNG stream, same env states).
@@ -537,7 +562,9 @@ def train(
     count chunks of `chunk_rounds` rounds; the last chunk is always logged, checkpointed and
     evaluated. `eval_fn(actor_params, normalizer) -> success rate` is logged as
     `eval/success`. The final mean actor is exported to `export_path` (default
-    `workdir/policy.npz`). Returns (state, normalizer).
+    `workdir/policy.npz`). `reward_hook` (hashable), its initial state `hook_aux` and its
+    data `hook_data` go to `train_round`; the hook's state is checkpointed, its own config is
+    not checked on resume. Returns (state, normalizer).
     """
     config = ot._freeze(config)
     validate(config)
@@ -563,7 +590,7 @@ def train(
         resuming = mngr.latest_step() is not None
         if resuming:  # fail fast, before resetting (and compiling) the envs
             ot.check_checkpoint(mngr, ALGO, ckpt_config, normalizer, seed)
-        state = init(config, env, jax.random.PRNGKey(seed), actor_params)
+        state = init(config, env, jax.random.PRNGKey(seed), actor_params, hook_aux)
         scalar, close_tb = ot._open_tensorboard(os.path.join(workdir, "tb"))
         if resuming:
             view = ot.restore_checkpoint(mngr, ALGO, ckpt_config, _checkpoint_view(state),
@@ -577,7 +604,7 @@ def train(
         while step < total:
             n = min(chunk_rounds, total - step)
             t0 = time.perf_counter()
-            state, metrics = train_chunk(config, env, normalizer, state, n)
+            state, metrics = train_chunk(config, env, normalizer, state, n, reward_hook, hook_data)
             metrics = jax.device_get(metrics)
             dt = time.perf_counter() - t0
             step = int(state.step)

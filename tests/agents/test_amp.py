@@ -1,0 +1,173 @@
+"""The AMP discriminator on a toy transition distribution, and PPO+AMP on the point-mass env."""
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dockjax import rollout
+from dockjax.agents import amp, ppo
+
+from .toy_env import PointMassEnv
+
+OBS_DIM = 4
+DRIFT = np.array([0.5, -0.5, 0.25, 0.0], np.float32)
+
+
+def _disc_config(**overrides):
+    c = amp.default_config()
+    c.hidden_sizes = (64, 64)
+    c.lr = 1e-3  # the default 1e-4 is tuned for long runs, not a test budget
+    c.batch_size = 256
+    c.update(overrides)
+    return c
+
+
+def _expert_pairs(rng, n):
+    # Expert motion: a fixed drift. Off-centre, scaled states so the normaliser matters.
+    s = (rng.normal(size=(n, OBS_DIM)) * 2.0 + 1.0).astype(np.float32)
+    return s, s + DRIFT
+
+
+def _random_pairs(rng, n):
+    s = (rng.normal(size=(n, OBS_DIM)) * 2.0 + 1.0).astype(np.float32)
+    return s, (rng.normal(size=(n, OBS_DIM)) * 2.0 + 1.0).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def trained():
+    rng = np.random.default_rng(0)
+    config = _disc_config()
+    expert = amp.make_expert(*_expert_pairs(rng, 8192))
+    policy = tuple(jnp.asarray(x) for x in _random_pairs(rng, 8192))
+    state0 = amp.init(config, jax.random.PRNGKey(0), OBS_DIM, obs_mean=np.ones(OBS_DIM),
+                      obs_std=np.full(OBS_DIM, 2.0))
+    fn = jax.jit(lambda s, k: amp.update_many(config, s, expert, policy, k, 500))
+    state, metrics = fn(state0, jax.random.PRNGKey(1))
+    return config, state0, state, metrics
+
+
+def test_discriminator_separates_expert_from_random(trained):
+    config, state0, state, metrics = trained
+    rng = np.random.default_rng(1)  # held-out samples
+    e, r = _expert_pairs(rng, 2048), _random_pairs(rng, 2048)
+    d_e = float(amp.discriminate(config, state, *e).mean())
+    d_r = float(amp.discriminate(config, state, *r).mean())
+    # The gradient penalty keeps D smooth, so it stops short of the +-1 targets.
+    assert d_e > 0.3 and d_r < -0.3 and d_e - d_r > 0.8, (d_e, d_r)
+    s_e = float(amp.style_reward(config, state, *e).mean())
+    s_r = float(amp.style_reward(config, state, *r).mean())
+    assert s_e > s_r + 0.3, (s_e, s_r)
+    assert int(state.step) == 500 and float(metrics["disc_acc"]) > 0.9
+    # Untrained, D cannot tell them apart.
+    d0 = float(amp.discriminate(config, state0, *e).mean() - amp.discriminate(config, state0, *r).mean())
+    assert abs(d0) < 0.5
+
+
+def test_style_reward_formula(trained):
+    config, _, state, _ = trained
+    rng = np.random.default_rng(2)
+    pairs = _random_pairs(rng, 64)
+    d = np.asarray(amp.discriminate(config, state, *pairs))
+    expected = np.maximum(0.0, 1.0 - 0.25 * (d - 1.0) ** 2)
+    np.testing.assert_allclose(amp.style_reward(config, state, *pairs), expected, rtol=1e-6, atol=1e-6)
+    assert np.all((expected >= 0) & (expected <= 1))
+
+
+def test_gradient_penalty_nonzero_finite_and_weighted(trained):
+    config, state0, state, _ = trained
+    rng = np.random.default_rng(3)
+    e = tuple(jnp.asarray(x) for x in _expert_pairs(rng, 256))
+    p = tuple(jnp.asarray(x) for x in _random_pairs(rng, 256))
+    loss = jax.jit(lambda st, e, p: amp.loss(config, st.params, st, e, p))
+    for st in (state0, state):
+        total, m = loss(st, e, p)
+        gp = float(m["disc_gp"])
+        assert np.isfinite(gp) and gp > 0.0
+        assert float(total) == pytest.approx(float(m["disc_ls_loss"]) + 0.5 * config.gp_weight * gp,
+                                             rel=1e-5)
+    # The penalty is on expert inputs only: by hand for one sample via jax.grad of D.
+    x = amp._inputs(state, e[0][:1], e[1][:1])
+    g = jax.grad(lambda x: amp._apply(config, state.params, x).sum())(x)
+    _, m1 = loss(state, (e[0][:1], e[1][:1]), (p[0][:1], p[1][:1]))
+    assert float(m1["disc_gp"]) == pytest.approx(float(jnp.sum(g**2)), rel=1e-5)
+
+
+def test_reward_mix_and_hook(trained):
+    config, _, state, _ = trained
+    rng = np.random.default_rng(4)
+    task = rng.normal(size=(5, 3)).astype(np.float32)
+    style = rng.uniform(size=(5, 3)).astype(np.float32)
+    np.testing.assert_allclose(amp.mix_rewards(config, task, style),
+                               config.task_weight * task + config.style_weight * style, rtol=1e-6)
+    c2 = _disc_config(task_weight=0.3, style_weight=2.0)
+    np.testing.assert_allclose(amp.mix_rewards(c2, task, style), 0.3 * task + 2.0 * style, rtol=1e-6)
+
+    # The hook scores with the D the rollout faced, then updates it.
+    s, s_next = _expert_pairs(rng, 15)
+
+    # Only the fields the hook reads, shaped (T, B, ...).
+    empty = {k: None for k in rollout.Trajectory.__dataclass_fields__}
+    traj = rollout.Trajectory(**empty).replace(
+        reward=jnp.asarray(task), clean_obs=jnp.asarray(s.reshape(5, 3, OBS_DIM)),
+        next_clean_obs=jnp.asarray(s_next.reshape(5, 3, OBS_DIM)))
+    hook = amp.RewardHook(_disc_config(updates_per_round=2))
+    expert = amp.make_expert(*_expert_pairs(rng, 64))
+    new, rewards, m = jax.jit(hook)(state, expert, traj, jax.random.PRNGKey(0))
+    expected = 0.5 * task + 0.5 * np.asarray(amp.style_reward(config, state, traj.clean_obs,
+                                                              traj.next_clean_obs))
+    np.testing.assert_allclose(rewards, expected, rtol=1e-5, atol=1e-6)
+    assert int(new.step) == int(state.step) + 2
+    assert {"amp/d_expert", "amp/d_policy", "amp/disc_gp", "amp/style_reward"} <= set(m)
+    assert hash(hook) == hash(amp.RewardHook(_disc_config(updates_per_round=2)))
+
+
+# --------------------------------------------------------------------------------------------
+# PPO with the AMP hook on the toy env
+
+
+ENV = PointMassEnv()
+
+
+def _toy_expert(n, seed=0):
+    """A proportional controller v = clip(-2 p): the toy env's own dynamics, one step."""
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(-1.0, 1.0, size=(n, 2)).astype(np.float32)
+    v = np.clip(-2.0 * p, -1.0, 1.0)
+    v_next = np.clip(-2.0 * (p + ENV.dt * v), -1.0, 1.0)
+    return np.concatenate([p, v], 1), np.concatenate([p + ENV.dt * v, v_next], 1)
+
+
+def test_ppo_with_amp_runs_logs_and_checkpoints(tmp_path):
+    c = ppo.default_config()
+    c.num_envs, c.rollout_steps, c.steps_per_round = 16, 16, 256
+    c.num_minibatches, c.update_epochs = 1, 1
+    c.actor_lr = c.critic_lr = 3e-3
+    c.actor_hidden_sizes = (32, 32)
+    c.critic_hidden_sizes = (32, 32)
+    c.rounds = 4
+    dc = _disc_config(hidden_sizes=(32, 32), batch_size=64, updates_per_round=3)
+    hook = amp.RewardHook(dc)
+    expert = amp.make_expert(*_toy_expert(1024))
+    aux = amp.init(dc, jax.random.PRNGKey(2), ENV.observation_size)
+    workdir = str(tmp_path / "ppo_amp")
+    kw = dict(chunk_rounds=2, print_fn=lambda *_: None, reward_hook=hook, hook_aux=aux,
+              hook_data=expert)
+    state, _ = ppo.train(c, ENV, workdir, **kw)
+    assert int(state.step) == 4 and int(state.aux.step) == 4 * 3
+    with open(os.path.join(workdir, "metrics.jsonl")) as f:
+        records = [json.loads(line) for line in f]
+    assert [r["step"] for r in records] == [2, 4]
+    for r in records:
+        for k in ("amp/d_expert", "amp/d_policy", "amp/disc_gp", "amp/disc_loss", "amp/style_reward",
+                  "amp/mixed_reward", "reward_mean"):
+            assert np.isfinite(r[k]), (k, r)
+        assert 0.0 <= r["amp/style_reward"] <= 1.0
+    # The discriminator state is checkpointed: a second call resumes at the end, unchanged.
+    again, _ = ppo.train(c, ENV, workdir, **kw)
+    for a, b in zip(jax.tree_util.tree_leaves(again.aux), jax.tree_util.tree_leaves(state.aux),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)

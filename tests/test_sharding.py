@@ -1,0 +1,101 @@
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dockjax import sharding
+
+CHECK = Path(__file__).with_name("sharding_check.py")
+
+
+@pytest.fixture(scope="module")
+def mesh():
+    return sharding.data_mesh(jax.devices()[:1])
+
+
+def test_mesh_axis_and_shardings(mesh):
+    assert mesh.axis_names == ("data",) and sharding.num_shards(mesh) == 1
+    assert sharding.batch_sharding(mesh).spec == jax.sharding.PartitionSpec("data")
+    assert sharding.batch_sharding(mesh, 1).spec == jax.sharding.PartitionSpec(None, "data")
+    assert sharding.replicated(mesh).is_fully_replicated
+
+
+def test_pad_to_multiple(mesh):
+    assert [sharding.pad_to_multiple(n, mesh) for n in (0, 1, 5)] == [1, 1, 5]
+    two = jax.sharding.AbstractMesh((2,), ("data",))  # the arithmetic needs no real devices
+    four = jax.sharding.AbstractMesh((4,), ("data",))
+    assert [sharding.pad_to_multiple(n, two) for n in (1, 2, 5, 6)] == [2, 2, 6, 6]
+    assert [sharding.pad_to_multiple(n, four) for n in (0, 3, 4, 9)] == [4, 4, 4, 12]
+
+
+def test_shard_batch_places_tree(mesh):
+    tree = {"x": np.arange(12.0).reshape(6, 2), "k": jax.random.split(jax.random.PRNGKey(0), 6)}
+    out = sharding.shard_batch(tree, mesh)
+    assert all(leaf.sharding == sharding.batch_sharding(mesh) for leaf in jax.tree.leaves(out))
+    np.testing.assert_array_equal(np.asarray(out["x"]), tree["x"])
+    assert sharding.shard_batch(None, mesh) is None  # nothing to place (params of a policy without any)
+
+
+def test_divisibility_and_mismatch_errors():
+    two = jax.sharding.AbstractMesh((2,), ("data",))
+    with pytest.raises(ValueError, match=r"batch size 5 .* 2 devices"):
+        sharding.check_divisible(5, two)
+    sharding.check_divisible(6, two)
+    with pytest.raises(ValueError, match="disagree"):
+        sharding._leading_size({"a": np.zeros(3), "b": np.zeros(4)})
+
+
+def test_pad_batch_repeats_last_row():
+    keys = jax.random.split(jax.random.PRNGKey(1), 3)
+    tree = (keys, jnp.arange(3.0))
+    k5, x5 = sharding.pad_batch(tree, 5)
+    np.testing.assert_array_equal(np.asarray(x5), [0, 1, 2, 2, 2])
+    np.testing.assert_array_equal(np.asarray(k5[3]), np.asarray(keys[2]))
+    assert sharding.pad_batch(tree, 3) is tree
+    with pytest.raises(ValueError, match="size 2 < batch size 3"):
+        sharding.pad_batch(tree, 2)
+
+
+def test_sharded_jit_matches_jit(mesh):
+    fn = lambda w, x: jnp.tanh(x @ w)
+    w, x = jnp.eye(3) * 0.5, jnp.arange(12.0).reshape(4, 3)
+    f = sharding.sharded_jit(fn, mesh, batch_argnums=(1,), replicated_argnums=(0,))
+    out = f(w, x)
+    np.testing.assert_allclose(np.asarray(out), np.asarray(jax.jit(fn)(w, x)), rtol=1e-6)
+    assert out.sharding == sharding.batch_sharding(mesh)
+    with pytest.raises(ValueError, match="both"):
+        sharding.sharded_jit(fn, mesh, batch_argnums=(0,), replicated_argnums=(0,))
+
+
+def test_maybe_initialize_distributed_is_noop_alone(monkeypatch):
+    for v in ("JAX_COORDINATOR_ADDRESS", "COORDINATOR_ADDRESS", "SLURM_NTASKS",
+              "OMPI_COMM_WORLD_SIZE", "PMI_SIZE"):
+        monkeypatch.delenv(v, raising=False)
+    monkeypatch.setenv("SLURM_NTASKS", "1")  # a one-task allocation is not a distributed job
+    assert sharding.maybe_initialize_distributed() is False
+    assert jax.process_count() == 1
+
+
+def test_two_device_evaluation_matches_one_device():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, str(CHECK), "60"], capture_output=True, text=True,
+                          env=env, timeout=600, cwd=CHECK.parent.parent)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    assert proc.returncode == 0 and lines, proc.stdout[-2000:] + proc.stderr[-4000:]
+    r = json.loads(lines[-1][len("RESULT "):])
+    assert r["mesh1_devices"] == [0] and r["mesh2_devices"] == [0, 1]  # really split on 2 devices
+    assert r["mesh2"] == r["mesh1"]
+    # 5 episodes pad to 6 on 2 devices; the padding is dropped and the rest is unchanged.
+    assert r["mesh2_padded5"] == {k: v[:5] for k, v in r["mesh1"].items()}
+    # The test sees more than one kind of outcome (else identity would prove little).
+    assert len(set(r["mesh1"]["steps"])) > 1 and len(set(r["mesh1"]["failure"])) > 1
+    # No batch data crosses devices: the only collective allowed is the scalar "any env still
+    # iterating" of MJX's vmapped solver loop.
+    assert "all-gather" not in r["collectives"] and "all-to-all" not in r["collectives"]
+    assert r["float"]["max_abs_diff"] <= 1e-5 and r["float"]["shape"] == [8, 20]
