@@ -20,6 +20,7 @@ def default_config() -> ml_collections.ConfigDict:
     c.att_kp = (2.5, 2.5, 6.0)  # [R]
     c.att_kd = (1.7, 0.7, 0.0)  # [R]
     c.max_tilt_deg = 25.0  # [D] cap on the commanded tilt, below the env's 30 degree failure
+    c.min_collective_g = 0.2  # [D] floor of the commanded vertical acceleration, in g
     return c
 
 
@@ -32,6 +33,7 @@ class FlightParams:
     gravity: float
     mass: float
     tan_max_tilt: float
+    min_collective: float
     action_low: jax.Array
     action_high: jax.Array
 
@@ -46,6 +48,7 @@ def make_params(config: ml_collections.ConfigDict, env_config) -> FlightParams:
         gravity=float(env_config.gravity),
         mass=float(env_config.mass),
         tan_max_tilt=float(jnp.tan(jnp.radians(config.max_tilt_deg))),
+        min_collective=float(config.min_collective_g * env_config.gravity),
         action_low=jnp.array([env_config.az_min, -w, -w, -w], jnp.float32),
         action_high=jnp.array([env_config.az_max, w, w, w], jnp.float32),
     )
@@ -70,7 +73,8 @@ def action(
     if force is not None:
         acc = acc + force / p.mass
     # Cap the horizontal demand so the commanded tilt stays below max_tilt.
-    acc_z = jnp.maximum(acc[2] + p.gravity, 0.2 * p.gravity)
+    # Never ask for less than a floor of upward thrust: the attitude loop needs some.
+    acc_z = jnp.maximum(acc[2] + p.gravity, p.min_collective)
     horiz = acc[:2]
     limit = p.tan_max_tilt * acc_z
     horiz = horiz * jnp.minimum(1.0, limit / (jnp.linalg.norm(horiz) + 1e-9))
