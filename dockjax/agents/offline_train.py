@@ -272,6 +272,16 @@ def action_range(normalized_actions):
 # Host loop
 
 
+def write_record(metrics_path: str, scalar, prefix: str, record: dict) -> None:
+    """One JSON line, and each scalar to TensorBoard when a writer is open."""
+    with open(metrics_path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+    if scalar is not None:
+        for k, v in record.items():
+            if k != "step" and v is not None:
+                scalar(f"{prefix}/{k}", v, record["step"])
+
+
 def run(
     algo,
     config,
@@ -346,12 +356,7 @@ def run(
             record["updates_per_s"] = chunk_rate
             if eval_fn is not None and (chunk_idx % eval_every == 0 or last):
                 record["eval/success"] = float(eval_fn(state.actor_params, normalizer))
-            with open(metrics_path, "a") as f:
-                f.write(json.dumps(record) + "\n")
-            if scalar is not None:
-                for k, v in record.items():
-                    if k != "step" and v is not None:
-                        scalar(f"{name}/{k}", v, step)
+            write_record(metrics_path, scalar, name, record)
 
             if chunk_idx % log_every == 0 or last:
                 eta = "?" if rate is None else f"{(total_updates - step) / rate / 60:.1f}"

@@ -16,7 +16,6 @@ state-independent vector, so the exported actor is the same parameter tree TD3BC
 from __future__ import annotations
 
 import functools
-import json
 import math
 import os
 import time
@@ -621,12 +620,7 @@ def train(
                       "wall_s": time.perf_counter() - t_start}
             if eval_fn is not None and (chunk_idx % eval_every == 0 or last):
                 record["eval/success"] = float(eval_fn(state.actor_params, normalizer))
-            with open(metrics_path, "a") as f:
-                f.write(json.dumps(record) + "\n")
-            if scalar is not None:
-                for k, v in record.items():
-                    if k != "step" and v is not None:
-                        scalar(f"{ALGO}/{k}", v, step)
+            ot.write_record(metrics_path, scalar, ALGO, record)
 
             if chunk_idx % log_every == 0 or last:
                 eta = "?" if rate is None else (
