@@ -13,12 +13,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 
 import jax
-import jax.numpy as jnp
-import numpy as np
-from sim_throughput import docked_states
+from sim_throughput import docked_states, hover_scan, time_scan
 
 from dockjax import sharding
 from dockjax.sim import DockingEnv
@@ -35,30 +32,12 @@ def device_counts(total: int) -> list[int]:
 def scaled_rate(env: DockingEnv, mesh, per_device: int, steps: int, reps: int) -> dict:
     k = sharding.num_shards(mesh)
 
-    def run(state):
-        def body(s, _):
-            s = env.step(s, jnp.zeros(8))
-            return s, s.info["contact_wrench"][1]
-
-        return jax.lax.scan(body, state, None, length=steps)
-
     # Per env: the scan is vmapped inside, so the batch axis is 0 of the state and of the
     # (B, steps) wrench trace.
-    fn = sharding.sharded_jit(jax.vmap(run), mesh, batch_argnums=(0,))
-    states = sharding.shard_batch(docked_states(env, per_device * k), mesh)
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(states))
-    compile_s = time.perf_counter() - t0
-    contact = float((np.asarray(out[1]) != 0).mean())
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(states))
-        times.append(time.perf_counter() - t0)
-    med = float(np.median(times))
-    return {"devices": k, "batch": per_device * k, "seconds": med,
-            "env_steps_per_s": per_device * k * steps / med, "compile_s": compile_s,
-            "contact_fraction": contact, "spread": float((max(times) - min(times)) / med)}
+    fn = sharding.sharded_jit(jax.vmap(hover_scan(env, steps)), mesh, batch_argnums=(0,))
+    r = time_scan(fn, sharding.shard_batch(docked_states(env, per_device * k), mesh), reps)
+    return {"devices": k, "batch": per_device * k,
+            "env_steps_per_s": per_device * k * steps / r["seconds"], **r}
 
 
 def main() -> None:

@@ -43,7 +43,9 @@ def docked_states(env: DockingEnv, batch: int):
     return states.replace(pipeline_state=states.pipeline_state.replace(data=data))
 
 
-def mjx_rate(env: DockingEnv, batch: int, steps: int, reps: int) -> dict:
+def hover_scan(env: DockingEnv, steps: int):
+    """Per env: `steps` env-steps at a constant action, tracing the docking-axis force."""
+
     def run(state):
         def body(s, _):
             s = env.step(s, jnp.zeros(8))
@@ -51,22 +53,28 @@ def mjx_rate(env: DockingEnv, batch: int, steps: int, reps: int) -> dict:
 
         return jax.lax.scan(body, state, None, length=steps)
 
-    fn = jax.jit(jax.vmap(run))
-    states = docked_states(env, batch)
+    return run
+
+
+def time_scan(fn, states, reps: int) -> dict:
+    """Compile-and-run once, then the median of `reps` timed runs of `fn(states)`."""
     t0 = time.perf_counter()
-    out = fn(states)
-    jax.block_until_ready(out)
+    out = jax.block_until_ready(fn(states))
     compile_s = time.perf_counter() - t0
-    in_contact = float((np.asarray(out[1]) != 0).mean())
     times = []
     for _ in range(reps):
         t0 = time.perf_counter()
         jax.block_until_ready(fn(states))
         times.append(time.perf_counter() - t0)
     med = float(np.median(times))
-    return {"batch": batch, "seconds": med, "env_steps_per_s": batch * steps / med,
-            "compile_s": compile_s, "contact_fraction": in_contact,
+    return {"seconds": med, "compile_s": compile_s,
+            "contact_fraction": float((np.asarray(out[1]) != 0).mean()),
             "spread": float((max(times) - min(times)) / med)}
+
+
+def mjx_rate(env: DockingEnv, batch: int, steps: int, reps: int) -> dict:
+    r = time_scan(jax.jit(jax.vmap(hover_scan(env, steps))), docked_states(env, batch), reps)
+    return {"batch": batch, "env_steps_per_s": batch * steps / r["seconds"], **r}
 
 
 def c_engine_rate(env: DockingEnv, batch: int, steps: int, nthread: int) -> dict:
