@@ -1,0 +1,89 @@
+"""Offline learners' speed: updates/s at the paper's batch (4096), the projected time of a
+full 1 M-update run, and several seeds trained at once with `vmap` (the cost of each extra
+seed). The data are synthetic, of the dataset's shapes, made on the device: update speed
+does not depend on their values.
+
+    python bench/offline.py [--algos td3bc,iql] [--size 10000000] [--chunk 10000] [--seeds 1,4]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+
+from dockjax.agents import iql, td3bc
+from dockjax.agents import offline_data as od
+from dockjax.agents import offline_train as ot
+
+MODULES = {"td3bc": td3bc, "iql": iql}
+
+
+def synthetic(size: int, obs_dim: int = 42, act_dim: int = 8) -> od.Transitions:
+    k = jax.random.split(jax.random.PRNGKey(0), 4)
+    return od.Transitions(
+        observations=jax.random.normal(k[0], (size, obs_dim)),
+        actions=jnp.clip(jax.random.normal(k[1], (size, act_dim)), -3, 3),
+        rewards=jax.random.normal(k[2], (size,)),
+        next_observations=jax.random.normal(k[3], (size, obs_dim)),
+        terminated=jnp.zeros((size,)), truncated=jnp.zeros((size,)))
+
+
+def time_algo(name: str, tr: od.Transitions, chunk: int, reps: int, seeds: int) -> dict:
+    mod = MODULES[name]
+    cfg = ot._freeze(mod.default_config())
+    keys = jax.random.split(jax.random.PRNGKey(1), seeds)
+    low, high = jnp.min(tr.actions, 0), jnp.max(tr.actions, 0)
+    state = jax.vmap(lambda k: mod.init(cfg, k, tr.obs_dim, tr.act_dim, action_low=low,
+                                        action_high=high))(keys)
+    # Every seed samples its own minibatches from the same on-device table.
+    run = jax.jit(jax.vmap(lambda s: ot._train_chunk(mod.update, cfg, s, tr, chunk)))
+    t0 = time.perf_counter()
+    state, m = run(state)
+    jax.block_until_ready(state)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        state, m = run(state)
+    jax.block_until_ready(state)
+    dt = (time.perf_counter() - t0) / reps
+    return {"algo": name, "seeds": seeds, "batch": cfg.batch_size, "updates_per_s": chunk / dt,
+            "seed_updates_per_s": seeds * chunk / dt, "full_run_s": 1_000_000 * dt / chunk,
+            "compile_s": compile_s}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--algos", default="td3bc,iql")
+    ap.add_argument("--size", type=int, default=10_000_000, help="transitions on the device")
+    ap.add_argument("--chunk", type=int, default=10_000, help="updates per jitted scan")
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--seeds", default="1,4", help="comma-separated numbers of vmapped seeds")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    card = jax.devices()[0].device_kind
+    print(f"device: {jax.default_backend()} {card}")
+    tr = synthetic(args.size)
+    rows = []
+    for name in args.algos.split(","):
+        for s in (int(x) for x in args.seeds.split(",")):
+            rows.append(time_algo(name, tr, args.chunk, args.reps, s))
+            print(rows[-1], flush=True)
+    base = {r["algo"]: r["updates_per_s"] for r in rows if r["seeds"] == 1}
+    print(f"\ncard: {card}; dataset {args.size:,} transitions; {args.chunk:,} updates per scan\n")
+    print("| algo | seeds | batch | updates/s (each seed) | 1 M updates | time per seed vs 1 | compile |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        rel = (base[r["algo"]] / r["updates_per_s"] / r["seeds"]) if r["algo"] in base else float("nan")
+        print(f"| {r['algo']} | {r['seeds']} | {r['batch']} | {r['updates_per_s']:,.0f} | "
+              f"{r['full_run_s']:.0f} s | {rel:.2f}x | {r['compile_s']:.0f} s |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"card": card, "rows": rows}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,64 @@
+"""End-to-end PPO speed: Table 3's rounds (1000 envs x 40 steps of rollout, then 16 epochs
+x 4 minibatches of updates) as one jitted scan, and the projected wall time of the paper's
+34 M-step budget (842 rounds). The KL early stop is switched off so every round does all its
+epochs: the worst case.
+
+    python bench/ppo.py [--rounds 10] [--reps 2] [--num-envs 1000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+
+from dockjax import normalization
+from dockjax.agents import ppo
+from dockjax.sim import DockingEnv
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--rounds", type=int, default=10, help="rounds per timed jitted scan")
+    ap.add_argument("--reps", type=int, default=2)
+    ap.add_argument("--num-envs", default="1000", help="comma-separated; 40 steps each")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    card = jax.devices()[0].device_kind
+    print(f"device: {jax.default_backend()} {card}")
+    env = DockingEnv()
+    norm = normalization.identity(env.observation_size, env.action_size)
+    rows = []
+    for n in (int(x) for x in args.num_envs.split(",")):
+        cfg = ppo.default_config()
+        cfg.num_envs, cfg.steps_per_round, cfg.target_kl = n, n * cfg.rollout_steps, None
+        state = ppo.init(cfg, env, jax.random.PRNGKey(0))
+        t0 = time.perf_counter()
+        state, _ = ppo.train_chunk(cfg, env, norm, state, args.rounds)
+        jax.block_until_ready(state.actor_params)
+        compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for _ in range(args.reps):
+            state, _ = ppo.train_chunk(cfg, env, norm, state, args.rounds)
+        jax.block_until_ready(state.actor_params)
+        per_round = (time.perf_counter() - t0) / (args.reps * args.rounds)
+        rows.append({"num_envs": n, "steps_per_round": cfg.steps_per_round,
+                     "env_steps_per_s": cfg.steps_per_round / per_round, "round_s": per_round,
+                     "budget_34m_s": 34e6 / (cfg.steps_per_round / per_round),
+                     "first_chunk_s": compile_s})
+        print(rows[-1], flush=True)
+    print(f"\ncard: {card}; {args.rounds} rounds per scan, all 16 epochs every round\n")
+    print("| envs x steps | env-steps/s (rollout + updates) | s per round | 34 M steps | first chunk |")
+    print("|---|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['num_envs']} x 40 | {r['env_steps_per_s']:,.0f} | {r['round_s']:.3f} | "
+              f"{r['budget_34m_s']:.0f} s | {r['first_chunk_s']:.0f} s |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"card": card, "rows": rows}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
