@@ -73,6 +73,13 @@ def default_config() -> ml_collections.ConfigDict:
     c.fail_min_z = 0.5  # [R]
     c.bounds_xy = 5.0  # |x|, |y| limit [R]
     c.bounds_z = (0.2, 8.0)  # [R]
+
+    # Task [P §4.1]: "dock", or "predock", the first stage of the curriculum baselines: fly B
+    # without touching A to a hover `predock_standoff` behind its docked pose and hold it there.
+    c.task = "dock"
+    c.predock_standoff = 0.2  # [D] m along -y; the tip stays ~0.2 m out of the funnel
+    c.predock_tolerance = 0.03  # [D] m, distance of B's centre to the pre-dock pose
+    c.predock_max_speed = 0.1  # [D] m/s, B's speed while holding
     c.jam_steps = 200  # tip in contact with depth < 0 for longer than this fails [D]
 
     # Observation noise [P §4.3, R].
@@ -196,5 +203,9 @@ def validate(c: ml_collections.ConfigDict) -> None:
     zb = _vector(c, "bounds_z", 2)
     if not zb[0] < zb[1]:
         raise ValueError(f"config.bounds_z = {c.bounds_z!r}: need lower < upper")
+    if c.task not in ("dock", "predock"):
+        raise ValueError(f"config.task = {c.task!r}: must be 'dock' or 'predock'")
+    for name in ("predock_standoff", "predock_tolerance", "predock_max_speed"):
+        _positive(c, name)
     if c.max_steps < c.success_hold_steps:
         raise ValueError("config.max_steps must be >= config.success_hold_steps")

@@ -73,6 +73,11 @@ class DockingEnv:
         self.reward_params = reward.make_params(cfg)
         self._a_target = jnp.asarray(cfg.a_target, jnp.float32)
         self._b_target = self._a_target - jnp.array([0.0, cfg.docked_offset, 0.0], jnp.float32)
+        self._predock = cfg.task == "predock"
+        # B's goal: the docked pose, or in the pre-dock task a hover behind it. Observations
+        # stay relative to the docked pose in both, so a policy carries over between stages.
+        standoff = cfg.predock_standoff if self._predock else 0.0
+        self._b_goal = self._b_target - jnp.array([0.0, standoff, 0.0], jnp.float32)
         self._mouth = jnp.asarray(cfg.barrel_mouth, jnp.float32)
         self._tip_end = jnp.asarray(cfg.tip_end, jnp.float32)
         self._start_low = jnp.asarray(cfg.b_start_low, jnp.float32)
@@ -202,12 +207,15 @@ class DockingEnv:
 
         steps = ps.step + 1
         tilt_a, tilt_b = kin["tilt_a"], kin["tilt_b"]
-        in_region = (
-            (kin["depth"] >= c.success_depth)
-            & (kin["lateral"] <= c.success_lateral)
-            & (tilt_a <= c.success_tilt_deg)
-            & (tilt_b <= c.success_tilt_deg)
-        )
+        upright = (tilt_a <= c.success_tilt_deg) & (tilt_b <= c.success_tilt_deg)
+        if self._predock:
+            in_region = (
+                (jnp.linalg.norm(kin["pos_b"] - self._b_goal) <= c.predock_tolerance)
+                & (jnp.linalg.norm(kin["vel_b"]) <= c.predock_max_speed)
+                & upright
+            )
+        else:
+            in_region = (kin["depth"] >= c.success_depth) & (kin["lateral"] <= c.success_lateral) & upright
         hold = jnp.where(in_region, ps.hold + 1, 0)
         jam = jnp.where(summary.dock_contact & (kin["depth"] < 0.0), ps.jam + 1, 0)
 
@@ -222,7 +230,8 @@ class DockingEnv:
             [
                 (tilt_a > c.fail_tilt_deg) | (tilt_b > c.fail_tilt_deg),
                 out_of_box,
-                summary.frame_contact,
+                # The pre-dock stage is contact-free flight: any touch of A is a collision.
+                summary.frame_contact | (summary.dock_contact if self._predock else False),
                 jam > c.jam_steps,
                 ~(action_ok & state_ok),
             ]
@@ -241,12 +250,15 @@ class DockingEnv:
             kin["angle_a"],
             kin["angle_b"],
             kin["pos_a"] - self._a_target,
-            kin["pos_b"] - self._b_target,
+            kin["pos_b"] - self._b_goal,
             kin["depth"],
             kin["lateral"],
             wrench[1],
             summary.dock_contact,
         )
+        if self._predock:  # no barrel to guide into, no contact force to track
+            terms = {**terms, "r_guide": jnp.zeros_like(terms["r_guide"]),
+                     "r_force": jnp.zeros_like(terms["r_force"])}
         rew = reward.total(self.reward_params, terms, failed)
 
         clean = self._observation(kin, wrench)
