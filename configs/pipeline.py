@@ -4,13 +4,13 @@ Every number of SPEC.md is a field below (the env's in `env`, the expert's in `e
 import ml_collections
 
 from dockjax import expert
-from dockjax.agents import bc, iql, ppo, td3bc
+from dockjax.agents import amp, bc, iql, ppo, td3bc
 from dockjax.sim.config import default_config as env_config
 
 
 def get_config():
     c = ml_collections.ConfigDict()
-    c.stages = "expert,offline,finetune,evaluate,report"
+    c.stages = "expert,offline,finetune,baselines,evaluate,report"
     c.seed = 0
     c.env = env_config()
 
@@ -36,6 +36,20 @@ def get_config():
     c.finetune.ppo = ppo.default_config()  # Table 3: 842 rounds of 40 000 steps
     c.finetune.chunk_rounds = 10  # rounds per jitted chunk between progress lines
     c.finetune.noise = True  # [P §4.3] fine-tune with sensor noise on
+
+    # Online baselines of Table 4 [P §4.1], each with the fine-tune run's step budget.
+    c.baselines = ml_collections.ConfigDict()
+    c.baselines.runs = ("ppo_scratch", "ppo_curriculum", "amp_curriculum")
+    c.baselines.noise = True
+    c.baselines.ppo = ppo.default_config()
+    # [D] Table 3 is a fine-tune's (lr 2e-6, clip 0.05); from scratch, the usual PPO values.
+    c.baselines.ppo.actor_lr = 3e-4
+    c.baselines.ppo.critic_lr = 3e-4
+    c.baselines.ppo.clip_eps = 0.2
+    c.baselines.ppo.init_log_std = -0.5
+    c.baselines.predock_fraction = 0.5  # [D] share of the rounds spent in stage 1 (pre-dock)
+    c.baselines.amp = amp.default_config()
+    c.baselines.amp_max_transitions = 2_000_000  # [D] expert pairs kept for the discriminator
 
     c.eval = ml_collections.ConfigDict()
     c.eval.episodes = 1000  # [P: 200; SPEC §9: >= 1000]

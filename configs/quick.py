@@ -18,6 +18,11 @@ def get_config():
     p.num_envs, p.rollout_steps, p.steps_per_round = 16, 25, 400
     p.rounds, p.update_epochs = 2, 2
     c.finetune.chunk_rounds = 1
+    b = c.baselines.ppo
+    b.num_envs, b.rollout_steps, b.steps_per_round = 16, 25, 400
+    b.rounds, b.update_epochs = 2, 2
+    c.baselines.amp.batch_size, c.baselines.amp.updates_per_round = 64, 2
+    c.baselines.runs = ("amp_curriculum",)  # the one that exercises both curriculum and AMP
     c.eval.episodes = 16
     c.report.heatmap_episodes = 4
     c.report.video = False

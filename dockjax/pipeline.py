@@ -6,6 +6,8 @@ that output is already there, so a killed run resumes where it stopped:
                  WORKDIR/policies/ALGO.npz  (+ ALGO.json: config, commit, seed, evaluation)
     finetune  -> WORKDIR/ppo/ (orbax checkpoints, metrics.jsonl), WORKDIR/policies/td3bc_ppo.npz
     evaluate  -> WORKDIR/eval.json          (every policy, noise off and on, one jitted sweep each)
+    baselines -> WORKDIR/baselines/NAME/ (PPO runs; curricula in stage1/ and stage2/),
+                 WORKDIR/policies/NAME.npz for NAME in ppo_scratch, ppo_curriculum, amp_curriculum
     report    -> WORKDIR/table4.md, table4.csv
 """
 
@@ -21,11 +23,14 @@ import jax
 import ml_collections
 import numpy as np
 
-STAGES = ("expert", "offline", "finetune", "evaluate", "report")
+STAGES = ("expert", "offline", "finetune", "baselines", "evaluate", "report")
 OFFLINE_ALGOS = ("bc", "td3bc", "iql")
 
+BASELINES = ("ppo_scratch", "ppo_curriculum", "amp_curriculum")
+
 ALGO_TYPE = {"expert": "rule-based", "bc": "offline", "td3bc": "offline", "iql": "offline",
-             "td3bc_ppo": "offline-to-online"}
+             "td3bc_ppo": "offline-to-online", "iql_ppo": "offline-to-online",
+             "ppo_scratch": "online", "ppo_curriculum": "online", "amp_curriculum": "online"}
 
 
 def parse_stages(spec: str) -> list[str]:
@@ -58,6 +63,22 @@ def validate(config: ml_collections.ConfigDict) -> None:
         raise ValueError(f"config.finetune.init_from = {config.finetune.init_from!r}: one of {OFFLINE_ALGOS}")
     if not (isinstance(config.finetune.chunk_rounds, int) and config.finetune.chunk_rounds >= 1):
         raise ValueError(f"config.finetune.chunk_rounds = {config.finetune.chunk_rounds!r}: an integer >= 1")
+    b = config.baselines
+    bad = [r for r in b.runs if r not in BASELINES]
+    if bad:
+        raise ValueError(f"config.baselines.runs = {tuple(b.runs)!r}: each must be one of {BASELINES}")
+    ppo.validate(b.ppo)
+    if b.ppo.rounds != config.finetune.ppo.rounds:
+        raise ValueError(f"config.baselines.ppo.rounds = {b.ppo.rounds}: must equal "
+                         f"config.finetune.ppo.rounds ({config.finetune.ppo.rounds}), the same budget")
+    if not 0.0 < b.predock_fraction < 1.0:
+        raise ValueError(f"config.baselines.predock_fraction = {b.predock_fraction!r}: must be in (0, 1)")
+    stage1 = int(round(b.ppo.rounds * b.predock_fraction))
+    if any("curriculum" in r for r in b.runs) and not 1 <= stage1 < b.ppo.rounds:
+        raise ValueError(f"config.baselines.predock_fraction = {b.predock_fraction!r} of "
+                         f"{b.ppo.rounds} rounds leaves a curriculum stage empty; each needs >= 1 round")
+    if not (isinstance(b.amp_max_transitions, int) and b.amp_max_transitions >= 1):
+        raise ValueError(f"config.baselines.amp_max_transitions = {b.amp_max_transitions!r}: an integer >= 1")
     algos = list(config.offline.algos)
     bad = [a for a in algos if a not in OFFLINE_ALGOS]
     if bad or not algos:
@@ -172,13 +193,8 @@ def stage_finetune(config, env, workdir, policies: dict[str, str], log) -> str:
     if src not in policies or not os.path.exists(policies[src]):
         raise ValueError(f"config.finetune.init_from = {src!r}: no exported policy at "
                          f"{policies.get(src)}; run the offline stage with it first")
-    if config.finetune.noise and not env.config.noise:
-        # PPO's actor learns on noisy observations, its critic on clean ones [P §3.2].
-        from dockjax.sim import DockingEnv
-
-        env_cfg = env.config.copy_and_resolve_references()
-        env_cfg.noise = True
-        env = DockingEnv(env_cfg)
+    # PPO's actor learns on noisy observations, its critic on clean ones [P §3.2].
+    env = env_variant(env, config.finetune.noise)
     t0 = time.perf_counter()
     ppo.train(config.finetune.ppo, env, os.path.join(workdir, "ppo"),
               init_policy_file=policies[src], seed=config.seed,
@@ -189,6 +205,87 @@ def stage_finetune(config, env, workdir, policies: dict[str, str], log) -> str:
     _write_json(out[:-4] + ".json", meta)
     log(f"[finetune] exported {out}")
     return out
+
+
+_VARIANTS: dict = {}
+
+
+def env_variant(env, noise: bool, **overrides):
+    """`env` with noise set and `overrides` applied, one object per variant, so that stages
+    running the same variant share it and so share jitted programs (the env is static)."""
+    from dockjax.sim import DockingEnv
+
+    if not overrides and bool(env.config.noise) == bool(noise):
+        return env
+    key = (id(env), bool(noise), tuple(sorted(overrides.items())))
+    if key not in _VARIANTS or _VARIANTS[key][0] is not env:
+        cfg = env.config.copy_and_resolve_references()
+        cfg.noise = bool(noise)
+        cfg.update(overrides)
+        _VARIANTS[key] = (env, DockingEnv(cfg))  # holding env keeps its id from being reused
+    return _VARIANTS[key][1]
+
+
+def stage_baselines(config, env, workdir, dataset_dir, log) -> dict[str, str]:
+    """The online baselines of Table 4, each with the fine-tune run's step budget: PPO from
+    scratch; PPO with the two-stage curriculum (contact-free flight to the pre-dock pose,
+    then docking from that stage's policy); AMP with the same curriculum."""
+    from dockjax import data
+    from dockjax.agents import amp, ppo
+
+    b = config.baselines
+    paths = {}
+    if not b.runs:
+        return paths
+    normalizer = data._normalizer(data.read_stats(dataset_dir), "")  # the dataset's eq. (9) stats
+    dock_env = env_variant(env, b.noise)
+    predock_env = env_variant(env, b.noise, task="predock")
+    stage1 = int(round(b.ppo.rounds * b.predock_fraction))
+    expert = None
+    for name in b.runs:
+        out = os.path.join(workdir, "policies", f"{name}.npz")
+        paths[name] = out
+        if os.path.exists(out):
+            log(f"[{name}] policy found at {out}: skipped")
+            continue
+        run_dir = os.path.join(workdir, "baselines", name)
+        hook = {}
+        if name.startswith("amp"):
+            if expert is None:
+                _, _, info = data.load_transitions(dataset_dir, observation="clean")
+                obs, nxt = info["clean_observations"], info["next_clean_observations"]
+                if len(obs) > b.amp_max_transitions:  # a uniform subsample bounds device memory
+                    idx = np.random.default_rng(config.seed).choice(len(obs), b.amp_max_transitions,
+                                                                    replace=False)
+                    obs, nxt = obs[idx], nxt[idx]
+                expert = amp.make_expert(obs, nxt)
+                mean, std = np.asarray(obs).mean(0), np.asarray(obs).std(0) + 1e-6
+            hook = dict(reward_hook=amp.RewardHook(b.amp),
+                        hook_aux=amp.init(b.amp, jax.random.PRNGKey(config.seed + 5), env.observation_size,
+                                          mean, std),
+                        hook_data=expert)
+        t0 = time.perf_counter()
+        common = dict(seed=config.seed, chunk_rounds=config.finetune.chunk_rounds, print_fn=log, **hook)
+        if name == "ppo_scratch":
+            ppo.train(b.ppo, dock_env, run_dir, normalizer=normalizer, export_path=out, **common)
+        else:
+            first = os.path.join(run_dir, "stage1.npz")
+            cfg1 = b.ppo.copy_and_resolve_references()
+            cfg1.rounds = stage1
+            cfg2 = b.ppo.copy_and_resolve_references()
+            cfg2.rounds = b.ppo.rounds - stage1
+            if not os.path.exists(first):
+                log(f"[{name}] stage 1: pre-dock flight, {stage1} rounds")
+                ppo.train(cfg1, predock_env, os.path.join(run_dir, "stage1"), normalizer=normalizer,
+                          export_path=first, **common)
+            log(f"[{name}] stage 2: docking, {cfg2.rounds} rounds")
+            ppo.train(cfg2, dock_env, os.path.join(run_dir, "stage2"), init_policy_file=first,
+                      export_path=out, **common)
+        meta = {"algo": name, "config": b.to_dict(), "commit": _commit(), "seed": int(config.seed),
+                "train_seconds": time.perf_counter() - t0}
+        _write_json(out[:-4] + ".json", meta)
+        log(f"[{name}] exported {out}")
+    return paths
 
 
 def stage_evaluate(config, env, workdir, policies: dict[str, str], log) -> dict:
@@ -229,7 +326,8 @@ def stage_evaluate(config, env, workdir, policies: dict[str, str], log) -> dict:
 
 
 DISPLAY = {"expert": "Expert", "bc": "BC", "td3bc": "TD3BC", "iql": "IQL", "td3bc_ppo": "TD3BC+PPO",
-           "iql_ppo": "IQL+PPO"}
+           "iql_ppo": "IQL+PPO", "ppo_scratch": "PPO", "ppo_curriculum": "PPO CL",
+           "amp_curriculum": "AMP CL"}  # CL: curriculum learning, the paper's names
 
 
 def _figures(config, env, workdir, policies: dict[str, str], log) -> list[str]:
@@ -275,6 +373,9 @@ def _figures(config, env, workdir, policies: dict[str, str], log) -> list[str]:
         if all(v is not None for v in reward + entropy):
             written.append(report.fig6_finetune(steps, reward, entropy,
                                                 os.path.join(fig_dir, "fig6_finetune.png")))
+    curves = baseline_curves(workdir)
+    if curves:
+        written.append(report.fig5_curves(curves, os.path.join(fig_dir, "fig5_baselines.png")))
     best = next((n for n in ("td3bc_ppo", "td3bc", "iql") if n in policies
                  and os.path.exists(policies[n])), None)
     if best is None:
@@ -290,6 +391,28 @@ def _figures(config, env, workdir, policies: dict[str, str], log) -> list[str]:
                                              [f"{n:g}" for n in noises],
                                              os.path.join(fig_dir, f"robustness_{best}.png")))
     return written
+
+
+def baseline_curves(workdir: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Fig. 5's data: episode return against env steps of each baseline run, a curriculum's
+    two stages joined end to end on one step axis."""
+    curves = {}
+    for name in BASELINES:
+        steps, returns, offset = [], [], 0
+        for sub in ((), ("stage1",), ("stage2",)):
+            path = os.path.join(workdir, "baselines", name, *sub, "metrics.jsonl")
+            if not os.path.exists(path):
+                continue
+            with open(path) as f:
+                recs = [json.loads(line) for line in f if line.strip()]
+            for r in recs:
+                if r.get("episode_return") is not None:
+                    steps.append(offset + r["env_steps"])
+                    returns.append(r["episode_return"])
+            offset += recs[-1]["env_steps"] if recs else 0
+        if steps:
+            curves[DISPLAY[name]] = (np.asarray(steps), np.asarray(returns))
+    return curves
 
 
 def _qpos_from_obs(env, clean_obs: np.ndarray) -> np.ndarray:
@@ -343,6 +466,10 @@ def run(config: ml_collections.ConfigDict, workdir: str, log=print) -> dict:
     if "finetune" in stages or os.path.exists(os.path.join(workdir, "policies", "td3bc_ppo.npz")):
         name = f"{config.finetune.init_from}_ppo"
         policies[name] = os.path.join(workdir, "policies", f"{name}.npz")
+    for name in config.baselines.runs:
+        path = os.path.join(workdir, "policies", f"{name}.npz")
+        if "baselines" in stages or os.path.exists(path):
+            policies[name] = path
     results = None
     for stage in stages:
         t0 = time.perf_counter()
@@ -353,6 +480,8 @@ def run(config: ml_collections.ConfigDict, workdir: str, log=print) -> dict:
         elif stage == "finetune":
             name = f"{config.finetune.init_from}_ppo"
             policies = {**policies, name: stage_finetune(config, env, workdir, policies, log)}
+        elif stage == "baselines":
+            policies = {**policies, **stage_baselines(config, env, workdir, dataset_dir, log)}
         elif stage == "evaluate":
             present = {a: p for a, p in policies.items() if os.path.exists(p)}
             results = stage_evaluate(config, env, workdir, present, log)

@@ -20,7 +20,13 @@ def _tiny():
     c.offline.chunk_updates = 30
     c.offline.td3bc.batch_size = 64
     p = c.finetune.ppo
+    p = c.finetune.ppo
     p.num_envs, p.rollout_steps, p.steps_per_round, p.rounds, p.update_epochs = 4, 10, 40, 1, 1
+    p.actor_hidden_sizes = tuple(c.offline.td3bc.hidden_sizes)
+    # PPO from scratch with the fine-tune's exact config and env: the same jitted program, so
+    # the stage is covered without another compile (test_baselines_wiring covers the rest).
+    c.baselines.ppo = p.copy_and_resolve_references()
+    c.baselines.runs = ("ppo_scratch",)
     c.eval.episodes = 3
     c.report.heatmap_episodes = 2
     c.report.box_scales, c.report.noise_scales = (0.5, 1.0), (0.0, 1.0)
@@ -34,12 +40,15 @@ def test_pipeline_runs_and_resumes(tmp_path):
               "policies/td3bc_ppo.npz", "policies/td3bc_ppo.json",
               "eval.json", "table4.md", "table4.csv", "config.json", "figures/fig7_noise.png",
               "figures/fig8_force.png", "figures/fig9_alignment.png", "figures/fig6_finetune.png",
-              "figures/robustness_td3bc_ppo.png"):
+              "figures/robustness_td3bc_ppo.png", "policies/ppo_scratch.npz",
+              "policies/ppo_scratch.json", "baselines/ppo_scratch/metrics.jsonl"):
         assert (tmp_path / f).exists(), f
     meta = json.loads((tmp_path / "policies/td3bc.json").read_text())
     assert meta["updates"] == 60 and meta["seed"] == 0 and "evaluation" in meta
     table = (tmp_path / "table4.md").read_text()
     assert "TD3BC" in table and "Expert" in table and "65%" in table and "TD3BC+PPO" in table
+    assert "| PPO |" in table.replace("**", "")
+    assert "ppo_scratch" in json.loads((tmp_path / "eval.json").read_text())
     results = json.loads((tmp_path / "eval.json").read_text())
     assert results["expert"]["noise_on"]["episodes"] == 3
     assert set(out["timings"]) == set(pipeline.STAGES)
@@ -55,11 +64,76 @@ def test_pipeline_runs_and_resumes(tmp_path):
     assert json.loads((tmp_path / "eval.json").read_text()) == results
 
 
+def test_baselines_wiring(tmp_path, monkeypatch):
+    """What the baselines stage hands to PPO, with PPO itself replaced by a recorder."""
+    import numpy as np
+
+    from dockjax import data
+    from dockjax.agents import amp, ppo
+    from dockjax.sim import DockingEnv
+    from tests.test_data import SEEDS, make_traj
+
+    ds = tmp_path / "dataset"
+    data.write_minari(ds, make_traj(np.random.default_rng(0)), SEEDS)
+    calls = []
+
+    def fake_train(config, env, workdir, init_policy_file=None, normalizer=None, export_path=None,
+                   reward_hook=None, hook_aux=None, hook_data=None, **_):
+        calls.append({"rounds": config.rounds, "lr": config.actor_lr, "task": env.config.task,
+                      "noise": env.config.noise, "init": init_policy_file, "hook": reward_hook,
+                      "pairs": None if hook_data is None else hook_data.obs.shape[0],
+                      "mean": None if normalizer is None else np.asarray(normalizer.obs_mean)})
+        os.makedirs(workdir, exist_ok=True)
+        with open(os.path.join(workdir, "metrics.jsonl"), "w") as f:
+            for r in range(1, config.rounds + 1):
+                f.write(json.dumps({"step": r, "env_steps": r * config.steps_per_round,
+                                    "episode_return": float(r)}) + "\n")
+        with open(export_path, "wb") as f:
+            f.write(b"policy")
+        return None, normalizer
+
+    monkeypatch.setattr(ppo, "train", fake_train)
+    c = _tiny()
+    c.baselines.runs = pipeline.BASELINES
+    c.baselines.ppo.rounds = c.finetune.ppo.rounds = 10
+    c.baselines.predock_fraction = 0.3
+    c.baselines.amp_max_transitions = 20
+    os.makedirs(tmp_path / "policies")
+    pipeline.validate(c)
+    paths = pipeline.stage_baselines(c, DockingEnv(c.env), str(tmp_path), str(ds), lambda _: None)
+    assert sorted(paths) == sorted(pipeline.BASELINES) and all(os.path.exists(p) for p in paths.values())
+    stats = data.read_stats(ds)
+    assert [(k["rounds"], k["task"], k["hook"] is not None) for k in calls] == [
+        (10, "dock", False),  # scratch: the whole budget on docking
+        (3, "predock", False), (7, "dock", False),  # curriculum: 30 % pre-dock, then docking
+        (3, "predock", True), (7, "dock", True)]  # AMP: the same curriculum, style reward on
+    assert all(k["noise"] and k["lr"] == c.baselines.ppo.actor_lr for k in calls)
+    assert calls[0]["init"] is None and calls[1]["init"] is None
+    assert calls[2]["init"].endswith("ppo_curriculum/stage1.npz")  # stage 2 starts from stage 1
+    assert isinstance(calls[3]["hook"], amp.RewardHook) and calls[3]["pairs"] == 20
+    for k in calls:  # the dataset's statistics, or (stage 2) those stage 1 exported with its policy
+        if k["init"] is None:
+            np.testing.assert_allclose(k["mean"], stats["obs_mean"], rtol=1e-6)
+        else:
+            assert k["mean"] is None
+    curves = pipeline.baseline_curves(str(tmp_path))
+    steps, returns = curves["PPO CL"]
+    spr = c.baselines.ppo.steps_per_round
+    np.testing.assert_array_equal(steps, spr * np.arange(1, 11))  # stage 2 continues stage 1's axis
+    np.testing.assert_array_equal(returns, [1, 2, 3, 1, 2, 3, 4, 5, 6, 7])
+    # A second call finds every policy and trains nothing.
+    calls.clear()
+    pipeline.stage_baselines(c, DockingEnv(c.env), str(tmp_path), str(ds), lambda _: None)
+    assert calls == []
+
+
 @pytest.mark.parametrize("field,value,needle", [
     ("stages", "expert,train", "config.stages"),
     ("expert.episodes", 0, "config.expert.episodes"),
     ("offline.algos", ("td3bc", "sac"), "config.offline.algos"),
     ("env.ctrl_dt", -1.0, "config.ctrl_dt"),
+    ("baselines.runs", ("ppo_scratch", "sac"), "config.baselines.runs"),
+    ("baselines.predock_fraction", 1.5, "config.baselines.predock_fraction"),
 ])
 def test_bad_config_names_the_field(field, value, needle):
     c = _tiny()
