@@ -40,7 +40,7 @@ def time_algo(name: str, tr: od.Transitions, chunk: int, reps: int, seeds: int) 
     state = jax.vmap(lambda k: mod.init(cfg, k, tr.obs_dim, tr.act_dim, action_low=low,
                                         action_high=high))(keys)
     # Every seed samples its own minibatches from the same on-device table.
-    run = jax.jit(jax.vmap(lambda s: ot._train_chunk(mod.update, cfg, s, tr, chunk)))
+    run = jax.jit(jax.vmap(lambda s: ot.train_chunk(mod.update, cfg, s, tr, chunk)))
     t0 = time.perf_counter()
     state, m = run(state)
     jax.block_until_ready(state)
