@@ -47,6 +47,7 @@ def get_config():
     c.baselines.ppo.critic_lr = 3e-4
     c.baselines.ppo.clip_eps = 0.2
     c.baselines.ppo.init_log_std = -0.5
+    c.baselines.ppo.rounds = c.finetune.ppo.get_ref("rounds")  # the same budget, one flag to set
     c.baselines.predock_fraction = 0.5  # [D] share of the rounds spent in stage 1 (pre-dock)
     c.baselines.amp = amp.default_config()
     c.baselines.amp_max_transitions = 2_000_000  # [D] expert pairs kept for the discriminator
