@@ -17,6 +17,7 @@ import jax
 import numpy as np
 
 from dockjax import data, expert, rollout, sharding
+from dockjax.progress import bar, eta
 from dockjax.sim import DockingEnv
 
 
@@ -97,8 +98,9 @@ def generate(
             write_s += time.perf_counter() - t1
             done = start + keep
             el = time.perf_counter() - t0
-            progress(f"  expert data: {done}/{episodes} episodes, {done / el:.1f} episodes/s, "
-                     f"ETA {el / done * (episodes - done):.0f}s, success so far {successes / done:.1%}")
+            progress(f"  expert data {bar(done, episodes)} {done}/{episodes} episodes, "
+                     f"{done / el:.1f} episodes/s, ETA {eta(el / done * (episodes - done))}, "
+                     f"success so far {successes / done:.1%}")
     total = time.perf_counter() - t0
     return {"episodes": episodes, "successes": successes, "seconds": total,
             "rollout_wait_seconds": roll_s, "write_seconds": write_s}
