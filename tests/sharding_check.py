@@ -3,6 +3,13 @@ before jax starts, which the test process is past): evaluates the same episodes 
 and a 2-device mesh and prints the outcomes as one JSON line.
 
     XLA_FLAGS=--xla_force_host_platform_device_count=2 python tests/sharding_check.py [STEPS]
+
+`agents OUTDIR` instead trains PPO (on the toy env of tests/agents/toy_env.py, no MJX) and the
+offline learners with no mesh, a 1-device and a 2-device mesh, including a PPO run killed and
+resumed, writes the final states to OUTDIR/*.npz for the test to compare, and prints one JSON
+line of what the test checks besides (shardings, collectives, timings):
+
+    XLA_FLAGS=--xla_force_host_platform_device_count=2 python tests/sharding_check.py agents OUT
 """
 
 import json
@@ -15,12 +22,16 @@ os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.expanduser("~/.cache/dockjax-jax"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "2")
 
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # tests.*
+
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from dockjax import evaluate, sharding  # noqa: E402
 from dockjax.sim import DockingEnv  # noqa: E402
+
+COLLECTIVES = r"\b(all-gather|all-reduce|all-to-all|collective-permute|reduce-scatter)\b"
 
 
 def tumbling_policy() -> evaluate.PolicySpec:
@@ -38,8 +49,11 @@ def tumbling_policy() -> evaluate.PolicySpec:
 
 
 def main() -> None:
-    steps = int(sys.argv[1]) if len(sys.argv) > 1 else 60
     jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    if len(sys.argv) > 1 and sys.argv[1] == "agents":
+        print("RESULT " + json.dumps(agents_check(jax.devices(), sys.argv[2])))
+        return
+    steps = int(sys.argv[1]) if len(sys.argv) > 1 else 60
     devices = jax.devices()
     assert len(devices) == 2, devices
     env, spec = DockingEnv(), tumbling_policy()
@@ -64,9 +78,7 @@ def main() -> None:
             mesh = sharding.data_mesh(devices[:2])
             lowered = run.jitted.lower(None, sharding.shard_batch(keys, mesh),
                                        sharding.shard_batch(cond, mesh))
-            res["collectives"] = sorted(set(re.findall(
-                r"\b(all-gather|all-reduce|all-to-all|collective-permute|reduce-scatter)\b",
-                lowered.compile().as_text())))
+            res["collectives"] = sorted(set(re.findall(COLLECTIVES, lowered.compile().as_text())))
     res["float"] = float_check(devices)
     res["seconds"] = times
     print("RESULT " + json.dumps(res))
@@ -89,6 +101,135 @@ def float_check(devices) -> dict:
     outs = [np.asarray(sharding.sharded_jit(fn, sharding.data_mesh(devices[:k]), (1,), (0,))(params, x))
             for k in (1, 2)]
     return {"max_abs_diff": float(np.abs(outs[0] - outs[1]).max()), "shape": list(outs[0].shape)}
+
+
+# --------------------------------------------------------------------------------------------
+# Learners: PPO on the toy env, the offline learners on synthetic data
+
+
+class _Killed(Exception):
+    pass
+
+
+def _save(path, tree) -> None:
+    np.savez(path, *[np.asarray(x) for x in jax.tree.leaves(tree)])
+
+
+def _placement(tree) -> list:
+    """Per leaf: (device ids, fully replicated), as plain JSON."""
+    return [[sorted(d.id for d in x.sharding.device_set), bool(x.sharding.is_fully_replicated)]
+            for x in jax.tree.leaves(tree)]
+
+
+def ppo_check(devices, out: str) -> dict:
+    from dockjax import normalization
+    from dockjax.agents import ppo
+    from tests.agents.toy_env import PointMassEnv
+
+    env = PointMassEnv()
+    c = ppo.default_config()
+    c.num_envs, c.rollout_steps, c.steps_per_round = 4, 5, 20
+    c.num_minibatches, c.update_epochs = 2, 2  # minibatches of 10: 5 per device
+    c.actor_lr = c.critic_lr = 3e-3  # big enough that the params move visibly in 3 rounds
+    c.actor_hidden_sizes, c.critic_hidden_sizes = (16, 16), (16, 16)
+    c.init_log_std, c.rounds = -0.5, 3
+    nz = normalization.identity(env.observation_size, env.action_size)
+    meshes = {k: sharding.data_mesh(devices[:k]) for k in (1, 2)}
+    res, times = {}, {}
+
+    # The 2-device program (one chunk = one round, as `train` runs it below): the gradients
+    # of the split minibatches are all-reduced. Compiling it first fills the persistent
+    # cache that the runs below then load from.
+    t0 = time.perf_counter()
+    mesh = meshes[2]
+    state = ppo.place_state(ppo.init(c, env, jax.random.PRNGKey(0)), mesh)
+    _save(os.path.join(out, "ppo_init.npz"), state)
+    text = ppo._sharded_train_chunk(mesh).lower(
+        ppo.ot._freeze(c), env, sharding.replicate(nz, mesh), state, 1, None, None
+    ).compile().as_text()
+    res["ppo_collectives"] = sorted(set(re.findall(COLLECTIVES, text)))
+    times["ppo_lower_mesh2"] = time.perf_counter() - t0
+
+    # Uninterrupted: what `train(seed=0)` does, chunk by chunk.
+    for k, mesh in meshes.items():
+        t0 = time.perf_counter()
+        state = ppo.init(c, env, jax.random.PRNGKey(0))
+        for _ in range(c.rounds):
+            state, _ = ppo.train_chunk(c, env, nz, state, 1, mesh=mesh)
+        times[f"ppo_mesh{k}"] = time.perf_counter() - t0
+        _save(os.path.join(out, f"ppo_mesh{k}.npz"), state)
+        res[f"ppo_mesh{k}_per_env"] = _placement((state.env_state, state.ep_return))
+        res[f"ppo_mesh{k}_params"] = _placement((state.actor_params, state.critic_opt_state))
+
+    # `train` killed after round 2's progress line (round 1 checkpointed), then resumed: on
+    # 2 devices, and a 1-device run resumed on 2 devices.
+    for first, then in ((2, 2), (1, 2)):
+        tag, lines = f"resume_mesh{first}_mesh{then}", []
+
+        def dies_second(line, lines=lines):
+            lines.append(line)
+            if len(lines) == 2:
+                raise _Killed
+
+        t0 = time.perf_counter()
+        workdir = os.path.join(out, f"ppo_{tag}")
+        try:
+            ppo.train(c, env, workdir, chunk_rounds=1, mesh=meshes[first], print_fn=dies_second)
+        except _Killed:
+            pass
+        lines.clear()
+        state, _ = ppo.train(c, env, workdir, chunk_rounds=1, mesh=meshes[then],
+                             print_fn=lines.append)
+        times[f"ppo_{tag}"] = time.perf_counter() - t0
+        res[f"ppo_{tag}_first_line"] = lines[0]
+        res[f"ppo_{tag}_per_env"] = _placement(state.ep_return)
+        _save(os.path.join(out, f"ppo_{tag}.npz"), state)
+    res["ppo_seconds"] = times
+    return res
+
+
+def offline_check(devices, out: str) -> dict:
+    from dockjax import normalization
+    from dockjax.agents import offline_train, td3bc
+    from tests.agents.conftest import LinearPolicyData
+
+    data = LinearPolicyData(n=512)
+    nz = normalization.from_data(data.observations, data.actions)
+    c = td3bc.default_config()
+    c.hidden_sizes, c.batch_size = (32, 32), 64
+    res, times = {}, {}
+
+    t0 = time.perf_counter()
+    mesh = sharding.data_mesh(devices[:2])
+    tr = offline_train.place(offline_train.od.normalize(data.transitions(), nz), mesh)
+    low, high = offline_train.action_range(tr.actions)
+    state = offline_train.place(td3bc.init(c, jax.random.PRNGKey(0), data.obs_dim, data.act_dim,
+                                           nz, low, high), mesh)
+    _save(os.path.join(out, "td3bc_init.npz"), state)
+    text = offline_train._sharded_train_chunk(mesh).lower(
+        td3bc.update, offline_train._freeze(c), state, tr, 10).compile().as_text()
+    res["td3bc_collectives"] = sorted(set(re.findall(COLLECTIVES, text)))
+    times["td3bc_lower_mesh2"] = time.perf_counter() - t0
+
+    for k in (1, 2):
+        t0 = time.perf_counter()
+        state = offline_train.run("td3bc", c, data.transitions(), nz,
+                                  os.path.join(out, f"td3bc_mesh{k}"), total_updates=30,
+                                  chunk_updates=10, print_fn=lambda *a: None,
+                                  mesh=sharding.data_mesh(devices[:k]))
+        times[f"td3bc_mesh{k}"] = time.perf_counter() - t0
+        _save(os.path.join(out, f"td3bc_mesh{k}.npz"), state)
+        res[f"td3bc_mesh{k}_state"] = _placement(state)
+    res["offline_seconds"] = times
+    return res
+
+
+def agents_check(devices, out: str) -> dict:
+    assert len(devices) == 2, devices
+    t0 = time.perf_counter()
+    res = {**ppo_check(devices, out), **offline_check(devices, out)}
+    res["total_seconds"] = time.perf_counter() - t0
+    return res
 
 
 if __name__ == "__main__":

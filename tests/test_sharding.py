@@ -99,3 +99,57 @@ def test_two_device_evaluation_matches_one_device():
     # iterating" of MJX's vmapped solver loop.
     assert "all-gather" not in r["collectives"] and "all-to-all" not in r["collectives"]
     assert r["float"]["max_abs_diff"] <= 1e-5 and r["float"]["shape"] == [8, 20]
+
+
+def _npz_leaves(path):
+    with np.load(path) as f:
+        return [f[f"arr_{i}"] for i in range(len(f.files))]
+
+
+def _assert_leaves_close(a, b, **tol):
+    la, lb = _npz_leaves(a), _npz_leaves(b)
+    assert len(la) == len(lb) > 0
+    for x, y in zip(la, lb, strict=True):
+        np.testing.assert_allclose(x, y, **tol)
+
+
+def test_two_device_ppo_and_td3bc_match_one_device(tmp_path):
+    """PPO (toy env: no MJX compile) and TD3BC on a 1- and a 2-device mesh, same seed and
+    global batch: the same states within float tolerance (the split only changes the order
+    of the summations), per-env leaves really split, params replicated, gradients all-reduced,
+    and a killed PPO run resumed on 2 devices exactly as if uninterrupted."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, str(CHECK), "agents", str(tmp_path)], capture_output=True,
+                          text=True, env=env, timeout=600, cwd=CHECK.parent.parent)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    assert proc.returncode == 0 and lines, proc.stdout[-2000:] + proc.stderr[-4000:]
+    r = json.loads(lines[-1][len("RESULT "):])
+    tol = dict(rtol=1e-5, atol=1e-6)
+
+    # PPO: per-env leaves split over both devices, params and optimiser states replicated.
+    assert all(p == [[0, 1], False] for p in r["ppo_mesh2_per_env"])
+    assert all(p == [[0, 1], True] for p in r["ppo_mesh2_params"])
+    assert all(p == [[0], True] for p in r["ppo_mesh1_per_env"] + r["ppo_mesh1_params"])
+    assert "all-reduce" in r["ppo_collectives"]
+    mesh1, mesh2 = tmp_path / "ppo_mesh1.npz", tmp_path / "ppo_mesh2.npz"
+    _assert_leaves_close(mesh2, mesh1, **tol)
+    # The params really moved (else equality would prove little): leaf 0 is an actor bias.
+    assert np.abs(_npz_leaves(mesh1)[0] - _npz_leaves(tmp_path / "ppo_init.npz")[0]).max() > 1e-3
+    # Killed after round 1's checkpoint and resumed on 2 devices: bitwise the uninterrupted run;
+    # a 1-device checkpoint resumed on 2 devices: the 1-device run within tolerance.
+    for tag, ref, exact in (("resume_mesh2_mesh2", mesh2, True), ("resume_mesh1_mesh2", mesh1, False)):
+        assert r[f"ppo_{tag}_first_line"].startswith("[ppo] resumed from round 1")
+        assert r[f"ppo_{tag}_per_env"] == [[[0, 1], False]]
+        if exact:
+            for x, y in zip(_npz_leaves(tmp_path / f"ppo_{tag}.npz"), _npz_leaves(ref), strict=True):
+                np.testing.assert_array_equal(x, y)
+        else:
+            _assert_leaves_close(tmp_path / f"ppo_{tag}.npz", ref, **tol)
+
+    # TD3BC through offline_train.run: replicated state, minibatch split, gradients all-reduced
+    # and no batch gathered.
+    assert all(p == [[0, 1], True] for p in r["td3bc_mesh2_state"])
+    assert r["td3bc_collectives"] == ["all-reduce"]
+    _assert_leaves_close(tmp_path / "td3bc_mesh2.npz", tmp_path / "td3bc_mesh1.npz", **tol)
+    moved = np.abs(_npz_leaves(tmp_path / "td3bc_mesh1.npz")[0] - _npz_leaves(tmp_path / "td3bc_init.npz")[0])
+    assert moved.max() > 1e-3

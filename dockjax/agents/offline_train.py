@@ -4,6 +4,13 @@
 the host is touched once per chunk. `run` is the resumable host loop around it: metrics as JSON
 lines (and TensorBoard when available), orbax checkpoints of the full TrainState together with
 the normaliser, the config and the seed, and a strict compatibility check on resume.
+
+Data parallelism (`mesh=`, a `dockjax.sharding.data_mesh`): the chunk is jitted with in/out
+shardings (GSPMD). The transition table and the TrainState are replicated (the table is
+sampled by index, so every device can gather its own rows); each sampled minibatch is split
+over 'data' by a sharding constraint, so the compiler computes the losses and gradients
+data-parallel and all-reduces them. The indices are drawn over the global batch as on one
+device, so N devices give one device's numbers up to the order of float summation.
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 
+from dockjax import sharding
 from dockjax.agents import bc, iql, td3bc
 from dockjax.agents import offline_data as od
 from dockjax.normalization import Normalizer
@@ -37,12 +45,13 @@ def _freeze(config) -> ml_collections.FrozenConfigDict:
     return ml_collections.FrozenConfigDict(config)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 4))
-def _train_chunk(update_fn, config, state, transitions, num_updates):
+def _chunk(update_fn, config, state, transitions, num_updates, mesh=None):
     def body(s, _):
         rng, k_batch = jax.random.split(s.rng)
         s = s.replace(rng=rng)
         batch = od.sample(transitions, k_batch, config.batch_size)
+        if mesh is not None:
+            batch = jax.lax.with_sharding_constraint(batch, sharding.batch_sharding(mesh))
         return update_fn(config, s, batch)
 
     state, metrics = jax.lax.scan(body, state, None, length=num_updates)
@@ -50,13 +59,39 @@ def _train_chunk(update_fn, config, state, transitions, num_updates):
     return state, jax.tree_util.tree_map(lambda m: jnp.nanmean(m, axis=0), metrics)
 
 
-def train_chunk(update_fn, config, state, transitions: od.Transitions, num_updates: int):
+_train_chunk = jax.jit(_chunk, static_argnums=(0, 1, 4))
+
+
+@functools.cache
+def _sharded_train_chunk(mesh):
+    # One jit object per mesh (equal meshes hash alike), so chunks hit its compile cache.
+    rep = sharding.replicated(mesh)
+    return jax.jit(functools.partial(_chunk, mesh=mesh), static_argnums=(0, 1, 4),
+                   in_shardings=(rep, rep), out_shardings=(rep, rep))
+
+
+def place(tree, mesh):
+    """Replicate a TrainState or a transition table over `mesh` (no-op where it already is)."""
+    return sharding.replicate(tree, mesh)
+
+
+def train_chunk(update_fn, config, state, transitions: od.Transitions, num_updates: int,
+                mesh=None):
     """`num_updates` calls of `update_fn(config, state, batch)` with batches drawn from
     `transitions` (already normalised) using the key in `state.rng`.
 
+    With `mesh` (`dockjax.sharding.data_mesh`), state and table are replicated over it
+    (`place`, a no-op when they already are) and each minibatch split over 'data';
+    `config.batch_size` must be divisible by the device count.
+
     Returns (state, metrics averaged over the chunk).
     """
-    return _train_chunk(update_fn, _freeze(config), state, transitions, int(num_updates))
+    config = _freeze(config)
+    if mesh is None:
+        return _train_chunk(update_fn, config, state, transitions, int(num_updates))
+    sharding.check_divisible(int(config.batch_size), mesh)
+    return _sharded_train_chunk(mesh)(update_fn, config, place(state, mesh),
+                                      place(transitions, mesh), int(num_updates))
 
 
 # --------------------------------------------------------------------------------------------
@@ -298,6 +333,7 @@ def run(
     seed: int = 0,
     data_normalized: bool = False,
     print_fn: Callable = print,
+    mesh=None,
 ):
     """Train `algo` ('bc' | 'td3bc' | 'iql' or a module with init/update) until the state has
     applied `total_updates` updates, resuming from the latest checkpoint in `workdir`.
@@ -306,7 +342,9 @@ def run(
     `normalizer`. `log_every`, `eval_every` and `checkpoint_every` count chunks of
     `chunk_updates` updates; the last chunk is always logged, evaluated and checkpointed.
     `eval_fn(actor_params, normalizer) -> float` (success rate) is logged as `eval/success`.
-    Returns the final TrainState.
+    With `mesh` (`dockjax.sharding.data_mesh()`), every chunk runs data-parallel over its
+    devices (`train_chunk`); checkpoints hold plain arrays, so a run may resume on another
+    device count. Returns the final TrainState.
     """
     name, module = _resolve(algo)
     config = _freeze(config)
@@ -314,7 +352,7 @@ def run(
     if chunk_updates <= 0:
         raise ValueError("chunk_updates must be positive")
     data = transitions if data_normalized else od.normalize(transitions, normalizer)
-    data = jax.device_put(data)
+    data = jax.device_put(data) if mesh is None else place(data, mesh)
     od.check(data, obs_dim=normalizer.obs_dim, act_dim=normalizer.act_dim)
     low, high = action_range(data.actions)
 
@@ -333,6 +371,9 @@ def run(
         if resuming:
             state = restore_checkpoint(mngr, name, config, state, normalizer, seed)
             print_fn(f"[{name}] resumed from step {int(state.step)} in {workdir}")
+        if mesh is not None:
+            sharding.check_divisible(int(config.batch_size), mesh)
+            state = place(state, mesh)
         step = int(state.step)
         _truncate_metrics(metrics_path, step)
 
@@ -340,7 +381,7 @@ def run(
         while step < total_updates:
             n = min(chunk_updates, total_updates - step)
             t0 = time.perf_counter()
-            state, metrics = train_chunk(module.update, config, state, data, n)
+            state, metrics = train_chunk(module.update, config, state, data, n, mesh)
             metrics = jax.device_get(metrics)
             dt = time.perf_counter() - t0
             step = int(state.step)

@@ -11,10 +11,21 @@ The actor is the shared `networks.Actor` on NOISY observations, normalised with 
 dataset's `Normalizer` carried over from the TD3BC policy file; the critic (3x128 LeakyReLU)
 sees CLEAN observations, normalised with the same statistics. log sigma is a separate
 state-independent vector, so the exported actor is the same parameter tree TD3BC wrote.
+
+Data parallelism (`mesh=`, a `dockjax.sharding.data_mesh`): the chunk is jitted with in/out
+shardings (GSPMD). The per-env leaves of the TrainState (`PER_ENV_FIELDS`: env states, policy
+carry, running episode return and length, leading axis num_envs) are split over 'data', the
+parameters, optimiser states, key and a reward hook's state replicated. Each round's flattened
+batch is gathered once (replicated), every epoch's permutation is drawn over the global
+(rollout_steps * num_envs) batch exactly as on one device, and each minibatch is split over
+'data' again, so the compiler computes the gradients data-parallel and all-reduces them. The
+program keeps its one-device meaning: N devices give one device's numbers up to the order of
+float summation. `mesh=None` is the plain single-device program.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import os
@@ -29,7 +40,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from dockjax import normalization, rollout
+from dockjax import normalization, rollout, sharding
 from dockjax.agents import offline_train as ot
 from dockjax.agents import policy_io
 from dockjax.agents.networks import Actor, ValueMLP, actor_from_params
@@ -300,12 +311,13 @@ def _tree_where(pred, new, old):
     return jax.tree.map(lambda a, b: jnp.where(pred, a, b), new, old)
 
 
-def update(config, state: TrainState, batch: Batch, key, train_actor):
+def update(config, state: TrainState, batch: Batch, key, train_actor, mesh=None):
     """All epochs of one round on `batch`; returns (state, metrics).
 
     Once an epoch's mean approximate KL exceeds `target_kl`, the remaining epochs are skipped
     (`lax.cond`, so no work and no update). While `train_actor` is False (critic warm-up)
-    the actor and its optimiser state stay as they are.
+    the actor and its optimiser state stay as they are. With a `mesh`, every minibatch (drawn
+    by the same global permutation) is split over its 'data' axis.
     """
     n = batch.obs.shape[0]
     num_mb = config.num_minibatches
@@ -328,6 +340,8 @@ def update(config, state: TrainState, batch: Batch, key, train_actor):
     def run_epoch(params, k):
         perm = jax.random.permutation(k, n)
         mbs = jax.tree.map(lambda x: x[perm].reshape((num_mb, mb_size) + x.shape[1:]), batch)
+        if mesh is not None:  # (num_mb, mb_size, ...): each minibatch split over 'data'
+            mbs = jax.lax.with_sharding_constraint(mbs, sharding.batch_sharding(mesh, 1))
         params, m = jax.lax.scan(minibatch, params, mbs)
         return params, jax.tree.map(jnp.mean, m)
 
@@ -435,13 +449,14 @@ def _episode_stats(state: TrainState, traj: rollout.Trajectory):
 
 
 def train_round(config, env, normalizer: Normalizer, state: TrainState, reward_hook=None,
-                hook_data=None):
+                hook_data=None, mesh=None):
     """Collect, estimate advantages, update: one round -> (state, metrics).
 
     `reward_hook(state.aux, hook_data, traj, key) -> (aux, rewards (T, B), metrics)`, when
     given, replaces the rewards that GAE sees (e.g. `amp.RewardHook`: task reward mixed with
     a style reward, plus a discriminator update). Episode returns and `reward_mean` stay the
-    env's task reward, so runs with and without a hook compare on the same scale.
+    env's task reward, so runs with and without a hook compare on the same scale. `mesh`:
+    see the module docstring (the state must already be placed with `place_state`).
     """
     state, traj = collect(config, env, normalizer, state)
     state, ep = _episode_stats(state, traj)
@@ -454,9 +469,13 @@ def train_round(config, env, normalizer: Normalizer, state: TrainState, reward_h
         train_traj = traj.replace(reward=rewards)
     # `collect` moved only the envs: the params are still the behaviour policy's.
     batch, value_stats = make_batch(config, normalizer, state, train_traj)
+    if mesh is not None:
+        # The flattened (T * B) batch interleaves every device's envs: gather it once, so that
+        # each epoch's global permutation is a local gather (into minibatches split again).
+        batch = jax.lax.with_sharding_constraint(batch, sharding.replicated(mesh))
     rng, k_update = jax.random.split(state.rng)
     train_actor = state.step >= config.critic_warmup_rounds
-    state, m = update(config, state.replace(rng=rng), batch, k_update, train_actor)
+    state, m = update(config, state.replace(rng=rng), batch, k_update, train_actor, mesh)
     state = state.replace(step=state.step + 1)
     m.pop("epoch_kl")
     m.pop("epoch_active")
@@ -476,12 +495,69 @@ def _train_chunk(config, env, normalizer, state, num_rounds, reward_hook, hook_d
         length=num_rounds)
 
 
+# The TrainState leaves with a leading num_envs axis: split over 'data' under a mesh.
+PER_ENV_FIELDS = ("env_state", "carry", "ep_return", "ep_length")
+
+
+def state_shardings(mesh) -> TrainState:
+    """A TrainState of shardings, a pytree prefix of any TrainState: `PER_ENV_FIELDS` split on
+    'data' (leading axis), everything else (params, optimiser states, step, key, aux)
+    replicated."""
+    rep, bat = sharding.replicated(mesh), sharding.batch_sharding(mesh)
+    fields = {f.name: (bat if f.name in PER_ENV_FIELDS else rep)
+              for f in dataclasses.fields(TrainState)}
+    return TrainState(**fields)
+
+
+def check_mesh(config, mesh) -> None:
+    """num_envs (the state's split axis) and the minibatch size must divide over the mesh."""
+    k = sharding.num_shards(mesh)
+    mb_size = config.steps_per_round // config.num_minibatches
+    if config.num_envs % k or mb_size % k:
+        raise ValueError(
+            f"num_envs {config.num_envs} and the minibatch size {mb_size} must both be "
+            f"divisible by the {k} devices of the '{sharding.AXIS}' mesh axis")
+
+
+def place_state(state: TrainState, mesh) -> TrainState:
+    """Put a TrainState (fresh, restored, or placed on another mesh) onto `mesh`: per-env
+    leaves split over 'data', the rest replicated. A no-op for leaves already there."""
+    n = int(state.ep_return.shape[0])
+    sharding.check_divisible(n, mesh)
+    return jax.device_put(state, state_shardings(mesh))
+
+
+@functools.cache
+def _sharded_train_chunk(mesh):
+    # One jit object per mesh (equal meshes hash alike), so chunks hit its compile cache.
+    rep, st = sharding.replicated(mesh), state_shardings(mesh)
+
+    def chunk(config, env, normalizer, state, num_rounds, reward_hook, hook_data):
+        return jax.lax.scan(
+            lambda s, _: train_round(config, env, normalizer, s, reward_hook, hook_data, mesh),
+            state, None, length=num_rounds)
+
+    return jax.jit(chunk, static_argnums=(0, 1, 4, 5), in_shardings=(rep, st, rep),
+                   out_shardings=(st, rep))
+
+
 def train_chunk(config, env, normalizer: Normalizer, state: TrainState, num_rounds: int,
-                reward_hook=None, hook_data=None):
+                reward_hook=None, hook_data=None, mesh=None):
     """`num_rounds` rounds as one jitted scan -> (state, per-round metrics stacked (R,)).
-    `reward_hook` must be hashable (it is static); `hook_data` is traced."""
-    return _train_chunk(ot._freeze(config), env, normalizer, state, int(num_rounds), reward_hook,
-                        hook_data)
+    `reward_hook` must be hashable (it is static); `hook_data` is traced.
+
+    With `mesh` (`dockjax.sharding.data_mesh`), the chunk runs data-parallel over its 'data'
+    axis (see the module docstring); the state is placed with `place_state` (a no-op when
+    it already is) and comes back placed the same way, the metrics replicated.
+    """
+    config = ot._freeze(config)
+    if mesh is None:
+        return _train_chunk(config, env, normalizer, state, int(num_rounds), reward_hook,
+                            hook_data)
+    check_mesh(config, mesh)
+    normalizer, hook_data = sharding.replicate((normalizer, hook_data), mesh)
+    return _sharded_train_chunk(mesh)(config, env, normalizer, place_state(state, mesh),
+                                      int(num_rounds), reward_hook, hook_data)
 
 
 def summarize_chunk(metrics: dict) -> dict[str, float | None]:
@@ -552,6 +628,7 @@ def train(
     reward_hook: Callable | None = None,
     hook_aux=None,
     hook_data=None,
+    mesh=None,
 ) -> tuple[TrainState, Normalizer]:
     """Run PPO until `config.rounds` rounds are done, resuming from `workdir`'s latest
     checkpoint (same round count, same RNG stream, same env states).
@@ -563,10 +640,14 @@ def train(
     `eval/success`. The final mean actor is exported to `export_path` (default
     `workdir/policy.npz`). `reward_hook` (hashable), its initial state `hook_aux` and its
     data `hook_data` go to `train_round`; the hook's state is checkpointed, its own config is
-    not checked on resume. Returns (state, normalizer).
+    not checked on resume. With `mesh` (`dockjax.sharding.data_mesh()`), every chunk runs
+    data-parallel over its devices (`train_chunk`); a checkpoint holds plain arrays, so a run
+    may resume on another device count. Returns (state, normalizer).
     """
     config = ot._freeze(config)
     validate(config)
+    if mesh is not None:
+        check_mesh(config, mesh)
     chunk_rounds = int(chunk_rounds)
     if chunk_rounds <= 0:
         raise ValueError("chunk_rounds must be positive")
@@ -596,6 +677,8 @@ def train(
                                          normalizer, seed)
             state = _from_checkpoint_view(view, state)
             print_fn(f"[{ALGO}] resumed from round {int(state.step)} in {workdir}")
+        if mesh is not None:
+            state = place_state(state, mesh)
         step = int(state.step)
         ot._truncate_metrics(metrics_path, step)
 
@@ -603,7 +686,8 @@ def train(
         while step < total:
             n = min(chunk_rounds, total - step)
             t0 = time.perf_counter()
-            state, metrics = train_chunk(config, env, normalizer, state, n, reward_hook, hook_data)
+            state, metrics = train_chunk(config, env, normalizer, state, n, reward_hook, hook_data,
+                                         mesh)
             metrics = jax.device_get(metrics)
             dt = time.perf_counter() - t0
             step = int(state.step)

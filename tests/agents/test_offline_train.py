@@ -6,7 +6,7 @@ import jax
 import numpy as np
 import pytest
 
-from dockjax import normalization
+from dockjax import normalization, sharding
 from dockjax.agents import offline_data, offline_train, td3bc
 
 CHUNK, TOTAL = 20, 100
@@ -156,3 +156,25 @@ def test_mismatched_normalizer_or_shapes_are_refused(reference, linear_data, tmp
     nz_wide = normalization.from_data(wider.observations, wider.actions)
     with pytest.raises(ValueError, match=r"state/actor_params/hidden_0/kernel.*shape"):
         _run(workdir, linear_data, 2 * TOTAL, normalizer=nz_wide, transitions=wider)
+
+
+# --------------------------------------------------------------------------------------------
+# Data parallelism (2 devices: tests/test_sharding.py, in a process with 2 host devices)
+
+
+def test_resume_on_a_one_device_mesh_matches_uninterrupted(reference, linear_data, tmp_path):
+    """A run checkpointed without a mesh, resumed on a 1-device mesh: placed (replicated) on
+    it and bit for bit the plain run (a 1-device mesh is the same program)."""
+    mesh = sharding.data_mesh(jax.devices()[:1])
+    _run(tmp_path, linear_data, 40)
+    messages = []
+    state = _run(tmp_path, linear_data, TOTAL, mesh=mesh, print_fn=messages.append)
+    assert any("resumed from step 40" in m for m in messages)
+    assert all(x.sharding == sharding.replicated(mesh) for x in jax.tree_util.tree_leaves(state))
+    _assert_states_equal(state, reference[1])
+
+
+def test_mesh_needs_a_divisible_batch():
+    three = jax.sharding.AbstractMesh((3,), ("data",))
+    with pytest.raises(ValueError, match=r"batch size 64 .* 3 devices"):
+        offline_train.train_chunk(td3bc.update, _config(), None, None, 1, mesh=three)

@@ -6,6 +6,7 @@ compile once for the module.
 
 import json
 import os
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -13,7 +14,7 @@ import numpy as np
 import optax
 import pytest
 
-from dockjax import normalization
+from dockjax import normalization, sharding
 from dockjax.agents import policy_io, ppo
 from dockjax.agents.networks import Actor
 
@@ -333,3 +334,48 @@ def test_config_product_is_checked():
     assert (c.actor_lr, c.critic_lr, c.num_minibatches, c.update_epochs) == (2e-6, 2e-6, 4, 16)
     assert c.num_envs * c.rollout_steps == c.steps_per_round == 40_000
     assert c.init_log_std == -1.2 and c.rounds == 842
+
+
+# --------------------------------------------------------------------------------------------
+# Data parallelism (2 devices: tests/test_sharding.py, in a process with 2 host devices)
+
+
+def test_state_shardings_and_mesh_checks():
+    mesh = sharding.data_mesh(jax.devices()[:1])
+    spec = ppo.state_shardings(mesh)
+    for f in ppo.PER_ENV_FIELDS:
+        assert getattr(spec, f).spec == jax.sharding.PartitionSpec("data")
+    assert spec.actor_params.is_fully_replicated and spec.rng.is_fully_replicated
+    ppo.check_mesh(CFG, mesh)
+    three = jax.sharding.AbstractMesh((3,), ("data",))
+    with pytest.raises(ValueError, match="num_envs 32 and the minibatch size 256 .* 3 devices"):
+        ppo.check_mesh(CFG, three)
+    # 6 envs divide over 3 devices, and so do minibatches of 6 * 32 / 4 = 48; of 240 / 48 = 5
+    # they do not.
+    ppo.check_mesh(_config(num_envs=6, steps_per_round=6 * 32), three)
+    with pytest.raises(ValueError, match="minibatch size 5"):
+        ppo.check_mesh(_config(num_envs=6, rollout_steps=40, steps_per_round=240,
+                               num_minibatches=48), three)
+
+
+def test_resume_on_a_one_device_mesh_is_bitwise_the_plain_run(reference, tmp_path):
+    """The reference run cut back to its round-20 checkpoint, resumed with `mesh=` a 1-device
+    mesh: the restored state is re-placed (per-env leaves split on 'data', params
+    replicated) and the run is bit for bit the uninterrupted one without a mesh."""
+    ref_workdir, ref_state, _, _ = reference
+    workdir = tmp_path / "cut"
+    shutil.copytree(ref_workdir, workdir)
+    for step in (30, 40):
+        shutil.rmtree(workdir / "checkpoints" / str(step))
+    mesh = sharding.data_mesh(jax.devices()[:1])
+    lines = []
+    state, _ = ppo.train(CFG, ENV, str(workdir), chunk_rounds=CHUNK, print_fn=lines.append,
+                         mesh=mesh)
+    assert lines[0].startswith("[ppo] resumed from round 20")
+    assert [r["step"] for r in _records(str(workdir))] == [10, 20, 30, 40]
+    assert state.ep_return.sharding == sharding.batch_sharding(mesh)
+    assert all(x.sharding == sharding.batch_sharding(mesh)
+               for x in jax.tree_util.tree_leaves(state.env_state))
+    assert state.actor_params["out"]["kernel"].sharding == sharding.replicated(mesh)
+    for a, b in zip(_leaves(state), _leaves(ref_state), strict=True):
+        np.testing.assert_array_equal(a, b)
