@@ -29,7 +29,7 @@ import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 
-from dockjax import sharding
+from dockjax import progress, sharding
 from dockjax.agents import bc, iql, td3bc
 from dockjax.agents import offline_data as od
 from dockjax.normalization import Normalizer
@@ -400,14 +400,14 @@ def run(
             write_record(metrics_path, scalar, name, record)
 
             if chunk_idx % log_every == 0 or last:
-                eta = "?" if rate is None else f"{(total_updates - step) / rate / 60:.1f}"
+                left = None if rate is None else (total_updates - step) / rate
                 shown = " ".join(
                     f"{k}={v:.4g}" for k, v in record.items()
                     if k not in ("step", "updates_per_s") and v is not None
                 )
                 print_fn(
-                    f"[{name}] {step}/{total_updates} {chunk_rate:.0f} upd/s "
-                    f"eta {eta} min {shown}"
+                    f"[{name}] {progress.bar(step, total_updates)} {step}/{total_updates} "
+                    f"{chunk_rate:.0f} upd/s ETA {progress.eta(left)} {shown}"
                 )
             if chunk_idx % checkpoint_every == 0 or last:
                 save_checkpoint(mngr, name, config, state, normalizer, seed)

@@ -40,7 +40,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from dockjax import normalization, rollout, sharding
+from dockjax import normalization, progress, rollout, sharding
 from dockjax.agents import offline_train as ot
 from dockjax.agents import policy_io
 from dockjax.agents.networks import Actor, ValueMLP, actor_from_params
@@ -707,12 +707,12 @@ def train(
             ot.write_record(metrics_path, scalar, ALGO, record)
 
             if chunk_idx % log_every == 0 or last:
-                eta = "?" if rate is None else (
-                    f"{(total - step) * config.steps_per_round / rate / 60:.1f}")
+                left = None if rate is None else (total - step) * config.steps_per_round / rate
                 fmt = functools.partial(_fmt, record)
                 print_fn(
-                    f"[{ALGO}] round {step}/{total} {record['env_steps'] / 1e6:.2f}M steps "
-                    f"{chunk_rate:.0f} steps/s eta {eta} min return {fmt('episode_return')} "
+                    f"[{ALGO}] {progress.bar(step, total)} round {step}/{total} "
+                    f"{record['env_steps'] / 1e6:.2f}M steps {chunk_rate:.0f} steps/s "
+                    f"ETA {progress.eta(left)} return {fmt('episode_return')} "
                     f"success {fmt('success_rate')} entropy {fmt('entropy')} "
                     f"kl {fmt('approx_kl')} epochs {fmt('epochs_run')}"
                     + (f" eval {record['eval/success']:.3f}" if "eval/success" in record else "")
