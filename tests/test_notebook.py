@@ -47,7 +47,7 @@ def test_notebook_runs(tmp_path):
     assert m, out
     assert float(m.group(1)) > 0, "the expert docked in none of the walkthrough's episodes"
     assert re.search(r"TD3BC success rate: [\d.]+%", out), out
-    assert "[td3bc] 300/300" in out and "TD3BC trained: 300 updates" in out
+    assert re.search(r"\[td3bc\] .*300/300", out) and "TD3BC trained: 300 updates" in out
     assert "| expert, noise off |" in out and "| TD3BC (300 updates), noise off |" in out
 
     figures = re.findall(r"figure: (\S+\.png)", out)
