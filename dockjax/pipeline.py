@@ -106,10 +106,15 @@ def _write_json(path: str, obj: Any) -> None:
     os.replace(tmp, path)  # a kill never leaves a half-written marker
 
 
+def dataset_path(config, workdir: str) -> str:
+    """WORKDIR/dataset, unless config.expert.dataset_dir puts the (large) dataset elsewhere."""
+    return config.expert.dataset_dir or os.path.join(workdir, "dataset")
+
+
 def stage_expert(config, env, workdir, log) -> str:
     from dockjax import data, expert_data
 
-    out = os.path.join(workdir, "dataset")
+    out = dataset_path(config, workdir)
     try:
         data.read_metadata(out)
         log(f"[expert] dataset found in {out}: skipped")
@@ -461,7 +466,7 @@ def run(config: ml_collections.ConfigDict, workdir: str, log=print) -> dict:
     env = DockingEnv(config.env)
     out: dict[str, Any] = {}
     timings = {}
-    dataset_dir = os.path.join(workdir, "dataset")
+    dataset_dir = dataset_path(config, workdir)
     policies = {a: os.path.join(workdir, "policies", f"{a}.npz") for a in config.offline.algos}
     if "finetune" in stages or os.path.exists(os.path.join(workdir, "policies", "td3bc_ppo.npz")):
         name = f"{config.finetune.init_from}_ppo"
