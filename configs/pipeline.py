@@ -37,6 +37,8 @@ def get_config():
     c.finetune.ppo = ppo.default_config()  # Table 3: 842 rounds of 40 000 steps
     c.finetune.chunk_rounds = 10  # rounds per jitted chunk between progress lines
     c.finetune.noise = True  # [P §4.3] fine-tune with sensor noise on
+    # [SPEC §8] the ablation: the same run again with this many critic-only rounds first (0: off)
+    c.finetune.warmup_ablation_rounds = 20
 
     # Online baselines of Table 4 [P §4.1], each with the fine-tune run's step budget.
     c.baselines = ml_collections.ConfigDict()

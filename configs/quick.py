@@ -18,6 +18,7 @@ def get_config():
     p.num_envs, p.rollout_steps, p.steps_per_round = 16, 25, 400
     p.rounds, p.update_epochs = 2, 2
     c.finetune.chunk_rounds = 1
+    c.finetune.warmup_ablation_rounds = 1
     b = c.baselines.ppo
     b.num_envs, b.rollout_steps, b.steps_per_round = 16, 25, 400
     b.rounds, b.update_epochs = 2, 2

@@ -4,7 +4,8 @@ that output is already there, so a killed run resumes where it stopped:
     expert    -> WORKDIR/dataset/           (Minari format, eq. 9 statistics beside it)
     offline   -> WORKDIR/offline/ALGO/      (orbax checkpoints, metrics.jsonl)
                  WORKDIR/policies/ALGO.npz  (+ ALGO.json: config, commit, seed, evaluation)
-    finetune  -> WORKDIR/ppo/ (orbax checkpoints, metrics.jsonl), WORKDIR/policies/td3bc_ppo.npz
+    finetune  -> WORKDIR/ppo/ (orbax checkpoints, metrics.jsonl), WORKDIR/policies/td3bc_ppo.npz;
+                 with a critic warm-up ablation also WORKDIR/ppo_warmupN/, td3bc_ppo_warmup.npz
     evaluate  -> WORKDIR/eval.json          (every policy, noise off and on, one jitted sweep each)
     baselines -> WORKDIR/baselines/NAME/ (PPO runs; curricula in stage1/ and stage2/),
                  WORKDIR/policies/NAME.npz for NAME in ppo_scratch, ppo_curriculum, amp_curriculum
@@ -30,6 +31,7 @@ BASELINES = ("ppo_scratch", "ppo_curriculum", "amp_curriculum")
 
 ALGO_TYPE = {"expert": "rule-based", "bc": "offline", "td3bc": "offline", "iql": "offline",
              "td3bc_ppo": "offline-to-online", "iql_ppo": "offline-to-online",
+             "td3bc_ppo_warmup": "offline-to-online", "iql_ppo_warmup": "offline-to-online",
              "ppo_scratch": "online", "ppo_curriculum": "online", "amp_curriculum": "online"}
 
 
@@ -61,6 +63,10 @@ def validate(config: ml_collections.ConfigDict) -> None:
     ppo.validate(config.finetune.ppo)
     if config.finetune.init_from not in OFFLINE_ALGOS:
         raise ValueError(f"config.finetune.init_from = {config.finetune.init_from!r}: one of {OFFLINE_ALGOS}")
+    w = config.finetune.warmup_ablation_rounds
+    if not (isinstance(w, int) and 0 <= w < config.finetune.ppo.rounds):
+        raise ValueError(f"config.finetune.warmup_ablation_rounds = {w!r}: an integer in "
+                         f"[0, finetune.ppo.rounds = {config.finetune.ppo.rounds})")
     if not (isinstance(config.finetune.chunk_rounds, int) and config.finetune.chunk_rounds >= 1):
         raise ValueError(f"config.finetune.chunk_rounds = {config.finetune.chunk_rounds!r}: an integer >= 1")
     b = config.baselines
@@ -186,30 +192,47 @@ def stage_offline(config, env, workdir, dataset_dir, log) -> dict[str, str]:
     return paths
 
 
-def stage_finetune(config, env, workdir, policies: dict[str, str], log) -> str:
+def finetune_runs(config) -> dict[str, int]:
+    """Policy name -> critic warm-up rounds of each fine-tune run: the main one, and with
+    config.finetune.warmup_ablation_rounds > 0 the same run with that much critic warm-up,
+    so the report shows what the warm-up does."""
+    src = config.finetune.init_from
+    runs = {f"{src}_ppo": int(config.finetune.ppo.critic_warmup_rounds)}
+    if config.finetune.warmup_ablation_rounds > 0:
+        runs[f"{src}_ppo_warmup"] = int(config.finetune.warmup_ablation_rounds)
+    return runs
+
+
+def stage_finetune(config, env, workdir, policies: dict[str, str], log) -> dict[str, str]:
     """PPO from the exported offline actor and its normalization [P §3.2]."""
     from dockjax.agents import ppo
 
     src = config.finetune.init_from
-    out = os.path.join(workdir, "policies", f"{src}_ppo.npz")
-    if os.path.exists(out):
-        log(f"[finetune] policy found at {out}: skipped")
-        return out
     if src not in policies or not os.path.exists(policies[src]):
         raise ValueError(f"config.finetune.init_from = {src!r}: no exported policy at "
                          f"{policies.get(src)}; run the offline stage with it first")
     # PPO's actor learns on noisy observations, its critic on clean ones [P §3.2].
     env = env_variant(env, config.finetune.noise)
-    t0 = time.perf_counter()
-    ppo.train(config.finetune.ppo, env, os.path.join(workdir, "ppo"),
-              init_policy_file=policies[src], seed=config.seed,
-              chunk_rounds=config.finetune.chunk_rounds, export_path=out, print_fn=log)
-    meta = {"algo": f"{src}_ppo", "config": config.finetune.ppo.to_dict(), "commit": _commit(),
-            "seed": int(config.seed), "init_from": os.path.abspath(policies[src]),
-            "train_seconds": time.perf_counter() - t0}
-    _write_json(out[:-4] + ".json", meta)
-    log(f"[finetune] exported {out}")
-    return out
+    paths = {}
+    for name, warmup in finetune_runs(config).items():
+        out = os.path.join(workdir, "policies", f"{name}.npz")
+        paths[name] = out
+        if os.path.exists(out):
+            log(f"[finetune] policy found at {out}: skipped")
+            continue
+        cfg = config.finetune.ppo.copy_and_resolve_references()
+        cfg.critic_warmup_rounds = warmup
+        run_dir = os.path.join(workdir, "ppo" if name == f"{src}_ppo" else f"ppo_warmup{warmup}")
+        log(f"[finetune] {name}: {cfg.rounds} rounds, {warmup} of them critic warm-up")
+        t0 = time.perf_counter()
+        ppo.train(cfg, env, run_dir, init_policy_file=policies[src], seed=config.seed,
+                  chunk_rounds=config.finetune.chunk_rounds, export_path=out, print_fn=log)
+        meta = {"algo": name, "config": cfg.to_dict(), "commit": _commit(),
+                "seed": int(config.seed), "init_from": os.path.abspath(policies[src]),
+                "train_seconds": time.perf_counter() - t0}
+        _write_json(out[:-4] + ".json", meta)
+        log(f"[finetune] exported {out}")
+    return paths
 
 
 _VARIANTS: dict = {}
@@ -331,7 +354,8 @@ def stage_evaluate(config, env, workdir, policies: dict[str, str], log) -> dict:
 
 
 DISPLAY = {"expert": "Expert", "bc": "BC", "td3bc": "TD3BC", "iql": "IQL", "td3bc_ppo": "TD3BC+PPO",
-           "iql_ppo": "IQL+PPO", "ppo_scratch": "PPO", "ppo_curriculum": "PPO CL",
+           "iql_ppo": "IQL+PPO", "td3bc_ppo_warmup": "TD3BC+PPO, critic warm-up",
+           "iql_ppo_warmup": "IQL+PPO, critic warm-up", "ppo_scratch": "PPO", "ppo_curriculum": "PPO CL",
            "amp_curriculum": "AMP CL"}  # CL: curriculum learning, the paper's names
 
 
@@ -468,12 +492,9 @@ def run(config: ml_collections.ConfigDict, workdir: str, log=print) -> dict:
     timings = {}
     dataset_dir = dataset_path(config, workdir)
     policies = {a: os.path.join(workdir, "policies", f"{a}.npz") for a in config.offline.algos}
-    if "finetune" in stages or os.path.exists(os.path.join(workdir, "policies", "td3bc_ppo.npz")):
-        name = f"{config.finetune.init_from}_ppo"
-        policies[name] = os.path.join(workdir, "policies", f"{name}.npz")
-    for name in config.baselines.runs:
+    for name in (*finetune_runs(config), *config.baselines.runs):
         path = os.path.join(workdir, "policies", f"{name}.npz")
-        if "baselines" in stages or os.path.exists(path):
+        if os.path.exists(path):  # made by an earlier run; the stages add what they make
             policies[name] = path
     results = None
     for stage in stages:
@@ -481,10 +502,9 @@ def run(config: ml_collections.ConfigDict, workdir: str, log=print) -> dict:
         if stage == "expert":
             dataset_dir = stage_expert(config, env, workdir, log)
         elif stage == "offline":
-            policies = stage_offline(config, env, workdir, dataset_dir, log)
+            policies = {**policies, **stage_offline(config, env, workdir, dataset_dir, log)}
         elif stage == "finetune":
-            name = f"{config.finetune.init_from}_ppo"
-            policies = {**policies, name: stage_finetune(config, env, workdir, policies, log)}
+            policies = {**policies, **stage_finetune(config, env, workdir, policies, log)}
         elif stage == "baselines":
             policies = {**policies, **stage_baselines(config, env, workdir, dataset_dir, log)}
         elif stage == "evaluate":

@@ -23,6 +23,7 @@ def _tiny():
     p = c.finetune.ppo
     p.num_envs, p.rollout_steps, p.steps_per_round, p.rounds, p.update_epochs = 4, 10, 40, 1, 1
     p.actor_hidden_sizes = tuple(c.offline.td3bc.hidden_sizes)
+    c.finetune.warmup_ablation_rounds = 0  # test_finetune_warmup_ablation covers it
     # PPO from scratch with the fine-tune's exact config and env: the same jitted program, so
     # the stage is covered without another compile (test_baselines_wiring covers the rest).
     c.baselines.ppo = p.copy_and_resolve_references()
@@ -125,6 +126,40 @@ def test_baselines_wiring(tmp_path, monkeypatch):
     calls.clear()
     pipeline.stage_baselines(c, DockingEnv(c.env), str(tmp_path), str(ds), lambda _: None)
     assert calls == []
+
+
+def test_finetune_warmup_ablation(tmp_path, monkeypatch):
+    """With the ablation on, the fine-tune runs twice from the same policy, differing only in
+    the critic warm-up, and both rows reach the table."""
+    from dockjax.agents import ppo
+    from dockjax.sim import DockingEnv
+
+    calls = []
+
+    def fake_train(config, env, workdir, init_policy_file=None, export_path=None, **_):
+        calls.append((config.critic_warmup_rounds, config.rounds, init_policy_file, workdir))
+        with open(export_path, "wb") as f:
+            f.write(b"policy")
+
+    monkeypatch.setattr(ppo, "train", fake_train)
+    c = _tiny()
+    c.finetune.ppo.rounds = c.baselines.ppo.rounds = 10
+    c.finetune.warmup_ablation_rounds = 3
+    pipeline.validate(c)
+    os.makedirs(tmp_path / "policies")
+    src = tmp_path / "policies" / "td3bc.npz"
+    src.write_bytes(b"offline")
+    paths = pipeline.stage_finetune(c, DockingEnv(c.env), str(tmp_path), {"td3bc": str(src)},
+                                    lambda _: None)
+    assert sorted(paths) == ["td3bc_ppo", "td3bc_ppo_warmup"]
+    assert [k[:3] for k in calls] == [(0, 10, str(src)), (3, 10, str(src))]
+    assert calls[0][3] != calls[1][3]  # separate run folders, so neither resumes the other
+    meta = json.loads((tmp_path / "policies" / "td3bc_ppo_warmup.json").read_text())
+    assert meta["config"]["critic_warmup_rounds"] == 3
+    assert pipeline.DISPLAY["td3bc_ppo_warmup"] == "TD3BC+PPO, critic warm-up"
+    c.finetune.warmup_ablation_rounds = 10
+    with pytest.raises(ValueError, match="warmup_ablation_rounds"):
+        pipeline.validate(c)
 
 
 @pytest.mark.parametrize("field,value,needle", [

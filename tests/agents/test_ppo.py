@@ -278,7 +278,8 @@ def test_ppo_learns_the_toy_task(reference):
     # At this lr the KL stays under the paper's 0.05: the early stop must not fire.
     assert all(r["epochs_run"] == CFG.update_epochs for r in records)
     assert all(r["actor_trained"] == 1.0 for r in records)
-    assert len(lines) == len(records) and "steps/s" in lines[-1] and "ETA" in lines[-1] and "100%" in lines[-1]
+    assert len(lines) == len(records)
+    assert "steps/s" in lines[-1] and "ETA" in lines[-1] and "100%" in lines[-1]
     # The exported policy is the final mean actor with its normaliser.
     params, nz_file, meta = policy_io.load_policy(os.path.join(workdir, "policy.npz"))
     assert meta["algo"] == "ppo" and meta["rounds"] == CFG.rounds
