@@ -185,7 +185,10 @@ def stage_offline(config, env, workdir, dataset_dir, log) -> dict[str, str]:
         )
         meta = {"algo": algo, "config": config.offline[algo].to_dict(), "commit": _commit(),
                 "seed": int(config.seed), "updates": int(state.step),
-                "dataset": os.path.abspath(dataset_dir), "train_seconds": time.perf_counter() - t0}
+                "dataset": os.path.abspath(dataset_dir),
+                "dataset_episodes": int(len(loaded[2]["episode_lengths"])),
+                "dataset_transitions": int(loaded[0].observations.shape[0]),
+                "train_seconds": time.perf_counter() - t0, "device": jax.devices()[0].device_kind}
         policy_io.save_policy(policy_path, state.actor_params, normalizer, meta)
         _write_json(policy_path[:-4] + ".json", meta)
         log(f"[{algo}] exported {policy_path}")

@@ -46,6 +46,7 @@ def test_pipeline_runs_and_resumes(tmp_path):
         assert (tmp_path / f).exists(), f
     meta = json.loads((tmp_path / "policies/td3bc.json").read_text())
     assert meta["updates"] == 60 and meta["seed"] == 0 and "evaluation" in meta
+    assert meta["dataset_episodes"] == 3 and meta["dataset_transitions"] > 0
     table = (tmp_path / "table4.md").read_text()
     assert "TD3BC" in table and "Expert" in table and "65%" in table and "TD3BC+PPO" in table
     assert "| PPO |" in table.replace("**", "")
