@@ -586,6 +586,14 @@ def _normalizer(stats: dict[str, np.ndarray], prefix: str) -> Normalizer:
     )
 
 
+def read_normalizer(path: str | os.PathLike, *, observation: str = "noisy") -> Normalizer:
+    """The eq. (9) normaliser saved beside a dataset, for its noisy or clean observations,
+    without loading the episodes."""
+    if observation not in OBS_KEYS:
+        raise ValueError(f"observation must be one of {OBS_KEYS}, got {observation!r}")
+    return _normalizer(read_stats(path), "clean_" if observation == "clean" else "")
+
+
 def load_transitions(
     path: str | os.PathLike,
     *,

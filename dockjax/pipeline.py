@@ -215,7 +215,7 @@ def stage_finetune(config, env, workdir, policies: dict[str, str], log) -> dict[
         raise ValueError(f"config.finetune.init_from = {src!r}: no exported policy at "
                          f"{policies.get(src)}; run the offline stage with it first")
     # PPO's actor learns on noisy observations, its critic on clean ones [P §3.2].
-    env = env_variant(env, config.finetune.noise)
+    env = env.variant(noise=bool(config.finetune.noise))
     paths = {}
     for name, warmup in finetune_runs(config).items():
         out = os.path.join(workdir, "policies", f"{name}.npz")
@@ -238,25 +238,6 @@ def stage_finetune(config, env, workdir, policies: dict[str, str], log) -> dict[
     return paths
 
 
-_VARIANTS: dict = {}
-
-
-def env_variant(env, noise: bool, **overrides):
-    """`env` with noise set and `overrides` applied, one object per variant, so that stages
-    running the same variant share it and so share jitted programs (the env is static)."""
-    from dockjax.sim import DockingEnv
-
-    if not overrides and bool(env.config.noise) == bool(noise):
-        return env
-    key = (id(env), bool(noise), tuple(sorted(overrides.items())))
-    if key not in _VARIANTS or _VARIANTS[key][0] is not env:
-        cfg = env.config.copy_and_resolve_references()
-        cfg.noise = bool(noise)
-        cfg.update(overrides)
-        _VARIANTS[key] = (env, DockingEnv(cfg))  # holding env keeps its id from being reused
-    return _VARIANTS[key][1]
-
-
 def stage_baselines(config, env, workdir, dataset_dir, log) -> dict[str, str]:
     """The online baselines of Table 4, each with the fine-tune run's step budget: PPO from
     scratch; PPO with the two-stage curriculum (contact-free flight to the pre-dock pose,
@@ -268,9 +249,9 @@ def stage_baselines(config, env, workdir, dataset_dir, log) -> dict[str, str]:
     paths = {}
     if not b.runs:
         return paths
-    normalizer = data._normalizer(data.read_stats(dataset_dir), "")  # the dataset's eq. (9) stats
-    dock_env = env_variant(env, b.noise)
-    predock_env = env_variant(env, b.noise, task="predock")
+    normalizer = data.read_normalizer(dataset_dir)  # the dataset's eq. (9) statistics
+    dock_env = env.variant(noise=bool(b.noise))
+    predock_env = env.variant(noise=bool(b.noise), task="predock")
     stage1 = int(round(b.ppo.rounds * b.predock_fraction))
     expert = None
     for name in b.runs:

@@ -180,6 +180,17 @@ def test_normalization_stats_match_numpy(traj, written):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_read_normalizer_matches_the_loaded_one(written):
+    _, path = written
+    for obs in ("noisy", "clean"):
+        _, loaded, _ = data.load_transitions(path, observation=obs)
+        alone = data.read_normalizer(path, observation=obs)
+        for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(loaded), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="observation"):
+        data.read_normalizer(path, observation="raw")
+
+
 def test_writer_streams_several_batches(tmp_path):
     rng = np.random.default_rng(1)
     first, second = make_traj(rng), make_traj(rng, [(3, 1, 0), (7, 0, 1)], num_t=7)

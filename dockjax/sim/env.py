@@ -65,6 +65,7 @@ class DockingEnv:
             cfg.update(config)
         env_config.validate(cfg)
         self.config = cfg
+        self._variants: dict[tuple, DockingEnv] = {}
         self.mj_model = model.build_model(cfg)
         self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
         self._data0 = mjx.make_data(self.mjx_model)
@@ -82,6 +83,22 @@ class DockingEnv:
         self._tip_end = jnp.asarray(cfg.tip_end, jnp.float32)
         self._start_low = jnp.asarray(cfg.b_start_low, jnp.float32)
         self._start_high = jnp.asarray(cfg.b_start_high, jnp.float32)
+
+    def variant(self, **fields) -> DockingEnv:
+        """This env with some config fields replaced (e.g. noise=True, task="predock"). Asking
+        twice for the same variant returns the same object, so the two share their jitted
+        programs (an env is a static argument of them)."""
+        unknown = sorted(set(fields) - set(self.config.keys()))
+        if unknown:
+            raise ValueError(f"unknown env config field(s) {unknown}; known: {sorted(self.config)}")
+        changed = tuple(sorted((k, v) for k, v in fields.items() if self.config[k] != v))
+        if not changed:
+            return self
+        if changed not in self._variants:
+            cfg = self.config.copy_and_resolve_references()
+            cfg.update(dict(changed))
+            self._variants[changed] = DockingEnv(cfg)
+        return self._variants[changed]
 
     # Brax's Env properties.
     @property

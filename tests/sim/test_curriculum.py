@@ -69,3 +69,13 @@ def test_bad_task_is_rejected():
         DockingEnv({"task": "land"})
     with pytest.raises(ValueError, match="predock_tolerance"):
         DockingEnv({"predock_tolerance": 0.0})
+
+
+def test_variant_is_one_object_per_setting():
+    env = DockingEnv()
+    pre = env.variant(task="predock", noise=True)
+    assert pre.config.task == "predock" and pre.config.noise and not env.config.noise
+    assert env.variant(noise=True, task="predock") is pre  # shared, so are its compiled programs
+    assert env.variant(task="dock") is env  # nothing changed
+    with pytest.raises(ValueError, match="unknown env config"):
+        env.variant(taks="predock")
