@@ -79,7 +79,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
                          f"config.finetune.ppo.rounds ({config.finetune.ppo.rounds}), the same budget")
     if not 0.0 < b.predock_fraction < 1.0:
         raise ValueError(f"config.baselines.predock_fraction = {b.predock_fraction!r}: must be in (0, 1)")
-    stage1 = int(round(b.ppo.rounds * b.predock_fraction))
+    stage1 = predock_rounds(b)
     if any("curriculum" in r for r in b.runs) and not 1 <= stage1 < b.ppo.rounds:
         raise ValueError(f"config.baselines.predock_fraction = {b.predock_fraction!r} of "
                          f"{b.ppo.rounds} rounds leaves a curriculum stage empty; each needs >= 1 round")
@@ -238,6 +238,11 @@ def stage_finetune(config, env, workdir, policies: dict[str, str], log) -> dict[
     return paths
 
 
+def predock_rounds(baselines) -> int:
+    """Rounds a curriculum spends on the pre-dock stage; the rest of the budget docks."""
+    return int(round(baselines.ppo.rounds * baselines.predock_fraction))
+
+
 def stage_baselines(config, env, workdir, dataset_dir, log) -> dict[str, str]:
     """The online baselines of Table 4, each with the fine-tune run's step budget: PPO from
     scratch; PPO with the two-stage curriculum (contact-free flight to the pre-dock pose,
@@ -252,7 +257,7 @@ def stage_baselines(config, env, workdir, dataset_dir, log) -> dict[str, str]:
     normalizer = data.read_normalizer(dataset_dir)  # the dataset's eq. (9) statistics
     dock_env = env.variant(noise=bool(b.noise))
     predock_env = env.variant(noise=bool(b.noise), task="predock")
-    stage1 = int(round(b.ppo.rounds * b.predock_fraction))
+    stage1 = predock_rounds(b)
     expert = None
     for name in b.runs:
         out = os.path.join(workdir, "policies", f"{name}.npz")
@@ -271,10 +276,11 @@ def stage_baselines(config, env, workdir, dataset_dir, log) -> dict[str, str]:
                                                                     replace=False)
                     obs, nxt = obs[idx], nxt[idx]
                 expert = amp.make_expert(obs, nxt)
-                mean, std = np.asarray(obs).mean(0), np.asarray(obs).std(0) + 1e-6
+            # D sees clean observations in the dataset's own eq. (9) frame, eps included.
+            clean = data.read_normalizer(dataset_dir, observation="clean")
             hook = dict(reward_hook=amp.RewardHook(b.amp),
                         hook_aux=amp.init(b.amp, jax.random.PRNGKey(config.seed + 5), env.observation_size,
-                                          mean, std),
+                                          clean.obs_mean, clean.obs_std + clean.eps),
                         hook_data=expert)
         t0 = time.perf_counter()
         common = dict(seed=config.seed, chunk_rounds=config.finetune.chunk_rounds, print_fn=log, **hook)
