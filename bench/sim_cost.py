@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-from dockjax.sim import DockingEnv
+from dockjax.sim import DockingEnv, parse_overrides
 
 # Peak FP32 (non-tensor-core) FLOP/s and HBM bandwidth from NVIDIA's data sheets (SXM parts).
 CARDS = {"H100 SXM": (67e12, 3.35e12), "H200 SXM": (67e12, 4.8e12)}
@@ -49,14 +49,8 @@ def step_cost(env: DockingEnv, batch: int) -> dict:
 
 
 def parse_variants(spec: str) -> list[tuple[str, dict]]:
-    out = [("default", {})]
-    for item in filter(None, (v.strip() for v in spec.split(";"))):
-        fields = {}
-        for kv in item.split(","):
-            k, v = kv.split("=")
-            fields[k.strip()] = int(v) if v.strip().lstrip("-").isdigit() else float(v)
-        out.append((item, fields))
-    return out
+    items = filter(None, (v.strip() for v in spec.split(";")))
+    return [("default", {})] + [(item, parse_overrides(item)) for item in items]
 
 
 def main() -> None:

@@ -26,7 +26,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout
 
-from dockjax.sim import DockingEnv
+from dockjax.sim import DockingEnv, parse_overrides
 
 
 def docked_states(env: DockingEnv, batch: int):
@@ -143,10 +143,7 @@ def main() -> None:
               f"spread {r['spread']:.1%})", flush=True)
     variants = []
     for spec in [v for v in args.variants.split(";") if v.strip()]:
-        over = {}
-        for kv in spec.split(","):
-            k, v = kv.split("=")
-            over[k.strip()] = type(c[k.strip()])(float(v)) if not isinstance(c[k.strip()], bool) else v
+        over = parse_overrides(spec)
         venv = DockingEnv(ml_collections.ConfigDict(over))
         try:
             r = mjx_rate(venv, args.variant_batch, args.steps, args.reps)

@@ -1,6 +1,6 @@
 """The docking world: MJCF builder, thrust-omega controller, and the MJX env."""
 
-from dockjax.sim.config import default_config, validate
+from dockjax.sim.config import default_config, parse_overrides, validate
 from dockjax.sim.env import ACTION_SIZE, FAILURE_NAMES, OBS_SIZE, DockingEnv, SimState, State
 
 __all__ = [
@@ -11,5 +11,6 @@ __all__ = [
     "SimState",
     "State",
     "default_config",
+    "parse_overrides",
     "validate",
 ]

@@ -1,11 +1,18 @@
-"""Session fixtures: one env, one compile of each scripted flight, shared by all sim tests."""
+"""Session fixtures: one env, one compile of each scripted flight, shared by all sim tests.
+
+DOCKJAX_TEST_ENV="substeps=1,barrel_staves=6" runs the physics tests against a variant of the
+env config, to check whether a cheaper setting still passes them (BENCHMARKS.md).
+"""
+
+import os
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 import pytest
 
-from dockjax.sim import DockingEnv
+from dockjax.sim import DockingEnv, parse_overrides
 
 from .scenarios import closed_loop, open_loop
 
@@ -15,7 +22,8 @@ CLOSED_STEPS = 500
 
 @pytest.fixture(scope="session")
 def env():
-    return DockingEnv()
+    over = parse_overrides(os.environ.get("DOCKJAX_TEST_ENV", ""))
+    return DockingEnv(ml_collections.ConfigDict(over) if over else None)
 
 
 @pytest.fixture(scope="session")

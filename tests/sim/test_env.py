@@ -5,7 +5,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from dockjax.sim import ACTION_SIZE, OBS_SIZE, DockingEnv, SimState, State
+from dockjax.sim import ACTION_SIZE, OBS_SIZE, DockingEnv, SimState, State, parse_overrides
 from dockjax.sim.env import FAIL_CRASH, FAIL_NONFINITE
 
 from .conftest import OPEN_STEPS, row
@@ -144,3 +144,20 @@ def test_sensor_noise_on_actor_obs_only():
 def test_bad_config_raises_before_compile(field, value, needle):
     with pytest.raises(ValueError, match=needle):
         DockingEnv(ml_collections.ConfigDict({field: value}))
+
+
+def test_parse_overrides_casts_to_the_defaults_types():
+    over = parse_overrides("substeps=1, funnel_angle_deg=30,noise=true,task=predock")
+    assert over == {"substeps": 1, "funnel_angle_deg": 30.0, "noise": True, "task": "predock"}
+    assert type(over["substeps"]) is int and type(over["funnel_angle_deg"]) is float
+    assert parse_overrides("") == {}
+
+
+@pytest.mark.parametrize(
+    "spec,needle",
+    [("substeps=1.5", "substeps"), ("bogus=1", "bogus"), ("substeps", "name=value"),
+     ("a_target=1", "a_target")],
+)
+def test_parse_overrides_rejects_bad_items(spec, needle):
+    with pytest.raises(ValueError, match=needle):
+        parse_overrides(spec)
