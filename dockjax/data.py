@@ -49,6 +49,7 @@ DATA_DIR = "data"
 MAIN_FILE = "main_data.hdf5"
 METADATA_FILE = "metadata.json"
 STATS_FILE = "dockjax_stats.npz"
+PARTIAL_FILE = "writer_state.partial.json"  # a resumable, unfinished dataset (removed on close)
 FORMAT_VERSION = 1
 # (name in `infos`, Trajectory field or reward term, dtype); a trailing dim comes from the data.
 INFO_FIELDS = tuple((t, t, np.float32) for t in REWARD_TERMS) + (
@@ -256,6 +257,11 @@ class DatasetWriter:
     Use `append(traj, seeds)` once per rollout batch (batches may differ in T and B), then
     `close()`; `write_minari` is the one-batch shortcut. Statistics are merged per episode, so
     host memory beyond the caller's trajectory is O(one episode).
+
+    After each `append` the file is flushed and the writer's state saved beside it, so that a
+    writer opened with `resume_key=K` on the same path continues a partial dataset started
+    with the same K (and the same format arguments) after the episodes of its last `append`;
+    anything else starts over. `episodes_written` says where it continues.
     """
 
     def __init__(
@@ -271,6 +277,7 @@ class DatasetWriter:
         action_low=None,
         action_high=None,
         overwrite: bool = False,
+        resume_key: Any = None,
     ):
         from minari.dataset.minari_dataset import parse_dataset_id
 
@@ -290,27 +297,99 @@ class DatasetWriter:
         self._action_low = -np.inf if action_low is None else action_low
         self._action_high = np.inf if action_high is None else action_high
         self._compression = compression
-        targets = (self.data_path / METADATA_FILE, self.data_path / MAIN_FILE, self.path / STATS_FILE)
-        existing = [p for p in targets if p.exists()]
-        if existing and not overwrite:
-            raise ValueError(f"{existing[0]}: a dataset (or a partial one) exists; pass overwrite=True")
-        for p in existing:
-            p.unlink()
-        self.data_path.mkdir(parents=True, exist_ok=True)
-        self._file = h5py.File(self.data_path / MAIN_FILE, "w", track_order=True)
         self._num_episodes = 0
         self._lengths: list[int] = []
         self._seeds: list[int] = []
         self._digests: list[str] = []
         self._info_digests: list[str] = []
+        self._successes = 0
         self._moments = {"noisy": _Moments(obs_dim), "clean": _Moments(obs_dim), "act": _Moments(act_dim)}
+        # What a resumed writer must agree on with the one that started the file.
+        self._identity = _jsonable({
+            "resume_key": resume_key, "dataset_id": dataset_id, "env_config": self._env_config,
+            "extra": self._extra, "compression": compression, "obs_dim": obs_dim, "act_dim": act_dim,
+            "action_low": np.broadcast_to(np.asarray(self._action_low, np.float64), (act_dim,)).tolist(),
+            "action_high": np.broadcast_to(np.asarray(self._action_high, np.float64), (act_dim,)).tolist(),
+        })
+        self._file = None
+        if resume_key is not None and self._try_resume():
+            return
+        targets = (self.data_path / METADATA_FILE, self.data_path / MAIN_FILE, self.path / STATS_FILE,
+                   self.path / PARTIAL_FILE)
+        existing = [p for p in targets if p.exists()]
+        if existing and not (overwrite or resume_key is not None):
+            raise ValueError(f"{existing[0]}: a dataset (or a partial one) exists; pass overwrite=True")
+        for p in existing:
+            p.unlink()
+        self.data_path.mkdir(parents=True, exist_ok=True)
+        self._file = h5py.File(self.data_path / MAIN_FILE, "w", track_order=True)
+
+    @property
+    def episodes_written(self) -> int:
+        return self._num_episodes
+
+    @property
+    def seeds(self) -> np.ndarray:
+        return np.asarray(self._seeds, np.int64)
+
+    @property
+    def successes(self) -> int:
+        """Episodes written that reached success at some step."""
+        return self._successes
+
+    def _save_state(self) -> None:
+        self._file.flush()
+        m = {k: {"n": v.n, "mean": v.mean.tolist(), "m2": v.m2.tolist(), "lo": v.lo.tolist(),
+                 "hi": v.hi.tolist()} for k, v in self._moments.items()}
+        state = {"identity": self._identity, "episodes": self._num_episodes, "lengths": self._lengths,
+                 "seeds": self._seeds, "digests": self._digests, "info_digests": self._info_digests,
+                 "successes": self._successes, "moments": m}
+        tmp = self.path / (PARTIAL_FILE + ".tmp")
+        with open(tmp, "w") as f:
+            json.dump(state, f)
+        tmp.replace(self.path / PARTIAL_FILE)  # atomic: a kill leaves the old state or the new
+
+    def _try_resume(self) -> bool:
+        """Reopen a partial dataset written under the same identity; False if there is none."""
+        state_path, main = self.path / PARTIAL_FILE, self.data_path / MAIN_FILE
+        if not (state_path.exists() and main.exists()) or (self.data_path / METADATA_FILE).exists():
+            return False
+        try:
+            with open(state_path) as f:
+                state = json.load(f)
+            if state["identity"] != self._identity:
+                return False
+            n = int(state["episodes"])
+            f = h5py.File(main, "a", track_order=True)
+        except (OSError, ValueError, KeyError):  # unreadable state or file: start over
+            return False
+        # Episodes appended after the last saved state are dropped and will be written again.
+        names = set(f.keys())
+        if any(f"episode_{i}" not in names for i in range(n)):
+            f.close()
+            return False
+        for name in names - {f"episode_{i}" for i in range(n)}:
+            del f[name]
+        self._file = f
+        self._num_episodes = n
+        self._lengths = [int(x) for x in state["lengths"]]
+        self._seeds = [int(x) for x in state["seeds"]]
+        self._digests, self._info_digests = list(state["digests"]), list(state["info_digests"])
+        self._successes = int(state["successes"])
+        for k, v in state["moments"].items():
+            mo = self._moments[k]
+            mo.n = int(v["n"])
+            mo.mean, mo.m2 = np.asarray(v["mean"]), np.asarray(v["m2"])
+            mo.lo, mo.hi = np.asarray(v["lo"]), np.asarray(v["hi"])
+        return True
 
     def __enter__(self) -> DatasetWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is None:
-            self.close()
+            if self._file is not None:  # the body may have closed it already
+                self.close()
         elif self._file:
             self._file.close()  # leave no metadata.json: the partial dataset cannot be loaded
 
@@ -376,7 +455,9 @@ class DatasetWriter:
             self._moments["act"].add(arrays["actions"])
             self._lengths.append(length)
             self._seeds.append(int(seeds[i]))
+            self._successes += int(np.any(t["success"][:length, i] > 0))
             self._num_episodes += 1
+        self._save_state()
 
     def close(self) -> dict[str, Any]:
         """Finish the files; returns the metadata written."""
@@ -447,6 +528,7 @@ class DatasetWriter:
         with open(tmp, "w") as f:
             json.dump(metadata, f)
         tmp.replace(self.data_path / METADATA_FILE)
+        (self.path / PARTIAL_FILE).unlink(missing_ok=True)
         return metadata
 
 

@@ -63,19 +63,32 @@ def generate(
     compression: str | None = "lzf",
     progress=print,
 ) -> dict:
-    """Roll out and write `episodes` expert episodes; returns timings and outcome counts."""
+    """Roll out and write `episodes` expert episodes; returns timings and outcome counts.
+
+    Killed part-way, a second call with the same arguments continues after the last chunk
+    that was written (the episodes are the same: each one's seed fixes it)."""
     if episodes < 1 or chunk < 1:
         raise ValueError(f"episodes = {episodes}, chunk = {chunk}: both must be >= 1")
     seeds = episode_seeds(seed, episodes)
     collect = make_collect(env, expert_config, noise_scale)
     t0 = time.perf_counter()
     roll_s = write_s = 0.0
-    successes = 0
+    # Everything that decides the episodes' contents: a partial dataset made under another
+    # key is started over, not continued.
+    key = {"episodes": episodes, "chunk": chunk, "seed": seed, "noise_scale": noise_scale,
+           "expert_config": expert_config}
     with data.DatasetWriter(out_dir, env_config=env.config.to_dict(), overwrite=True,
-                            compression=compression,
+                            resume_key=key, compression=compression,
                             action_low=np.asarray(env.action_low),
                             action_high=np.asarray(env.action_high)) as writer:
-        starts = list(range(0, episodes, chunk))
+        first = writer.episodes_written
+        if not np.array_equal(writer.seeds, seeds[:first]):
+            raise RuntimeError(f"{out_dir}: the partial dataset's seeds differ from this run's")
+        if first:
+            progress(f"  expert data: resumed after {first}/{episodes} episodes already written")
+        starts = list(range(first, episodes, chunk))
+        if not starts:
+            return _finish(writer, episodes, t0, roll_s, write_s)
 
         def launch(start):
             batch = seeds[start : start + chunk]
@@ -92,17 +105,21 @@ def generate(
                 pending = launch(starts[i + 1])
             keep = min(chunk, episodes - start)
             traj = jax.tree.map(lambda x, k=keep: x[:, :k], traj)
-            successes += int(np.asarray(traj.success).max(0).sum())
             t1 = time.perf_counter()
             writer.append(traj, seeds[start : start + keep])
             write_s += time.perf_counter() - t1
             done = start + keep
             el = time.perf_counter() - t0
+            rate = (done - first) / el
             progress(f"  expert data {bar(done, episodes)} {done}/{episodes} episodes, "
-                     f"{done / el:.1f} episodes/s, ETA {eta(el / done * (episodes - done))}, "
-                     f"success so far {successes / done:.1%}")
-    total = time.perf_counter() - t0
-    return {"episodes": episodes, "successes": successes, "seconds": total,
+                     f"{rate:.1f} episodes/s, ETA {eta((episodes - done) / rate)}, "
+                     f"success so far {writer.successes / done:.1%}")
+        return _finish(writer, episodes, t0, roll_s, write_s)
+
+
+def _finish(writer, episodes, t0, roll_s, write_s) -> dict:
+    writer.close()
+    return {"episodes": episodes, "successes": writer.successes, "seconds": time.perf_counter() - t0,
             "rollout_wait_seconds": roll_s, "write_seconds": write_s}
 
 

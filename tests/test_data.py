@@ -205,6 +205,91 @@ def test_writer_streams_several_batches(tmp_path):
     np.testing.assert_allclose(data.read_stats(path)["obs_std"], all_obs.std(0), rtol=1e-12)
 
 
+def _files_equal(a, b):
+    """Same episodes, metadata (less the size, which HDF5 free-space reuse may change) and stats."""
+    ta, na, ia = data.load_transitions(a)
+    tb, nb, ib = data.load_transitions(b)
+    for x, y in zip(jax.tree.leaves((ta, na)), jax.tree.leaves((tb, nb)), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    np.testing.assert_array_equal(ia["seeds"], ib["seeds"])
+    sa, sb = data.read_stats(a), data.read_stats(b)
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        np.testing.assert_array_equal(np.asarray(sa[k]), np.asarray(sb[k]), err_msg=k)
+    ma, mb = data.read_metadata(a), data.read_metadata(b)
+    ma.pop("dataset_size"), mb.pop("dataset_size")
+    assert ma == mb
+
+
+class _Kill(Exception):
+    pass
+
+
+def test_writer_resumes_a_killed_dataset_exactly(tmp_path):
+    """Killed during its third batch (half of that batch's episodes already in the file), a
+    writer reopened with the same resume key drops the partial batch, continues after the
+    second, and ends with the same dataset as a writer that was never stopped."""
+    rng = np.random.default_rng(3)
+    batches = [make_traj(rng), make_traj(rng, [(3, 1, 0), (7, 0, 1)], num_t=7), make_traj(rng)]
+    seeds = [SEEDS, np.array([5, 6]), SEEDS + 10]
+    whole = tmp_path / "whole"
+    with data.DatasetWriter(whole, compression=None, resume_key="k") as w:
+        for b, sd in zip(batches, seeds, strict=True):
+            w.append(b, sd)
+
+    cut = tmp_path / "cut"
+    real_save = data.DatasetWriter._save_state
+    calls = []
+
+    def save_then_maybe_die(self):
+        calls.append(self.episodes_written)
+        if len(calls) == 3:  # the third batch is in the file, but its state is never saved
+            raise _Kill
+        real_save(self)
+
+    data.DatasetWriter._save_state = save_then_maybe_die
+    try:
+        with pytest.raises(_Kill):
+            with data.DatasetWriter(cut, compression=None, resume_key="k") as w:
+                for b, sd in zip(batches, seeds, strict=True):
+                    w.append(b, sd)
+    finally:
+        data.DatasetWriter._save_state = real_save
+    assert not (cut / data.DATA_DIR / data.METADATA_FILE).exists()  # not loadable half-written
+    with pytest.raises((data.DatasetError, FileNotFoundError, OSError)):
+        data.read_metadata(cut)
+
+    w = data.DatasetWriter(cut, compression=None, resume_key="k")
+    done = w.episodes_written
+    assert done == len(SEEDS) + 2
+    np.testing.assert_array_equal(w.seeds, np.concatenate(seeds[:2]))
+    w.append(batches[2], seeds[2])
+    w.close()
+    assert not (cut / data.PARTIAL_FILE).exists()
+    _files_equal(whole, cut)
+
+
+def test_writer_starts_over_under_another_key(tmp_path):
+    rng = np.random.default_rng(4)
+    first, second = make_traj(rng), make_traj(rng)
+    path = tmp_path / "d"
+    w = data.DatasetWriter(path, compression=None, resume_key={"seed": 0})
+    w.append(first, SEEDS)
+    w._file.close()  # a kill: no close(), the partial state stays
+    for other in ({"seed": 1}, None):
+        w2 = data.DatasetWriter(path, compression=None, resume_key=other, overwrite=True)
+        assert w2.episodes_written == 0
+        w2._file.close()
+    with pytest.raises(ValueError, match="overwrite"):  # no key and no overwrite: refused
+        data.DatasetWriter(path, compression=None)
+    w3 = data.DatasetWriter(path, compression=None, resume_key={"seed": 0})
+    assert w3.episodes_written == 0  # the partial file of {"seed": 0} was replaced above
+    w3.append(second, SEEDS)
+    w3.close()
+    _, _, info = data.load_transitions(path)
+    assert len(info["episode_lengths"]) == len(SEEDS)
+
+
 def test_writer_rejects_inconsistent_trajectories(traj, tmp_path):
     holes = traj.valid.copy()
     holes[2, 0] = False

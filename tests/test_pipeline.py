@@ -4,11 +4,14 @@ import json
 import os
 import sys
 
+import jax
+import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from configs import quick  # noqa: E402
-from dockjax import pipeline  # noqa: E402
+from dockjax import data, pipeline  # noqa: E402
+from dockjax.sim import DockingEnv  # noqa: E402
 
 
 def _tiny():
@@ -180,3 +183,26 @@ def test_bad_config_names_the_field(field, value, needle):
     node[last] = value
     with pytest.raises(ValueError, match=needle.replace(".", r"\.")):
         pipeline.validate(c)
+
+
+def test_expert_stage_killed_between_chunks_resumes_to_the_same_dataset(tmp_path):
+    """The expert stage killed after its first chunk is written continues from there when
+    started again and ends with the dataset of an uninterrupted run."""
+    c = _tiny()
+    env = DockingEnv(c.env)
+    whole = pipeline.stage_expert(c, env, str(tmp_path / "whole"), log=lambda m: None)
+
+    def die_after_first_chunk(msg):
+        if "expert data" in msg:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.stage_expert(c, env, str(tmp_path / "cut"), log=die_after_first_chunk)
+    logs = []
+    cut = pipeline.stage_expert(c, env, str(tmp_path / "cut"), log=logs.append)
+    assert any(f"resumed after {c.expert.chunk}/{c.expert.episodes}" in m for m in logs), logs
+    ta, na, ia = data.load_transitions(whole)
+    tb, nb, ib = data.load_transitions(cut)
+    for x, y in zip(jax.tree.leaves((ta, na)), jax.tree.leaves((tb, nb)), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    np.testing.assert_array_equal(ia["seeds"], ib["seeds"])
