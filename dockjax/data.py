@@ -520,6 +520,7 @@ class DatasetWriter:
                 "infos_alignment": "row t is the outcome of step t (same length as rewards)",
                 "buffer_end": "an episode still running at the end of the rollout is truncated there",
                 "env_config": self._env_config,
+                "generation": self._identity["resume_key"],
             },
         }
         size = sum(p.stat().st_size for p in self.data_path.glob("**/*") if p.is_file()) / 1e6

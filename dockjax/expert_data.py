@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import json
 import time
 
 import jax
@@ -52,6 +53,13 @@ def make_collect(env: DockingEnv, expert_config=None, noise_scale: float | None 
     return sharding.sharded_jit(collect, mesh, batch_argnums=(0,), out_shardings=out_shardings)
 
 
+def generation_key(episodes, chunk, seed, expert_config=None, noise_scale=None) -> dict:
+    """Everything that decides a generated dataset's contents, as JSON (stored in its metadata)."""
+    cfg = expert_config.to_dict() if hasattr(expert_config, "to_dict") else expert_config
+    return json.loads(json.dumps({"episodes": int(episodes), "chunk": int(chunk), "seed": int(seed),
+                                  "noise_scale": noise_scale, "expert_config": cfg}, default=list))
+
+
 def generate(
     env: DockingEnv,
     out_dir: str,
@@ -73,10 +81,8 @@ def generate(
     collect = make_collect(env, expert_config, noise_scale)
     t0 = time.perf_counter()
     roll_s = write_s = 0.0
-    # Everything that decides the episodes' contents: a partial dataset made under another
-    # key is started over, not continued.
-    key = {"episodes": episodes, "chunk": chunk, "seed": seed, "noise_scale": noise_scale,
-           "expert_config": expert_config}
+    # A partial dataset made under another key is started over, not continued.
+    key = generation_key(episodes, chunk, seed, expert_config, noise_scale)
     with data.DatasetWriter(out_dir, env_config=env.config.to_dict(), overwrite=True,
                             resume_key=key, compression=compression,
                             action_low=np.asarray(env.action_low),

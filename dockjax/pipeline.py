@@ -121,17 +121,28 @@ def stage_expert(config, env, workdir, log) -> str:
     from dockjax import data, expert_data
 
     out = dataset_path(config, workdir)
+    chunk = min(config.expert.chunk, config.expert.episodes)
+    noise = 1.0 if config.expert.noise else 0.0
+    want = expert_data.generation_key(config.expert.episodes, chunk, config.seed,
+                                      config.expert.policy, noise)
     try:
-        data.read_metadata(out)
+        meta = data.read_metadata(out)
+    except (data.DatasetError, FileNotFoundError, OSError):
+        meta = None
+    if meta is not None:
+        have = meta.get("dockjax", {}).get("generation")
+        if have is not None and have != want:
+            diff = sorted(k for k in want if have.get(k) != want[k])
+            raise ValueError(
+                f"{out} holds a dataset generated with other settings ({', '.join(diff)}: "
+                f"{[have.get(k) for k in diff]} there, {[want[k] for k in diff]} in this config); "
+                "remove it or set config.expert.dataset_dir to another folder")
         log(f"[expert] dataset found in {out}: skipped")
         return out
-    except (data.DatasetError, FileNotFoundError, OSError):
-        pass
     log(f"[expert] {config.expert.episodes} episodes -> {out}")
     res = expert_data.generate(
-        env, out, config.expert.episodes, min(config.expert.chunk, config.expert.episodes),
-        seed=config.seed, expert_config=config.expert.policy,
-        noise_scale=1.0 if config.expert.noise else 0.0,
+        env, out, config.expert.episodes, chunk,
+        seed=config.seed, expert_config=config.expert.policy, noise_scale=noise,
         compression=None if config.expert.compression == "none" else config.expert.compression,
         progress=log,
     )

@@ -1,18 +1,43 @@
 #!/bin/bash
-# One device visit: the simulator benchmark, then a reduced-budget pipeline run straight into
-# $OUT/run (so a cut-off run still returns what it finished; the dataset stays in /tmp).
+# Device visits, in two short parts: starts are slow and long commands are often taken back,
+# so each part fits one call and writes into $OUT as it goes (a cut-off call still returns
+# what it finished).
+#   bash scripts/gpu_visit.sh bench      # ~4 min: expert data, PPO, offline and simulator benches
+#   bash scripts/gpu_visit.sh pipeline   # ~8 min: a reduced pipeline into $OUT/run
 # Sizes can be shrunk for a CPU smoke run, e.g.
-#   OUT=/tmp/o SIMARGS="--batches 8 --steps 5 --reps 1 --cpu-batch 8 --cpu-steps 5" EPISODES=4 \
-#   UPD=40 ROUNDS=2 EVAL=4 HEAT=2 BUDGET=3000 bash scripts/gpu_visit.sh
-nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/gpu.txt; nproc >> $OUT/gpu.txt
+#   OUT=/tmp/o EPISODES=4 CHUNK=4 UPD=40 ROUNDS=2 EVAL=4 HEAT=2 BUDGET=3000 \
+#   SIMARGS="--batches 8 --steps 5 --reps 1 --skip-cpu" PPOARGS="--rounds 1 --reps 1 --num-envs 8" \
+#   OFFARGS="--size 2000 --chunk 5 --reps 1 --seeds 1" bash scripts/gpu_visit.sh bench
+nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/gpu.txt 2>/dev/null; nproc >> $OUT/gpu.txt
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 T0=$(date +%s); el() { echo $(( $(date +%s)-T0 )); }
-timeout 100 python bench/sim_throughput.py ${SIMARGS:---batches 8192,65536 --steps 100 --reps 2 --cpu-batch 2048 --cpu-steps 100} --json $OUT/sim.json > $OUT/sim.log 2>&1; echo "sim rc $? at $(el) s"
-grep -v "^{" $OUT/sim.log | tail -8
-timeout $(( ${BUDGET:-470} - $(el) )) python train.py --workdir=$OUT/run --config.expert.dataset_dir=/tmp/ds \
-  --config.stages=expert,offline,finetune,evaluate,report \
-  --config.offline.algos=td3bc --config.offline.updates=${UPD:-200000} --config.offline.chunk_updates=20000 \
-  --config.offline.eval_every=5 --config.finetune.warmup_ablation_rounds=0 --config.finetune.ppo.rounds=${ROUNDS:-200} --config.report.heatmap_episodes=${HEAT:-100} \
-  --config.expert.episodes=${EPISODES:-5000} --config.eval.episodes=${EVAL:-1000} \
-  > $OUT/train.log 2>&1; echo "train rc $? at $(el) s"; du -sh /tmp/ds
-find $OUT/run -name "*.tmp" -delete; grep -v "^\s*$" $OUT/train.log | grep -v warp | tail -45
+show() { grep -v warp "$1" | grep -v "^{" | grep -v "^\s*$" | tail -${2:-14}; }
+case "$1" in
+bench)
+  timeout 120 python bench/expert_data.py --episodes ${EPISODES:-5000} --chunk ${CHUNK:-1000} \
+    --eval ${EVAL:-1000} --out /tmp/ds_bench --json $OUT/expert.json > $OUT/expert.log 2>&1
+  echo "expert rc $? at $(el) s"; show $OUT/expert.log
+  timeout 80 python bench/ppo.py ${PPOARGS:---rounds 10 --reps 2} --json $OUT/ppo.json > $OUT/ppo.log 2>&1
+  echo "ppo rc $? at $(el) s"; show $OUT/ppo.log 10
+  timeout 70 python bench/offline.py ${OFFARGS:---algos td3bc,iql --seeds 1 --reps 2} --json $OUT/off.json \
+    > $OUT/off.log 2>&1
+  echo "offline rc $? at $(el) s"; show $OUT/off.log 10
+  timeout $(( ${BUDGET:-330} - $(el) )) python bench/sim_throughput.py \
+    ${SIMARGS:---batches 131072 --steps 100 --reps 2 --skip-cpu --variants barrel_staves=6} \
+    --json $OUT/sim.json > $OUT/sim.log 2>&1
+  echo "sim rc $? at $(el) s"; show $OUT/sim.log 8
+  ;;
+pipeline)
+  timeout $(( ${BUDGET:-500} - $(el) )) python train.py --config=configs/pipeline_alpha025.py \
+    --workdir=$OUT/run --config.expert.dataset_dir=/tmp/ds \
+    --config.stages=expert,offline,finetune,evaluate,report \
+    --config.offline.algos=td3bc --config.offline.updates=${UPD:-200000} --config.offline.chunk_updates=20000 \
+    --config.offline.eval_every=5 --config.finetune.warmup_ablation_rounds=0 \
+    --config.finetune.ppo.rounds=${ROUNDS:-200} --config.report.heatmap_episodes=${HEAT:-100} \
+    --config.expert.episodes=${EPISODES:-5000} --config.expert.chunk=${CHUNK:-1000} \
+    --config.eval.episodes=${EVAL:-1000} > $OUT/train.log 2>&1
+  echo "train rc $? at $(el) s"; du -sh /tmp/ds
+  find $OUT/run -name "*.tmp" -delete; show $OUT/train.log 45
+  ;;
+*) echo "usage: gpu_visit.sh bench|pipeline"; exit 2 ;;
+esac

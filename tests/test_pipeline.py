@@ -206,3 +206,9 @@ def test_expert_stage_killed_between_chunks_resumes_to_the_same_dataset(tmp_path
     for x, y in zip(jax.tree.leaves((ta, na)), jax.tree.leaves((tb, nb)), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     np.testing.assert_array_equal(ia["seeds"], ib["seeds"])
+
+    # A dataset made under other settings is not silently reused.
+    other = _tiny()
+    other.expert.episodes = 4
+    with pytest.raises(ValueError, match="episodes"):
+        pipeline.stage_expert(other, env, str(tmp_path / "whole"), log=lambda m: None)
