@@ -685,6 +685,7 @@ def load_transitions(
     act_dim: int = ACT_DIM,
     verify: bool = True,
     with_infos: bool = False,
+    keep: tuple[str, ...] | None = None,
 ) -> tuple[Transitions, Normalizer, dict[str, Any]]:
     """Flat host (numpy) transitions of every episode, the eq. (9) normaliser, and extras.
 
@@ -694,10 +695,15 @@ def load_transitions(
     `next_observations`, `seeds`, `episode_lengths`, `episode_starts`, `action_min`,
     `action_max`, `normalizers` (per key), `metadata`, and with `with_infos` the flat per-step
     `infos`. `verify` checks every episode read (core arrays; infos too with `with_infos`) against the
-    sha256 digests saved at write time.
+    sha256 digests saved at write time. `keep` names the observation kinds held in memory
+    (default both); `("noisy",)` halves the host memory of a load that needs only the policy's
+    input, and leaves the clean keys out of the info dict.
     """
     if observation not in OBS_KEYS:
         raise ValueError(f"observation must be one of {OBS_KEYS}, got {observation!r}")
+    keep = tuple(OBS_KEYS) if keep is None else tuple(keep)
+    if observation not in keep or not set(keep) <= set(OBS_KEYS):
+        raise ValueError(f"keep = {keep!r}: must be a subset of {OBS_KEYS} holding {observation!r}")
     root, data = _resolve(path)
     meta = read_metadata(root)
     meta_file = data / METADATA_FILE
@@ -726,8 +732,8 @@ def load_transitions(
     main = data / MAIN_FILE
     if not main.is_file():
         raise DatasetError(f"{main}: missing HDF5 data file")
-    obs = {k: np.empty((n, obs_dim), np.float32) for k in OBS_KEYS}
-    next_obs = {k: np.empty((n, obs_dim), np.float32) for k in OBS_KEYS}
+    obs = {k: np.empty((n, obs_dim), np.float32) for k in keep}
+    next_obs = {k: np.empty((n, obs_dim), np.float32) for k in keep}
     actions = np.empty((n, act_dim), np.float32)
     rewards = np.empty((n,), np.float32)
     terminated = np.empty((n,), np.float32)
@@ -781,7 +787,7 @@ def load_transitions(
                             "corrupt)"
                         )
             s, e = starts[i], starts[i] + length
-            for k in OBS_KEYS:
+            for k in keep:
                 o = arrays[f"observations/{k}"]
                 obs[k][s:e] = o[:-1]
                 next_obs[k][s:e] = o[1:]
@@ -809,8 +815,8 @@ def load_transitions(
     offline_data.check(transitions, obs_dim=obs_dim, act_dim=act_dim)
     normalizers = {"noisy": _normalizer(stats, ""), "clean": _normalizer(stats, "clean_")}
     info = {
-        "clean_observations": obs["clean"],
-        "next_clean_observations": next_obs["clean"],
+        **({"clean_observations": obs["clean"], "next_clean_observations": next_obs["clean"]}
+           if "clean" in keep else {}),
         "observations": obs,
         "next_observations": next_obs,
         "seeds": seeds,

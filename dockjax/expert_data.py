@@ -114,6 +114,7 @@ def generate(
             t1 = time.perf_counter()
             writer.append(traj, seeds[start : start + keep])
             write_s += time.perf_counter() - t1
+            del traj  # before the next chunk comes to the host: one chunk in host memory at a time
             done = start + keep
             el = time.perf_counter() - t0
             rate = (done - first) / el

@@ -179,7 +179,8 @@ def stage_offline(config, env, workdir, dataset_dir, log) -> dict[str, str]:
             continue
         if loaded is None:
             t0 = time.perf_counter()
-            loaded = data.load_transitions(dataset_dir, observation="noisy")
+            # Only the policy's (noisy) input: half the host memory of loading both kinds.
+            loaded = data.load_transitions(dataset_dir, observation="noisy", keep=("noisy",))
             log(f"[offline] dataset loaded: {loaded[0].observations.shape[0]:,} transitions in "
                 f"{time.perf_counter() - t0:.1f} s")
         transitions, normalizer, _ = loaded
@@ -280,7 +281,7 @@ def stage_baselines(config, env, workdir, dataset_dir, log) -> dict[str, str]:
         hook = {}
         if name.startswith("amp"):
             if expert is None:
-                _, _, info = data.load_transitions(dataset_dir, observation="clean")
+                _, _, info = data.load_transitions(dataset_dir, observation="clean", keep=("clean",))
                 obs, nxt = info["clean_observations"], info["next_clean_observations"]
                 if len(obs) > b.amp_max_transitions:  # a uniform subsample bounds device memory
                     idx = np.random.default_rng(config.seed).choice(len(obs), b.amp_max_transitions,

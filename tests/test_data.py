@@ -191,6 +191,21 @@ def test_read_normalizer_matches_the_loaded_one(written):
         data.read_normalizer(path, observation="raw")
 
 
+def test_load_keeps_only_the_observation_kind_asked_for(written):
+    _, written = written
+    full, _, info = data.load_transitions(written, observation="noisy")
+    half, norm, info_half = data.load_transitions(written, observation="noisy", keep=("noisy",))
+    for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(half), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert "clean_observations" not in info_half and set(info_half["observations"]) == {"noisy"}
+    want = info["normalizers"]["noisy"].obs_mean
+    np.testing.assert_array_equal(np.asarray(norm.obs_mean), np.asarray(want))
+    _, _, clean = data.load_transitions(written, observation="clean", keep=("clean",))
+    np.testing.assert_array_equal(clean["clean_observations"], info["clean_observations"])
+    with pytest.raises(ValueError, match="keep"):
+        data.load_transitions(written, observation="clean", keep=("noisy",))
+
+
 def test_writer_streams_several_batches(tmp_path):
     rng = np.random.default_rng(1)
     first, second = make_traj(rng), make_traj(rng, [(3, 1, 0), (7, 0, 1)], num_t=7)
