@@ -58,10 +58,8 @@ def main() -> None:
     res["disk_gb"] = _du(out) / 1e9
     res["rss_after_write_gb"] = _rss_gb()
     t0 = time.perf_counter()
-    # What the offline stage loads: the flat noisy transitions and their normaliser.
-    tr, norm, _ = data.load_transitions(out, observation="noisy", keep=("noisy",))
-    ds = data.to_device((tr, norm))
-    del tr
+    # What the offline stage loads: the flat noisy transitions and their normaliser, streamed.
+    ds = data.load_transitions_to_device(out, observation="noisy")
     jax.block_until_ready(ds[0].observations)
     res["load_s"] = time.perf_counter() - t0
     res["steps"] = int(ds[0].observations.shape[0])

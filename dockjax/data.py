@@ -677,33 +677,8 @@ def read_normalizer(path: str | os.PathLike, *, observation: str = "noisy") -> N
     return _normalizer(read_stats(path), "clean_" if observation == "clean" else "")
 
 
-def load_transitions(
-    path: str | os.PathLike,
-    *,
-    observation: str = "noisy",
-    obs_dim: int = OBS_DIM,
-    act_dim: int = ACT_DIM,
-    verify: bool = True,
-    with_infos: bool = False,
-    keep: tuple[str, ...] | None = None,
-) -> tuple[Transitions, Normalizer, dict[str, Any]]:
-    """Flat host (numpy) transitions of every episode, the eq. (9) normaliser, and extras.
-
-    `observation` ("noisy" or "clean") picks what goes into `Transitions.observations` and which
-    observation statistics the returned normaliser carries. The info dict holds
-    `clean_observations`, `next_clean_observations`, both keys under `observations` /
-    `next_observations`, `seeds`, `episode_lengths`, `episode_starts`, `action_min`,
-    `action_max`, `normalizers` (per key), `metadata`, and with `with_infos` the flat per-step
-    `infos`. `verify` checks every episode read (core arrays; infos too with `with_infos`) against the
-    sha256 digests saved at write time. `keep` names the observation kinds held in memory
-    (default both); `("noisy",)` halves the host memory of a load that needs only the policy's
-    input, and leaves the clean keys out of the info dict.
-    """
-    if observation not in OBS_KEYS:
-        raise ValueError(f"observation must be one of {OBS_KEYS}, got {observation!r}")
-    keep = tuple(OBS_KEYS) if keep is None else tuple(keep)
-    if observation not in keep or not set(keep) <= set(OBS_KEYS):
-        raise ValueError(f"keep = {keep!r}: must be a subset of {OBS_KEYS} holding {observation!r}")
+def _open_checked(path, obs_dim, act_dim):
+    """Metadata and stats of a dataset, cross-checked; (root, main file, meta, meta file, stats)."""
     root, data = _resolve(path)
     meta = read_metadata(root)
     meta_file = data / METADATA_FILE
@@ -728,20 +703,16 @@ def load_transitions(
         raise DatasetError(
             f"{stats_file}: episode_lengths sum to {int(lengths.sum())}, metadata total_steps is {n}"
         )
-
     main = data / MAIN_FILE
     if not main.is_file():
         raise DatasetError(f"{main}: missing HDF5 data file")
-    obs = {k: np.empty((n, obs_dim), np.float32) for k in keep}
-    next_obs = {k: np.empty((n, obs_dim), np.float32) for k in keep}
-    actions = np.empty((n, act_dim), np.float32)
-    rewards = np.empty((n,), np.float32)
-    terminated = np.empty((n,), np.float32)
-    truncated = np.empty((n,), np.float32)
-    infos: dict[str, np.ndarray] = {}
-    seeds = np.empty((num_ep,), np.int64)
-    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    return root, main, meta, meta_file, stats
 
+
+def _checked_episodes(main, meta_file, stats, stats_file, obs_dim, act_dim, verify, with_infos):
+    """Yield (index, seed, arrays) of each episode in order, every shape and digest checked."""
+    lengths = stats["episode_lengths"]
+    num_ep = len(lengths)
     try:
         f = h5py.File(main, "r")
     except OSError as e:
@@ -757,7 +728,7 @@ def load_transitions(
             try:
                 g = f[f"episode_{i}"]
                 length = int(g.attrs["total_steps"])
-                seeds[i] = int(g.attrs["seed"])
+                seed = int(g.attrs["seed"])
                 keys = _CORE_KEYS + (tuple(f"infos/{n_}" for n_, _, _ in INFO_FIELDS) if with_infos else ())
                 arrays = {k: _read(g.id, k) for k in keys}
             except KeyError as e:
@@ -786,23 +757,75 @@ def load_transitions(
                             f"{where}: content checksum mismatch with {stats_file} ({field}; data altered or "
                             "corrupt)"
                         )
-            s, e = starts[i], starts[i] + length
-            for k in keep:
-                o = arrays[f"observations/{k}"]
-                obs[k][s:e] = o[:-1]
-                next_obs[k][s:e] = o[1:]
-            actions[s:e] = arrays["actions"]
-            rewards[s:e] = arrays["rewards"]
-            terminated[s:e] = arrays["terminations"]
-            truncated[s:e] = arrays["truncations"]
-            if with_infos:
-                for name, _, _ in INFO_FIELDS:
-                    a = arrays[f"infos/{name}"]
-                    if name not in infos:
-                        infos[name] = np.empty((n, *a.shape[1:]), a.dtype)
-                    infos[name][s:e] = a
+            yield i, seed, arrays
+
+
+def _keep(observation, keep):
+    if observation not in OBS_KEYS:
+        raise ValueError(f"observation must be one of {OBS_KEYS}, got {observation!r}")
+    keep = tuple(OBS_KEYS) if keep is None else tuple(keep)
+    if observation not in keep or not set(keep) <= set(OBS_KEYS):
+        raise ValueError(f"keep = {keep!r}: must be a subset of {OBS_KEYS} holding {observation!r}")
+    return keep
+
+
+def load_transitions(
+    path: str | os.PathLike,
+    *,
+    observation: str = "noisy",
+    obs_dim: int = OBS_DIM,
+    act_dim: int = ACT_DIM,
+    verify: bool = True,
+    with_infos: bool = False,
+    keep: tuple[str, ...] | None = None,
+) -> tuple[Transitions, Normalizer, dict[str, Any]]:
+    """Flat host (numpy) transitions of every episode, the eq. (9) normaliser, and extras.
+
+    `observation` ("noisy" or "clean") picks what goes into `Transitions.observations` and which
+    observation statistics the returned normaliser carries. The info dict holds
+    `clean_observations`, `next_clean_observations`, both keys under `observations` /
+    `next_observations`, `seeds`, `episode_lengths`, `episode_starts`, `action_min`,
+    `action_max`, `normalizers` (per key), `metadata`, and with `with_infos` the flat per-step
+    `infos`. `verify` checks every episode read (core arrays; infos too with `with_infos`) against the
+    sha256 digests saved at write time. `keep` names the observation kinds held in memory
+    (default both); `("noisy",)` halves the host memory of a load that needs only the policy's
+    input, and leaves the clean keys out of the info dict. `load_transitions_to_device` holds
+    far less on the host.
+    """
+    keep = _keep(observation, keep)
+    root, main, meta, meta_file, stats = _open_checked(path, obs_dim, act_dim)
+    lengths = stats["episode_lengths"]
+    num_ep, n = len(lengths), int(lengths.sum())
+    obs = {k: np.empty((n, obs_dim), np.float32) for k in keep}
+    next_obs = {k: np.empty((n, obs_dim), np.float32) for k in keep}
+    actions = np.empty((n, act_dim), np.float32)
+    rewards = np.empty((n,), np.float32)
+    terminated = np.empty((n,), np.float32)
+    truncated = np.empty((n,), np.float32)
+    infos: dict[str, np.ndarray] = {}
+    seeds = np.empty((num_ep,), np.int64)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    episodes = _checked_episodes(main, meta_file, stats, root / STATS_FILE, obs_dim, act_dim,
+                                 verify, with_infos)
+    for i, seed, arrays in episodes:
+        seeds[i] = seed
+        s, e = starts[i], starts[i] + lengths[i]
+        for k in keep:
+            o = arrays[f"observations/{k}"]
+            obs[k][s:e] = o[:-1]
+            next_obs[k][s:e] = o[1:]
+        actions[s:e] = arrays["actions"]
+        rewards[s:e] = arrays["rewards"]
+        terminated[s:e] = arrays["terminations"]
+        truncated[s:e] = arrays["truncations"]
+        if with_infos:
+            for name, _, _ in INFO_FIELDS:
+                a = arrays[f"infos/{name}"]
+                if name not in infos:
+                    infos[name] = np.empty((n, *a.shape[1:]), a.dtype)
+                infos[name][s:e] = a
     if not np.array_equal(seeds, stats["seeds"]):
-        raise DatasetError(f"{main}: episode seeds disagree with {stats_file}")
+        raise DatasetError(f"{main}: episode seeds disagree with {root / STATS_FILE}")
 
     transitions = Transitions(
         observations=obs[observation],
@@ -831,6 +854,73 @@ def load_transitions(
     if with_infos:
         info["infos"] = infos
     return transitions, normalizers[observation], info
+
+
+def load_transitions_to_device(
+    path: str | os.PathLike,
+    *,
+    observation: str = "noisy",
+    device: jax.Device | None = None,
+    block_steps: int = 1 << 18,
+    obs_dim: int = OBS_DIM,
+    act_dim: int = ACT_DIM,
+    verify: bool = True,
+) -> tuple[Transitions, Normalizer, dict[str, Any]]:
+    """`load_transitions` straight onto the device, a block of `block_steps` rows at a time, so
+    that host memory stays O(block) instead of O(dataset); the same checks, the same values.
+    The info dict holds `seeds`, `episode_lengths`, `episode_starts`, `action_min`,
+    `action_max`, `metadata`, `path`."""
+    if not (isinstance(block_steps, int) and block_steps >= 1):
+        raise ValueError(f"block_steps = {block_steps!r}: must be an integer >= 1")
+    _keep(observation, None)
+    root, main, meta, meta_file, stats = _open_checked(path, obs_dim, act_dim)
+    lengths = stats["episode_lengths"]
+    fields = {"observations": (obs_dim,), "actions": (act_dim,), "rewards": (),
+              "next_observations": (obs_dim,), "terminated": (), "truncated": ()}
+    source = {"actions": "actions", "rewards": "rewards", "terminated": "terminations",
+              "truncated": "truncations"}
+    def new_block():
+        return {k: np.empty((block_steps, *shape), np.float32) for k, shape in fields.items()}
+
+    block, parts, fill = new_block(), {k: [] for k in fields}, 0
+
+    def flush():
+        # A fresh host block after each transfer: on a CPU device_put may alias its input, and
+        # elsewhere the transfer may still be reading it.
+        nonlocal block, fill
+        for k in fields:
+            parts[k].append(jax.device_put(block[k][:fill], device))
+        block, fill = new_block(), 0
+
+    seeds = np.empty((len(lengths),), np.int64)
+    episodes = _checked_episodes(main, meta_file, stats, root / STATS_FILE, obs_dim, act_dim,
+                                 verify, False)
+    for i, seed, arrays in episodes:
+        seeds[i] = seed
+        o = arrays[f"observations/{observation}"]
+        rows = {"observations": o[:-1], "next_observations": o[1:],
+                **{k: arrays[v] for k, v in source.items()}}
+        done, length = 0, int(lengths[i])
+        while done < length:  # an episode may straddle two blocks
+            take = min(length - done, block_steps - fill)
+            for k in fields:
+                block[k][fill : fill + take] = rows[k][done : done + take]
+            fill, done = fill + take, done + take
+            if fill == block_steps:
+                flush()
+    if fill:
+        flush()
+    if not np.array_equal(seeds, stats["seeds"]):
+        raise DatasetError(f"{main}: episode seeds disagree with {root / STATS_FILE}")
+    joined = {k: v[0] if len(v) == 1 else jnp.concatenate(v) for k, v in parts.items()}
+    transitions = Transitions(**joined)
+    offline_data.check(transitions, obs_dim=obs_dim, act_dim=act_dim)
+    normalizer = _normalizer(stats, "" if observation == "noisy" else "clean_")
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    info = {"seeds": seeds, "episode_lengths": lengths.astype(np.int64), "episode_starts": starts,
+            "action_min": stats["act_min"].astype(np.float32),
+            "action_max": stats["act_max"].astype(np.float32), "metadata": meta, "path": root}
+    return transitions, jax.device_put(normalizer, device), info
 
 
 def load_offline_dataset(path: str | os.PathLike, **kwargs) -> OfflineDataset:

@@ -179,8 +179,9 @@ def stage_offline(config, env, workdir, dataset_dir, log) -> dict[str, str]:
             continue
         if loaded is None:
             t0 = time.perf_counter()
-            # Only the policy's (noisy) input: half the host memory of loading both kinds.
-            loaded = data.load_transitions(dataset_dir, observation="noisy", keep=("noisy",))
+            # Only the policy's (noisy) input, streamed to the device in blocks: host memory
+            # stays small however large the dataset (issue 3's bar: under 2x its size).
+            loaded = data.load_transitions_to_device(dataset_dir, observation="noisy")
             log(f"[offline] dataset loaded: {loaded[0].observations.shape[0]:,} transitions in "
                 f"{time.perf_counter() - t0:.1f} s")
         transitions, normalizer, _ = loaded

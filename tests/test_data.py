@@ -396,3 +396,26 @@ def test_corruption_is_reported(copy, corrupt, kwargs, match):
     with pytest.raises(data.DatasetError, match=match) as err:
         data.load_transitions(copy, **kwargs)
     assert str(copy) in str(err.value)
+    if "with_infos" not in kwargs:  # the device loader runs the same checks
+        with pytest.raises(data.DatasetError, match=match):
+            data.load_transitions_to_device(copy, block_steps=4, **kwargs)
+
+
+@pytest.mark.parametrize("block_steps", [1, 4, 7, 10_000])
+@pytest.mark.parametrize("observation", ["noisy", "clean"])
+def test_device_loader_equals_the_host_loader(written, observation, block_steps):
+    """Blocks of any size, episodes straddling them: the same transitions, normaliser, seeds."""
+    _, path = written
+    host, hnorm, hinfo = data.load_transitions(path, observation=observation)
+    dev, dnorm, dinfo = data.load_transitions_to_device(path, observation=observation,
+                                                        block_steps=block_steps)
+    assert isinstance(dev.observations, jax.Array)
+    for a, b in zip(jax.tree.leaves((host, hnorm)), jax.tree.leaves((dev, dnorm)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for k in ("seeds", "episode_lengths", "episode_starts", "action_min", "action_max"):
+        np.testing.assert_array_equal(hinfo[k], dinfo[k])
+
+
+def test_device_loader_rejects_a_bad_block(written):
+    with pytest.raises(ValueError, match="block_steps"):
+        data.load_transitions_to_device(written[1], block_steps=0)
