@@ -40,6 +40,11 @@ class State:
     info: dict[str, Any] = struct.field(default_factory=dict)
 
 
+# mjx.Data fields that are state, not derived from it in mjx.step (qacc_warmstart seeds the
+# solver; the other inputs, ctrl included, are set before each step).
+_STATE_FIELDS = ("qpos", "qvel", "act", "qacc_warmstart", "time")
+
+
 @struct.dataclass
 class SimState:
     data: mjx.Data
@@ -215,7 +220,10 @@ class DockingEnv:
 
         state_ok = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
         # A blown-up state never reaches an observation: keep the last good one, end there.
-        data = jax.tree.map(lambda new, old: jnp.where(state_ok, new, old), data, ps.data)
+        # Only the fields that carry state are restored (the rest is recomputed from them by
+        # the next mjx.step): selecting the whole mjx.Data moved 47 KB per env-step.
+        data = data.replace(**{f: jnp.where(state_ok, getattr(data, f), getattr(ps.data, f))
+                               for f in _STATE_FIELDS})
         ctrl = jax.tree.map(lambda new, old: jnp.where(state_ok, new, old), ctrl, ps.ctrl)
 
         kin = self._kinematics(data.qpos, data.qvel)

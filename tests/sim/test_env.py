@@ -161,3 +161,19 @@ def test_parse_overrides_casts_to_the_defaults_types():
 def test_parse_overrides_rejects_bad_items(spec, needle):
     with pytest.raises(ValueError, match=needle):
         parse_overrides(spec)
+
+
+def test_blown_up_physics_keeps_the_last_good_state(env):
+    """A step whose physics turns non-finite ends the episode as non-finite, restores the
+    state fields from before the step and gives finite observations."""
+    s = jax.jit(env.reset)(jax.random.PRNGKey(3))
+    data = s.pipeline_state.data
+    wild = data.replace(qvel=data.qvel.at[0].set(3e38).at[4].set(-3e38))
+    s = s.replace(pipeline_state=s.pipeline_state.replace(data=wild))
+    out = jax.jit(env.step)(s, jnp.zeros(ACTION_SIZE))
+    assert int(out.done) == 1 and int(out.info["failure"]) == FAIL_NONFINITE
+    for f in ("qpos", "qvel", "act", "qacc_warmstart", "time"):
+        np.testing.assert_array_equal(np.asarray(getattr(out.pipeline_state.data, f)),
+                                      np.asarray(getattr(wild, f)), err_msg=f)
+    assert np.isfinite(np.asarray(out.obs)).all() and np.isfinite(np.asarray(out.info["clean_obs"])).all()
+    assert np.isfinite(float(out.reward))
