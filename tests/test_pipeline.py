@@ -24,7 +24,9 @@ def _tiny():
     c.offline.td3bc.batch_size = 64
     p = c.finetune.ppo
     p = c.finetune.ppo
-    p.num_envs, p.rollout_steps, p.steps_per_round, p.rounds, p.update_epochs = 4, 10, 40, 1, 1
+    # Two rounds, one per chunk: a kill between them resumes from a checkpoint.
+    p.num_envs, p.rollout_steps, p.steps_per_round, p.rounds, p.update_epochs = 4, 10, 40, 2, 1
+    c.finetune.chunk_rounds = 1
     p.actor_hidden_sizes = tuple(c.offline.td3bc.hidden_sizes)
     c.finetune.warmup_ablation_rounds = 0  # test_finetune_warmup_ablation covers it
     # PPO from scratch with the fine-tune's exact config and env: the same jitted program, so
@@ -37,9 +39,67 @@ def _tiny():
     return c
 
 
-def test_pipeline_runs_and_resumes(tmp_path):
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    """One uninterrupted tiny pipeline, shared: the reference for the resume tests."""
+    tmp_path = tmp_path_factory.mktemp("finished")
     logs = []
     out = pipeline.run(_tiny(), str(tmp_path), log=logs.append)
+    return tmp_path, out, logs
+
+
+def _without_seconds(results):
+    return {name: {k: v for k, v in r.items() if k != "seconds"} for name, r in results.items()}
+
+
+def test_pipeline_killed_in_each_stage_finishes_with_the_same_table(finished, tmp_path, monkeypatch):
+    """Killed mid-way through the offline learner, the fine-tune, the baseline and the
+    evaluation in turn (each time after a checkpoint, so each restart resumes inside the
+    stage), the run ends with the uninterrupted run's Table 4 and evaluations."""
+    reference, _, _ = finished
+    targets = [("offline", "[td3bc] ", "60/60", 1), ("finetune", "[ppo] ", "round 2/2", 1),
+               ("baselines", "[ppo] ", "round 2/2", 1), ("evaluate", "[evaluate] ", "noise off", 2)]
+    current = {"stage": None, "seen": 0}
+    for stage in ("expert", "offline", "finetune", "baselines", "evaluate", "report"):
+        real = getattr(pipeline, f"stage_{stage}")
+
+        def marked(*args, _real=real, _stage=stage, **kwargs):
+            current["stage"], current["seen"] = _stage, 0
+            return _real(*args, **kwargs)
+
+        monkeypatch.setattr(pipeline, f"stage_{stage}", marked)
+
+    logs = []
+
+    def killer(msg):
+        logs.append(msg)
+        if targets and current["stage"] == targets[0][0] and msg.startswith(targets[0][1]) \
+                and targets[0][2] in msg:
+            current["seen"] += 1
+            if current["seen"] == targets[0][3]:
+                targets.pop(0)
+                raise KeyboardInterrupt
+
+    kills = 0
+    while True:
+        try:
+            pipeline.run(_tiny(), str(tmp_path), log=killer)
+            break
+        except KeyboardInterrupt:
+            kills += 1
+            assert kills <= 4
+    assert kills == 4 and not targets
+    assert any("[td3bc] resumed from step 30" in m for m in logs)
+    assert sum("[ppo] resumed from round 1" in m for m in logs) == 2  # fine-tune, then baseline
+    assert any("[evaluate] expert: found" in m for m in logs)
+    assert (tmp_path / "table4.md").read_text() == (reference / "table4.md").read_text()
+    got = json.loads((tmp_path / "eval.json").read_text())
+    want = json.loads((reference / "eval.json").read_text())
+    assert _without_seconds(got) == _without_seconds(want)
+
+
+def test_pipeline_runs_and_resumes(finished):
+    tmp_path, out, logs = finished
     for f in ("dataset/data/metadata.json", "policies/td3bc.npz", "policies/td3bc.json",
               "policies/td3bc_ppo.npz", "policies/td3bc_ppo.json",
               "eval.json", "table4.md", "table4.csv", "config.json", "figures/fig7_noise.png",
