@@ -31,8 +31,6 @@ from dockjax.sim import DockingEnv, parse_overrides
 CARDS = {"H100 SXM": (67e12, 3.35e12), "H200 SXM": (67e12, 4.8e12)}
 
 
-
-
 def step_cost(env: DockingEnv, batch: int) -> dict:
     import sim_throughput  # noqa: PLC0415
 

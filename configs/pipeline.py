@@ -20,7 +20,7 @@ def get_config():
     c.expert.chunk = 1000  # episodes rolled out per jitted call
     c.expert.noise = True  # [D] collect with sensor noise, as the learners will be evaluated
     c.expert.compression = "lzf"
-    c.expert.dataset_dir = ""  # empty: WORKDIR/dataset (5000 episodes take about 1.4 GB)
+    c.expert.dataset_dir = ""  # empty: WORKDIR/dataset (5000 episodes: about 1.8 GB, BENCHMARKS.md)
 
     c.offline = ml_collections.ConfigDict()
     c.offline.algos = ("td3bc", "iql")

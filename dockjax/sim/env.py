@@ -221,7 +221,7 @@ class DockingEnv:
         state_ok = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
         # A blown-up state never reaches an observation: keep the last good one, end there.
         # Only the fields that carry state are restored (the rest is recomputed from them by
-        # the next mjx.step): selecting the whole mjx.Data moved 47 KB per env-step.
+        # the next mjx.step): selecting the whole mjx.Data cost 41 KB per env-step by XLA's count.
         data = data.replace(**{f: jnp.where(state_ok, getattr(data, f), getattr(ps.data, f))
                                for f in _STATE_FIELDS})
         ctrl = jax.tree.map(lambda new, old: jnp.where(state_ok, new, old), ctrl, ps.ctrl)
