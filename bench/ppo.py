@@ -1,9 +1,10 @@
-"""End-to-end PPO speed: Table 3's rounds (1000 envs x 40 steps of rollout, then 16 epochs
-x 4 minibatches of updates) as one jitted scan, and the projected wall time of the paper's
-34 M-step budget (842 rounds). The KL early stop is switched off so every round does all its
-epochs: the worst case.
+"""End-to-end PPO speed: Table 3's rounds (40 000 steps of rollout, then 16 epochs x 4
+minibatches of updates) as one jitted scan, and the projected wall time of the paper's 34 M-step
+budget (842 rounds). The KL early stop is switched off so every round does all its epochs: the
+worst case. `--num-envs` splits the round's steps over that many envs (1000 x 40 is the
+config's default; more envs keep the GPU fuller, fewer steps each lean more on the critic).
 
-    python bench/ppo.py [--rounds 10] [--reps 2] [--num-envs 1000]
+    python bench/ppo.py [--rounds 10] [--reps 2] [--num-envs 1000,8000] [--steps-per-round 40000]
 """
 
 from __future__ import annotations
@@ -23,7 +24,9 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--rounds", type=int, default=10, help="rounds per timed jitted scan")
     ap.add_argument("--reps", type=int, default=2)
-    ap.add_argument("--num-envs", default="1000", help="comma-separated; 40 steps each")
+    ap.add_argument("--num-envs", default="1000", help="comma-separated env counts")
+    ap.add_argument("--steps-per-round", type=int, default=None,
+                    help="default Table 3's 40 000; must be a multiple of each env count")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     card = jax.devices()[0].device_kind
@@ -33,7 +36,12 @@ def main() -> None:
     rows = []
     for n in (int(x) for x in args.num_envs.split(",")):
         cfg = ppo.default_config()
-        cfg.num_envs, cfg.steps_per_round, cfg.target_kl = n, n * cfg.rollout_steps, None
+        total = args.steps_per_round or cfg.steps_per_round
+        if total % n:
+            raise SystemExit(f"--num-envs {n} does not divide --steps-per-round {total}")
+        cfg.num_envs, cfg.rollout_steps, cfg.steps_per_round = n, total // n, total
+        cfg.target_kl = None
+        ppo.validate(cfg)
         state = ppo.init(cfg, env, jax.random.PRNGKey(0))
         t0 = time.perf_counter()
         state, _ = ppo.train_chunk(cfg, env, norm, state, args.rounds)
@@ -44,7 +52,8 @@ def main() -> None:
             state, _ = ppo.train_chunk(cfg, env, norm, state, args.rounds)
         jax.block_until_ready(state.actor_params)
         per_round = (time.perf_counter() - t0) / (args.reps * args.rounds)
-        rows.append({"num_envs": n, "steps_per_round": cfg.steps_per_round,
+        rows.append({"num_envs": n, "rollout_steps": cfg.rollout_steps,
+                     "steps_per_round": cfg.steps_per_round,
                      "env_steps_per_s": cfg.steps_per_round / per_round, "round_s": per_round,
                      "budget_34m_s": 34e6 / (cfg.steps_per_round / per_round),
                      "first_chunk_s": compile_s})
@@ -53,7 +62,7 @@ def main() -> None:
     print("| envs x steps | env-steps/s (rollout + updates) | s per round | 34 M steps | first chunk |")
     print("|---|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['num_envs']} x 40 | {r['env_steps_per_s']:,.0f} | {r['round_s']:.3f} | "
+        print(f"| {r['num_envs']} x {r['rollout_steps']} | {r['env_steps_per_s']:,.0f} | {r['round_s']:.3f} | "
               f"{r['budget_34m_s']:.0f} s | {r['first_chunk_s']:.0f} s |")
     if args.json:
         with open(args.json, "w") as f:

@@ -17,7 +17,7 @@ bench)
   timeout 120 python bench/expert_data.py --episodes ${EPISODES:-5000} --chunk ${CHUNK:-1000} \
     --eval ${EVAL:-1000} --out /tmp/ds_bench --json $OUT/expert.json > $OUT/expert.log 2>&1
   echo "expert rc $? at $(el) s"; show $OUT/expert.log
-  timeout 80 python bench/ppo.py ${PPOARGS:---rounds 10 --reps 2} --json $OUT/ppo.json > $OUT/ppo.log 2>&1
+  timeout 110 python bench/ppo.py ${PPOARGS:---rounds 10 --reps 2 --num-envs 1000,8000} --json $OUT/ppo.json > $OUT/ppo.log 2>&1
   echo "ppo rc $? at $(el) s"; show $OUT/ppo.log 10
   timeout 70 python bench/offline.py ${OFFARGS:---algos td3bc,iql --seeds 1 --reps 2} --json $OUT/off.json \
     > $OUT/off.log 2>&1
