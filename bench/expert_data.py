@@ -43,6 +43,15 @@ def main() -> None:
     out = args.out or tempfile.mkdtemp(prefix="dockjax-ds-")
     res = {"card": card}
 
+    def save(stage: str) -> None:
+        # Written after every measure, so a command cut off mid-way keeps what it measured.
+        print(f"[{stage}] " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                                        for k, v in res.items() if not isinstance(v, dict)),
+              flush=True)
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(res, f, indent=2, default=float)
+
     # Compile once on a chunk of the real shape, outside the timed generation.
     t0 = time.perf_counter()
     collect = expert_data.make_collect(env, noise_scale=0.0)
@@ -52,11 +61,15 @@ def main() -> None:
     jax.block_until_ready(collect(expert_data.episode_seeds(98, args.chunk).astype("int32"))[1].reward)
     res["expert_episodes_per_s"] = args.chunk / (time.perf_counter() - t0)
     res["expert_env_steps_per_s"] = res["expert_episodes_per_s"] * env.config.max_steps
+    save("rollout")
     rss0 = _rss_gb()
-    gen = expert_data.generate(env, out, args.episodes, args.chunk, seed=0, noise_scale=0.0)
+    # The compiled `collect` is passed in, so the timed generation compiles nothing.
+    gen = expert_data.generate(env, out, args.episodes, args.chunk, seed=0, noise_scale=0.0,
+                               collect=collect)
     res.update({f"generate_{k}": v for k, v in gen.items()})
     res["disk_gb"] = _du(out) / 1e9
     res["rss_after_write_gb"] = _rss_gb()
+    save("write")
     t0 = time.perf_counter()
     # What the offline stage loads: the flat noisy transitions and their normaliser, streamed.
     ds = data.load_transitions_to_device(out, observation="noisy")
@@ -65,6 +78,7 @@ def main() -> None:
     res["steps"] = int(ds[0].observations.shape[0])
     res["rss_peak_gb"] = _rss_gb()
     res["rss_before_write_gb"] = rss0
+    save("load")
     del ds
 
     t0 = time.perf_counter()
@@ -86,9 +100,7 @@ def main() -> None:
     print(f"| peak host RSS | {res['rss_peak_gb']:.2f} GB |")
     print(f"| compile (first chunk) | {res['compile_s']:.1f} s |")
     print("\n" + evaluate.format_table([("expert, noise off", off), ("expert, noise on", on)]))
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=2, default=float)
+    save("evaluate")
 
 
 if __name__ == "__main__":

@@ -70,15 +70,18 @@ def generate(
     noise_scale: float | None = None,
     compression: str | None = "lzf",
     progress=print,
+    collect=None,
 ) -> dict:
     """Roll out and write `episodes` expert episodes; returns timings and outcome counts.
 
     Killed part-way, a second call with the same arguments continues after the last chunk
-    that was written (the episodes are the same: each one's seed fixes it)."""
+    that was written (the episodes are the same: each one's seed fixes it). `collect` is
+    `make_collect(env, expert_config, noise_scale)` already compiled, for a caller that timed
+    the compilation apart (bench/expert_data.py); it must be made with these same arguments."""
     if episodes < 1 or chunk < 1:
         raise ValueError(f"episodes = {episodes}, chunk = {chunk}: both must be >= 1")
     seeds = episode_seeds(seed, episodes)
-    collect = make_collect(env, expert_config, noise_scale)
+    collect = collect or make_collect(env, expert_config, noise_scale)
     t0 = time.perf_counter()
     roll_s = write_s = 0.0
     # A partial dataset made under another key is started over, not continued.

@@ -14,7 +14,7 @@ T0=$(date +%s); el() { echo $(( $(date +%s)-T0 )); }
 show() { grep -v warp "$1" | grep -v "^{" | grep -v "^\s*$" | tail -${2:-14}; }
 case "$1" in
 bench)
-  timeout 120 python bench/expert_data.py --episodes ${EPISODES:-5000} --chunk ${CHUNK:-1000} \
+  timeout 150 python bench/expert_data.py --episodes ${EPISODES:-5000} --chunk ${CHUNK:-1000} \
     --eval ${EVAL:-1000} --out /tmp/ds_bench --json $OUT/expert.json > $OUT/expert.log 2>&1
   echo "expert rc $? at $(el) s"; show $OUT/expert.log
   timeout 110 python bench/ppo.py ${PPOARGS:---rounds 10 --reps 2 --num-envs 1000,8000} --json $OUT/ppo.json > $OUT/ppo.log 2>&1
@@ -22,7 +22,7 @@ bench)
   timeout 70 python bench/offline.py ${OFFARGS:---algos td3bc,iql --seeds 1 --reps 2} --json $OUT/off.json \
     > $OUT/off.log 2>&1
   echo "offline rc $? at $(el) s"; show $OUT/off.log 10
-  timeout $(( ${BUDGET:-330} - $(el) )) python bench/sim_throughput.py \
+  timeout $(( ${BUDGET:-400} - $(el) )) python bench/sim_throughput.py \
     ${SIMARGS:---batches 131072 --steps 100 --reps 2 --skip-cpu --variants barrel_staves=6} \
     --json $OUT/sim.json > $OUT/sim.log 2>&1
   echo "sim rc $? at $(el) s"; show $OUT/sim.log 8
