@@ -22,10 +22,13 @@ bench)
   timeout 70 python bench/offline.py ${OFFARGS:---algos td3bc,iql --seeds 1 --reps 2} --json $OUT/off.json \
     > $OUT/off.log 2>&1
   echo "offline rc $? at $(el) s"; show $OUT/off.log 10
-  timeout $(( ${BUDGET:-400} - $(el) )) python bench/sim_throughput.py \
-    ${SIMARGS:---batches 131072 --steps 100 --reps 2 --skip-cpu --variants barrel_staves=6} \
-    --json $OUT/sim.json > $OUT/sim.log 2>&1
-  echo "sim rc $? at $(el) s"; show $OUT/sim.log 8
+  left=$(( ${BUDGET:-400} - $(el) ))  # `timeout 0` would mean no limit: skip instead
+  if [ $left -gt 30 ]; then
+    timeout $left python bench/sim_throughput.py \
+      ${SIMARGS:---batches 131072 --steps 100 --reps 2 --skip-cpu --variants barrel_staves=6} \
+      --json $OUT/sim.json > $OUT/sim.log 2>&1
+    echo "sim rc $? at $(el) s"; show $OUT/sim.log 8
+  else echo "sim skipped: $left s of the budget left"; fi
   ;;
 pipeline)
   timeout $(( ${BUDGET:-500} - $(el) )) python train.py --config=configs/pipeline_alpha025.py \
