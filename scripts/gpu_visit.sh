@@ -4,6 +4,7 @@
 # what it finished).
 #   bash scripts/gpu_visit.sh bench      # ~4 min: expert data, PPO, offline and simulator benches
 #   bash scripts/gpu_visit.sh pipeline   # ~8 min: a reduced pipeline into $OUT/run
+#   bash scripts/gpu_visit.sh short      # <= 5 min: PPO, TD3BC and expert-data speed only
 # Sizes can be shrunk for a CPU smoke run, e.g.
 #   OUT=/tmp/o EPISODES=4 CHUNK=4 UPD=40 ROUNDS=2 EVAL=4 HEAT=2 BUDGET=3000 \
 #   SIMARGS="--batches 8 --steps 5 --reps 1 --skip-cpu" PPOARGS="--rounds 1 --reps 1 --num-envs 8" \
@@ -30,6 +31,18 @@ bench)
     echo "sim rc $? at $(el) s"; show $OUT/sim.log 8
   else echo "sim skipped: $left s of the budget left"; fi
   ;;
+short)
+  # For a visit with little device time left: the three speed bars, quickest first.
+  timeout 90 python bench/ppo.py --rounds 5 --reps 1 --num-envs 1000 --json $OUT/ppo.json \
+    > $OUT/ppo.log 2>&1
+  echo "ppo rc $? at $(el) s"; show $OUT/ppo.log 6
+  timeout 60 python bench/offline.py --algos td3bc --seeds 1 --reps 1 --json $OUT/off.json \
+    > $OUT/off.log 2>&1
+  echo "offline rc $? at $(el) s"; show $OUT/off.log 6
+  timeout 150 python bench/expert_data.py --episodes 5000 --chunk 1000 --eval 200 \
+    --out /tmp/ds_bench --json $OUT/expert.json > $OUT/expert.log 2>&1
+  echo "expert rc $? at $(el) s"; show $OUT/expert.log 14
+  ;;
 pipeline)
   timeout $(( ${BUDGET:-500} - $(el) )) python train.py --config=configs/pipeline_alpha025.py \
     --workdir=$OUT/run --config.expert.dataset_dir=/tmp/ds \
@@ -42,5 +55,5 @@ pipeline)
   echo "train rc $? at $(el) s"; du -sh /tmp/ds
   find $OUT/run -name "*.tmp" -delete; show $OUT/train.log 45
   ;;
-*) echo "usage: gpu_visit.sh bench|pipeline"; exit 2 ;;
+*) echo "usage: gpu_visit.sh bench|short|pipeline"; exit 2 ;;
 esac
