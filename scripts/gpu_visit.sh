@@ -1,8 +1,8 @@
 #!/bin/bash
-# Device visits, in two short parts: starts are slow and long commands are often taken back,
+# Device visits, in three short parts: starts are slow and long commands are often taken back,
 # so each part fits one call and writes into $OUT as it goes (a cut-off call still returns
 # what it finished).
-#   bash scripts/gpu_visit.sh bench      # ~4 min: expert data, PPO, offline and simulator benches
+#   bash scripts/gpu_visit.sh bench      # ~7 min: expert data, PPO, offline and simulator benches
 #   bash scripts/gpu_visit.sh pipeline   # ~8 min: a reduced pipeline into $OUT/run
 #   bash scripts/gpu_visit.sh short      # <= 5 min: PPO, TD3BC and expert-data speed only
 # Sizes can be shrunk for a CPU smoke run, e.g.
