@@ -81,7 +81,8 @@ def generate(
     if episodes < 1 or chunk < 1:
         raise ValueError(f"episodes = {episodes}, chunk = {chunk}: both must be >= 1")
     seeds = episode_seeds(seed, episodes)
-    collect = collect or make_collect(env, expert_config, noise_scale)
+    if collect is None:
+        collect = make_collect(env, expert_config, noise_scale)
     t0 = time.perf_counter()
     roll_s = write_s = 0.0
     # A partial dataset made under another key is started over, not continued.

@@ -7,7 +7,7 @@
 #   bash scripts/gpu_visit.sh short      # <= 5 min: PPO, TD3BC and expert-data speed only
 # Sizes can be shrunk for a CPU smoke run, e.g.
 #   OUT=/tmp/o EPISODES=4 CHUNK=4 UPD=40 ROUNDS=2 EVAL=4 HEAT=2 BUDGET=3000 \
-#   SIMARGS="--batches 8 --steps 5 --reps 1 --skip-cpu" PPOARGS="--rounds 1 --reps 1 --num-envs 8" \
+#   SIMARGS="--batches 8 --steps 5 --reps 1 --skip-cpu" PPOARGS="--rounds 1 --reps 1 --num-envs 8 --steps-per-round 320" \
 #   OFFARGS="--size 2000 --chunk 5 --reps 1 --seeds 1" bash scripts/gpu_visit.sh bench
 nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/gpu.txt 2>/dev/null; nproc >> $OUT/gpu.txt
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
