@@ -62,8 +62,8 @@ def main() -> None:
     print("| envs x steps | env-steps/s (rollout + updates) | s per round | 34 M steps | first chunk |")
     print("|---|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['num_envs']} x {r['rollout_steps']} | {r['env_steps_per_s']:,.0f} | {r['round_s']:.3f} | "
-              f"{r['budget_34m_s']:.0f} s | {r['first_chunk_s']:.0f} s |")
+        print(f"| {r['num_envs']} x {r['rollout_steps']} | {r['env_steps_per_s']:,.0f} | "
+              f"{r['round_s']:.3f} | {r['budget_34m_s']:.0f} s | {r['first_chunk_s']:.0f} s |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"card": card, "rows": rows}, f, indent=2)
