@@ -39,15 +39,16 @@ def time_algo(name: str, tr: od.Transitions, chunk: int, reps: int, seeds: int) 
     low, high = jnp.min(tr.actions, 0), jnp.max(tr.actions, 0)
     state = jax.vmap(lambda k: mod.init(cfg, k, tr.obs_dim, tr.act_dim, action_low=low,
                                         action_high=high))(keys)
-    # Every seed samples its own minibatches from the same on-device table.
-    run = jax.jit(jax.vmap(lambda s: ot.train_chunk(mod.update, cfg, s, tr, chunk)))
+    # Every seed samples its own minibatches from the same on-device table. The table is an
+    # argument: closed over, jit would bake gigabytes into the program as constants.
+    run = jax.jit(jax.vmap(lambda s, t: ot.train_chunk(mod.update, cfg, s, t, chunk), in_axes=(0, None)))
     t0 = time.perf_counter()
-    state, m = run(state)
+    state, m = run(state, tr)
     jax.block_until_ready(state)
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     for _ in range(reps):
-        state, m = run(state)
+        state, m = run(state, tr)
     jax.block_until_ready(state)
     dt = (time.perf_counter() - t0) / reps
     return {"algo": name, "seeds": seeds, "batch": cfg.batch_size, "updates_per_s": chunk / dt,
