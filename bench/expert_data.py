@@ -10,9 +10,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import shutil
 import tempfile
+import threading
 import time
 
 import jax
@@ -26,7 +26,30 @@ def _du(path: str) -> int:
 
 
 def _rss_gb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    """Resident set size now (Linux), in GB."""
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e9
+
+
+class PeakRss:
+    """The host RSS's peak while the block runs, sampled every 20 ms from a thread, and its
+    value before: the process's lifetime peak (ru_maxrss) would include compilation."""
+
+    def __enter__(self):
+        self.before = self.peak = _rss_gb()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+        self._thread.start()
+        return self
+
+    def _sample(self):
+        while not self._stop.wait(0.02):
+            self.peak = max(self.peak, _rss_gb())
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, _rss_gb())
 
 
 def main() -> None:
@@ -62,22 +85,22 @@ def main() -> None:
     res["expert_episodes_per_s"] = args.chunk / (time.perf_counter() - t0)
     res["expert_env_steps_per_s"] = res["expert_episodes_per_s"] * env.config.max_steps
     save("rollout")
-    rss0 = _rss_gb()
     # The compiled `collect` is passed in, so the timed generation compiles nothing.
-    gen = expert_data.generate(env, out, args.episodes, args.chunk, seed=0, noise_scale=0.0,
-                               collect=collect)
+    with PeakRss() as rss:
+        gen = expert_data.generate(env, out, args.episodes, args.chunk, seed=0, noise_scale=0.0,
+                                   collect=collect)
     res.update({f"generate_{k}": v for k, v in gen.items()})
     res["disk_gb"] = _du(out) / 1e9
-    res["rss_after_write_gb"] = _rss_gb()
+    res["write_rss_before_gb"], res["write_rss_peak_gb"] = rss.before, rss.peak
     save("write")
-    t0 = time.perf_counter()
-    # What the offline stage loads: the flat noisy transitions and their normaliser, streamed.
-    ds = data.load_transitions_to_device(out, observation="noisy")
-    jax.block_until_ready(ds[0].observations)
-    res["load_s"] = time.perf_counter() - t0
+    with PeakRss() as rss:
+        t0 = time.perf_counter()
+        # What the offline stage loads: the flat noisy transitions and their normaliser, streamed.
+        ds = data.load_transitions_to_device(out, observation="noisy")
+        jax.block_until_ready(ds[0].observations)
+        res["load_s"] = time.perf_counter() - t0
     res["steps"] = int(ds[0].observations.shape[0])
-    res["rss_peak_gb"] = _rss_gb()
-    res["rss_before_write_gb"] = rss0
+    res["load_rss_before_gb"], res["load_rss_peak_gb"] = rss.before, rss.peak
     save("load")
     del ds
 
@@ -97,7 +120,11 @@ def main() -> None:
           f"(device wait {gen['rollout_wait_seconds']:.1f} s, write {gen['write_seconds']:.1f} s) |")
     print(f"| dataset on disk | {res['disk_gb']:.2f} GB, {res['steps']:,} steps |")
     print(f"| load onto device | {res['load_s']:.1f} s |")
-    print(f"| peak host RSS | {res['rss_peak_gb']:.2f} GB |")
+    for stage, doing in (("write", "generating and writing"), ("load", "loading")):
+        before, peak = res[f"{stage}_rss_before_gb"], res[f"{stage}_rss_peak_gb"]
+        print(f"| host RSS while {doing} | peak {peak:.2f} GB, "
+              f"{peak - before:+.2f} GB over {before:.2f} GB before "
+              f"({(peak - before) / res['disk_gb']:.2f}x the dataset) |")
     print(f"| compile (first chunk) | {res['compile_s']:.1f} s |")
     print("\n" + evaluate.format_table([("expert, noise off", off), ("expert, noise on", on)]))
     save("evaluate")

@@ -19,7 +19,7 @@ def get_config():
     c.expert.episodes = 5000  # [P §4.2]
     c.expert.chunk = 1000  # episodes rolled out per jitted call
     c.expert.noise = True  # [D] collect with sensor noise, as the learners will be evaluated
-    c.expert.compression = "lzf"
+    c.expert.compression = "none"
     c.expert.dataset_dir = ""  # empty: WORKDIR/dataset (5000 episodes: about 1.8 GB, BENCHMARKS.md)
 
     c.offline = ml_collections.ConfigDict()

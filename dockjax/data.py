@@ -394,16 +394,23 @@ class DatasetWriter:
             self._file.close()  # leave no metadata.json: the partial dataset cannot be loaded
 
     def _create(self, group: h5py.Group, name: str, data: np.ndarray) -> None:
-        # Like minari: chunked and resizable along time; fletcher32 catches flipped bits per chunk.
-        # One chunk per episode and field (capped near 1 MiB, h5py's chunk cache): h5py's guess for
-        # resizable datasets is tiny chunks, which made writing and reading ~1 ms per dataset.
+        if self._compression is None:
+            # Contiguous, through h5py's low-level API: 5000 episodes x 16 arrays make 80,000
+            # datasets, and the high-level path's per-dataset cost (~0.2 ms) plus chunking was most
+            # of the write time. Corruption is still caught on load by the per-episode sha256.
+            data = np.ascontiguousarray(data)
+            dset = h5py.h5d.create(group.id, name.encode(), h5py.h5t.py_create(data.dtype),
+                                   h5py.h5s.create_simple(data.shape))
+            dset.write(h5py.h5s.ALL, h5py.h5s.ALL, data)
+            return
+        # Compressed: chunked along time like minari, one chunk per episode and field (capped near
+        # 1 MiB, h5py's chunk cache): h5py's guess for resizable datasets is tiny chunks, which made
+        # writing and reading ~1 ms per dataset. fletcher32 catches flipped bits per chunk.
         row_bytes = max(1, data.dtype.itemsize * int(np.prod(data.shape[1:])))
         rows = int(min(max(1, data.shape[0]), max(1, (1 << 20) // row_bytes)))
         chunks = (rows, *data.shape[1:])
-        kwargs = dict(chunks=chunks, maxshape=(None, *data.shape[1:]), fletcher32=True)
-        if self._compression is not None:
-            kwargs.update(compression=self._compression, shuffle=True)
-        group.create_dataset(name, data=data, **kwargs)
+        group.create_dataset(name, data=data, chunks=chunks, maxshape=(None, *data.shape[1:]),
+                             fletcher32=True, compression=self._compression, shuffle=True)
 
     def append(self, traj, seeds) -> None:
         t = _traj_to_numpy(traj)
@@ -444,9 +451,12 @@ class DatasetWriter:
             group.attrs["seed"] = int(seeds[i])
             group.attrs["total_steps"] = length
             group.attrs["buffer_end_truncated"] = bool(not last_ended[i])
+            parents = {"": group}
             for key, arr in arrays.items():
                 parent, _, name = key.rpartition("/")
-                self._create(group.require_group(parent) if parent else group, name, arr)
+                if parent not in parents:
+                    parents[parent] = group.create_group(parent)
+                self._create(parents[parent], name, arr)
             core, extra = _split(arrays)
             self._digests.append(_hash_arrays(core))
             self._info_digests.append(_hash_arrays(extra))

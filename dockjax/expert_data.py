@@ -10,6 +10,7 @@ reproduces one episode exactly.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import functools
 import json
 import time
@@ -68,7 +69,7 @@ def generate(
     seed: int = 0,
     expert_config=None,
     noise_scale: float | None = None,
-    compression: str | None = "lzf",
+    compression: str | None = None,
     progress=print,
     collect=None,
 ) -> dict:
@@ -100,31 +101,40 @@ def generate(
         if not starts:
             return _finish(writer, episodes, t0, roll_s, write_s)
 
-        def launch(start):
+        def roll(start):
             batch = seeds[start : start + chunk]
             if len(batch) < chunk:  # keep one compiled shape: pad, then drop the padding
                 batch = np.concatenate([batch, seeds[: chunk - len(batch)]])
-            return collect(np.asarray(batch, np.int32))[1]
+            return jax.block_until_ready(collect(np.asarray(batch, np.int32))[1])
 
-        pending = launch(starts[0])
-        for i, start in enumerate(starts):
-            t1 = time.perf_counter()
-            traj = jax.device_get(pending)
-            roll_s += time.perf_counter() - t1
-            if i + 1 < len(starts):  # the device rolls the next chunk while the host writes
-                pending = launch(starts[i + 1])
-            keep = min(chunk, episodes - start)
-            traj = jax.tree.map(lambda x, k=keep: x[:, :k], traj)
-            t1 = time.perf_counter()
-            writer.append(traj, seeds[start : start + keep])
-            write_s += time.perf_counter() - t1
-            del traj  # before the next chunk comes to the host: one chunk in host memory at a time
-            done = start + keep
-            el = time.perf_counter() - t0
-            rate = (done - first) / el
-            progress(f"  expert data {bar(done, episodes)} {done}/{episodes} episodes, "
-                     f"{rate:.1f} episodes/s, ETA {eta((episodes - done) / rate)}, "
-                     f"success so far {writer.successes / done:.1%}")
+        # The rollout is driven from its own thread: MJX's solver loops make the launching thread
+        # wait for the device (XLA reads each while-loop's predicate back), so a call on this
+        # thread would not overlap with the writing. XLA releases the GIL while it runs.
+        pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="expert-rollout")
+        try:
+            pending = pool.submit(roll, starts[0])
+            for i, start in enumerate(starts):
+                t1 = time.perf_counter()
+                on_device = pending.result()
+                roll_s += time.perf_counter() - t1
+                if i + 1 < len(starts):  # the device rolls the next chunk while the host writes
+                    pending = pool.submit(roll, starts[i + 1])
+                keep = min(chunk, episodes - start)
+                t1 = time.perf_counter()
+                # Only this chunk comes to the host; the next one waits on the device.
+                traj = jax.tree.map(lambda x, k=keep: np.asarray(x)[:, :k], on_device)
+                del on_device
+                writer.append(traj, seeds[start : start + keep])
+                write_s += time.perf_counter() - t1
+                del traj
+                done = start + keep
+                el = time.perf_counter() - t0
+                rate = (done - first) / el
+                progress(f"  expert data {bar(done, episodes)} {done}/{episodes} episodes, "
+                         f"{rate:.1f} episodes/s, ETA {eta((episodes - done) / rate)}, "
+                         f"success so far {writer.successes / done:.1%}")
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
         return _finish(writer, episodes, t0, roll_s, write_s)
 
 
@@ -141,7 +151,7 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--noise", action="store_true")
-    ap.add_argument("--compression", default="lzf", choices=("gzip", "lzf", "none"))
+    ap.add_argument("--compression", default="none", choices=("gzip", "lzf", "none"))
     a = ap.parse_args(argv)
     if a.episodes < 1 or a.chunk < 1:
         ap.error(f"--episodes={a.episodes} and --chunk={a.chunk} must be >= 1")

@@ -5,6 +5,7 @@
 #   bash scripts/gpu_visit.sh bench      # ~7 min: expert data, PPO, offline and simulator benches
 #   bash scripts/gpu_visit.sh pipeline   # ~8 min: a reduced pipeline into $OUT/run
 #   bash scripts/gpu_visit.sh short      # <= 5 min: PPO, TD3BC and expert-data speed only
+#   bash scripts/gpu_visit.sh data       # ~5 min: expert data (write, load, RSS) and offline speed
 # Sizes can be shrunk for a CPU smoke run, e.g.
 #   OUT=/tmp/o EPISODES=4 CHUNK=4 UPD=40 ROUNDS=2 EVAL=4 HEAT=2 BUDGET=3000 \
 #   SIMARGS="--batches 8 --steps 5 --reps 1 --skip-cpu" PPOARGS="--rounds 1 --reps 1 --num-envs 8 --steps-per-round 320" \
@@ -43,6 +44,14 @@ short)
     --out /tmp/ds_bench --json $OUT/expert.json > $OUT/expert.log 2>&1
   echo "expert rc $? at $(el) s"; show $OUT/expert.log 14
   ;;
+data)
+  timeout 220 python bench/expert_data.py --episodes 5000 --chunk 1000 --eval ${EVAL:-1000} \
+    --out /tmp/ds_bench --json $OUT/expert.json > $OUT/expert.log 2>&1
+  echo "expert rc $? at $(el) s"; show $OUT/expert.log 16
+  timeout 90 python bench/offline.py --algos td3bc,iql --seeds 1,4 --reps 2 --json $OUT/off.json \
+    > $OUT/off.log 2>&1
+  echo "offline rc $? at $(el) s"; show $OUT/off.log 10
+  ;;
 pipeline)
   timeout $(( ${BUDGET:-500} - $(el) )) python train.py --config=configs/pipeline_alpha025.py \
     --workdir=$OUT/run --config.expert.dataset_dir=/tmp/ds \
@@ -55,5 +64,5 @@ pipeline)
   echo "train rc $? at $(el) s"; du -sh /tmp/ds
   find $OUT/run -name "*.tmp" -delete; show $OUT/train.log 45
   ;;
-*) echo "usage: gpu_visit.sh bench|short|pipeline"; exit 2 ;;
+*) echo "usage: gpu_visit.sh bench|short|data|pipeline"; exit 2 ;;
 esac
