@@ -4,6 +4,8 @@
 # what it finished).
 #   bash scripts/gpu_visit.sh bench      # ~7 min: expert data, PPO, offline and simulator benches
 #   bash scripts/gpu_visit.sh pipeline   # ~8 min: a reduced pipeline into $OUT/run
+#   bash scripts/gpu_visit.sh finetune   # ~5 min: Table 3's 842 PPO rounds from the shipped TD3BC
+#                                        #   actor, then the 1000-episode evaluation, into $OUT/ft
 #   bash scripts/gpu_visit.sh short      # <= 5 min: PPO, TD3BC and expert-data speed only
 #   bash scripts/gpu_visit.sh data       # ~5 min: expert data (write, load, RSS) and offline speed
 # Sizes can be shrunk for a CPU smoke run, e.g.
@@ -52,6 +54,15 @@ data)
     > $OUT/off.log 2>&1
   echo "offline rc $? at $(el) s"; show $OUT/off.log 10
   ;;
+finetune)
+  # /tmp/ft outlives the command on a warm machine: a second call resumes a cut-off run.
+  mkdir -p /tmp/ft/policies && cp -n policies/${INIT:-td3bc_a025_cpu_64ep}.npz /tmp/ft/policies/td3bc.npz
+  timeout ${BUDGET:-540} python train.py --config=configs/pipeline_alpha025.py --workdir=/tmp/ft \
+    --config.stages=finetune,evaluate --config.finetune.chunk_rounds=${CHUNKR:-50} \
+    --config.finetune.warmup_ablation_rounds=${WARM:-0} ${FTARGS} > $OUT/ft.log 2>&1
+  echo "finetune rc $? at $(el) s"; mkdir -p $OUT/ft
+  cp -r /tmp/ft/policies /tmp/ft/*.json /tmp/ft/ppo/metrics.jsonl $OUT/ft/ 2>/dev/null; show $OUT/ft.log 40
+  ;;
 pipeline)
   timeout $(( ${BUDGET:-500} - $(el) )) python train.py --config=configs/pipeline_alpha025.py \
     --workdir=$OUT/run --config.expert.dataset_dir=/tmp/ds \
@@ -64,5 +75,5 @@ pipeline)
   echo "train rc $? at $(el) s"; du -sh /tmp/ds
   find $OUT/run -name "*.tmp" -delete; show $OUT/train.log 45
   ;;
-*) echo "usage: gpu_visit.sh bench|short|data|pipeline"; exit 2 ;;
+*) echo "usage: gpu_visit.sh bench|short|data|finetune|pipeline"; exit 2 ;;
 esac
