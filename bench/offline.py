@@ -4,6 +4,7 @@ seed). The data are synthetic, of the dataset's shapes, made on the device: upda
 does not depend on their values.
 
     python bench/offline.py [--algos td3bc,iql] [--size 10000000] [--chunk 10000] [--seeds 1,4]
+                            [--paths block,per-update]
 """
 
 from __future__ import annotations
@@ -32,8 +33,15 @@ def synthetic(size: int, obs_dim: int = 42, act_dim: int = 8) -> od.Transitions:
         terminated=jnp.zeros((size,)), truncated=jnp.zeros((size,)))
 
 
-def time_algo(name: str, tr: od.Transitions, chunk: int, reps: int, seeds: int) -> dict:
+def _per_update(update):
+    # The same update without its `block` attribute: the training chunk then calls it once per
+    # update (TD3BC: with its lax.cond), the path before blocks existed.
+    return lambda config, state, batch: update(config, state, batch)
+
+
+def time_algo(name: str, tr: od.Transitions, chunk: int, reps: int, seeds: int, path: str) -> dict:
     mod = MODULES[name]
+    update = _per_update(mod.update) if path == "per-update" else mod.update
     cfg = ot._freeze(mod.default_config())
     keys = jax.random.split(jax.random.PRNGKey(1), seeds)
     low, high = jnp.min(tr.actions, 0), jnp.max(tr.actions, 0)
@@ -41,7 +49,7 @@ def time_algo(name: str, tr: od.Transitions, chunk: int, reps: int, seeds: int) 
                                         action_high=high))(keys)
     # Every seed samples its own minibatches from the same on-device table. The table is an
     # argument: closed over, jit would bake gigabytes into the program as constants.
-    run = jax.jit(jax.vmap(lambda s, t: ot.train_chunk(mod.update, cfg, s, t, chunk), in_axes=(0, None)))
+    run = jax.jit(jax.vmap(lambda s, t: ot.train_chunk(update, cfg, s, t, chunk), in_axes=(0, None)))
     t0 = time.perf_counter()
     state, m = run(state, tr)
     jax.block_until_ready(state)
@@ -51,7 +59,7 @@ def time_algo(name: str, tr: od.Transitions, chunk: int, reps: int, seeds: int) 
         state, m = run(state, tr)
     jax.block_until_ready(state)
     dt = (time.perf_counter() - t0) / reps
-    return {"algo": name, "seeds": seeds, "batch": cfg.batch_size, "updates_per_s": chunk / dt,
+    return {"algo": name, "path": path, "seeds": seeds, "batch": cfg.batch_size, "updates_per_s": chunk / dt,
             "seed_updates_per_s": seeds * chunk / dt, "full_run_s": 1_000_000 * dt / chunk,
             "compile_s": compile_s}
 
@@ -63,24 +71,33 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=10_000, help="updates per jitted scan")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--seeds", default="1,4", help="comma-separated numbers of vmapped seeds")
+    ap.add_argument("--paths", default="block",
+                    help="block (TD3BC: policy_delay updates per scan step, no lax.cond) and/or "
+                         "per-update (one update per scan step); IQL has one path")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     card = jax.devices()[0].device_kind
     print(f"device: {jax.default_backend()} {card}")
     tr = synthetic(args.size)
     rows = []
+    paths = args.paths.split(",")
+    if not set(paths) <= {"block", "per-update"}:
+        raise SystemExit(f"--paths = {args.paths!r}: block and/or per-update")
     for name in args.algos.split(","):
-        for s in (int(x) for x in args.seeds.split(",")):
-            rows.append(time_algo(name, tr, args.chunk, args.reps, s))
-            print(rows[-1], flush=True)
-    base = {r["algo"]: r["updates_per_s"] for r in rows if r["seeds"] == 1}
+        for path in paths if hasattr(MODULES[name].update, "block") else paths[:1]:
+            for s in (int(x) for x in args.seeds.split(",")):
+                rows.append(time_algo(name, tr, args.chunk, args.reps, s, path))
+                print(rows[-1], flush=True)
+    base = {(r["algo"], r["path"]): r["updates_per_s"] for r in rows if r["seeds"] == 1}
     print(f"\ncard: {card}; dataset {args.size:,} transitions; {args.chunk:,} updates per scan\n")
-    print("| algo | seeds | batch | updates/s (each seed) | 1 M updates | time per seed vs 1 | compile |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
+    print("| algo | path | seeds | batch | updates/s (each seed) | 1 M updates | per seed vs 1 | compile |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        rel = (base[r["algo"]] / r["updates_per_s"] / r["seeds"]) if r["algo"] in base else float("nan")
-        print(f"| {r['algo']} | {r['seeds']} | {r['batch']} | {r['updates_per_s']:,.0f} | "
-              f"{r['full_run_s']:.0f} s | {rel:.2f}x | {r['compile_s']:.0f} s |")
+        b = base.get((r["algo"], r["path"]))
+        rel = f"{b / r['updates_per_s'] / r['seeds']:.2f}x" if b else "-"
+        path = r["path"] if hasattr(MODULES[r["algo"]].update, "block") else "-"
+        print(f"| {r['algo']} | {path} | {r['seeds']} | {r['batch']} | {r['updates_per_s']:,.0f} | "
+              f"{r['full_run_s']:.0f} s | {rel} | {r['compile_s']:.0f} s |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"card": card, "rows": rows}, f, indent=2)

@@ -7,7 +7,8 @@
 #   bash scripts/gpu_visit.sh finetune   # ~5 min: Table 3's 842 PPO rounds from the shipped TD3BC
 #                                        #   actor, then the 1000-episode evaluation, into $OUT/ft
 #   bash scripts/gpu_visit.sh short      # <= 5 min: PPO, TD3BC and expert-data speed only
-#   bash scripts/gpu_visit.sh data       # ~5 min: expert data (write, load, RSS) and offline speed
+#   bash scripts/gpu_visit.sh data       # ~6 min: expert data (write, load, RSS) and offline speed
+#   bash scripts/gpu_visit.sh offline    # ~3 min: offline speed only
 # Sizes can be shrunk for a CPU smoke run, e.g.
 #   OUT=/tmp/o EPISODES=4 CHUNK=4 UPD=40 ROUNDS=2 EVAL=4 HEAT=2 BUDGET=3000 \
 #   SIMARGS="--batches 8 --steps 5 --reps 1 --skip-cpu" PPOARGS="--rounds 1 --reps 1 --num-envs 8 --steps-per-round 320" \
@@ -16,6 +17,15 @@ nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/gpu.txt 2>/dev/null
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 T0=$(date +%s); el() { echo $(( $(date +%s)-T0 )); }
 show() { grep -v warp "$1" | grep -v "^{" | grep -v "^\s*$" | tail -${2:-14}; }
+offline_part() {
+  # TD3BC's two paths in one run (blocks without lax.cond, and one update per scan step), then 4 seeds.
+  timeout 100 python bench/offline.py --algos td3bc,iql --seeds 1 --paths block,per-update --reps 2 \
+    ${OFFSMALL} --json $OUT/off.json > $OUT/off.log 2>&1
+  echo "offline rc $? at $(el) s"; show $OUT/off.log 8
+  timeout 100 python bench/offline.py --algos td3bc,iql --seeds 4 --reps 1 ${OFFSMALL} \
+    --json $OUT/off4.json > $OUT/off4.log 2>&1
+  echo "offline 4 seeds rc $? at $(el) s"; show $OUT/off4.log 6
+}
 case "$1" in
 bench)
   timeout 150 python bench/expert_data.py --episodes ${EPISODES:-5000} --chunk ${CHUNK:-1000} \
@@ -50,9 +60,10 @@ data)
   timeout 220 python bench/expert_data.py --episodes 5000 --chunk 1000 --eval ${EVAL:-1000} \
     --out /tmp/ds_bench --json $OUT/expert.json > $OUT/expert.log 2>&1
   echo "expert rc $? at $(el) s"; show $OUT/expert.log 16
-  timeout 90 python bench/offline.py --algos td3bc,iql --seeds 1,4 --reps 2 --json $OUT/off.json \
-    > $OUT/off.log 2>&1
-  echo "offline rc $? at $(el) s"; show $OUT/off.log 10
+  offline_part
+  ;;
+offline)
+  offline_part
   ;;
 finetune)
   # /tmp/ft outlives the command on a warm machine: a second call resumes a cut-off run.
@@ -75,5 +86,5 @@ pipeline)
   echo "train rc $? at $(el) s"; du -sh /tmp/ds
   find $OUT/run -name "*.tmp" -delete; show $OUT/train.log 45
   ;;
-*) echo "usage: gpu_visit.sh bench|short|data|finetune|pipeline"; exit 2 ;;
+*) echo "usage: gpu_visit.sh bench|short|data|offline|finetune|pipeline"; exit 2 ;;
 esac

@@ -46,15 +46,30 @@ def _freeze(config) -> ml_collections.FrozenConfigDict:
 
 
 def _chunk(update_fn, config, state, transitions, num_updates, mesh=None):
-    def body(s, _):
+    def draw(s):
         rng, k_batch = jax.random.split(s.rng)
-        s = s.replace(rng=rng)
         batch = od.sample(transitions, k_batch, config.batch_size)
         if mesh is not None:
             batch = jax.lax.with_sharding_constraint(batch, sharding.batch_sharding(mesh))
+        return s.replace(rng=rng), batch
+
+    def body(s, _):
+        s, batch = draw(s)
         return update_fn(config, s, batch)
 
-    state, metrics = jax.lax.scan(body, state, None, length=num_updates)
+    # An algorithm with `update_fn.block = (size_fn, block_fn)` (TD3BC) runs `size` updates per
+    # scan step without its per-update conditional, when the chunk splits into whole blocks. The
+    # block draws its batches where `body` would, so both paths give the same state. (The block
+    # assumes `state.step` is a multiple of `size`: true when every earlier chunk was whole blocks.)
+    size_fn, block_fn = getattr(update_fn, "block", (None, None))
+    size = size_fn(config) if size_fn is not None else 1
+    if size > 1 and num_updates % size == 0:
+        def block_body(s, _):
+            return block_fn(config, s, draw)
+
+        state, metrics = jax.lax.scan(block_body, state, None, length=num_updates // size)
+    else:
+        state, metrics = jax.lax.scan(body, state, None, length=num_updates)
     # nanmean: an update marks a metric it did not measure (e.g. TD3's delayed actor) with NaN.
     return state, jax.tree_util.tree_map(lambda m: jnp.nanmean(m, axis=0), metrics)
 

@@ -1,8 +1,9 @@
 """TD3+BC (Fujimoto & Gu, 2021) on normalised data, with the dataset-range target clip of eq. (10).
 
 One call of `update` is one critic step; the actor and both target networks move every
-`policy_delay` critic steps. The delayed branch sits behind `jax.lax.cond` so that a whole
-chunk of updates stays a single `lax.scan` without paying for the skipped actor passes.
+`policy_delay` critic steps. `update` puts the delayed branch behind `jax.lax.cond`;
+`update_block` runs `policy_delay` steps at once with no conditional, and is what training
+chunks use (offline_train finds it as `update.block`).
 """
 
 from __future__ import annotations
@@ -120,13 +121,13 @@ def critic_targets(config, state: TrainState, batch: Transitions, key):
     return batch.rewards + config.gamma * (1.0 - batch.terminated) * q_next
 
 
-def update(config, state: TrainState, batch: Transitions):
+def critic_update(config, state: TrainState, batch: Transitions):
+    """One critic step (both twins); advances `step` and the RNG. Returns (state, metrics)."""
     n, act_dim = batch.actions.shape
     chex.assert_shape(batch.observations, (n, None))
     chex.assert_shape([batch.rewards, batch.terminated], (n,))
-    actor, critic = _actor(config, act_dim), _critic(config)
+    critic = _critic(config)
     rng, k_noise = jax.random.split(state.rng)
-
     target = jax.lax.stop_gradient(critic_targets(config, state, batch, k_noise))
 
     def critic_loss_fn(params):
@@ -142,7 +143,14 @@ def update(config, state: TrainState, batch: Transitions):
         grads, state.critic_opt_state, state.critic_params
     )
     critic_params = optax.apply_updates(state.critic_params, updates)
-    state = state.replace(critic_params=critic_params, critic_opt_state=critic_opt_state)
+    state = state.replace(critic_params=critic_params, critic_opt_state=critic_opt_state,
+                          step=state.step + 1, rng=rng)
+    return state, {"critic_loss": critic_loss, "q_mean": jnp.mean(q), "target_q_mean": jnp.mean(target)}
+
+
+def actor_update(config, state: TrainState, batch: Transitions):
+    """The delayed step: actor (TD3+BC loss) and both target networks. Uses no randomness."""
+    actor, critic = _actor(config, batch.actions.shape[-1]), _critic(config)
 
     def actor_loss_fn(params):
         pi = actor.apply({"params": params}, batch.observations)
@@ -151,31 +159,52 @@ def update(config, state: TrainState, batch: Transitions):
         bc = jnp.mean(jnp.square(pi - batch.actions))
         return -lmbda * jnp.mean(q1) + bc, (bc, lmbda)
 
-    def delayed_update(s: TrainState):
-        (loss, (bc, lmbda)), g = jax.value_and_grad(actor_loss_fn, has_aux=True)(s.actor_params)
-        upd, opt = optax.adam(config.actor_lr).update(g, s.actor_opt_state, s.actor_params)
-        actor_params = optax.apply_updates(s.actor_params, upd)
-        s = s.replace(
-            actor_params=actor_params,
-            actor_opt_state=opt,
-            actor_target_params=_polyak(s.actor_target_params, actor_params, config.tau),
-            critic_target_params=_polyak(s.critic_target_params, s.critic_params, config.tau),
-        )
-        return s, jnp.stack([loss, bc, lmbda])
+    (loss, (bc, lmbda)), g = jax.value_and_grad(actor_loss_fn, has_aux=True)(state.actor_params)
+    upd, opt = optax.adam(config.actor_lr).update(g, state.actor_opt_state, state.actor_params)
+    actor_params = optax.apply_updates(state.actor_params, upd)
+    state = state.replace(
+        actor_params=actor_params,
+        actor_opt_state=opt,
+        actor_target_params=_polyak(state.actor_target_params, actor_params, config.tau),
+        critic_target_params=_polyak(state.critic_target_params, state.critic_params, config.tau),
+    )
+    return state, {"actor_loss": loss, "bc_mse": bc, "lambda": lmbda}
 
-    def skip(s: TrainState):
-        # NaN = "not measured this step"; offline_train averages chunk metrics with nanmean.
-        return s, jnp.full((3,), jnp.nan, jnp.float32)
 
+def update(config, state: TrainState, batch: Transitions):
+    """One critic step, and the actor's every `policy_delay`-th step (behind `lax.cond`)."""
     do_actor = (state.step + 1) % config.policy_delay == 0
-    state, actor_metrics = jax.lax.cond(do_actor, delayed_update, skip, state)
-    state = state.replace(step=state.step + 1, rng=rng)
-    metrics = {
-        "critic_loss": critic_loss,
-        "q_mean": jnp.mean(q),
-        "target_q_mean": jnp.mean(target),
-        "actor_loss": actor_metrics[0],
-        "bc_mse": actor_metrics[1],
-        "lambda": actor_metrics[2],
-    }
-    return state, metrics
+    state, metrics = critic_update(config, state, batch)
+
+    def skip(s: TrainState, _):
+        # NaN = "not measured this step"; offline_train averages chunk metrics with nanmean.
+        return s, {k: jnp.full((), jnp.nan, jnp.float32) for k in ("actor_loss", "bc_mse", "lambda")}
+
+    state, actor_metrics = jax.lax.cond(do_actor, functools.partial(actor_update, config), skip,
+                                        state, batch)
+    return state, {**metrics, **actor_metrics}
+
+
+def block_size(config) -> int:
+    return int(config.policy_delay)
+
+
+def update_block(config, state: TrainState, draw):
+    """`policy_delay` calls of `update` in one, on a state whose `step` is a multiple of it:
+    the critic steps on `policy_delay` batches in turn, then the actor step on the last.
+    `draw(state) -> (state, batch)` samples a minibatch (advancing the state's RNG), and is
+    called where the caller of `update` would call it, so both paths give the same state.
+    Without `update`'s `lax.cond`: on a GPU the conditional makes the host read its predicate
+    back every update, which drains the queue of kernels."""
+    critic_metrics = []
+    for _ in range(block_size(config)):
+        state, batch = draw(state)
+        state, m = critic_update(config, state, batch)
+        critic_metrics.append(m)
+    state, actor_metrics = actor_update(config, state, batch)
+    mean = jax.tree_util.tree_map(lambda *xs: sum(xs) / len(xs), *critic_metrics)
+    return state, {**mean, **actor_metrics}
+
+
+# offline_train runs whole blocks when a chunk's length allows (see `_chunk`).
+update.block = (block_size, update_block)

@@ -121,3 +121,35 @@ def test_target_actions_stay_in_dataset_range():
     pi = td3bc._actor(c2, 3).apply({"params": state.actor_target_params}, next_obs)
     dev = np.abs(np.asarray(a2 - pi))
     assert dev.max() <= 0.05 + 1e-6 and dev.max() > 0.049
+
+
+def test_block_path_equals_per_update_path_without_a_conditional(linear_data):
+    """Training chunks run TD3BC as blocks of `policy_delay` updates (no lax.cond); the block
+    must give the state that as many `update` calls give, and carry no conditional."""
+    c = offline_train._freeze(_small_td3bc(policy_delay=2, batch_size=64))
+    nz = normalization.from_data(linear_data.observations, linear_data.actions)
+    tr = offline_data.normalize(linear_data.transitions(), nz)
+    low, high = offline_train.action_range(tr.actions)
+    state = td3bc.init(c, jax.random.PRNGKey(3), linear_data.obs_dim, linear_data.act_dim, nz, low, high)
+
+    def per_update(config, s, batch):  # the same update, without the `block` attribute
+        return td3bc.update(config, s, batch)
+
+    blocks, m_block = offline_train.train_chunk(td3bc.update, c, state, tr, 6)
+    single, m_single = offline_train.train_chunk(per_update, c, state, tr, 6)
+    assert int(blocks.step) == int(single.step) == 6
+    for a, b in zip(jax.tree_util.tree_leaves(blocks), jax.tree_util.tree_leaves(single), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    for k in m_single:
+        np.testing.assert_allclose(float(m_block[k]), float(m_single[k]), rtol=1e-5, atol=1e-6)
+
+    def jaxpr(fn):
+        return str(jax.make_jaxpr(lambda s: offline_train._chunk(fn, c, s, tr, 6))(state))
+
+    assert " cond[" in jaxpr(per_update)
+    assert " cond[" not in jaxpr(td3bc.update)
+    # An odd-length chunk cannot be split into blocks: it takes the per-update path, same result.
+    odd, _ = offline_train.train_chunk(td3bc.update, c, state, tr, 5)
+    odd_single, _ = offline_train.train_chunk(per_update, c, state, tr, 5)
+    np.testing.assert_allclose(np.asarray(jax.tree_util.tree_leaves(odd.actor_params)[0]),
+                               np.asarray(jax.tree_util.tree_leaves(odd_single.actor_params)[0]))
