@@ -19,8 +19,8 @@ def get_config():
     c.expert.episodes = 5000  # [P §4.2]
     c.expert.chunk = 1000  # episodes rolled out per jitted call
     c.expert.noise = True  # [D] collect with sensor noise, as the learners will be evaluated
-    c.expert.compression = "none"
-    c.expert.dataset_dir = ""  # empty: WORKDIR/dataset (5000 episodes: about 1.8 GB, BENCHMARKS.md)
+    c.expert.compression = "infos-lzf"  # none | infos-lzf (lzf on the infos only) | lzf | gzip
+    c.expert.dataset_dir = ""  # empty: WORKDIR/dataset (5000 episodes: about 1.9 GB, BENCHMARKS.md)
 
     c.offline = ml_collections.ConfigDict()
     c.offline.algos = ("td3bc", "iql")

@@ -59,6 +59,9 @@ INFO_FIELDS = tuple((t, t, np.float32) for t in REWARD_TERMS) + (
     ("lateral", "lateral", np.float32),
     ("contact_wrench", "contact_wrench", np.float32),
 )
+# None: raw; "infos-lzf": lzf on the infos only (a third of their size), the default of the
+# expert stage; "lzf", "gzip": every array.
+COMPRESSIONS = (None, "infos-lzf", "lzf", "gzip")
 _CORE_KEYS = ("observations/clean", "observations/noisy", "actions", "rewards", "terminations", "truncations")
 # Keys the loader/minari interpret; user metadata may not shadow them.
 _RESERVED_METADATA = frozenset(
@@ -296,6 +299,8 @@ class DatasetWriter:
                 self._extra[key] = [self._extra[key]]
         self._action_low = -np.inf if action_low is None else action_low
         self._action_high = np.inf if action_high is None else action_high
+        if compression not in COMPRESSIONS:
+            raise ValueError(f"compression = {compression!r}: one of {COMPRESSIONS}")
         self._compression = compression
         self._num_episodes = 0
         self._lengths: list[int] = []
@@ -393,24 +398,32 @@ class DatasetWriter:
         elif self._file:
             self._file.close()  # leave no metadata.json: the partial dataset cannot be loaded
 
-    def _create(self, group: h5py.Group, name: str, data: np.ndarray) -> None:
-        if self._compression is None:
-            # Contiguous, through h5py's low-level API: 5000 episodes x 16 arrays make 80,000
-            # datasets, and the high-level path's per-dataset cost (~0.2 ms) plus chunking was most
-            # of the write time. Corruption is still caught on load by the per-episode sha256.
-            data = np.ascontiguousarray(data)
-            dset = h5py.h5d.create(group.id, name.encode(), h5py.h5t.py_create(data.dtype),
-                                   h5py.h5s.create_simple(data.shape))
-            dset.write(h5py.h5s.ALL, h5py.h5s.ALL, data)
-            return
-        # Compressed: chunked along time like minari, one chunk per episode and field (capped near
-        # 1 MiB, h5py's chunk cache): h5py's guess for resizable datasets is tiny chunks, which made
-        # writing and reading ~1 ms per dataset. fletcher32 catches flipped bits per chunk.
-        row_bytes = max(1, data.dtype.itemsize * int(np.prod(data.shape[1:])))
-        rows = int(min(max(1, data.shape[0]), max(1, (1 << 20) // row_bytes)))
-        chunks = (rows, *data.shape[1:])
-        group.create_dataset(name, data=data, chunks=chunks, maxshape=(None, *data.shape[1:]),
-                             fletcher32=True, compression=self._compression, shuffle=True)
+    def _create(self, group: h5py.Group, name: str, data: np.ndarray, key: str) -> None:
+        # Through h5py's low-level API: 5000 episodes x 16 arrays make 80,000 datasets, and the
+        # high-level path's per-dataset cost (~0.2 ms) was most of the write time.
+        data = np.ascontiguousarray(data)
+        codec = self._compression
+        if codec == "infos-lzf":  # the infos are mostly zeros and flags; floats barely compress
+            codec = "lzf" if key.startswith("infos/") else None
+        dcpl = None
+        if codec is not None:
+            # One chunk per episode and field, capped near 1 MiB (h5py's chunk cache);
+            # fletcher32 catches flipped bits per chunk.
+            row_bytes = max(1, data.dtype.itemsize * int(np.prod(data.shape[1:])))
+            rows = int(min(max(1, data.shape[0]), max(1, (1 << 20) // row_bytes)))
+            dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
+            dcpl.set_chunk((rows, *data.shape[1:]))
+            dcpl.set_shuffle()
+            if codec == "gzip":
+                dcpl.set_deflate(4)
+            else:
+                dcpl.set_filter(h5py.h5z.FILTER_LZF, h5py.h5z.FLAG_OPTIONAL)
+            dcpl.set_fletcher32()
+        # Uncompressed ones are contiguous; corruption is still caught on load by the
+        # per-episode sha256.
+        dset = h5py.h5d.create(group.id, name.encode(), h5py.h5t.py_create(data.dtype),
+                               h5py.h5s.create_simple(data.shape), dcpl=dcpl)
+        dset.write(h5py.h5s.ALL, h5py.h5s.ALL, data)
 
     def append(self, traj, seeds) -> None:
         t = _traj_to_numpy(traj)
@@ -456,7 +469,7 @@ class DatasetWriter:
                 parent, _, name = key.rpartition("/")
                 if parent not in parents:
                     parents[parent] = group.create_group(parent)
-                self._create(parents[parent], name, arr)
+                self._create(parents[parent], name, arr, key)
             core, extra = _split(arrays)
             self._digests.append(_hash_arrays(core))
             self._info_digests.append(_hash_arrays(extra))

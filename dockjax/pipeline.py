@@ -89,8 +89,9 @@ def validate(config: ml_collections.ConfigDict) -> None:
     bad = [a for a in algos if a not in OFFLINE_ALGOS]
     if bad or not algos:
         raise ValueError(f"config.offline.algos = {algos!r}: each must be one of {OFFLINE_ALGOS}")
-    if config.expert.compression not in ("gzip", "lzf", "none"):
-        raise ValueError(f"config.expert.compression = {config.expert.compression!r}: gzip, lzf or none")
+    if config.expert.compression not in ("none", "infos-lzf", "lzf", "gzip"):
+        raise ValueError(f"config.expert.compression = {config.expert.compression!r}: "
+                         "none, infos-lzf, lzf or gzip")
     for a in algos:
         b = config.offline[a].batch_size
         if not (isinstance(b, int) and b >= 1):

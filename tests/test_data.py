@@ -70,11 +70,14 @@ def traj():
     return make_traj(np.random.default_rng(0))
 
 
-@pytest.fixture(scope="module")
-def written(traj, tmp_path_factory):
+@pytest.fixture(scope="module", params=data.COMPRESSIONS, ids=str)
+def written(traj, tmp_path_factory, request):
+    """The test dataset in each storage layout: contiguous raw arrays, or chunked and compressed
+    (the infos only, or every array)."""
     root = tmp_path_factory.mktemp("minari")
     path = data.minari_dataset_path(DATASET_ID, root)
-    data.write_minari(path, traj, SEEDS, dataset_id=DATASET_ID, env_config={"noise": True, "dt": 0.01})
+    data.write_minari(path, traj, SEEDS, dataset_id=DATASET_ID, env_config={"noise": True, "dt": 0.01},
+                      compression=request.param)
     return root, path
 
 
@@ -419,3 +422,17 @@ def test_device_loader_equals_the_host_loader(written, observation, block_steps)
 def test_device_loader_rejects_a_bad_block(written):
     with pytest.raises(ValueError, match="block_steps"):
         data.load_transitions_to_device(written[1], block_steps=0)
+
+
+def test_storage_layout_follows_the_compression(written, request):
+    """Raw arrays are contiguous; compressed ones chunked, with the codec asked for and a checksum."""
+    asked = request.node.callspec.params["written"]
+    want_obs = asked if asked in ("lzf", "gzip") else None
+    want_info = "lzf" if asked == "infos-lzf" else want_obs
+    with h5py.File(written[1] / "data" / "main_data.hdf5", "r") as f:
+        ep = f["episode_0"]
+        for d, want in ((ep["observations/noisy"], want_obs), (ep["actions"], want_obs),
+                        (ep["infos/contact_wrench"], want_info), (ep["infos/success"], want_info)):
+            assert d.compression == want, (d.name, d.compression, want)
+            assert (d.chunks is None) == (want is None)
+            assert d.fletcher32 == (want is not None)
