@@ -9,6 +9,7 @@
 #   bash scripts/gpu_visit.sh short      # <= 5 min: PPO, TD3BC and expert-data speed only
 #   bash scripts/gpu_visit.sh data       # ~6 min: expert data (write, load, RSS) and offline speed
 #   bash scripts/gpu_visit.sh offline    # ~3 min: offline speed only
+#   bash scripts/gpu_visit.sh last       # <= 5 min: expert data, TD3BC's two paths, PPO's two splits
 # Sizes can be shrunk for a CPU smoke run, e.g.
 #   OUT=/tmp/o EPISODES=4 CHUNK=4 UPD=40 ROUNDS=2 EVAL=4 HEAT=2 BUDGET=3000 \
 #   SIMARGS="--batches 8 --steps 5 --reps 1 --skip-cpu" PPOARGS="--rounds 1 --reps 1 --num-envs 8 --steps-per-round 320" \
@@ -65,6 +66,18 @@ data)
 offline)
   offline_part
   ;;
+last)
+  # A visit with little time: the new writer, TD3BC's two paths, PPO's two splits.
+  timeout 120 python bench/expert_data.py --episodes 5000 --chunk 1000 --eval 200 \
+    --out /tmp/ds_bench --json $OUT/expert.json > $OUT/expert.log 2>&1
+  echo "expert rc $? at $(el) s"; show $OUT/expert.log 14
+  timeout 70 python bench/offline.py --algos td3bc --seeds 1 --paths block,per-update --reps 2 \
+    --json $OUT/off.json > $OUT/off.log 2>&1
+  echo "offline rc $? at $(el) s"; show $OUT/off.log 5
+  timeout 90 python bench/ppo.py --rounds 10 --reps 1 --num-envs 1000,8000 --json $OUT/ppo.json \
+    > $OUT/ppo.log 2>&1
+  echo "ppo rc $? at $(el) s"; show $OUT/ppo.log 5
+  ;;
 finetune)
   # /tmp/ft outlives the command on a warm machine: a second call resumes a cut-off run.
   mkdir -p /tmp/ft/policies && cp -n policies/${INIT:-td3bc_a025_cpu_64ep}.npz /tmp/ft/policies/td3bc.npz
@@ -86,5 +99,5 @@ pipeline)
   echo "train rc $? at $(el) s"; du -sh /tmp/ds
   find $OUT/run -name "*.tmp" -delete; show $OUT/train.log 45
   ;;
-*) echo "usage: gpu_visit.sh bench|short|data|offline|finetune|pipeline"; exit 2 ;;
+*) echo "usage: gpu_visit.sh bench|short|data|offline|last|finetune|pipeline"; exit 2 ;;
 esac
