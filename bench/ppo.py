@@ -1,10 +1,16 @@
 """End-to-end PPO speed: Table 3's rounds (40 000 steps of rollout, then 16 epochs x 4
 minibatches of updates) as one jitted scan, and the projected wall time of the paper's 34 M-step
-budget (842 rounds). The KL early stop is switched off so every round does all its epochs: the
-worst case. `--num-envs` splits the round's steps over that many envs (1000 x 40 is the
-config's default; more envs keep the GPU fuller, fewer steps each lean more on the critic).
+budget (842 rounds). The KL early stop is switched off so every round does all its epochs
+(`--kl` keeps Table 3's). `--num-envs` splits the round's steps over that many envs (1000 x 40 is
+the config's default; more envs keep the GPU fuller, fewer steps each lean more on the critic).
+
+The actor starts fresh unless `--init POLICY` gives an exported one. That matters for speed: a
+fresh actor's envs rarely reach the contact-rich docking phase, where MJX's solver costs most,
+while a docking actor's spend most of their steps there. (On one H100 the fine-tune from the
+TD3BC actor ran 222,000 env-steps/s, against 412,583 in this bench from a fresh actor.)
 
     python bench/ppo.py [--rounds 10] [--reps 2] [--num-envs 1000,8000] [--steps-per-round 40000]
+                        [--init policies/td3bc_a025_cpu_64ep.npz] [--kl]
 """
 
 from __future__ import annotations
@@ -27,12 +33,16 @@ def main() -> None:
     ap.add_argument("--num-envs", default="1000", help="comma-separated env counts")
     ap.add_argument("--steps-per-round", type=int, default=None,
                     help="default Table 3's 40 000; must be a multiple of each env count")
+    ap.add_argument("--init", default=None, help="an exported policy to start the actor from")
+    ap.add_argument("--kl", action="store_true", help="keep Table 3's KL early stop")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     card = jax.devices()[0].device_kind
     print(f"device: {jax.default_backend()} {card}")
     env = DockingEnv()
     norm = normalization.identity(env.observation_size, env.action_size)
+    if args.init:  # fail before any compile on a bad file
+        ppo.load_init_policy(args.init, env)
     rows = []
     for n in (int(x) for x in args.num_envs.split(",")):
         cfg = ppo.default_config()
@@ -40,9 +50,13 @@ def main() -> None:
         if total % n:
             raise SystemExit(f"--num-envs {n} does not divide --steps-per-round {total}")
         cfg.num_envs, cfg.rollout_steps, cfg.steps_per_round = n, total // n, total
-        cfg.target_kl = None
+        if not args.kl:
+            cfg.target_kl = None
         ppo.validate(cfg)
-        state = ppo.init(cfg, env, jax.random.PRNGKey(0))
+        if args.init:
+            state, norm = ppo.init_from_policy(args.init, cfg, env, jax.random.PRNGKey(0))
+        else:
+            state = ppo.init(cfg, env, jax.random.PRNGKey(0))
         t0 = time.perf_counter()
         state, _ = ppo.train_chunk(cfg, env, norm, state, args.rounds)
         jax.block_until_ready(state.actor_params)
@@ -52,13 +66,16 @@ def main() -> None:
             state, _ = ppo.train_chunk(cfg, env, norm, state, args.rounds)
         jax.block_until_ready(state.actor_params)
         per_round = (time.perf_counter() - t0) / (args.reps * args.rounds)
-        rows.append({"num_envs": n, "rollout_steps": cfg.rollout_steps,
+        rows.append({"init": args.init, "kl_stop": bool(args.kl), "num_envs": n,
+                     "rollout_steps": cfg.rollout_steps,
                      "steps_per_round": cfg.steps_per_round,
                      "env_steps_per_s": cfg.steps_per_round / per_round, "round_s": per_round,
                      "budget_34m_s": 34e6 / (cfg.steps_per_round / per_round),
                      "first_chunk_s": compile_s})
         print(rows[-1], flush=True)
-    print(f"\ncard: {card}; {args.rounds} rounds per scan, all 16 epochs every round\n")
+    start = f"actor from {args.init}" if args.init else "a fresh actor"
+    epochs = "Table 3's KL early stop" if args.kl else "all 16 epochs every round"
+    print(f"\ncard: {card}; {args.rounds} rounds per scan, {epochs}, {start}\n")
     print("| envs x steps | env-steps/s (rollout + updates) | s per round | 34 M steps | first chunk |")
     print("|---|---:|---:|---:|---:|")
     for r in rows:
