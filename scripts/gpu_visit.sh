@@ -68,14 +68,15 @@ offline)
   ;;
 last)
   # A visit with little time: the new writer, TD3BC's two paths, PPO's two splits.
-  timeout 120 python bench/expert_data.py --episodes 5000 --chunk 1000 --eval 200 \
+  timeout 150 python bench/expert_data.py --episodes 5000 --chunk 1000 --eval 200 \
     --out /tmp/ds_bench --json $OUT/expert.json > $OUT/expert.log 2>&1
   echo "expert rc $? at $(el) s"; show $OUT/expert.log 14
   timeout 70 python bench/offline.py --algos td3bc --seeds 1 --paths block,per-update --reps 2 \
     --json $OUT/off.json > $OUT/off.log 2>&1
   echo "offline rc $? at $(el) s"; show $OUT/off.log 5
-  timeout 90 python bench/ppo.py --rounds 10 --reps 1 --num-envs 1000,8000 --json $OUT/ppo.json \
-    > $OUT/ppo.log 2>&1
+  # From the docking TD3BC actor with the KL stop on: what the fine-tune runs.
+  timeout 100 python bench/ppo.py --rounds 10 --reps 1 --num-envs 1000,8000 --kl \
+    --init policies/td3bc_a025_cpu_64ep.npz --json $OUT/ppo.json > $OUT/ppo.log 2>&1
   echo "ppo rc $? at $(el) s"; show $OUT/ppo.log 5
   ;;
 finetune)
