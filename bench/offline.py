@@ -4,7 +4,7 @@ seed). The data are synthetic, of the dataset's shapes, made on the device: upda
 does not depend on their values.
 
     python bench/offline.py [--algos td3bc,iql] [--size 10000000] [--chunk 10000] [--seeds 1,4]
-                            [--paths block,per-update]
+                            [--paths block,per-update] [--unroll 1,4]
 """
 
 from __future__ import annotations
@@ -39,7 +39,8 @@ def _per_update(update):
     return lambda config, state, batch: update(config, state, batch)
 
 
-def time_algo(name: str, tr: od.Transitions, chunk: int, reps: int, seeds: int, path: str) -> dict:
+def time_algo(name: str, tr: od.Transitions, chunk: int, reps: int, seeds: int, path: str,
+              unroll: int = 1) -> dict:
     mod = MODULES[name]
     update = _per_update(mod.update) if path == "per-update" else mod.update
     cfg = ot._freeze(mod.default_config())
@@ -49,7 +50,8 @@ def time_algo(name: str, tr: od.Transitions, chunk: int, reps: int, seeds: int, 
                                         action_high=high))(keys)
     # Every seed samples its own minibatches from the same on-device table. The table is an
     # argument: closed over, jit would bake gigabytes into the program as constants.
-    run = jax.jit(jax.vmap(lambda s, t: ot.train_chunk(update, cfg, s, t, chunk), in_axes=(0, None)))
+    run = jax.jit(jax.vmap(lambda s, t: ot.train_chunk(update, cfg, s, t, chunk, unroll=unroll),
+                           in_axes=(0, None)))
     t0 = time.perf_counter()
     state, m = run(state, tr)
     jax.block_until_ready(state)
@@ -59,7 +61,8 @@ def time_algo(name: str, tr: od.Transitions, chunk: int, reps: int, seeds: int, 
         state, m = run(state, tr)
     jax.block_until_ready(state)
     dt = (time.perf_counter() - t0) / reps
-    return {"algo": name, "path": path, "seeds": seeds, "batch": cfg.batch_size, "updates_per_s": chunk / dt,
+    return {"algo": name, "path": path, "unroll": unroll, "seeds": seeds, "batch": cfg.batch_size,
+            "updates_per_s": chunk / dt,
             "seed_updates_per_s": seeds * chunk / dt, "full_run_s": 1_000_000 * dt / chunk,
             "compile_s": compile_s}
 
@@ -74,6 +77,7 @@ def main() -> None:
     ap.add_argument("--paths", default="block",
                     help="block (TD3BC: policy_delay updates per scan step, no lax.cond) and/or "
                          "per-update (one update per scan step); IQL has one path")
+    ap.add_argument("--unroll", default="1", help="comma-separated lax.scan unroll factors")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     card = jax.devices()[0].device_kind
@@ -85,18 +89,21 @@ def main() -> None:
         raise SystemExit(f"--paths = {args.paths!r}: block and/or per-update")
     for name in args.algos.split(","):
         for path in paths if hasattr(MODULES[name].update, "block") else paths[:1]:
-            for s in (int(x) for x in args.seeds.split(",")):
-                rows.append(time_algo(name, tr, args.chunk, args.reps, s, path))
-                print(rows[-1], flush=True)
-    base = {(r["algo"], r["path"]): r["updates_per_s"] for r in rows if r["seeds"] == 1}
+            for u in (int(x) for x in args.unroll.split(",")):
+                for s in (int(x) for x in args.seeds.split(",")):
+                    rows.append(time_algo(name, tr, args.chunk, args.reps, s, path, u))
+                    print(rows[-1], flush=True)
+    base = {(r["algo"], r["path"], r["unroll"]): r["updates_per_s"] for r in rows if r["seeds"] == 1}
     print(f"\ncard: {card}; dataset {args.size:,} transitions; {args.chunk:,} updates per scan\n")
-    print("| algo | path | seeds | batch | updates/s (each seed) | 1 M updates | per seed vs 1 | compile |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    print("| algo | path | unroll | seeds | batch | updates/s (each seed) | 1 M updates | per seed vs 1 "
+          "| compile |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        b = base.get((r["algo"], r["path"]))
+        b = base.get((r["algo"], r["path"], r["unroll"]))
         rel = f"{b / r['updates_per_s'] / r['seeds']:.2f}x" if b else "-"
         path = r["path"] if hasattr(MODULES[r["algo"]].update, "block") else "-"
-        print(f"| {r['algo']} | {path} | {r['seeds']} | {r['batch']} | {r['updates_per_s']:,.0f} | "
+        print(f"| {r['algo']} | {path} | {r['unroll']} | {r['seeds']} | {r['batch']} | "
+              f"{r['updates_per_s']:,.0f} | "
               f"{r['full_run_s']:.0f} s | {rel} | {r['compile_s']:.0f} s |")
     if args.json:
         with open(args.json, "w") as f:

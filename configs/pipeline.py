@@ -29,6 +29,7 @@ def get_config():
     c.offline.bc = bc.default_config()
     c.offline.updates = 1_000_000
     c.offline.chunk_updates = 10_000
+    c.offline.scan_unroll = 1  # [D] lax.scan unroll of a chunk: speed only, the same numbers
     c.offline.eval_every = 10  # chunks between evaluations during training (0: none)
     c.offline.eval_episodes = 256
 

@@ -54,6 +54,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
     for path, v in (("expert.episodes", config.expert.episodes), ("expert.chunk", config.expert.chunk),
                     ("offline.updates", config.offline.updates),
                     ("offline.chunk_updates", config.offline.chunk_updates),
+                    ("offline.scan_unroll", config.offline.scan_unroll),
                     ("eval.episodes", config.eval.episodes),
                  ("report.heatmap_episodes", config.report.heatmap_episodes)):
         if not (isinstance(v, int) and v >= 1):
@@ -196,6 +197,7 @@ def stage_offline(config, env, workdir, dataset_dir, log) -> dict[str, str]:
             os.path.join(workdir, "offline", algo), config.offline.updates,
             config.offline.chunk_updates, eval_fn=eval_fn,
             eval_every=max(1, config.offline.eval_every), seed=config.seed, print_fn=log,
+            unroll=config.offline.scan_unroll,
         )
         meta = {"algo": algo, "config": config.offline[algo].to_dict(), "commit": _commit(),
                 "seed": int(config.seed), "updates": int(state.step),

@@ -71,7 +71,7 @@ last)
   timeout 150 python bench/expert_data.py --episodes 5000 --chunk 1000 --eval 200 \
     --out /tmp/ds_bench --json $OUT/expert.json > $OUT/expert.log 2>&1
   echo "expert rc $? at $(el) s"; show $OUT/expert.log 14
-  timeout 70 python bench/offline.py --algos td3bc --seeds 1 --paths block,per-update --reps 2 \
+  timeout 90 python bench/offline.py --algos td3bc --seeds 1 --unroll 1,4 --reps 2 \
     --json $OUT/off.json > $OUT/off.log 2>&1
   echo "offline rc $? at $(el) s"; show $OUT/off.log 5
   # From the docking TD3BC actor with the KL stop on: what the fine-tune runs.

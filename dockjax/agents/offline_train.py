@@ -45,7 +45,7 @@ def _freeze(config) -> ml_collections.FrozenConfigDict:
     return ml_collections.FrozenConfigDict(config)
 
 
-def _chunk(update_fn, config, state, transitions, num_updates, mesh=None):
+def _chunk(update_fn, config, state, transitions, num_updates, unroll=1, mesh=None):
     def draw(s):
         rng, k_batch = jax.random.split(s.rng)
         batch = od.sample(transitions, k_batch, config.batch_size)
@@ -67,21 +67,22 @@ def _chunk(update_fn, config, state, transitions, num_updates, mesh=None):
         def block_body(s, _):
             return block_fn(config, s, draw)
 
-        state, metrics = jax.lax.scan(block_body, state, None, length=num_updates // size)
+        state, metrics = jax.lax.scan(block_body, state, None, length=num_updates // size,
+                                      unroll=unroll)
     else:
-        state, metrics = jax.lax.scan(body, state, None, length=num_updates)
+        state, metrics = jax.lax.scan(body, state, None, length=num_updates, unroll=unroll)
     # nanmean: an update marks a metric it did not measure (e.g. TD3's delayed actor) with NaN.
     return state, jax.tree_util.tree_map(lambda m: jnp.nanmean(m, axis=0), metrics)
 
 
-_train_chunk = jax.jit(_chunk, static_argnums=(0, 1, 4))
+_train_chunk = jax.jit(_chunk, static_argnums=(0, 1, 4, 5))
 
 
 @functools.cache
 def _sharded_train_chunk(mesh):
     # One jit object per mesh (equal meshes hash alike), so chunks hit its compile cache.
     rep = sharding.replicated(mesh)
-    return jax.jit(functools.partial(_chunk, mesh=mesh), static_argnums=(0, 1, 4),
+    return jax.jit(functools.partial(_chunk, mesh=mesh), static_argnums=(0, 1, 4, 5),
                    in_shardings=(rep, rep), out_shardings=(rep, rep))
 
 
@@ -91,22 +92,25 @@ def place(tree, mesh):
 
 
 def train_chunk(update_fn, config, state, transitions: od.Transitions, num_updates: int,
-                mesh=None):
+                mesh=None, unroll: int = 1):
     """`num_updates` calls of `update_fn(config, state, batch)` with batches drawn from
     `transitions` (already normalised) using the key in `state.rng`.
 
     With `mesh` (`dockjax.sharding.data_mesh`), state and table are replicated over it
     (`place`, a no-op when they already are) and each minibatch split over 'data';
-    `config.batch_size` must be divisible by the device count.
+    `config.batch_size` must be divisible by the device count. `unroll` is `lax.scan`'s: scan
+    steps per loop iteration (fewer loop trips on the device; the same numbers, a longer compile).
 
     Returns (state, metrics averaged over the chunk).
     """
     config = _freeze(config)
+    if not (isinstance(unroll, int) and unroll >= 1):
+        raise ValueError(f"unroll = {unroll!r}: an integer >= 1")
     if mesh is None:
-        return _train_chunk(update_fn, config, state, transitions, int(num_updates))
+        return _train_chunk(update_fn, config, state, transitions, int(num_updates), int(unroll))
     sharding.check_divisible(int(config.batch_size), mesh)
     return _sharded_train_chunk(mesh)(update_fn, config, place(state, mesh),
-                                      place(transitions, mesh), int(num_updates))
+                                      place(transitions, mesh), int(num_updates), int(unroll))
 
 
 # --------------------------------------------------------------------------------------------
@@ -349,6 +353,7 @@ def run(
     data_normalized: bool = False,
     print_fn: Callable = print,
     mesh=None,
+    unroll: int = 1,
 ):
     """Train `algo` ('bc' | 'td3bc' | 'iql' or a module with init/update) until the state has
     applied `total_updates` updates, resuming from the latest checkpoint in `workdir`.
@@ -359,7 +364,7 @@ def run(
     `eval_fn(actor_params, normalizer) -> float` (success rate) is logged as `eval/success`.
     With `mesh` (`dockjax.sharding.data_mesh()`), every chunk runs data-parallel over its
     devices (`train_chunk`); checkpoints hold plain arrays, so a run may resume on another
-    device count. Returns the final TrainState.
+    device count. `unroll` goes to `train_chunk`. Returns the final TrainState.
     """
     name, module = _resolve(algo)
     config = _freeze(config)
@@ -396,7 +401,7 @@ def run(
         while step < total_updates:
             n = min(chunk_updates, total_updates - step)
             t0 = time.perf_counter()
-            state, metrics = train_chunk(module.update, config, state, data, n, mesh)
+            state, metrics = train_chunk(module.update, config, state, data, n, mesh, unroll)
             metrics = jax.device_get(metrics)
             dt = time.perf_counter() - t0
             step = int(state.step)

@@ -2,6 +2,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
+import pytest
 
 from dockjax import normalization
 from dockjax.agents import bc, offline_data, offline_train, policy_io, td3bc
@@ -153,3 +154,17 @@ def test_block_path_equals_per_update_path_without_a_conditional(linear_data):
     odd_single, _ = offline_train.train_chunk(per_update, c, state, tr, 5)
     np.testing.assert_allclose(np.asarray(jax.tree_util.tree_leaves(odd.actor_params)[0]),
                                np.asarray(jax.tree_util.tree_leaves(odd_single.actor_params)[0]))
+
+
+def test_scan_unroll_changes_speed_only(linear_data):
+    c = offline_train._freeze(_small_td3bc(batch_size=64))
+    nz = normalization.from_data(linear_data.observations, linear_data.actions)
+    tr = offline_data.normalize(linear_data.transitions(), nz)
+    low, high = offline_train.action_range(tr.actions)
+    state = td3bc.init(c, jax.random.PRNGKey(4), linear_data.obs_dim, linear_data.act_dim, nz, low, high)
+    a, _ = offline_train.train_chunk(td3bc.update, c, state, tr, 8)
+    b, _ = offline_train.train_chunk(td3bc.update, c, state, tr, 8, unroll=2)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="unroll"):
+        offline_train.train_chunk(td3bc.update, c, state, tr, 8, unroll=0)
