@@ -19,8 +19,9 @@ def get_config():
     c.expert.episodes = 5000  # [P §4.2]
     c.expert.chunk = 1000  # episodes rolled out per jitted call
     c.expert.noise = True  # [D] collect with sensor noise, as the learners will be evaluated
-    c.expert.compression = "infos-lzf"  # none | infos-lzf (lzf on the infos only) | lzf | gzip
-    c.expert.dataset_dir = ""  # empty: WORKDIR/dataset (5000 episodes: about 1.9 GB, BENCHMARKS.md)
+    # none | parallel-gzip (every array, on all host cores) | infos-lzf (the infos only) | lzf | gzip
+    c.expert.compression = "parallel-gzip"
+    c.expert.dataset_dir = ""  # empty: WORKDIR/dataset (5000 episodes: about 1.5 GB, BENCHMARKS.md)
 
     c.offline = ml_collections.ConfigDict()
     c.offline.algos = ("td3bc", "iql")

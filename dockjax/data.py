@@ -20,6 +20,8 @@ refused on load instead of being read as a shorter dataset.
 
 from __future__ import annotations
 
+import collections
+import concurrent.futures
 import dataclasses
 import hashlib
 import json
@@ -59,9 +61,29 @@ INFO_FIELDS = tuple((t, t, np.float32) for t in REWARD_TERMS) + (
     ("lateral", "lateral", np.float32),
     ("contact_wrench", "contact_wrench", np.float32),
 )
-# None: raw; "infos-lzf": lzf on the infos only (a third of their size), the default of the
-# expert stage; "lzf", "gzip": every array.
-COMPRESSIONS = (None, "infos-lzf", "lzf", "gzip")
+# None: raw; "parallel-gzip": every array deflated (level 1, after HDF5's byte shuffle) on all
+# host cores, the default of the expert stage; "infos-lzf": lzf on the infos only; "lzf",
+# "gzip": every array, through HDF5's own (single-threaded) filters.
+COMPRESSIONS = (None, "parallel-gzip", "infos-lzf", "lzf", "gzip")
+_PARALLEL_GZIP_LEVEL = 1  # level 3 saved 0.1 % more on the observations, at 10 % more time
+
+
+def _shuffled_deflate(arr: np.ndarray) -> bytes:
+    """What HDF5's shuffle + deflate filters make of one chunk holding all of `arr`: its bytes
+    grouped by position in the element, then a zlib stream. zlib releases the GIL, so threads
+    compress in parallel."""
+    import zlib
+
+    b = np.ascontiguousarray(arr).view(np.uint8).reshape(-1, arr.dtype.itemsize)
+    return zlib.compress(np.ascontiguousarray(b.T).tobytes(), _PARALLEL_GZIP_LEVEL)
+
+
+def _encode_episode(traj_np, i, length, truncate_at_end, compress):
+    """One episode's arrays, their digests and (with `compress`) their compressed chunks."""
+    arrays = _episode_arrays(traj_np, i, length, truncate_at_end)
+    core, extra = _split(arrays)
+    blobs = {k: _shuffled_deflate(a) for k, a in arrays.items()} if compress else {}
+    return arrays, _hash_arrays(core), _hash_arrays(extra), blobs
 _CORE_KEYS = ("observations/clean", "observations/noisy", "actions", "rewards", "terminations", "truncations")
 # Keys the loader/minari interpret; user metadata may not shadow them.
 _RESERVED_METADATA = frozenset(
@@ -398,10 +420,22 @@ class DatasetWriter:
         elif self._file:
             self._file.close()  # leave no metadata.json: the partial dataset cannot be loaded
 
-    def _create(self, group: h5py.Group, name: str, data: np.ndarray, key: str) -> None:
+    def _create(self, group: h5py.Group, name: str, data: np.ndarray, key: str, blob=None) -> None:
         # Through h5py's low-level API: 5000 episodes x 16 arrays make 80,000 datasets, and the
         # high-level path's per-dataset cost (~0.2 ms) was most of the write time.
         data = np.ascontiguousarray(data)
+        if blob is not None:
+            # parallel-gzip: one chunk holding the whole array, compressed by a worker thread
+            # exactly as HDF5's shuffle + deflate filters would, and stored as it is. Readers
+            # (h5py, minari) undo the filters as usual. No fletcher32: the sha256 covers it.
+            dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
+            dcpl.set_chunk(data.shape)
+            dcpl.set_shuffle()
+            dcpl.set_deflate(_PARALLEL_GZIP_LEVEL)
+            dset = h5py.h5d.create(group.id, name.encode(), h5py.h5t.py_create(data.dtype),
+                                   h5py.h5s.create_simple(data.shape), dcpl=dcpl)
+            dset.write_direct_chunk((0,) * data.ndim, blob)
+            return
         codec = self._compression
         if codec == "infos-lzf":  # the infos are mostly zeros and flags; floats barely compress
             codec = "lzf" if key.startswith("infos/") else None
@@ -455,32 +489,49 @@ class DatasetWriter:
         if np.any(~last_ended & (lengths < num_t)):
             raise ValueError("an episode stops being valid without terminating or truncating")
 
-        for i in range(batch):
-            length = int(lengths[i])
-            arrays = _episode_arrays(t, i, length, truncate_at_end=not last_ended[i])
-            eid = self._num_episodes
-            group = self._file.create_group(f"episode_{eid}", track_order=True)
-            group.attrs["id"] = eid
-            group.attrs["seed"] = int(seeds[i])
-            group.attrs["total_steps"] = length
-            group.attrs["buffer_end_truncated"] = bool(not last_ended[i])
-            parents = {"": group}
-            for key, arr in arrays.items():
-                parent, _, name = key.rpartition("/")
-                if parent not in parents:
-                    parents[parent] = group.create_group(parent)
-                self._create(parents[parent], name, arr, key)
-            core, extra = _split(arrays)
-            self._digests.append(_hash_arrays(core))
-            self._info_digests.append(_hash_arrays(extra))
-            self._moments["noisy"].add(arrays["observations/noisy"][:-1])
-            self._moments["clean"].add(arrays["observations/clean"][:-1])
-            self._moments["act"].add(arrays["actions"])
-            self._lengths.append(length)
-            self._seeds.append(int(seeds[i]))
-            self._successes += int(np.any(t["success"][:length, i] > 0))
-            self._num_episodes += 1
+        compress = self._compression == "parallel-gzip"
+        # Episodes are encoded (sliced, hashed and, with parallel-gzip, compressed) by a pool of
+        # threads a few episodes ahead, and written here in order: HDF5 itself is serial.
+        workers = max(1, min(16, os.cpu_count() or 1)) if compress else 1
+        pool = concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="dataset-encode")
+
+        def encode(i):
+            return pool.submit(_encode_episode, t, i, int(lengths[i]), not last_ended[i], compress)
+
+        try:
+            ahead = collections.deque(encode(i) for i in range(min(batch, 2 * workers)))
+            for i in range(batch):
+                arrays, digest, info_digest, blobs = ahead.popleft().result()
+                if i + len(ahead) + 1 < batch:
+                    ahead.append(encode(i + len(ahead) + 1))
+                self._write_episode(arrays, digest, info_digest, blobs, int(lengths[i]), int(seeds[i]),
+                                    not last_ended[i], t["success"][: int(lengths[i]), i])
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
         self._save_state()
+
+    def _write_episode(self, arrays, digest, info_digest, blobs, length, seed, end_truncated, success):
+        eid = self._num_episodes
+        group = self._file.create_group(f"episode_{eid}", track_order=True)
+        group.attrs["id"] = eid
+        group.attrs["seed"] = seed
+        group.attrs["total_steps"] = length
+        group.attrs["buffer_end_truncated"] = bool(end_truncated)
+        parents = {"": group}
+        for key, arr in arrays.items():
+            parent, _, name = key.rpartition("/")
+            if parent not in parents:
+                parents[parent] = group.create_group(parent)
+            self._create(parents[parent], name, arr, key, blobs.get(key))
+        self._digests.append(digest)
+        self._info_digests.append(info_digest)
+        self._moments["noisy"].add(arrays["observations/noisy"][:-1])
+        self._moments["clean"].add(arrays["observations/clean"][:-1])
+        self._moments["act"].add(arrays["actions"])
+        self._lengths.append(length)
+        self._seeds.append(seed)
+        self._successes += int(np.any(success > 0))
+        self._num_episodes += 1
 
     def close(self) -> dict[str, Any]:
         """Finish the files; returns the metadata written."""

@@ -69,7 +69,7 @@ def generate(
     seed: int = 0,
     expert_config=None,
     noise_scale: float | None = None,
-    compression: str | None = "infos-lzf",
+    compression: str | None = "parallel-gzip",
     progress=print,
     collect=None,
 ) -> dict:
@@ -151,7 +151,8 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--noise", action="store_true")
-    ap.add_argument("--compression", default="infos-lzf", choices=("none", "infos-lzf", "lzf", "gzip"))
+    ap.add_argument("--compression", default="parallel-gzip",
+                    choices=("none", "parallel-gzip", "infos-lzf", "lzf", "gzip"))
     a = ap.parse_args(argv)
     if a.episodes < 1 or a.chunk < 1:
         ap.error(f"--episodes={a.episodes} and --chunk={a.chunk} must be >= 1")

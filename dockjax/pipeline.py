@@ -90,9 +90,9 @@ def validate(config: ml_collections.ConfigDict) -> None:
     bad = [a for a in algos if a not in OFFLINE_ALGOS]
     if bad or not algos:
         raise ValueError(f"config.offline.algos = {algos!r}: each must be one of {OFFLINE_ALGOS}")
-    if config.expert.compression not in ("none", "infos-lzf", "lzf", "gzip"):
+    if config.expert.compression not in ("none", "parallel-gzip", "infos-lzf", "lzf", "gzip"):
         raise ValueError(f"config.expert.compression = {config.expert.compression!r}: "
-                         "none, infos-lzf, lzf or gzip")
+                         "none, parallel-gzip, infos-lzf, lzf or gzip")
     for a in algos:
         b = config.offline[a].batch_size
         if not (isinstance(b, int) and b >= 1):

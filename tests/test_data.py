@@ -425,9 +425,10 @@ def test_device_loader_rejects_a_bad_block(written):
 
 
 def test_storage_layout_follows_the_compression(written, request):
-    """Raw arrays are contiguous; compressed ones chunked, with the codec asked for and a checksum."""
+    """Raw arrays are contiguous; compressed ones chunked, with the codec asked for and (where
+    HDF5 runs the filters) a checksum."""
     asked = request.node.callspec.params["written"]
-    want_obs = asked if asked in ("lzf", "gzip") else None
+    want_obs = {"lzf": "lzf", "gzip": "gzip", "parallel-gzip": "gzip"}.get(asked)
     want_info = "lzf" if asked == "infos-lzf" else want_obs
     with h5py.File(written[1] / "data" / "main_data.hdf5", "r") as f:
         ep = f["episode_0"]
@@ -435,4 +436,5 @@ def test_storage_layout_follows_the_compression(written, request):
                         (ep["infos/contact_wrench"], want_info), (ep["infos/success"], want_info)):
             assert d.compression == want, (d.name, d.compression, want)
             assert (d.chunks is None) == (want is None)
-            assert d.fletcher32 == (want is not None)
+            assert d.fletcher32 == (want is not None and asked != "parallel-gzip")
+            assert d.shuffle == (want is not None)
