@@ -277,11 +277,12 @@ def _traj_to_numpy(traj) -> dict[str, Any]:
 
 
 class DatasetWriter:
-    """Streams episodes into a Minari HDF5 dataset, one episode's arrays in memory at a time.
+    """Streams episodes into a Minari HDF5 dataset, a few episodes' arrays in memory at a time.
 
     Use `append(traj, seeds)` once per rollout batch (batches may differ in T and B), then
     `close()`; `write_minari` is the one-batch shortcut. Statistics are merged per episode, so
-    host memory beyond the caller's trajectory is O(one episode).
+    host memory beyond the caller's trajectory is that of the episodes being encoded ahead
+    (twice the encoding threads: 32 episodes, about 30 MB, at most).
 
     After each `append` the file is flushed and the writer's state saved beside it, so that a
     writer opened with `resume_key=K` on the same path continues a partial dataset started
