@@ -4,6 +4,7 @@
 # what it finished).
 #   bash scripts/gpu_visit.sh bench      # ~7 min: expert data, PPO, offline and simulator benches
 #   bash scripts/gpu_visit.sh pipeline   # ~8 min: a reduced pipeline into $OUT/run
+#   bash scripts/gpu_visit.sh flags      # ~2 min: TD3BC with and without XLA's command buffers
 #   bash scripts/gpu_visit.sh finetune   # ~5 min: Table 3's 842 PPO rounds from the shipped TD3BC
 #                                        #   actor, then the 1000-episode evaluation, into $OUT/ft
 #   bash scripts/gpu_visit.sh short      # <= 5 min: PPO, TD3BC and expert-data speed only
@@ -79,6 +80,17 @@ last)
     --init policies/td3bc_a025_cpu_64ep.npz --json $OUT/ppo.json > $OUT/ppo.log 2>&1
   echo "ppo rc $? at $(el) s"; show $OUT/ppo.log 5
   ;;
+flags)
+  # TD3BC's rate with XLA's defaults, then with CUDA-graph command buffers for loops and
+  # conditionals too (launch overhead is the suspect: ~27 TFLOP/s of a card that does far more).
+  timeout 60 python bench/offline.py --algos td3bc --seeds 1 --reps 2 --json $OUT/off_default.json \
+    > $OUT/off_default.log 2>&1
+  echo "default flags rc $? at $(el) s"; show $OUT/off_default.log 3
+  XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL" \
+    timeout 60 python bench/offline.py --algos td3bc --seeds 1 --reps 2 --json $OUT/off_graphs.json \
+    > $OUT/off_graphs.log 2>&1
+  echo "command buffers rc $? at $(el) s"; show $OUT/off_graphs.log 3
+  ;;
 finetune)
   # /tmp/ft outlives the command on a warm machine: a second call resumes a cut-off run.
   mkdir -p /tmp/ft/policies && cp -n policies/${INIT:-td3bc_a025_cpu_64ep}.npz /tmp/ft/policies/td3bc.npz
@@ -100,5 +112,5 @@ pipeline)
   echo "train rc $? at $(el) s"; du -sh /tmp/ds
   find $OUT/run -name "*.tmp" -delete; show $OUT/train.log 45
   ;;
-*) echo "usage: gpu_visit.sh bench|short|data|offline|last|finetune|pipeline"; exit 2 ;;
+*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|pipeline"; exit 2 ;;
 esac
