@@ -1,5 +1,5 @@
 #!/bin/bash
-# Device visits, in three short parts: starts are slow and long commands are often taken back,
+# Device visits, in short parts: starts are slow and long commands are often taken back,
 # so each part fits one call and writes into $OUT as it goes (a cut-off call still returns
 # what it finished).
 #   bash scripts/gpu_visit.sh bench      # ~7 min: expert data, PPO, offline and simulator benches
