@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 _ACTIVATIONS = {
@@ -109,6 +110,13 @@ class EnsembleCritic(nn.Module):
             axis_size=self.num_critics,
         )
         return ensemble(self.hidden_sizes, name="critics")(obs, action)
+
+
+def first_critic(hidden_sizes, ensemble_params, obs, action):
+    """Q1 alone, from an `EnsembleCritic`'s parameters: TD3's actor loss needs only the first
+    twin, and slicing the stacked parameters skips the second twin's forward pass."""
+    params = jax.tree_util.tree_map(lambda x: x[0], ensemble_params["critics"])
+    return Critic(hidden_sizes=tuple(hidden_sizes)).apply({"params": params}, obs, action)
 
 
 class ValueMLP(nn.Module):

@@ -17,7 +17,7 @@ import ml_collections
 import optax
 from flax import struct
 
-from dockjax.agents.networks import Actor, EnsembleCritic
+from dockjax.agents.networks import Actor, EnsembleCritic, first_critic
 from dockjax.agents.offline_data import Transitions
 
 
@@ -150,11 +150,11 @@ def critic_update(config, state: TrainState, batch: Transitions):
 
 def actor_update(config, state: TrainState, batch: Transitions):
     """The delayed step: actor (TD3+BC loss) and both target networks. Uses no randomness."""
-    actor, critic = _actor(config, batch.actions.shape[-1]), _critic(config)
+    actor = _actor(config, batch.actions.shape[-1])
 
     def actor_loss_fn(params):
         pi = actor.apply({"params": params}, batch.observations)
-        q1 = critic.apply({"params": state.critic_params}, batch.observations, pi)[0]
+        q1 = first_critic(config.hidden_sizes, state.critic_params, batch.observations, pi)
         lmbda = jax.lax.stop_gradient(config.alpha / (jnp.mean(jnp.abs(q1)) + 1e-8))
         bc = jnp.mean(jnp.square(pi - batch.actions))
         return -lmbda * jnp.mean(q1) + bc, (bc, lmbda)

@@ -55,3 +55,13 @@ def test_value_nets():
     ppo = networks.ppo_value_net()
     p = jax.jit(ppo.init)(jax.random.PRNGKey(0), jnp.zeros((1, 5)))["params"]
     assert [p["mlp"][f"hidden_{i}"]["kernel"].shape[1] for i in range(3)] == [128, 128, 128]
+
+
+def test_first_critic_is_the_ensembles_first_twin():
+    critic = networks.EnsembleCritic(hidden_sizes=(16, 8), num_critics=2)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (7, 5))
+    act = jax.random.normal(jax.random.PRNGKey(2), (7, 3))
+    params = critic.init(jax.random.PRNGKey(0), obs, act)["params"]
+    q = critic.apply({"params": params}, obs, act)
+    np.testing.assert_allclose(networks.first_critic((16, 8), params, obs, act), q[0], rtol=1e-5, atol=1e-6)
+    assert not np.allclose(q[0], q[1])  # the twins differ, so the slice picked the first
