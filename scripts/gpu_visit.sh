@@ -10,7 +10,7 @@
 #   bash scripts/gpu_visit.sh short      # <= 5 min: PPO, TD3BC and expert-data speed only
 #   bash scripts/gpu_visit.sh data       # ~6 min: expert data (write, load, RSS) and offline speed
 #   bash scripts/gpu_visit.sh offline    # ~3 min: offline speed only
-#   bash scripts/gpu_visit.sh last       # <= 5 min: expert data, TD3BC's two paths, PPO's two splits
+#   bash scripts/gpu_visit.sh last       # <= 6 min: expert data, TD3BC at unroll 1 and 4, PPO's two splits
 # Sizes can be shrunk for a CPU smoke run, e.g.
 #   OUT=/tmp/o EPISODES=4 CHUNK=4 UPD=40 ROUNDS=2 EVAL=4 HEAT=2 BUDGET=3000 \
 #   SIMARGS="--batches 8 --steps 5 --reps 1 --skip-cpu" PPOARGS="--rounds 1 --reps 1 --num-envs 8 --steps-per-round 320" \
@@ -68,7 +68,7 @@ offline)
   offline_part
   ;;
 last)
-  # A visit with little time: the new writer, TD3BC's two paths, PPO's two splits.
+  # A visit with little time: the new writer, TD3BC at unroll 1 and 4, PPO's two splits.
   timeout 150 python bench/expert_data.py --episodes 5000 --chunk 1000 --eval 200 \
     --out /tmp/ds_bench --json $OUT/expert.json > $OUT/expert.log 2>&1
   echo "expert rc $? at $(el) s"; show $OUT/expert.log 14
