@@ -27,6 +27,7 @@ import hashlib
 import json
 import os
 import pathlib
+import zlib
 from collections.abc import Iterable, Mapping
 from typing import Any
 
@@ -67,23 +68,17 @@ INFO_FIELDS = tuple((t, t, np.float32) for t in REWARD_TERMS) + (
 COMPRESSIONS = (None, "parallel-gzip", "infos-lzf", "lzf", "gzip")
 _PARALLEL_GZIP_LEVEL = 1  # level 3 saved 0.1 % more on the observations, at 10 % more time
 
-
-def _shuffled_deflate(arr: np.ndarray) -> bytes:
-    """What HDF5's shuffle + deflate filters make of one chunk holding all of `arr`: its bytes
-    grouped by position in the element, then a zlib stream. zlib releases the GIL, so threads
-    compress in parallel."""
-    import zlib
-
-    b = np.ascontiguousarray(arr).view(np.uint8).reshape(-1, arr.dtype.itemsize)
-    return zlib.compress(np.ascontiguousarray(b.T).tobytes(), _PARALLEL_GZIP_LEVEL)
+# The same modes as config and command-line names ("none" for None).
+COMPRESSION_NAMES = tuple("none" if c is None else c for c in COMPRESSIONS)
 
 
-def _encode_episode(traj_np, i, length, truncate_at_end, compress):
-    """One episode's arrays, their digests and (with `compress`) their compressed chunks."""
-    arrays = _episode_arrays(traj_np, i, length, truncate_at_end)
-    core, extra = _split(arrays)
-    blobs = {k: _shuffled_deflate(a) for k, a in arrays.items()} if compress else {}
-    return arrays, _hash_arrays(core), _hash_arrays(extra), blobs
+def compression_from_name(name: str) -> str | None:
+    """A config or command-line compression name as `DatasetWriter` takes it."""
+    if name not in COMPRESSION_NAMES:
+        raise ValueError(f"compression = {name!r}: one of {', '.join(COMPRESSION_NAMES)}")
+    return None if name == "none" else name
+
+
 _CORE_KEYS = ("observations/clean", "observations/noisy", "actions", "rewards", "terminations", "truncations")
 # Keys the loader/minari interpret; user metadata may not shadow them.
 _RESERVED_METADATA = frozenset(
@@ -274,6 +269,22 @@ def _traj_to_numpy(traj) -> dict[str, Any]:
     out = {f: np.asarray(getattr(traj, f)) for f in fields}
     out["terms"] = {t: np.asarray(traj.terms[t]) for t in REWARD_TERMS}
     return out
+
+
+def _shuffled_deflate(arr: np.ndarray) -> bytes:
+    """What HDF5's shuffle + deflate filters make of one chunk holding all of `arr`: its bytes
+    grouped by position in the element, then a zlib stream. zlib releases the GIL, so threads
+    compress in parallel."""
+    b = np.ascontiguousarray(arr).view(np.uint8).reshape(-1, arr.dtype.itemsize)
+    return zlib.compress(np.ascontiguousarray(b.T).tobytes(), _PARALLEL_GZIP_LEVEL)
+
+
+def _encode_episode(traj_np, i, length, truncate_at_end, compress):
+    """One episode's arrays, their digests and (with `compress`) their compressed chunks."""
+    arrays = _episode_arrays(traj_np, i, length, truncate_at_end)
+    core, extra = _split(arrays)
+    blobs = {k: _shuffled_deflate(a) for k, a in arrays.items()} if compress else {}
+    return arrays, _hash_arrays(core), _hash_arrays(extra), blobs
 
 
 class DatasetWriter:

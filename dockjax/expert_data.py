@@ -151,15 +151,14 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--noise", action="store_true")
-    ap.add_argument("--compression", default="parallel-gzip",
-                    choices=("none", "parallel-gzip", "infos-lzf", "lzf", "gzip"))
+    ap.add_argument("--compression", default="parallel-gzip", choices=data.COMPRESSION_NAMES)
     a = ap.parse_args(argv)
     if a.episodes < 1 or a.chunk < 1:
         ap.error(f"--episodes={a.episodes} and --chunk={a.chunk} must be >= 1")
     env = DockingEnv()
     r = generate(env, a.out, a.episodes, min(a.chunk, a.episodes), a.seed,
                  noise_scale=1.0 if a.noise else 0.0,
-                 compression=None if a.compression == "none" else a.compression)
+                 compression=data.compression_from_name(a.compression))
     print(r)
     return 0
 

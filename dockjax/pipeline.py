@@ -90,9 +90,11 @@ def validate(config: ml_collections.ConfigDict) -> None:
     bad = [a for a in algos if a not in OFFLINE_ALGOS]
     if bad or not algos:
         raise ValueError(f"config.offline.algos = {algos!r}: each must be one of {OFFLINE_ALGOS}")
-    if config.expert.compression not in ("none", "parallel-gzip", "infos-lzf", "lzf", "gzip"):
+    from dockjax import data
+
+    if config.expert.compression not in data.COMPRESSION_NAMES:
         raise ValueError(f"config.expert.compression = {config.expert.compression!r}: "
-                         "none, parallel-gzip, infos-lzf, lzf or gzip")
+                         f"one of {', '.join(data.COMPRESSION_NAMES)}")
     for a in algos:
         b = config.offline[a].batch_size
         if not (isinstance(b, int) and b >= 1):
@@ -145,7 +147,7 @@ def stage_expert(config, env, workdir, log) -> str:
     res = expert_data.generate(
         env, out, config.expert.episodes, chunk,
         seed=config.seed, expert_config=config.expert.policy, noise_scale=noise,
-        compression=None if config.expert.compression == "none" else config.expert.compression,
+        compression=data.compression_from_name(config.expert.compression),
         progress=log,
     )
     log(f"[expert] {res['successes']}/{res['episodes']} docked; {res['seconds']:.1f} s")
