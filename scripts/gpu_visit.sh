@@ -11,6 +11,9 @@
 #   bash scripts/gpu_visit.sh data       # ~6 min: expert data (write, load, RSS) and offline speed
 #   bash scripts/gpu_visit.sh offline    # ~3 min: offline speed only
 #   bash scripts/gpu_visit.sh last       # <= 6 min: expert data, TD3BC at unroll 1 and 4, PPO's two splits
+#   bash scripts/gpu_visit.sh baselines  # <= 9.5 min: expert data, Table 4's three online baselines at
+#                                        #   the full budget, their 1000-episode evaluation, into $OUT/bl
+#   bash scripts/gpu_visit.sh ft8000     # ~4 min: the fine-tune as 8000 envs x 5 steps a round, evaluated
 # Sizes can be shrunk for a CPU smoke run, e.g.
 #   OUT=/tmp/o EPISODES=4 CHUNK=4 UPD=40 ROUNDS=2 EVAL=4 HEAT=2 BUDGET=3000 \
 #   SIMARGS="--batches 8 --steps 5 --reps 1 --skip-cpu" PPOARGS="--rounds 1 --reps 1 --num-envs 8 --steps-per-round 320" \
@@ -100,6 +103,29 @@ finetune)
   echo "finetune rc $? at $(el) s"; mkdir -p $OUT/ft
   cp -r /tmp/ft/policies /tmp/ft/*.json /tmp/ft/ppo/metrics.jsonl $OUT/ft/ 2>/dev/null; show $OUT/ft.log 40
   ;;
+baselines)
+  # /tmp/bl outlives the command on a warm machine: a second call resumes a cut-off run.
+  timeout ${BUDGET:-560} python train.py --config=configs/pipeline_alpha025.py --workdir=/tmp/bl \
+    --config.expert.dataset_dir=/tmp/bl_ds --config.stages=expert,baselines,evaluate \
+    --config.expert.episodes=${EPISODES:-5000} --config.finetune.chunk_rounds=${CHUNKR:-50} \
+    ${BLARGS} > $OUT/bl.log 2>&1
+  echo "baselines rc $? at $(el) s"; mkdir -p $OUT/bl
+  cp -r /tmp/bl/policies /tmp/bl/*.json $OUT/bl/ 2>/dev/null
+  for d in /tmp/bl/baselines/*; do mkdir -p $OUT/bl/$(basename $d)
+    for m in $(cd $d && find . -name metrics.jsonl); do mkdir -p $OUT/bl/$(basename $d)/$(dirname $m)
+      cp $d/$m $OUT/bl/$(basename $d)/$m; done; done
+  show $OUT/bl.log 40
+  ;;
+ft8000)
+  # Table 3's 40 000 steps a round as 8000 envs x 5 steps (the bench's faster split): does it learn as well?
+  mkdir -p /tmp/ft8/policies && cp policies/${INIT:-td3bc_a025_cpu_64ep}.npz /tmp/ft8/policies/td3bc.npz
+  timeout ${BUDGET:-400} python train.py --config=configs/pipeline_alpha025.py --workdir=/tmp/ft8 \
+    --config.stages=finetune,evaluate --config.finetune.chunk_rounds=${CHUNKR:-50} \
+    --config.finetune.warmup_ablation_rounds=0 --config.finetune.ppo.num_envs=8000 \
+    --config.finetune.ppo.rollout_steps=5 ${FTARGS} > $OUT/ft8.log 2>&1
+  echo "ft8000 rc $? at $(el) s"; mkdir -p $OUT/ft8
+  cp -r /tmp/ft8/policies /tmp/ft8/*.json /tmp/ft8/ppo/metrics.jsonl $OUT/ft8/ 2>/dev/null; show $OUT/ft8.log 30
+  ;;
 pipeline)
   timeout $(( ${BUDGET:-500} - $(el) )) python train.py --config=configs/pipeline_alpha025.py \
     --workdir=$OUT/run --config.expert.dataset_dir=/tmp/ds \
@@ -112,5 +138,5 @@ pipeline)
   echo "train rc $? at $(el) s"; du -sh /tmp/ds
   find $OUT/run -name "*.tmp" -delete; show $OUT/train.log 45
   ;;
-*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|pipeline"; exit 2 ;;
+*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|pipeline"; exit 2 ;;
 esac

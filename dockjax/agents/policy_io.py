@@ -36,6 +36,7 @@ def save_policy(path: str, actor_params, normalizer: Normalizer, meta: dict | No
     np.savez(buf, **arrays)
     # Write-then-rename: a reader never sees a half-written policy file.
     tmp = f"{path}.tmp"
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(tmp, "wb") as f:
         f.write(buf.getvalue())
     os.replace(tmp, path)
