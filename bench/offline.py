@@ -4,7 +4,12 @@ seed). The data are synthetic, of the dataset's shapes, made on the device: upda
 does not depend on their values.
 
     python bench/offline.py [--algos td3bc,iql] [--size 10000000] [--chunk 10000] [--seeds 1,4]
-                            [--paths block,per-update] [--unroll 1,4]
+                            [--paths block,per-update] [--unroll 1,4] [--batch 1024,4096]
+                            [--set flat_params=true]
+
+`--batch` beside the paper's 4096 tells whether an update is bound by its arithmetic (the rate
+falls with the batch) or by the per-kernel cost (it does not). `--set` overrides config fields
+of the algorithms timed (a field an algorithm lacks is an error).
 """
 
 from __future__ import annotations
@@ -39,11 +44,42 @@ def _per_update(update):
     return lambda config, state, batch: update(config, state, batch)
 
 
+def parse_overrides(text: str) -> dict:
+    """'a=1,b=true' -> {'a': 1, 'b': True}: ints, floats, true/false, else strings."""
+    out = {}
+    for item in filter(None, text.split(",")):
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--set {item!r}: expected FIELD=VALUE")
+        low = value.lower()
+        if low in ("true", "false"):
+            out[key] = low == "true"
+            continue
+        for cast in (int, float):
+            try:
+                out[key] = cast(value)
+                break
+            except ValueError:
+                pass
+        else:
+            out[key] = value
+    return out
+
+
+def make_config(name: str, batch: int | None = None, overrides: dict | None = None):
+    cfg = MODULES[name].default_config()
+    for key, value in {**(overrides or {}), **({"batch_size": batch} if batch else {})}.items():
+        if key not in cfg:
+            raise SystemExit(f"--set {key}: {name}'s config has no such field ({', '.join(sorted(cfg))})")
+        cfg[key] = value
+    return ot._freeze(cfg)
+
+
 def time_algo(name: str, tr: od.Transitions, chunk: int, reps: int, seeds: int, path: str,
-              unroll: int = 1) -> dict:
+              unroll: int = 1, batch: int | None = None, overrides: dict | None = None) -> dict:
     mod = MODULES[name]
     update = _per_update(mod.update) if path == "per-update" else mod.update
-    cfg = ot._freeze(mod.default_config())
+    cfg = make_config(name, batch, overrides)
     keys = jax.random.split(jax.random.PRNGKey(1), seeds)
     low, high = jnp.min(tr.actions, 0), jnp.max(tr.actions, 0)
     state = jax.vmap(lambda k: mod.init(cfg, k, tr.obs_dim, tr.act_dim, action_low=low,
@@ -62,6 +98,7 @@ def time_algo(name: str, tr: od.Transitions, chunk: int, reps: int, seeds: int, 
     jax.block_until_ready(state)
     dt = (time.perf_counter() - t0) / reps
     return {"algo": name, "path": path, "unroll": unroll, "seeds": seeds, "batch": cfg.batch_size,
+            "set": ",".join(f"{k}={v}" for k, v in (overrides or {}).items()) or "-",
             "updates_per_s": chunk / dt,
             "seed_updates_per_s": seeds * chunk / dt, "full_run_s": 1_000_000 * dt / chunk,
             "compile_s": compile_s}
@@ -78,8 +115,12 @@ def main() -> None:
                     help="block (TD3BC: policy_delay updates per scan step, no lax.cond) and/or "
                          "per-update (one update per scan step); IQL has one path")
     ap.add_argument("--unroll", default="1", help="comma-separated lax.scan unroll factors")
+    ap.add_argument("--batch", default="", help="comma-separated batch sizes (default: the config's)")
+    ap.add_argument("--set", default="", help="config overrides, e.g. flat_params=true")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
+    overrides = parse_overrides(args.set)
+    batches = [int(x) for x in args.batch.split(",")] if args.batch else [None]
     card = jax.devices()[0].device_kind
     print(f"device: {jax.default_backend()} {card}")
     tr = synthetic(args.size)
@@ -90,19 +131,23 @@ def main() -> None:
     for name in args.algos.split(","):
         for path in paths if hasattr(MODULES[name].update, "block") else paths[:1]:
             for u in (int(x) for x in args.unroll.split(",")):
-                for s in (int(x) for x in args.seeds.split(",")):
-                    rows.append(time_algo(name, tr, args.chunk, args.reps, s, path, u))
-                    print(rows[-1], flush=True)
-    base = {(r["algo"], r["path"], r["unroll"]): r["updates_per_s"] for r in rows if r["seeds"] == 1}
+                for b in batches:
+                    for s in (int(x) for x in args.seeds.split(",")):
+                        rows.append(time_algo(name, tr, args.chunk, args.reps, s, path, u, b, overrides))
+                        print(rows[-1], flush=True)
+    base = {(r["algo"], r["path"], r["unroll"], r["batch"]): r["updates_per_s"]
+            for r in rows if r["seeds"] == 1}
     print(f"\ncard: {card}; dataset {args.size:,} transitions; {args.chunk:,} updates per scan\n")
-    print("| algo | path | unroll | seeds | batch | updates/s (each seed) | 1 M updates | per seed vs 1 "
-          "| compile |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    print(f"JAX_DEFAULT_PRNG_IMPL={jax.config.jax_default_prng_impl}, "
+          f"matmul precision={jax.config.jax_default_matmul_precision}\n")
+    print("| algo | path | set | unroll | seeds | batch | updates/s (each seed) | 1 M updates "
+          "| per seed vs 1 | compile |")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        b = base.get((r["algo"], r["path"], r["unroll"]))
+        b = base.get((r["algo"], r["path"], r["unroll"], r["batch"]))
         rel = f"{b / r['updates_per_s'] / r['seeds']:.2f}x" if b else "-"
         path = r["path"] if hasattr(MODULES[r["algo"]].update, "block") else "-"
-        print(f"| {r['algo']} | {path} | {r['unroll']} | {r['seeds']} | {r['batch']} | "
+        print(f"| {r['algo']} | {path} | {r['set']} | {r['unroll']} | {r['seeds']} | {r['batch']} | "
               f"{r['updates_per_s']:,.0f} | "
               f"{r['full_run_s']:.0f} s | {rel} | {r['compile_s']:.0f} s |")
     if args.json:

@@ -12,6 +12,7 @@ import functools
 
 import chex
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import ml_collections
 import optax
@@ -34,7 +35,15 @@ def default_config() -> ml_collections.ConfigDict:
     c.alpha = 2.5
     c.gamma = 0.99
     c.hidden_sizes = (512, 256)
+    # [D] Adam and the Polyak averages over one flat vector per network instead of per layer:
+    # fewer, larger kernels on a GPU; the same arithmetic (optimizer states differ in layout).
+    c.flat_params = False
     return c
+
+
+def _adam(config, lr):
+    adam = optax.adam(lr)
+    return optax.flatten(adam) if config.get("flat_params", False) else adam
 
 
 @struct.dataclass
@@ -60,7 +69,11 @@ def _critic(config) -> EnsembleCritic:
     return EnsembleCritic(hidden_sizes=tuple(config.hidden_sizes), num_critics=2)
 
 
-def _polyak(target, online, tau):
+def _polyak(target, online, tau, flat=False):
+    if flat:
+        t, unravel = jax.flatten_util.ravel_pytree(target)
+        o, _ = jax.flatten_util.ravel_pytree(online)
+        return unravel((1.0 - tau) * t + tau * o)
     return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
 
 
@@ -90,8 +103,8 @@ def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action
         actor_target_params=actor_params,
         critic_params=critic_params,
         critic_target_params=critic_params,
-        actor_opt_state=optax.adam(config.actor_lr).init(actor_params),
-        critic_opt_state=optax.adam(config.critic_lr).init(critic_params),
+        actor_opt_state=_adam(config, config.actor_lr).init(actor_params),
+        critic_opt_state=_adam(config, config.critic_lr).init(critic_params),
         action_low=action_low,
         action_high=action_high,
         step=jnp.zeros((), jnp.int32),
@@ -139,7 +152,7 @@ def critic_update(config, state: TrainState, batch: Transitions):
     (critic_loss, q), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(
         state.critic_params
     )
-    updates, critic_opt_state = optax.adam(config.critic_lr).update(
+    updates, critic_opt_state = _adam(config, config.critic_lr).update(
         grads, state.critic_opt_state, state.critic_params
     )
     critic_params = optax.apply_updates(state.critic_params, updates)
@@ -160,13 +173,15 @@ def actor_update(config, state: TrainState, batch: Transitions):
         return -lmbda * jnp.mean(q1) + bc, (bc, lmbda)
 
     (loss, (bc, lmbda)), g = jax.value_and_grad(actor_loss_fn, has_aux=True)(state.actor_params)
-    upd, opt = optax.adam(config.actor_lr).update(g, state.actor_opt_state, state.actor_params)
+    flat = bool(config.get("flat_params", False))
+    upd, opt = _adam(config, config.actor_lr).update(g, state.actor_opt_state, state.actor_params)
     actor_params = optax.apply_updates(state.actor_params, upd)
     state = state.replace(
         actor_params=actor_params,
         actor_opt_state=opt,
-        actor_target_params=_polyak(state.actor_target_params, actor_params, config.tau),
-        critic_target_params=_polyak(state.critic_target_params, state.critic_params, config.tau),
+        actor_target_params=_polyak(state.actor_target_params, actor_params, config.tau, flat),
+        critic_target_params=_polyak(state.critic_target_params, state.critic_params, config.tau,
+                                     flat),
     )
     return state, {"actor_loss": loss, "bc_mse": bc, "lambda": lmbda}
 
