@@ -13,7 +13,7 @@
 #   bash scripts/gpu_visit.sh last       # <= 6 min: expert data, TD3BC at unroll 1 and 4, PPO's two splits
 #   bash scripts/gpu_visit.sh baselines  # <= 9.5 min: expert data, Table 4's three online baselines at
 #                                        #   the full budget, their 1000-episode evaluation, into $OUT/bl
-#   bash scripts/gpu_visit.sh variants   # ~2.5 min: TD3BC at batch 1024 and 4096, flat Adam/Polyak, rbg PRNG, TF32
+#   bash scripts/gpu_visit.sh variants   # ~5 min: TD3BC at batch 1024 and 4096, flat Adam/Polyak, rbg PRNG, TF32
 #   bash scripts/gpu_visit.sh ft8000     # ~4 min: the fine-tune as 8000 envs x 5 steps a round, evaluated
 # Sizes can be shrunk for a CPU smoke run, e.g.
 #   OUT=/tmp/o EPISODES=4 CHUNK=4 UPD=40 ROUNDS=2 EVAL=4 HEAT=2 BUDGET=3000 \
@@ -99,15 +99,15 @@ variants)
   # What bounds a TD3BC update: its arithmetic (batch 1024 vs 4096) or the number of kernels
   # (flat_params), the PRNG (threefry vs XLA's rbg), the matmul precision.
   P="python bench/offline.py --algos td3bc --seeds 1 --reps 1"
-  timeout 45 $P --batch 1024,4096 --json $OUT/var_base.json > $OUT/var_base.log 2>&1
+  timeout 80 $P --batch 1024,4096 --json $OUT/var_base.json > $OUT/var_base.log 2>&1
   echo "base rc $? at $(el) s"; show $OUT/var_base.log 4
-  timeout 35 $P --set flat_params=true --json $OUT/var_flat.json > $OUT/var_flat.log 2>&1
+  timeout 60 $P --set flat_params=true --json $OUT/var_flat.json > $OUT/var_flat.log 2>&1
   echo "flat rc $? at $(el) s"; show $OUT/var_flat.log 3
-  JAX_DEFAULT_PRNG_IMPL=rbg timeout 35 $P --json $OUT/var_rbg.json > $OUT/var_rbg.log 2>&1
+  JAX_DEFAULT_PRNG_IMPL=rbg timeout 60 $P --json $OUT/var_rbg.json > $OUT/var_rbg.log 2>&1
   echo "rbg rc $? at $(el) s"; show $OUT/var_rbg.log 3
-  JAX_DEFAULT_PRNG_IMPL=rbg timeout 35 $P --set flat_params=true --json $OUT/var_both.json > $OUT/var_both.log 2>&1
+  JAX_DEFAULT_PRNG_IMPL=rbg timeout 60 $P --set flat_params=true --json $OUT/var_both.json > $OUT/var_both.log 2>&1
   echo "rbg+flat rc $? at $(el) s"; show $OUT/var_both.log 3
-  JAX_DEFAULT_MATMUL_PRECISION=tensorfloat32 timeout 35 $P --json $OUT/var_tf32.json > $OUT/var_tf32.log 2>&1
+  JAX_DEFAULT_MATMUL_PRECISION=tensorfloat32 timeout 60 $P --json $OUT/var_tf32.json > $OUT/var_tf32.log 2>&1
   echo "tf32 rc $? at $(el) s"; show $OUT/var_tf32.log 3
   ;;
 finetune)

@@ -36,6 +36,14 @@ def test_policy_roundtrip_identical_actions(policy, linear_data, tmp_path):
     np.testing.assert_allclose(single, b[0], rtol=1e-5, atol=1e-6)
 
 
+def test_save_policy_makes_its_folder(policy, tmp_path):
+    # A run of the baselines stage alone has no policies/ folder until its first export.
+    params, nz = policy
+    path = str(tmp_path / "new" / "policies" / "p.npz")
+    policy_io.save_policy(path, params, nz, {"algo": "ppo"})
+    assert policy_io.load_policy(path, obs_dim=6, act_dim=3)[2]["algo"] == "ppo"
+
+
 def _rewrite(path, out, **changes):
     with np.load(path, allow_pickle=False) as f:
         arrays = {k: f[k] for k in f.files}

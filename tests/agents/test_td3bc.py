@@ -168,3 +168,30 @@ def test_scan_unroll_changes_speed_only(linear_data):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="unroll"):
         offline_train.train_chunk(td3bc.update, c, state, tr, 8, unroll=0)
+
+
+def test_flat_params_changes_layout_only(linear_data):
+    """flat_params runs Adam and the Polyak averages over one vector per network: the
+    parameters must come out as the per-layer path gives them (up to float rounding)."""
+    c = _small_td3bc(batch_size=64)
+    c_flat = _small_td3bc(batch_size=64)
+    c_flat.flat_params = True
+    c, c_flat = offline_train._freeze(c), offline_train._freeze(c_flat)
+    nz = normalization.from_data(linear_data.observations, linear_data.actions)
+    tr = offline_data.normalize(linear_data.transitions(), nz)
+    low, high = offline_train.action_range(tr.actions)
+    init = dict(obs_dim=linear_data.obs_dim, act_dim=linear_data.act_dim, normalizer=nz,
+                action_low=low, action_high=high)
+    a, _ = offline_train.train_chunk(td3bc.update, c, td3bc.init(c, jax.random.PRNGKey(5), **init), tr, 8)
+    b, _ = offline_train.train_chunk(td3bc.update, c_flat,
+                                     td3bc.init(c_flat, jax.random.PRNGKey(5), **init), tr, 8)
+    # The optimizer states differ in layout (one vector against a tree); the networks do not.
+    for name in ("actor_params", "actor_target_params", "critic_params", "critic_target_params"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert jax.tree_util.tree_structure(x) == jax.tree_util.tree_structure(y)
+        for u, v in zip(jax.tree_util.tree_leaves(x), jax.tree_util.tree_leaves(y), strict=True):
+            np.testing.assert_allclose(np.asarray(u), np.asarray(v), rtol=1e-4, atol=1e-6)
+    assert jax.tree_util.tree_leaves(b.critic_opt_state)[1].ndim == 1  # Adam's moments, flat
+    moved = jax.tree_util.tree_leaves(a.actor_params)[0] - jax.tree_util.tree_leaves(
+        td3bc.init(c, jax.random.PRNGKey(5), **init).actor_params)[0]
+    assert float(jnp.max(jnp.abs(moved))) > 0  # the comparison is of trained networks
