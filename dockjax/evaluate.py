@@ -3,7 +3,7 @@ causes, for any policy; sweeps over conditions (noise, start-box scale, mass err
 the same jitted, vmapped call.
 
     python -m dockjax.evaluate --policy=expert --episodes=1000 [--noise] [--seed=S]
-                               [--checkpoint=FILE] [--json]
+                               [--checkpoint=FILE [--sample]] [--json]
 """
 
 from __future__ import annotations
@@ -64,6 +64,16 @@ def actor_spec(actor_params, normalizer) -> PolicySpec:
 
     return PolicySpec(fn=fn, init_carry=lambda params, s: jnp.zeros(()),
                       params=(actor_params, normalizer))
+
+
+def gaussian_spec(actor_params, normalizer, log_std) -> PolicySpec:
+    """A PPO policy as it acts in training: actions drawn from N(actor(obs_n), exp(log_std))
+    in the normalised action space (`ppo.make_policy`), not its mean."""
+    from dockjax.agents import ppo
+
+    log_std = jnp.asarray(log_std, jnp.float32)
+    return PolicySpec(fn=ppo.make_policy(deterministic=False), init_carry=lambda params, s: jnp.zeros(()),
+                      params=(actor_params, log_std, normalizer))
 
 
 def outcomes(final_state) -> dict[str, jax.Array]:
@@ -185,6 +195,9 @@ def _parse(argv):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--checkpoint", default=None, help="policy file (.npz) of a trained actor")
     ap.add_argument("--steps", type=int, default=None, help="episode horizon (default: max_steps)")
+    ap.add_argument("--sample", action="store_true",
+                    help="a PPO policy file's actions drawn with its log_std (as in training), "
+                         "not its mean")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     args = ap.parse_args(argv)
     if args.episodes < 1:
@@ -195,6 +208,8 @@ def _parse(argv):
         args.policy = "actor"
     if args.policy == "actor" and not args.checkpoint:
         ap.error("--policy=actor needs --checkpoint=FILE")
+    if args.sample and args.policy != "actor":
+        ap.error("--sample needs a policy file (--checkpoint=FILE)")
     return args
 
 
@@ -208,13 +223,22 @@ def main(argv=None) -> int:
 
         actor_params, normalizer, meta = load_policy(args.checkpoint, obs_dim=env.observation_size,
                                                      act_dim=env.action_size)
-        spec, label = actor_spec(actor_params, normalizer), meta.get("algo", "actor")
+        label = meta.get("algo", "actor")
+        if args.sample:
+            log_std = meta.get("log_std")
+            if log_std is None or len(log_std) != env.action_size:
+                raise SystemExit(f"--sample: {args.checkpoint} has no log_std of {env.action_size} "
+                                 f"values in its meta (only PPO's exports carry one)")
+            spec, label = gaussian_spec(actor_params, normalizer, log_std), f"{label} (sampled)"
+        else:
+            spec = actor_spec(actor_params, normalizer)
     t0 = time.time()
     (result,) = sweep(env, spec, [condition(noise=1.0 if args.noise else 0.0)], args.episodes,
                       args.seed, args.steps)
     result["policy"] = label
     result["noise"] = bool(args.noise)
     result["seed"] = args.seed
+    result["sampled"] = bool(args.sample)
     result["seconds"] = round(time.time() - t0, 2)
     if args.json:
         print(json.dumps(result))

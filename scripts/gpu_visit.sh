@@ -14,6 +14,8 @@
 #   bash scripts/gpu_visit.sh baselines  # <= 9.5 min: expert data, Table 4's three online baselines at
 #                                        #   the full budget, their 1000-episode evaluation, into $OUT/bl
 #   bash scripts/gpu_visit.sh variants   # ~5 min: TD3BC at batch 1024 and 4096, flat Adam/Polyak, rbg PRNG, TF32
+#   bash scripts/gpu_visit.sh ppoflags   # ~4 min: the real PPO case and the simulator at 1k/8k envs, with and
+#                                        #   without CUDA-graph command buffers for while loops
 #   bash scripts/gpu_visit.sh ft8000     # ~4 min: the fine-tune as 8000 envs x 5 steps a round, evaluated
 # Sizes can be shrunk for a CPU smoke run, e.g.
 #   OUT=/tmp/o EPISODES=4 CHUNK=4 UPD=40 ROUNDS=2 EVAL=4 HEAT=2 BUDGET=3000 \
@@ -110,6 +112,20 @@ variants)
   JAX_DEFAULT_MATMUL_PRECISION=tensorfloat32 timeout 60 $P --json $OUT/var_tf32.json > $OUT/var_tf32.log 2>&1
   echo "tf32 rc $? at $(el) s"; show $OUT/var_tf32.log 3
   ;;
+ppoflags)
+  # MJX's solver runs vmapped while loops; XLA:GPU reads each trip's predicate back on the host
+  # unless the loop becomes a CUDA-graph conditional node. At 1000 envs (Table 3's split) those
+  # round trips, not the arithmetic, may bound the rollout.
+  CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+  for f in "" "$CB"; do tag=${f:+graphs}; tag=${tag:-default}
+    XLA_FLAGS="$f" timeout 70 python bench/ppo.py --rounds 10 --reps 1 --num-envs 1000 --kl \
+      --init policies/td3bc_a025_cpu_64ep.npz --json $OUT/ppo_$tag.json > $OUT/ppo_$tag.log 2>&1
+    echo "ppo $tag rc $? at $(el) s"; show $OUT/ppo_$tag.log 3
+    XLA_FLAGS="$f" timeout 60 python bench/sim_throughput.py --batches 1024,8192 --steps 100 --reps 2 \
+      --skip-cpu --json $OUT/sim_$tag.json > $OUT/sim_$tag.log 2>&1
+    echo "sim $tag rc $? at $(el) s"; show $OUT/sim_$tag.log 4
+  done
+  ;;
 finetune)
   # /tmp/ft outlives the command on a warm machine: a second call resumes a cut-off run.
   mkdir -p /tmp/ft/policies && cp -n policies/${INIT:-td3bc_a025_cpu_64ep}.npz /tmp/ft/policies/td3bc.npz
@@ -154,5 +170,5 @@ pipeline)
   echo "train rc $? at $(el) s"; du -sh /tmp/ds
   find $OUT/run -name "*.tmp" -delete; show $OUT/train.log 45
   ;;
-*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|pipeline"; exit 2 ;;
+*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|pipeline"; exit 2 ;;
 esac

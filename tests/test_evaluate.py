@@ -106,3 +106,45 @@ def test_summary_json_keys():
     assert r["success_rate"] == 0.5 and r["mean_steps"] == 1000.0
     assert r["failures"]["tilt"] == 1 and r["failures"]["timeout"] == 1
     json.dumps(r)
+
+
+def _policy_file(env, tmp_path, meta):
+    from dockjax import normalization
+    from dockjax.agents import networks, policy_io
+
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(256, env.observation_size)).astype(np.float32)
+    act = rng.normal(size=(256, env.action_size)).astype(np.float32) * 3.0 + 1.0
+    nz = normalization.from_data(obs, act)
+    actor = networks.Actor(action_dim=env.action_size, hidden_sizes=(16, 16))
+    params = actor.init(jax.random.PRNGKey(0), jnp.zeros((1, env.observation_size)))["params"]
+    path = str(tmp_path / "p.npz")
+    policy_io.save_policy(path, params, nz, meta)
+    return path, params, nz, obs
+
+
+def test_sampled_policy_draws_around_the_mean(env, tmp_path):
+    """--sample acts as PPO does in training: N(mean, exp(log_std)) in the normalised space."""
+    from dockjax.agents import policy_io
+
+    _, params, nz, obs = _policy_file(env, tmp_path, {})
+    log_std = np.full(env.action_size, -0.5, np.float32)
+    spec = evaluate.gaussian_spec(params, nz, log_std)
+    state = type("S", (), {"obs": jnp.asarray(obs[0])})()
+    keys = jax.random.split(jax.random.PRNGKey(1), 4000)
+    acts = jax.vmap(lambda k: spec.fn(spec.params, jnp.zeros(()), state, k)[0])(keys)
+    mean = np.asarray(policy_io.actor_apply(params, nz, obs[0]))
+    a_n = (np.asarray(acts) - np.asarray(nz.act_mean)) / np.asarray(nz.act_std)
+    m_n = (mean - np.asarray(nz.act_mean)) / np.asarray(nz.act_std)
+    np.testing.assert_allclose(a_n.mean(0), m_n, atol=0.05)
+    np.testing.assert_allclose(a_n.std(0), np.exp(-0.5), rtol=0.06)
+    again = spec.fn(spec.params, jnp.zeros(()), state, keys[0])[0]
+    np.testing.assert_array_equal(np.asarray(again), np.asarray(acts[0]))
+
+
+def test_cli_sample_needs_a_log_std(env, tmp_path):
+    path, *_ = _policy_file(env, tmp_path, {"algo": "td3bc"})
+    with pytest.raises(SystemExit, match="log_std"):
+        evaluate.main([f"--checkpoint={path}", "--sample", "--episodes=2"])
+    with pytest.raises(SystemExit):
+        evaluate.main(["--sample"])  # the expert has no log_std either
