@@ -99,6 +99,9 @@ def validate(config: ml_collections.ConfigDict) -> None:
         b = config.offline[a].batch_size
         if not (isinstance(b, int) and b >= 1):
             raise ValueError(f"config.offline.{a}.batch_size = {b!r}: must be an integer >= 1")
+        from dockjax.agents import offline_train
+
+        offline_train.check_matmul_precision(config.offline[a], f"config.offline.{a}")
 
 
 def _commit() -> str:

@@ -13,7 +13,8 @@
 #   bash scripts/gpu_visit.sh last       # <= 6 min: expert data, TD3BC at unroll 1 and 4, PPO's two splits
 #   bash scripts/gpu_visit.sh baselines  # <= 9.5 min: expert data, Table 4's three online baselines at
 #                                        #   the full budget, their 1000-episode evaluation, into $OUT/bl
-#   bash scripts/gpu_visit.sh variants   # ~5 min: TD3BC at batch 1024 and 4096, flat Adam/Polyak, rbg PRNG, TF32
+#   bash scripts/gpu_visit.sh variants   # ~6 min: TD3BC at batch 1024 and 4096, flat Adam/Polyak, rbg PRNG,
+#                                        #   matmuls in TF32 and in float32
 #   bash scripts/gpu_visit.sh ppoflags   # ~4 min: the real PPO case and the simulator at 1k/8k envs, with and
 #                                        #   without CUDA-graph command buffers for while loops
 #   bash scripts/gpu_visit.sh ft8000     # ~4 min: the fine-tune as 8000 envs x 5 steps a round, evaluated
@@ -109,8 +110,12 @@ variants)
   echo "rbg rc $? at $(el) s"; show $OUT/var_rbg.log 3
   JAX_DEFAULT_PRNG_IMPL=rbg timeout 60 $P --set flat_params=true --json $OUT/var_both.json > $OUT/var_both.log 2>&1
   echo "rbg+flat rc $? at $(el) s"; show $OUT/var_both.log 3
-  JAX_DEFAULT_MATMUL_PRECISION=tensorfloat32 timeout 60 $P --json $OUT/var_tf32.json > $OUT/var_tf32.log 2>&1
-  echo "tf32 rc $? at $(el) s"; show $OUT/var_tf32.log 3
+  # The learner configs' matmul_precision: TF32 tensor cores, and full float32 (if that is no
+  # slower than the default, the default was float32 already).
+  for p in tensorfloat32 float32; do
+    timeout 60 $P --set matmul_precision=$p --json $OUT/var_$p.json > $OUT/var_$p.log 2>&1
+    echo "$p rc $? at $(el) s"; show $OUT/var_$p.log 3
+  done
   ;;
 ppoflags)
   # MJX's solver runs vmapped while loops; XLA:GPU reads each trip's predicate back on the host

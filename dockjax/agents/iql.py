@@ -33,6 +33,9 @@ def default_config() -> ml_collections.ConfigDict:
     c.tau = 0.005
     c.gamma = 0.99
     c.hidden_sizes = (512, 256)
+    # [D] precision of the learner's float32 matmuls on a GPU (offline_train.MATMUL_PRECISIONS);
+    # None: JAX's default. The CPU computes in float32 whatever this says.
+    c.matmul_precision = None
     return c
 
 

@@ -15,6 +15,7 @@ device, so N devices give one device's numbers up to the order of float summatio
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import math
@@ -45,7 +46,29 @@ def _freeze(config) -> ml_collections.FrozenConfigDict:
     return ml_collections.FrozenConfigDict(config)
 
 
+# Values of a learner config's `matmul_precision` (jax.default_matmul_precision's names).
+MATMUL_PRECISIONS = (None, "bfloat16", "tensorfloat32", "float32")
+
+
+def check_matmul_precision(config, where: str = "config") -> None:
+    value = config.get("matmul_precision")
+    if value not in MATMUL_PRECISIONS:
+        raise ValueError(f"{where}.matmul_precision = {value!r}: one of {MATMUL_PRECISIONS}")
+
+
+def _matmul_precision(config):
+    # Read when the chunk is traced: the config is a static jit argument, so each precision
+    # compiles its own program.
+    value = config.get("matmul_precision")
+    return jax.default_matmul_precision(value) if value else contextlib.nullcontext()
+
+
 def _chunk(update_fn, config, state, transitions, num_updates, unroll=1, mesh=None):
+    with _matmul_precision(config):
+        return _chunk_scans(update_fn, config, state, transitions, num_updates, unroll, mesh)
+
+
+def _chunk_scans(update_fn, config, state, transitions, num_updates, unroll, mesh):
     def draw(s):
         rng, k_batch = jax.random.split(s.rng)
         batch = od.sample(transitions, k_batch, config.batch_size)
@@ -106,6 +129,7 @@ def train_chunk(update_fn, config, state, transitions: od.Transitions, num_updat
     config = _freeze(config)
     if not (isinstance(unroll, int) and unroll >= 1):
         raise ValueError(f"unroll = {unroll!r}: an integer >= 1")
+    check_matmul_precision(config)
     if mesh is None:
         return _train_chunk(update_fn, config, state, transitions, int(num_updates), int(unroll))
     sharding.check_divisible(int(config.batch_size), mesh)

@@ -38,6 +38,9 @@ def default_config() -> ml_collections.ConfigDict:
     # [D] Adam and the Polyak averages over one flat vector per network instead of per layer:
     # fewer, larger kernels on a GPU; the same arithmetic (optimizer states differ in layout).
     c.flat_params = False
+    # [D] precision of the learner's float32 matmuls on a GPU (offline_train.MATMUL_PRECISIONS);
+    # None: JAX's default. The CPU computes in float32 whatever this says.
+    c.matmul_precision = None
     return c
 
 

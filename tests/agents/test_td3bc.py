@@ -195,3 +195,25 @@ def test_flat_params_changes_layout_only(linear_data):
     moved = jax.tree_util.tree_leaves(a.actor_params)[0] - jax.tree_util.tree_leaves(
         td3bc.init(c, jax.random.PRNGKey(5), **init).actor_params)[0]
     assert float(jnp.max(jnp.abs(moved))) > 0  # the comparison is of trained networks
+
+
+def test_matmul_precision_reaches_every_dot_of_a_chunk(linear_data):
+    c = _small_td3bc(batch_size=64)
+    nz = normalization.from_data(linear_data.observations, linear_data.actions)
+    tr = offline_data.normalize(linear_data.transitions(), nz)
+    low, high = offline_train.action_range(tr.actions)
+    state = td3bc.init(offline_train._freeze(c), jax.random.PRNGKey(6), linear_data.obs_dim,
+                       linear_data.act_dim, nz, low, high)
+
+    def dots(config):
+        text = str(jax.make_jaxpr(lambda s: offline_train._chunk(
+            td3bc.update, offline_train._freeze(config), s, tr, 4))(state))
+        return text.count("dot_general["), text.count("precision=(Precision.HIGH, Precision.HIGH)")
+
+    n, marked = dots(c)
+    assert n > 0 and marked == 0  # JAX's default: no precision on the dots
+    c.matmul_precision = "tensorfloat32"
+    assert dots(c) == (n, n)  # every matmul of the chunk, forward and backward
+    c.matmul_precision = "tf32"
+    with pytest.raises(ValueError, match="matmul_precision"):
+        offline_train.train_chunk(td3bc.update, c, state, tr, 4)
