@@ -13,8 +13,8 @@
 #   bash scripts/gpu_visit.sh last       # <= 6 min: expert data, TD3BC at unroll 1 and 4, PPO's two splits
 #   bash scripts/gpu_visit.sh baselines  # <= 9.5 min: expert data, Table 4's three online baselines at
 #                                        #   the full budget, their 1000-episode evaluation, into $OUT/bl
-#   bash scripts/gpu_visit.sh variants   # ~6 min: TD3BC at batch 1024 and 4096, flat Adam/Polyak, rbg PRNG,
-#                                        #   matmuls in TF32 and in float32
+#   bash scripts/gpu_visit.sh variants   # ~5 min: TD3BC by default, with TF32 and float32 matmuls, flat
+#                                        #   Adam/Polyak, and at batch 1024
 #   bash scripts/gpu_visit.sh ppoflags   # ~4 min: the real PPO case and the simulator at 1k/8k envs, with and
 #                                        #   without CUDA-graph command buffers for while loops
 #   bash scripts/gpu_visit.sh ft8000     # ~4 min: the fine-tune as 8000 envs x 5 steps a round, evaluated
@@ -99,23 +99,17 @@ flags)
   echo "command buffers rc $? at $(el) s"; show $OUT/off_graphs.log 3
   ;;
 variants)
-  # What bounds a TD3BC update: its arithmetic (batch 1024 vs 4096) or the number of kernels
-  # (flat_params), the PRNG (threefry vs XLA's rbg), the matmul precision.
+  # What bounds a TD3BC update, most telling first: the matmul precision (TF32 tensor cores; full
+  # float32: if that is no slower than the default, the default was float32 already), the number
+  # of kernels (flat_params), its arithmetic (batch 1024 against 4096).
   P="python bench/offline.py --algos td3bc --seeds 1 --reps 1"
-  timeout 80 $P --batch 1024,4096 --json $OUT/var_base.json > $OUT/var_base.log 2>&1
-  echo "base rc $? at $(el) s"; show $OUT/var_base.log 4
-  timeout 60 $P --set flat_params=true --json $OUT/var_flat.json > $OUT/var_flat.log 2>&1
-  echo "flat rc $? at $(el) s"; show $OUT/var_flat.log 3
-  JAX_DEFAULT_PRNG_IMPL=rbg timeout 60 $P --json $OUT/var_rbg.json > $OUT/var_rbg.log 2>&1
-  echo "rbg rc $? at $(el) s"; show $OUT/var_rbg.log 3
-  JAX_DEFAULT_PRNG_IMPL=rbg timeout 60 $P --set flat_params=true --json $OUT/var_both.json > $OUT/var_both.log 2>&1
-  echo "rbg+flat rc $? at $(el) s"; show $OUT/var_both.log 3
-  # The learner configs' matmul_precision: TF32 tensor cores, and full float32 (if that is no
-  # slower than the default, the default was float32 already).
-  for p in tensorfloat32 float32; do
-    timeout 60 $P --set matmul_precision=$p --json $OUT/var_$p.json > $OUT/var_$p.log 2>&1
-    echo "$p rc $? at $(el) s"; show $OUT/var_$p.log 3
+  for v in default matmul_precision=tensorfloat32 matmul_precision=float32 flat_params=true; do
+    tag=${v%%=*}${v#*=}; set_arg=""; [ "$v" != default ] && set_arg="--set $v"
+    timeout 60 $P $set_arg --json $OUT/var_$tag.json > $OUT/var_$tag.log 2>&1
+    echo "$v rc $? at $(el) s"; show $OUT/var_$tag.log 3
   done
+  timeout 60 $P --batch 1024 --json $OUT/var_b1024.json > $OUT/var_b1024.log 2>&1
+  echo "batch 1024 rc $? at $(el) s"; show $OUT/var_b1024.log 3
   ;;
 ppoflags)
   # MJX's solver runs vmapped while loops; XLA:GPU reads each trip's predicate back on the host
