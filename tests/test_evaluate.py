@@ -73,6 +73,11 @@ def test_wilson_interval_known_values():
     assert lo == 0.0 and math.isclose(hi, 0.0713, abs_tol=1e-3)
     lo, hi = evaluate.wilson_interval(1000, 1000)
     assert hi == 1.0 and lo > 0.996
+    for n in (1, 7, 200, 1000, 4096):  # the interval always holds its own estimate
+        for k in sorted({0, 1, n // 3, n - 1, n}):
+            lo, hi = evaluate.wilson_interval(k, n)
+            assert 0.0 <= lo <= k / n <= hi <= 1.0, (k, n, lo, hi)
+    assert evaluate.wilson_interval(0, 1000)[0] == 0.0
 
 
 def test_sweep_conditions_in_one_call(env):

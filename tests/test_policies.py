@@ -27,5 +27,7 @@ def test_policy_and_provenance(path):
     assert meta["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
     params, norm, _ = policy_io.load_policy(str(path), obs_dim=OBS_SIZE, act_dim=ACTION_SIZE)
     assert np.all(np.isfinite(np.asarray(norm.obs_std))) and np.all(np.asarray(norm.obs_std) > 0)
-    for res in meta["evaluation"].values():
+    conditions = {k: v for k, v in meta["evaluation"].items() if isinstance(v, dict)}
+    assert conditions, f"{path.name}: its evaluation holds no condition"  # beside e.g. "seconds"
+    for res in conditions.values():
         assert 0.0 <= res["success_rate"] <= 1.0 and res["ci_low"] <= res["success_rate"] <= res["ci_high"]
