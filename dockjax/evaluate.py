@@ -54,6 +54,11 @@ def expert_spec(env: DockingEnv, config=None) -> PolicySpec:
     return PolicySpec(fn=expert.policy, init_carry=expert.init_carry, params=params)
 
 
+def _no_carry(params, env_state):
+    del params, env_state  # a memoryless actor carries nothing between steps
+    return jnp.zeros(())
+
+
 def actor_spec(actor_params, normalizer) -> PolicySpec:
     """A deterministic actor (TD3BC, IQL, BC, PPO's mean) from a policy file's contents."""
     from dockjax.agents.policy_io import actor_apply
@@ -62,7 +67,7 @@ def actor_spec(actor_params, normalizer) -> PolicySpec:
         del key
         return actor_apply(params[0], params[1], env_state.obs), carry
 
-    return PolicySpec(fn=fn, init_carry=lambda params, s: jnp.zeros(()),
+    return PolicySpec(fn=fn, init_carry=_no_carry,
                       params=(actor_params, normalizer))
 
 
@@ -72,7 +77,7 @@ def gaussian_spec(actor_params, normalizer, log_std) -> PolicySpec:
     from dockjax.agents import ppo
 
     log_std = jnp.asarray(log_std, jnp.float32)
-    return PolicySpec(fn=ppo.make_policy(deterministic=False), init_carry=lambda params, s: jnp.zeros(()),
+    return PolicySpec(fn=ppo.make_policy(deterministic=False), init_carry=_no_carry,
                       params=(actor_params, log_std, normalizer))
 
 
