@@ -10,7 +10,12 @@ while a docking actor's spend most of their steps there. (On one H100 the fine-t
 TD3BC actor ran 222,000 env-steps/s, against 412,583 in this bench from a fresh actor.)
 
     python bench/ppo.py [--rounds 10] [--reps 2] [--num-envs 1000,8000] [--steps-per-round 40000]
-                        [--init policies/td3bc_a025_cpu_64ep.npz] [--kl]
+                        [--init policies/td3bc_a025_cpu_64ep.npz] [--kl] [--phases]
+
+`--phases` also times a round's two halves apart, each as its own jitted scan of `--rounds`: the
+rollout (`ppo.collect`: actor, MJX steps, auto-reset) and the learning (`ppo.make_batch` and
+`ppo.update` on one fixed rollout). Their sum against the whole round says what fusing them costs
+or saves; the rollout's share says whether the simulator or the updates bound the 34 M budget.
 """
 
 from __future__ import annotations
@@ -20,10 +25,46 @@ import json
 import time
 
 import jax
+import jax.numpy as jnp
 
 from dockjax import normalization
+from dockjax.agents import offline_train as ot
 from dockjax.agents import ppo
 from dockjax.sim import DockingEnv
+
+
+def _timed(fn, carry, reps: int) -> float:
+    """Seconds per call of `fn(carry) -> carry` after one compiling call."""
+    carry = jax.block_until_ready(fn(carry))
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        carry = fn(carry)
+    jax.block_until_ready(carry)
+    return (time.perf_counter() - t0) / reps
+
+
+def time_phases(cfg, env, norm, state, rounds: int, reps: int) -> dict:
+    """Seconds per round of the rollout alone and of the learning alone (see the docstring)."""
+    cfg = ot._freeze(cfg)
+
+    @jax.jit
+    def collect_scan(s):
+        return jax.lax.scan(lambda s, _: (ppo.collect(cfg, env, norm, s)[0], None), s, None,
+                            length=rounds)[0]
+
+    _, traj = jax.jit(lambda s: ppo.collect(cfg, env, norm, s))(state)
+
+    @jax.jit
+    def update_scan(s):
+        def body(s, _):
+            batch, _ = ppo.make_batch(cfg, norm, s, traj)
+            rng, k = jax.random.split(s.rng)
+            s, _ = ppo.update(cfg, s.replace(rng=rng), batch, k, jnp.asarray(True))
+            return s, None
+        return jax.lax.scan(body, s, None, length=rounds)[0]
+
+    return {"collect_s": _timed(collect_scan, state, reps) / rounds,
+            "update_s": _timed(update_scan, state, reps) / rounds}
 
 
 def main() -> None:
@@ -35,6 +76,7 @@ def main() -> None:
                     help="default Table 3's 40 000; must be a multiple of each env count")
     ap.add_argument("--init", default=None, help="an exported policy to start the actor from")
     ap.add_argument("--kl", action="store_true", help="keep Table 3's KL early stop")
+    ap.add_argument("--phases", action="store_true", help="also time rollout and updates apart")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     card = jax.devices()[0].device_kind
@@ -66,7 +108,8 @@ def main() -> None:
             state, _ = ppo.train_chunk(cfg, env, norm, state, args.rounds)
         jax.block_until_ready(state.actor_params)
         per_round = (time.perf_counter() - t0) / (args.reps * args.rounds)
-        rows.append({"init": args.init, "kl_stop": bool(args.kl), "num_envs": n,
+        phases = time_phases(cfg, env, norm, state, args.rounds, args.reps) if args.phases else {}
+        rows.append({**phases, "init": args.init, "kl_stop": bool(args.kl), "num_envs": n,
                      "rollout_steps": cfg.rollout_steps,
                      "steps_per_round": cfg.steps_per_round,
                      "env_steps_per_s": cfg.steps_per_round / per_round, "round_s": per_round,
@@ -81,6 +124,13 @@ def main() -> None:
     for r in rows:
         print(f"| {r['num_envs']} x {r['rollout_steps']} | {r['env_steps_per_s']:,.0f} | "
               f"{r['round_s']:.3f} | {r['budget_34m_s']:.0f} s | {r['first_chunk_s']:.0f} s |")
+    if args.phases:
+        print("\n| envs x steps | round | rollout | updates | rollout share |")
+        print("|---|---:|---:|---:|---:|")
+        for r in rows:
+            print(f"| {r['num_envs']} x {r['rollout_steps']} | {1e3 * r['round_s']:.1f} ms | "
+                  f"{1e3 * r['collect_s']:.1f} ms | {1e3 * r['update_s']:.1f} ms | "
+                  f"{r['collect_s'] / (r['collect_s'] + r['update_s']):.0%} |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"card": card, "rows": rows}, f, indent=2)

@@ -101,15 +101,13 @@ flags)
 variants)
   # What bounds a TD3BC update, most telling first: the matmul precision (TF32 tensor cores; full
   # float32: if that is no slower than the default, the default was float32 already), the number
-  # of kernels (flat_params), its arithmetic (batch 1024 against 4096).
+  # of kernels (flat_params). (Batch 1024 against 4096, the arithmetic's share, ran on the H100.)
   P="python bench/offline.py --algos td3bc --seeds 1 --reps 1"
   for v in default matmul_precision=tensorfloat32 matmul_precision=float32 flat_params=true; do
     tag=${v%%=*}${v#*=}; set_arg=""; [ "$v" != default ] && set_arg="--set $v"
     timeout 60 $P $set_arg --json $OUT/var_$tag.json > $OUT/var_$tag.log 2>&1
     echo "$v rc $? at $(el) s"; show $OUT/var_$tag.log 3
   done
-  timeout 60 $P --batch 1024 --json $OUT/var_b1024.json > $OUT/var_b1024.log 2>&1
-  echo "batch 1024 rc $? at $(el) s"; show $OUT/var_b1024.log 3
   ;;
 ppoflags)
   # MJX's solver runs vmapped while loops; XLA:GPU reads each trip's predicate back on the host
@@ -117,9 +115,11 @@ ppoflags)
   # round trips, not the arithmetic, may bound the rollout.
   CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
   for f in "" "$CB"; do tag=${f:+graphs}; tag=${tag:-default}
-    XLA_FLAGS="$f" timeout 70 python bench/ppo.py --rounds 10 --reps 1 --num-envs 1000 --kl \
+    # The default run also times the rollout and the updates apart (two more compiles).
+    ph=""; lim=70; [ -z "$f" ] && { ph=--phases; lim=110; }
+    XLA_FLAGS="$f" timeout $lim python bench/ppo.py --rounds 10 --reps 1 --num-envs 1000 --kl $ph \
       --init policies/td3bc_a025_cpu_64ep.npz --json $OUT/ppo_$tag.json > $OUT/ppo_$tag.log 2>&1
-    echo "ppo $tag rc $? at $(el) s"; show $OUT/ppo_$tag.log 3
+    echo "ppo $tag rc $? at $(el) s"; show $OUT/ppo_$tag.log 8
     XLA_FLAGS="$f" timeout 60 python bench/sim_throughput.py --batches 1024,8192 --steps 100 --reps 2 \
       --skip-cpu --json $OUT/sim_$tag.json > $OUT/sim_$tag.log 2>&1
     echo "sim $tag rc $? at $(el) s"; show $OUT/sim_$tag.log 4
