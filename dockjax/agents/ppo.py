@@ -449,7 +449,7 @@ def _episode_stats(state: TrainState, traj: rollout.Trajectory):
 
 
 def train_round(config, env, normalizer: Normalizer, state: TrainState, reward_hook=None,
-                hook_data=None, mesh=None):
+                hook_data=None, mesh=None, critic_warmup_rounds=None):
     """Collect, estimate advantages, update: one round -> (state, metrics).
 
     `reward_hook(state.aux, hook_data, traj, key) -> (aux, rewards (T, B), metrics)`, when
@@ -457,6 +457,8 @@ def train_round(config, env, normalizer: Normalizer, state: TrainState, reward_h
     a style reward, plus a discriminator update). Episode returns and `reward_mean` stay the
     env's task reward, so runs with and without a hook compare on the same scale. `mesh`:
     see the module docstring (the state must already be placed with `place_state`).
+    `critic_warmup_rounds`, when given (it may be traced), replaces the config's, so that runs
+    differing only in their warm-up can share one vmapped program (`train_group`).
     """
     state, traj = collect(config, env, normalizer, state)
     state, ep = _episode_stats(state, traj)
@@ -474,7 +476,9 @@ def train_round(config, env, normalizer: Normalizer, state: TrainState, reward_h
         # each epoch's global permutation is a local gather (into minibatches split again).
         batch = jax.lax.with_sharding_constraint(batch, sharding.replicated(mesh))
     rng, k_update = jax.random.split(state.rng)
-    train_actor = state.step >= config.critic_warmup_rounds
+    if critic_warmup_rounds is None:
+        critic_warmup_rounds = config.critic_warmup_rounds
+    train_actor = state.step >= critic_warmup_rounds
     state, m = update(config, state.replace(rng=rng), batch, k_update, train_actor, mesh)
     state = state.replace(step=state.step + 1)
     m.pop("epoch_kl")
@@ -603,6 +607,22 @@ def _fmt(record: dict, key: str) -> str:
     return "n/a" if record.get(key) is None else f"{record[key]:.4g}"
 
 
+def _chunk_record(config, step: int, metrics: dict, chunk_rate: float, t_start: float) -> dict:
+    return {"step": step, "env_steps": step * config.steps_per_round, **summarize_chunk(metrics),
+            "env_steps_per_s": chunk_rate, "wall_s": time.perf_counter() - t_start}
+
+
+def _progress_line(tag: str, record: dict, total: int, left: float | None) -> str:
+    fmt = functools.partial(_fmt, record)
+    step = record["step"]
+    return (f"{tag} {progress.bar(step, total)} round {step}/{total} "
+            f"{record['env_steps'] / 1e6:.2f}M steps {record['env_steps_per_s']:.0f} steps/s "
+            f"ETA {progress.eta(left)} return {fmt('episode_return')} "
+            f"success {fmt('success_rate')} entropy {fmt('entropy')} "
+            f"kl {fmt('approx_kl')} epochs {fmt('epochs_run')}"
+            + (f" eval {record['eval/success']:.3f}" if "eval/success" in record else ""))
+
+
 def _checkpoint_config(config) -> ml_collections.ConfigDict:
     # `rounds` only says where to stop: a run may be extended without refusing its checkpoint.
     c = ml_collections.ConfigDict(config.to_dict())
@@ -699,24 +719,14 @@ def train(
             chunk_idx = math.ceil(step / chunk_rounds)
             last = step >= total
 
-            record = {"step": step, "env_steps": step * config.steps_per_round,
-                      **summarize_chunk(metrics), "env_steps_per_s": chunk_rate,
-                      "wall_s": time.perf_counter() - t_start}
+            record = _chunk_record(config, step, metrics, chunk_rate, t_start)
             if eval_fn is not None and (chunk_idx % eval_every == 0 or last):
                 record["eval/success"] = float(eval_fn(state.actor_params, normalizer))
             ot.write_record(metrics_path, scalar, ALGO, record)
 
             if chunk_idx % log_every == 0 or last:
                 left = None if rate is None else (total - step) * config.steps_per_round / rate
-                fmt = functools.partial(_fmt, record)
-                print_fn(
-                    f"[{ALGO}] {progress.bar(step, total)} round {step}/{total} "
-                    f"{record['env_steps'] / 1e6:.2f}M steps {chunk_rate:.0f} steps/s "
-                    f"ETA {progress.eta(left)} return {fmt('episode_return')} "
-                    f"success {fmt('success_rate')} entropy {fmt('entropy')} "
-                    f"kl {fmt('approx_kl')} epochs {fmt('epochs_run')}"
-                    + (f" eval {record['eval/success']:.3f}" if "eval/success" in record else "")
-                )
+                print_fn(_progress_line(f"[{ALGO}]", record, total, left))
             if chunk_idx % checkpoint_every == 0 or last:
                 ot.save_checkpoint(mngr, ALGO, ckpt_config, _checkpoint_view(state), normalizer,
                                    seed)
@@ -728,3 +738,149 @@ def train(
     export_policy(export_path or os.path.join(workdir, "policy.npz"), state, normalizer,
                   {"seed": int(seed), "init_policy_file": init_policy_file})
     return state, normalizer
+
+
+# --------------------------------------------------------------------------------------------
+# Runs in lockstep
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 5))
+def _train_group_chunk(config, env, normalizer, states, warmups, num_rounds):
+    def one_run(state, warmup):
+        return jax.lax.scan(
+            lambda s, _: train_round(config, env, normalizer, s, critic_warmup_rounds=warmup),
+            state, None, length=num_rounds)
+
+    return jax.vmap(one_run)(states, warmups)
+
+
+def _with_warmup(config, warmup: int) -> ml_collections.FrozenConfigDict:
+    c = ml_collections.ConfigDict(config.to_dict())
+    c.critic_warmup_rounds = int(warmup)
+    validate(c)
+    return ot._freeze(c)
+
+
+def train_group(
+    config,
+    env,
+    workdirs: list[str],
+    warmup_rounds: list[int],
+    init_policy_file: str | None = None,
+    normalizer: Normalizer | None = None,
+    seed: int = 0,
+    chunk_rounds: int = 10,
+    checkpoint_every: int = 1,
+    max_to_keep: int = 3,
+    export_paths: list[str] | None = None,
+    print_fn: Callable = print,
+) -> list[TrainState]:
+    """Several runs of `train` that differ only in `critic_warmup_rounds`, in lockstep as one
+    vmapped program.
+
+    At Table 3's 1000 envs one run leaves most of a GPU idle (MJX's steps are bound by kernel
+    latency, not arithmetic), so K runs side by side cost far less than K runs in turn. Run k
+    is exactly `train(config with critic_warmup_rounds=warmup_rounds[k], env, workdirs[k],
+    ...)`: the same initial state and RNG stream (the same seed), and its workdir gets what
+    `train` writes (checkpoints, metrics, TensorBoard, the export at `export_paths[k]`), so
+    either function resumes the other's run. Under `vmap` the KL early stop's skipped epochs
+    are computed and discarded, which changes the cost, not the result. When the runs'
+    checkpoints stand at different rounds, they are finished one after another with `train`.
+    Returns the runs' final states.
+    """
+    config = ot._freeze(config)
+    validate(config)
+    k = len(workdirs)
+    if k == 0 or len(warmup_rounds) != k:
+        raise ValueError(f"train_group: {k} workdirs and {len(warmup_rounds)} warm-up counts; "
+                         "give one warm-up count per workdir, at least one")
+    if export_paths is not None and len(export_paths) != k:
+        raise ValueError(f"train_group: {len(export_paths)} export paths for {k} runs")
+    chunk_rounds = int(chunk_rounds)
+    if chunk_rounds <= 0:
+        raise ValueError("chunk_rounds must be positive")
+    configs = [_with_warmup(config, w) for w in warmup_rounds]
+    exports = export_paths or [os.path.join(d, "policy.npz") for d in workdirs]
+    names = [os.path.basename(os.path.normpath(d)) for d in workdirs]
+    total = int(config.rounds)
+
+    for d in workdirs:
+        os.makedirs(d, exist_ok=True)
+    mngrs = [ot.checkpoint_manager(d, max_to_keep) for d in workdirs]
+    starts = [m.latest_step() or 0 for m in mngrs]
+    if len(set(starts)) > 1:
+        for m in mngrs:
+            m.close()
+        print_fn(f"[{ALGO}] the runs stand at rounds {starts}: finishing them one by one")
+        return [train(c, env, d, init_policy_file=init_policy_file, normalizer=normalizer,
+                      seed=seed, chunk_rounds=chunk_rounds, checkpoint_every=checkpoint_every,
+                      max_to_keep=max_to_keep, export_path=e, print_fn=print_fn)[0]
+                for c, d, e in zip(configs, workdirs, exports, strict=True)]
+
+    if init_policy_file is not None:
+        if normalizer is not None:
+            raise ValueError("init_policy_file brings its own normalizer; pass one or the other")
+        actor_params, normalizer, _ = load_init_policy(init_policy_file, env)
+    else:
+        actor_params = None
+        if normalizer is None:
+            normalizer = normalization.identity(env.observation_size, env.action_size)
+    ckpt_configs = [_checkpoint_config(c) for c in configs]
+    metrics_paths = [os.path.join(d, "metrics.jsonl") for d in workdirs]
+    boards = []
+    try:
+        for m, c in zip(mngrs, ckpt_configs, strict=True):
+            if m.latest_step() is not None:  # fail fast, before resetting (and compiling) the envs
+                ot.check_checkpoint(m, ALGO, c, normalizer, seed)
+        # The warm-up enters no initial value: one fresh state serves every run.
+        fresh = init(configs[0], env, jax.random.PRNGKey(seed), actor_params)
+        states = []
+        for m, c, d in zip(mngrs, ckpt_configs, workdirs, strict=True):
+            if m.latest_step() is None:
+                states.append(fresh)
+                continue
+            view = ot.restore_checkpoint(m, ALGO, c, _checkpoint_view(fresh), normalizer, seed)
+            states.append(_from_checkpoint_view(view, fresh))
+            print_fn(f"[{ALGO}] resumed from round {int(states[-1].step)} in {d}")
+        boards = [ot._open_tensorboard(os.path.join(d, "tb")) for d in workdirs]
+        step = starts[0]
+        for path in metrics_paths:
+            ot._truncate_metrics(path, step)
+        stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
+        warmups = jnp.asarray([c.critic_warmup_rounds for c in configs], jnp.int32)
+
+        rate, compiled, t_start = None, False, time.perf_counter()
+        while step < total:
+            n = min(chunk_rounds, total - step)
+            t0 = time.perf_counter()
+            stacked, metrics = _train_group_chunk(config, env, normalizer, stacked, warmups, n)
+            metrics = jax.device_get(metrics)  # leaves (K, n)
+            dt = time.perf_counter() - t0
+            step = int(stacked.step[0])
+            chunk_rate = n * config.steps_per_round / max(dt, 1e-9)  # each run's own steps
+            if compiled:
+                rate = chunk_rate if rate is None else 0.5 * rate + 0.5 * chunk_rate
+            compiled = True
+            last = step >= total
+            left = None if rate is None else (total - step) * config.steps_per_round / rate
+            save = math.ceil(step / chunk_rounds) % checkpoint_every == 0 or last
+            for i in range(k):
+                record = _chunk_record(config, step, {key: v[i] for key, v in metrics.items()},
+                                       chunk_rate, t_start)
+                ot.write_record(metrics_paths[i], boards[i][0], ALGO, record)
+                print_fn(_progress_line(f"[{ALGO} {names[i]}]", record, total, left))
+                if save:
+                    run_state = jax.tree.map(lambda x, i=i: x[i], stacked)
+                    ot.save_checkpoint(mngrs[i], ALGO, ckpt_configs[i],
+                                       _checkpoint_view(run_state), normalizer, seed)
+        states = [jax.tree.map(lambda x, i=i: x[i], stacked) for i in range(k)]
+    finally:
+        for m in mngrs:
+            m.wait_until_finished()
+            m.close()
+        for _, close_tb in boards:
+            if close_tb is not None:
+                close_tb()
+    for state, path in zip(states, exports, strict=True):
+        export_policy(path, state, normalizer, {"seed": int(seed), "init_policy_file": init_policy_file})
+    return states

@@ -380,3 +380,84 @@ def test_resume_on_a_one_device_mesh_is_bitwise_the_plain_run(reference, tmp_pat
     assert state.actor_params["out"]["kernel"].sharding == sharding.replicated(mesh)
     for a, b in zip(_leaves(state), _leaves(ref_state), strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+# --------------------------------------------------------------------------------------------
+# Runs in lockstep (train_group)
+
+# Few rounds: the toy task's large learning rate amplifies float-order differences (vmap
+# batches the matmuls) until, after about eight rounds, an episode ends a step apart.
+GROUP_CFG = _config(rounds=4)
+GROUP_WARMUPS = (0, 4)  # the second run's actor stays frozen for all of its rounds
+GROUP_CHUNK = 2
+
+
+@pytest.fixture(scope="module")
+def group_and_separate(tmp_path_factory):
+    """The same two runs, in lockstep and one after another with `train`."""
+    root = tmp_path_factory.mktemp("ppo_group")
+    group_dirs = [str(root / f"group_w{w}") for w in GROUP_WARMUPS]
+    lines = []
+    grouped = ppo.train_group(GROUP_CFG, ENV, group_dirs, GROUP_WARMUPS, seed=3,
+                              chunk_rounds=GROUP_CHUNK, print_fn=lines.append)
+    separate = []
+    for w in GROUP_WARMUPS:
+        cfg = _config(rounds=4, critic_warmup_rounds=w)
+        separate.append(ppo.train(cfg, ENV, str(root / f"alone_w{w}"), seed=3,
+                                  chunk_rounds=GROUP_CHUNK, print_fn=_quiet)[0])
+    return group_dirs, grouped, separate, lines
+
+
+def test_group_runs_are_the_separate_runs(group_and_separate):
+    group_dirs, grouped, separate, lines = group_and_separate
+    assert len(lines) == 4 and lines[0].startswith("[ppo group_w0]")
+    assert lines[1].startswith("[ppo group_w4]")
+    fresh = ppo.init(GROUP_CFG, ENV, jax.random.PRNGKey(3))
+    for g, s in zip(grouped, separate, strict=True):
+        assert int(g.step) == int(s.step) == GROUP_CFG.rounds
+        for a, b in zip(_leaves((g.actor_params, g.critic_params, g.log_std)),
+                        _leaves((s.actor_params, s.critic_params, s.log_std)), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    # Each run kept its own warm-up: the first trained its actor, the second never did.
+    moved = lambda st: any(not np.array_equal(a, b) for a, b in
+                           zip(_leaves(st.actor_params), _leaves(fresh.actor_params), strict=True))
+    assert moved(grouped[0]) and not moved(grouped[1])
+    for d in group_dirs:
+        assert [r["step"] for r in _records(d)] == [2, 4]
+        assert os.path.exists(os.path.join(d, "policy.npz"))
+
+
+def test_group_killed_between_runs_resumes_one_by_one(group_and_separate, tmp_path):
+    """Killed after the first run saved round 2 but before the second did: the checkpoints
+    disagree, so the runs are finished one after another, and they end where the
+    uninterrupted group did."""
+    _, grouped, _, _ = group_and_separate
+    dirs = [str(tmp_path / f"w{w}") for w in GROUP_WARMUPS]
+    calls = []
+
+    def dies_on_second_line(line):
+        calls.append(line)
+        if len(calls) == 2:
+            raise Killed
+
+    with pytest.raises(Killed):
+        ppo.train_group(GROUP_CFG, ENV, dirs, GROUP_WARMUPS, seed=3, chunk_rounds=GROUP_CHUNK,
+                        print_fn=dies_on_second_line)
+    lines = []
+    states = ppo.train_group(GROUP_CFG, ENV, dirs, GROUP_WARMUPS, seed=3,
+                             chunk_rounds=GROUP_CHUNK, print_fn=lines.append)
+    assert lines[0] == "[ppo] the runs stand at rounds [2, 0]: finishing them one by one"
+    assert lines[1].startswith("[ppo] resumed from round 2")
+    for s, g in zip(states, grouped, strict=True):
+        assert int(s.step) == GROUP_CFG.rounds
+        for a, b in zip(_leaves(s.actor_params), _leaves(g.actor_params), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    for d in dirs:
+        assert [r["step"] for r in _records(d)] == [2, 4]
+
+
+def test_group_checks_its_arguments():
+    with pytest.raises(ValueError, match="one warm-up count per workdir"):
+        ppo.train_group(GROUP_CFG, ENV, ["a", "b"], [0], print_fn=_quiet)
+    with pytest.raises(ValueError, match="critic_warmup_rounds"):
+        ppo.train_group(GROUP_CFG, ENV, ["a"], [5], print_fn=_quiet)
