@@ -10,12 +10,14 @@ while a docking actor's spend most of their steps there. (On one H100 the fine-t
 TD3BC actor ran 222,000 env-steps/s, against 412,583 in this bench from a fresh actor.)
 
     python bench/ppo.py [--rounds 10] [--reps 2] [--num-envs 1000,8000] [--steps-per-round 40000]
-                        [--init policies/td3bc_a025_cpu_64ep.npz] [--kl] [--phases]
+                        [--init policies/td3bc_a025_cpu_64ep.npz] [--kl] [--phases] [--group K]
 
 `--phases` also times a round's two halves apart, each as its own jitted scan of `--rounds`: the
 rollout (`ppo.collect`: actor, MJX steps, auto-reset) and the learning (`ppo.make_batch` and
 `ppo.update` on one fixed rollout). Their sum against the whole round says what fusing them costs
 or saves; the rollout's share says whether the simulator or the updates bound the 34 M budget.
+`--group K` times K copies of the run side by side in one vmapped program, as the pipeline trains
+the fine-tune and its warm-up ablation (`ppo.train_group`).
 """
 
 from __future__ import annotations
@@ -67,6 +69,15 @@ def time_phases(cfg, env, norm, state, rounds: int, reps: int) -> dict:
             "update_s": _timed(update_scan, state, reps) / rounds}
 
 
+def time_group(cfg, env, norm, state, k: int, rounds: int, reps: int) -> dict:
+    """Seconds per round of `k` copies of the run in lockstep (`ppo.train_group`'s chunk)."""
+    cfg = ot._freeze(cfg)
+    stacked = jax.tree.map(lambda x: jnp.stack([x] * k), state)
+    warmups = jnp.zeros((k,), jnp.int32)
+    chunk = lambda s: ppo._train_group_chunk(cfg, env, norm, s, warmups, rounds)[0]
+    return {"group": k, "group_round_s": _timed(chunk, stacked, reps) / rounds}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--rounds", type=int, default=10, help="rounds per timed jitted scan")
@@ -77,6 +88,8 @@ def main() -> None:
     ap.add_argument("--init", default=None, help="an exported policy to start the actor from")
     ap.add_argument("--kl", action="store_true", help="keep Table 3's KL early stop")
     ap.add_argument("--phases", action="store_true", help="also time rollout and updates apart")
+    ap.add_argument("--group", type=int, default=1,
+                    help="also time this many runs side by side (ppo.train_group's program)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     card = jax.devices()[0].device_kind
@@ -109,6 +122,8 @@ def main() -> None:
         jax.block_until_ready(state.actor_params)
         per_round = (time.perf_counter() - t0) / (args.reps * args.rounds)
         phases = time_phases(cfg, env, norm, state, args.rounds, args.reps) if args.phases else {}
+        if args.group > 1:
+            phases.update(time_group(cfg, env, norm, state, args.group, args.rounds, args.reps))
         rows.append({**phases, "init": args.init, "kl_stop": bool(args.kl), "num_envs": n,
                      "rollout_steps": cfg.rollout_steps,
                      "steps_per_round": cfg.steps_per_round,
@@ -131,6 +146,14 @@ def main() -> None:
             print(f"| {r['num_envs']} x {r['rollout_steps']} | {1e3 * r['round_s']:.1f} ms | "
                   f"{1e3 * r['collect_s']:.1f} ms | {1e3 * r['update_s']:.1f} ms | "
                   f"{r['collect_s'] / (r['collect_s'] + r['update_s']):.0%} |")
+    if args.group > 1:
+        print(f"\n| envs x steps | {args.group} runs side by side: s per round | vs one run | "
+              f"{args.group} x 34 M steps |")
+        print("|---|---:|---:|---:|")
+        for r in rows:
+            print(f"| {r['num_envs']} x {r['rollout_steps']} | {r['group_round_s']:.3f} | "
+                  f"{r['group_round_s'] / r['round_s']:.2f}x | "
+                  f"{34e6 / r['steps_per_round'] * r['group_round_s']:.0f} s |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"card": card, "rows": rows}, f, indent=2)

@@ -41,6 +41,9 @@ def get_config():
     c.finetune.noise = True  # [P §4.3] fine-tune with sensor noise on
     # [SPEC §8] the ablation: the same run again with this many critic-only rounds first (0: off)
     c.finetune.warmup_ablation_rounds = 20
+    # [D] Train the fine-tune and its ablation side by side in one vmapped program: at 1000 envs
+    # one run leaves most of a GPU idle. The same runs either way (ppo.train_group).
+    c.finetune.group_runs = True
 
     # Online baselines of Table 4 [P §4.1], each with the fine-tune run's step budget.
     c.baselines = ml_collections.ConfigDict()

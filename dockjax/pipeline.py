@@ -237,25 +237,45 @@ def stage_finetune(config, env, workdir, policies: dict[str, str], log) -> dict[
                          f"{policies.get(src)}; run the offline stage with it first")
     # PPO's actor learns on noisy observations, its critic on clean ones [P §3.2].
     env = env.variant(noise=bool(config.finetune.noise))
-    paths = {}
+    paths, todo = {}, {}
     for name, warmup in finetune_runs(config).items():
         out = os.path.join(workdir, "policies", f"{name}.npz")
         paths[name] = out
         if os.path.exists(out):
             log(f"[finetune] policy found at {out}: skipped")
-            continue
+        else:
+            todo[name] = warmup
+    run_dir = lambda name, w: os.path.join(workdir, "ppo" if name == f"{src}_ppo" else f"ppo_warmup{w}")
+    # Runs side by side in one vmapped program (ppo.train_group), or one after another.
+    groups = [list(todo)] if config.finetune.group_runs and len(todo) > 1 else [[n] for n in todo]
+    for names in groups:
+        warmups = [todo[n] for n in names]
         cfg = config.finetune.ppo.copy_and_resolve_references()
-        cfg.critic_warmup_rounds = warmup
-        run_dir = os.path.join(workdir, "ppo" if name == f"{src}_ppo" else f"ppo_warmup{warmup}")
-        log(f"[finetune] {name}: {cfg.rounds} rounds, {warmup} of them critic warm-up")
+        for n, w in zip(names, warmups, strict=True):
+            log(f"[finetune] {n}: {cfg.rounds} rounds, {w} of them critic warm-up")
         t0 = time.perf_counter()
-        ppo.train(cfg, env, run_dir, init_policy_file=policies[src], seed=config.seed,
-                  chunk_rounds=config.finetune.chunk_rounds, export_path=out, print_fn=log)
-        meta = {"algo": name, "config": cfg.to_dict(), "commit": _commit(),
-                "seed": int(config.seed), "init_from": os.path.abspath(policies[src]),
-                "train_seconds": time.perf_counter() - t0}
-        _write_json(out[:-4] + ".json", meta)
-        log(f"[finetune] exported {out}")
+        if len(names) > 1:
+            log(f"[finetune] {' and '.join(names)} side by side in one program")
+            ppo.train_group(cfg, env, [run_dir(n, w) for n, w in zip(names, warmups, strict=True)],
+                            warmups, init_policy_file=policies[src], seed=config.seed,
+                            chunk_rounds=config.finetune.chunk_rounds,
+                            export_paths=[paths[n] for n in names], print_fn=log, names=names)
+        else:
+            cfg.critic_warmup_rounds = warmups[0]
+            ppo.train(cfg, env, run_dir(names[0], warmups[0]), init_policy_file=policies[src],
+                      seed=config.seed, chunk_rounds=config.finetune.chunk_rounds,
+                      export_path=paths[names[0]], print_fn=log)
+        seconds = time.perf_counter() - t0
+        for n, w in zip(names, warmups, strict=True):
+            run_cfg = config.finetune.ppo.copy_and_resolve_references()
+            run_cfg.critic_warmup_rounds = w
+            meta = {"algo": n, "config": run_cfg.to_dict(), "commit": _commit(),
+                    "seed": int(config.seed), "init_from": os.path.abspath(policies[src]),
+                    "train_seconds": seconds}
+            if len(names) > 1:
+                meta["trained_with"] = names  # one program: train_seconds is the group's
+            _write_json(paths[n][:-4] + ".json", meta)
+            log(f"[finetune] exported {paths[n]}")
     return paths
 
 

@@ -13,10 +13,11 @@
 #   bash scripts/gpu_visit.sh last       # <= 6 min: expert data, TD3BC at unroll 1 and 4, PPO's two splits
 #   bash scripts/gpu_visit.sh baselines  # <= 9.5 min: expert data, Table 4's three online baselines at
 #                                        #   the full budget, their 1000-episode evaluation, into $OUT/bl
-#   bash scripts/gpu_visit.sh variants   # ~5 min: TD3BC by default, with TF32 and float32 matmuls, flat
-#                                        #   Adam/Polyak, and at batch 1024
-#   bash scripts/gpu_visit.sh ppoflags   # ~4 min: the real PPO case and the simulator at 1k/8k envs, with and
-#                                        #   without CUDA-graph command buffers for while loops
+#   bash scripts/gpu_visit.sh variants   # ~4 min: TD3BC by default, with TF32 and float32 matmuls, and
+#                                        #   flat Adam/Polyak
+#   bash scripts/gpu_visit.sh ppoflags   # ~5 min: the real PPO case (its phases, two runs side by side) and
+#                                        #   the simulator at 1k envs, with and without CUDA-graph
+#                                        #   command buffers for while loops
 #   bash scripts/gpu_visit.sh ft8000     # ~4 min: the fine-tune as 8000 envs x 5 steps a round, evaluated
 # Sizes can be shrunk for a CPU smoke run, e.g.
 #   OUT=/tmp/o EPISODES=4 CHUNK=4 UPD=40 ROUNDS=2 EVAL=4 HEAT=2 BUDGET=3000 \
@@ -115,12 +116,13 @@ ppoflags)
   # round trips, not the arithmetic, may bound the rollout.
   CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
   for f in "" "$CB"; do tag=${f:+graphs}; tag=${tag:-default}
-    # The default run also times the rollout and the updates apart (two more compiles).
-    ph=""; lim=70; [ -z "$f" ] && { ph=--phases; lim=110; }
+    # The default run also times the rollout and the updates apart, and two runs side by side
+    # (three more compiles).
+    ph=""; lim=70; [ -z "$f" ] && { ph="--phases --group 2"; lim=150; }
     XLA_FLAGS="$f" timeout $lim python bench/ppo.py --rounds 10 --reps 1 --num-envs 1000 --kl $ph \
       --init policies/td3bc_a025_cpu_64ep.npz --json $OUT/ppo_$tag.json > $OUT/ppo_$tag.log 2>&1
     echo "ppo $tag rc $? at $(el) s"; show $OUT/ppo_$tag.log 8
-    XLA_FLAGS="$f" timeout 60 python bench/sim_throughput.py --batches 1024,8192 --steps 100 --reps 2 \
+    XLA_FLAGS="$f" timeout 45 python bench/sim_throughput.py --batches 1024 --steps 100 --reps 2 \
       --skip-cpu --json $OUT/sim_$tag.json > $OUT/sim_$tag.log 2>&1
     echo "sim $tag rc $? at $(el) s"; show $OUT/sim_$tag.log 4
   done

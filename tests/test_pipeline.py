@@ -23,7 +23,6 @@ def _tiny():
     c.offline.chunk_updates = 30
     c.offline.td3bc.batch_size = 64
     p = c.finetune.ppo
-    p = c.finetune.ppo
     # Two rounds, one per chunk: a kill between them resumes from a checkpoint.
     p.num_envs, p.rollout_steps, p.steps_per_round, p.rounds, p.update_epochs = 4, 10, 40, 2, 1
     c.finetune.chunk_rounds = 1
@@ -192,9 +191,11 @@ def test_baselines_wiring(tmp_path, monkeypatch):
     assert calls == []
 
 
-def test_finetune_warmup_ablation(tmp_path, monkeypatch):
+@pytest.mark.parametrize("group_runs", [False, True])
+def test_finetune_warmup_ablation(tmp_path, monkeypatch, group_runs):
     """With the ablation on, the fine-tune runs twice from the same policy, differing only in
-    the critic warm-up, and both rows reach the table."""
+    the critic warm-up (one after another, or side by side in one program), and both rows
+    reach the table."""
     from dockjax.agents import ppo
     from dockjax.sim import DockingEnv
 
@@ -205,10 +206,19 @@ def test_finetune_warmup_ablation(tmp_path, monkeypatch):
         with open(export_path, "wb") as f:
             f.write(b"policy")
 
+    def fake_group(config, env, workdirs, warmups, init_policy_file=None, export_paths=None, **_):
+        assert not calls, "one group for both runs"
+        for w, d, e in zip(warmups, workdirs, export_paths, strict=True):
+            calls.append((w, config.rounds, init_policy_file, d))
+            with open(e, "wb") as f:
+                f.write(b"policy")
+
     monkeypatch.setattr(ppo, "train", fake_train)
+    monkeypatch.setattr(ppo, "train_group", fake_group)
     c = _tiny()
     c.finetune.ppo.rounds = c.baselines.ppo.rounds = 10
     c.finetune.warmup_ablation_rounds = 3
+    c.finetune.group_runs = group_runs
     pipeline.validate(c)
     os.makedirs(tmp_path / "policies")
     src = tmp_path / "policies" / "td3bc.npz"
@@ -220,6 +230,7 @@ def test_finetune_warmup_ablation(tmp_path, monkeypatch):
     assert calls[0][3] != calls[1][3]  # separate run folders, so neither resumes the other
     meta = json.loads((tmp_path / "policies" / "td3bc_ppo_warmup.json").read_text())
     assert meta["config"]["critic_warmup_rounds"] == 3
+    assert meta.get("trained_with") == (["td3bc_ppo", "td3bc_ppo_warmup"] if group_runs else None)
     assert pipeline.DISPLAY["td3bc_ppo_warmup"] == "TD3BC+PPO, critic warm-up"
     c.finetune.warmup_ablation_rounds = 10
     with pytest.raises(ValueError, match="warmup_ablation_rounds"):

@@ -774,6 +774,7 @@ def train_group(
     max_to_keep: int = 3,
     export_paths: list[str] | None = None,
     print_fn: Callable = print,
+    names: list[str] | None = None,
 ) -> list[TrainState]:
     """Several runs of `train` that differ only in `critic_warmup_rounds`, in lockstep as one
     vmapped program.
@@ -786,7 +787,8 @@ def train_group(
     either function resumes the other's run. Under `vmap` the KL early stop's skipped epochs
     are computed and discarded, which changes the cost, not the result. When the runs'
     checkpoints stand at different rounds, they are finished one after another with `train`.
-    Returns the runs' final states.
+    `names` tag the runs' progress lines (default: the workdirs' last parts). Returns the
+    runs' final states.
     """
     config = ot._freeze(config)
     validate(config)
@@ -801,7 +803,9 @@ def train_group(
         raise ValueError("chunk_rounds must be positive")
     configs = [_with_warmup(config, w) for w in warmup_rounds]
     exports = export_paths or [os.path.join(d, "policy.npz") for d in workdirs]
-    names = [os.path.basename(os.path.normpath(d)) for d in workdirs]
+    names = names or [os.path.basename(os.path.normpath(d)) for d in workdirs]
+    if len(names) != k:
+        raise ValueError(f"train_group: {len(names)} names for {k} runs")
     total = int(config.rounds)
 
     for d in workdirs:
