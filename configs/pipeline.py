@@ -63,6 +63,9 @@ def get_config():
     c.eval = ml_collections.ConfigDict()
     c.eval.episodes = 1000  # [P: 200; SPEC §9: >= 1000]
     c.eval.noise_during_training = True
+    # [D] Evaluate the actors of one architecture side by side in one call (the same episodes
+    # each would get alone): one policy's 2000 episodes leave most of a GPU idle.
+    c.eval.group_policies = True
 
     c.report = ml_collections.ConfigDict()
     c.report.figures = True  # Figs. 6-9, the robustness heat-map

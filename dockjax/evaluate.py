@@ -171,14 +171,55 @@ def sweep(
 ) -> list[dict[str, Any]]:
     """Every condition's episodes in one jitted call; one summary per condition. With a
     `mesh`, the episodes are split over its devices (see `make_run`)."""
-    n_cond = len(conditions)
-    cond = jax.tree.map(lambda *xs: jnp.repeat(jnp.stack(xs), episodes), *conditions)
-    keys = jax.random.split(jax.random.PRNGKey(seed), n_cond * episodes)
+    keys, cond = _episodes(conditions, episodes, seed)
     out = make_run(env, spec, num_steps, mesh)(spec.params, keys, cond)
     if mesh is not None:
         out = sharding.to_host(out)
+    return _summaries(out, len(conditions), episodes)
+
+
+def _episodes(conditions: list[Condition], episodes: int, seed: int):
+    """Reset keys (C * E,) and each episode's condition: `episodes` in a row per condition."""
+    cond = jax.tree.map(lambda *xs: jnp.repeat(jnp.stack(xs), episodes), *conditions)
+    return jax.random.split(jax.random.PRNGKey(seed), len(conditions) * episodes), cond
+
+
+def _summaries(out: dict, n_cond: int, episodes: int) -> list[dict[str, Any]]:
     out = jax.tree.map(lambda x: np.asarray(x).reshape(n_cond, episodes), out)
     return [summarize({k: v[i] for k, v in out.items()}) for i in range(n_cond)]
+
+
+def sweep_actors(
+    env: DockingEnv,
+    actors: list[tuple[Any, Any]],
+    conditions: list[Condition],
+    episodes: int,
+    seed: int = 0,
+    num_steps: int | None = None,
+) -> list[list[dict[str, Any]]]:
+    """`sweep` for several deterministic actors of one architecture in one jitted call:
+    [(actor_params, normalizer)] -> per actor, its list of summaries (one per condition).
+
+    Each actor meets the starts and noise that its own `sweep` with this seed would give it.
+    One call keeps the GPU full where one actor's episodes would leave it mostly idle (MJX at
+    a few thousand envs is bound by kernel latency). Actors of different shapes (or
+    normalisers of different sizes) cannot share a call: that is refused.
+    """
+    if not actors:
+        return []
+    specs = [actor_spec(p, n) for p, n in actors]
+    signature = lambda spec: (jax.tree.structure(spec.params),
+                              [np.shape(x) for x in jax.tree.leaves(spec.params)])
+    if any(signature(s) != signature(specs[0]) for s in specs[1:]):
+        raise ValueError("sweep_actors: the actors differ in their parameter trees or shapes; "
+                         "evaluate each group of one architecture on its own")
+    params = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]),
+                          *[s.params for s in specs])
+    keys, cond = _episodes(conditions, episodes, seed)
+    run = jax.jit(jax.vmap(make_run(env, specs[0], num_steps), in_axes=(0, None, None)))
+    out = run(params, keys, cond)
+    return [_summaries(jax.tree.map(lambda x, i=i: x[i], out), len(conditions), episodes)
+            for i in range(len(actors))]
 
 
 def format_table(rows: list[tuple[str, dict[str, Any]]]) -> str:

@@ -357,26 +357,46 @@ def stage_evaluate(config, env, workdir, policies: dict[str, str], log) -> dict:
         with open(out) as f:
             results = json.load(f)
     conds = [evaluate.condition(0.0), evaluate.condition(1.0)]
-    todo = [("expert", None)] + list(policies.items())
-    for name, path in todo:
+    seed = config.seed + 1000
+    todo = {}
+    for name in ["expert"] + list(policies):
         if name in results:
             log(f"[evaluate] {name}: found in {out}: skipped")
-            continue
-        if path is None:
-            spec = evaluate.expert_spec(env, config.expert.policy)
         else:
-            params, norm, _ = policy_io.load_policy(path, obs_dim=env.observation_size,
-                                                    act_dim=env.action_size)
-            spec = evaluate.actor_spec(params, norm)
+            todo[name] = None if name == "expert" else policies[name]
+    loaded = {n: policy_io.load_policy(p, obs_dim=env.observation_size, act_dim=env.action_size)[:2]
+              for n, p in todo.items() if p is not None}
+    # Actors of one architecture share one call (evaluate.sweep_actors); the expert goes alone.
+    groups = [["expert"]] if "expert" in todo else []
+    if config.eval.group_policies:
+        by_shape = {}
+        for n, (params, norm) in loaded.items():
+            key = (jax.tree.structure((params, norm)),
+                   tuple(np.shape(x) for x in jax.tree.leaves((params, norm))))
+            by_shape.setdefault(key, []).append(n)
+        groups += list(by_shape.values())
+    else:
+        groups += [[n] for n in loaded]
+    for names in groups:
         t0 = time.perf_counter()
-        off, on = evaluate.sweep(env, spec, conds, config.eval.episodes, seed=config.seed + 1000)
-        results[name] = {"noise_off": off, "noise_on": on, "seconds": time.perf_counter() - t0}
-        log(f"[evaluate] {name}: noise off {off['success_rate']:.1%}, on {on['success_rate']:.1%} "
-            f"({config.eval.episodes} episodes each, {results[name]['seconds']:.0f} s)")
-        _write_json(out, results)  # after each policy, so a kill loses at most one
-        if path is not None:
-            meta_path = path[:-4] + ".json"
-            if os.path.exists(meta_path):
+        if names == ["expert"]:
+            runs = [evaluate.sweep(env, evaluate.expert_spec(env, config.expert.policy), conds,
+                                   config.eval.episodes, seed=seed)]
+        else:
+            runs = evaluate.sweep_actors(env, [loaded[n] for n in names], conds,
+                                         config.eval.episodes, seed=seed)
+        seconds = time.perf_counter() - t0
+        for name, (off, on) in zip(names, runs, strict=True):
+            results[name] = {"noise_off": off, "noise_on": on, "seconds": seconds}
+            if len(names) > 1:
+                results[name]["evaluated_with"] = names  # one call: seconds is the group's
+            log(f"[evaluate] {name}: noise off {off['success_rate']:.1%}, on {on['success_rate']:.1%} "
+                f"({config.eval.episodes} episodes each, {seconds:.0f} s"
+                + (f" for {len(names)} policies side by side)" if len(names) > 1 else ")"))
+        _write_json(out, results)  # after each call, so a kill loses at most one
+        for name in names:
+            meta_path = (todo[name] or "")[:-4] + ".json"
+            if todo[name] is not None and os.path.exists(meta_path):
                 with open(meta_path) as f:
                     meta = json.load(f)
                 meta["evaluation"] = results[name]

@@ -153,3 +153,29 @@ def test_cli_sample_needs_a_log_std(env, tmp_path):
         evaluate.main([f"--checkpoint={path}", "--sample", "--episodes=2"])
     with pytest.raises(SystemExit):
         evaluate.main(["--sample"])  # the expert has no log_std either
+
+
+def test_actors_in_one_call_are_their_own_sweeps(env):
+    """Two actors evaluated side by side get what each gets alone: one tips B over with a
+    steady body-rate command, the other hovers to the horizon."""
+    from dockjax import normalization
+    from dockjax.agents.networks import Actor
+
+    nz = normalization.identity(env.observation_size, env.action_size)
+    actor = Actor(action_dim=env.action_size, hidden_sizes=(16, 16))
+    init = lambda k: actor.init(jax.random.PRNGKey(k), jnp.zeros((1, env.observation_size)))["params"]
+    spinner = jax.tree.map(lambda x: 1e-3 * x, init(0))
+    spinner["out"]["bias"] = spinner["out"]["bias"].at[5].set(1.6)
+    hover = jax.tree.map(jnp.zeros_like, init(1))
+    actors = [(spinner, nz), (hover, nz)]
+    conds = [evaluate.condition(), evaluate.condition(noise=1.0)]
+    together = evaluate.sweep_actors(env, actors, conds, episodes=3, seed=2, num_steps=STEPS)
+    alone = [evaluate.sweep(env, evaluate.actor_spec(p, n), conds, episodes=3, seed=2,
+                            num_steps=STEPS) for p, n in actors]
+    assert together == alone
+    assert alone[0][0]["failures"]["tilt"] == 3 and alone[1][0]["failures"]["timeout"] == 3
+    with pytest.raises(ValueError, match="differ in their parameter trees or shapes"):
+        small = Actor(action_dim=env.action_size, hidden_sizes=(8,))
+        evaluate.sweep_actors(env, actors[:1] + [(small.init(
+            jax.random.PRNGKey(0), jnp.zeros((1, env.observation_size)))["params"], nz)],
+            conds, episodes=1)
