@@ -18,6 +18,7 @@
 #   bash scripts/gpu_visit.sh ppoflags   # ~5 min: the real PPO case (its phases, two runs side by side) and
 #                                        #   the simulator at 1k envs, with and without CUDA-graph
 #                                        #   command buffers for while loops
+#   bash scripts/gpu_visit.sh evalgroup  # ~2.5 min: four actors evaluated one by one and side by side
 #   bash scripts/gpu_visit.sh ft8000     # ~4 min: the fine-tune as 8000 envs x 5 steps a round, evaluated
 # Sizes can be shrunk for a CPU smoke run, e.g.
 #   OUT=/tmp/o EPISODES=4 CHUNK=4 UPD=40 ROUNDS=2 EVAL=4 HEAT=2 BUDGET=3000 \
@@ -127,6 +128,11 @@ ppoflags)
     echo "sim $tag rc $? at $(el) s"; show $OUT/sim_$tag.log 4
   done
   ;;
+evalgroup)
+  # Four shipped actors evaluated one after another and side by side (the evaluate stage's way).
+  timeout 170 python bench/evaluate.py --json $OUT/evalgroup.json > $OUT/evalgroup.log 2>&1
+  echo "evalgroup rc $? at $(el) s"; show $OUT/evalgroup.log 9
+  ;;
 finetune)
   # /tmp/ft outlives the command on a warm machine: a second call resumes a cut-off run.
   mkdir -p /tmp/ft/policies && cp -n policies/${INIT:-td3bc_a025_cpu_64ep}.npz /tmp/ft/policies/td3bc.npz
@@ -171,5 +177,5 @@ pipeline)
   echo "train rc $? at $(el) s"; du -sh /tmp/ds
   find $OUT/run -name "*.tmp" -delete; show $OUT/train.log 45
   ;;
-*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|pipeline"; exit 2 ;;
+*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|evalgroup|pipeline"; exit 2 ;;
 esac
