@@ -18,6 +18,8 @@
 #   bash scripts/gpu_visit.sh ppoflags   # ~5 min: the real PPO case (its phases, two runs side by side) and
 #                                        #   the simulator at 1k envs, with and without CUDA-graph
 #                                        #   command buffers for while loops
+#   bash scripts/gpu_visit.sh levers     # <= 8 min: TD3BC with TF32, PPO's phases, two runs side by side and
+#                                        #   CUDA graphs, evaluation side by side (the gist of the three above)
 #   bash scripts/gpu_visit.sh evalgroup  # ~2.5 min: four actors evaluated one by one and side by side
 #   bash scripts/gpu_visit.sh ft8000     # ~4 min: the fine-tune as 8000 envs x 5 steps a round, evaluated
 # Sizes can be shrunk for a CPU smoke run, e.g.
@@ -128,6 +130,25 @@ ppoflags)
     echo "sim $tag rc $? at $(el) s"; show $OUT/sim_$tag.log 4
   done
   ;;
+levers)
+  # The session's shortest visit, most telling first: TF32 for TD3BC (issue 4), where a PPO
+  # round's time goes and what a second run side by side costs, CUDA-graph while loops for PPO
+  # (issue 5), then evaluation side by side (issue 6).
+  P="python bench/offline.py --algos td3bc --seeds 1 --reps 1"
+  for v in default matmul_precision=tensorfloat32; do
+    tag=${v%%=*}${v#*=}; set_arg=""; [ "$v" != default ] && set_arg="--set $v"
+    timeout 60 $P $set_arg --json $OUT/var_$tag.json > $OUT/var_$tag.log 2>&1
+    echo "$v rc $? at $(el) s"; show $OUT/var_$tag.log 3
+  done
+  PP="python bench/ppo.py --rounds 10 --reps 1 --num-envs 1000 --kl --init policies/td3bc_a025_cpu_64ep.npz"
+  timeout 150 $PP --phases --group 2 --json $OUT/ppo_default.json > $OUT/ppo_default.log 2>&1
+  echo "ppo default rc $? at $(el) s"; show $OUT/ppo_default.log 12
+  XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL" \
+    timeout 70 $PP --json $OUT/ppo_graphs.json > $OUT/ppo_graphs.log 2>&1
+  echo "ppo graphs rc $? at $(el) s"; show $OUT/ppo_graphs.log 3
+  timeout 170 python bench/evaluate.py --json $OUT/evalgroup.json > $OUT/evalgroup.log 2>&1
+  echo "evalgroup rc $? at $(el) s"; show $OUT/evalgroup.log 9
+  ;;
 evalgroup)
   # Four shipped actors evaluated one after another and side by side (the evaluate stage's way).
   timeout 170 python bench/evaluate.py --json $OUT/evalgroup.json > $OUT/evalgroup.log 2>&1
@@ -177,5 +198,5 @@ pipeline)
   echo "train rc $? at $(el) s"; du -sh /tmp/ds
   find $OUT/run -name "*.tmp" -delete; show $OUT/train.log 45
   ;;
-*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|evalgroup|pipeline"; exit 2 ;;
+*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline"; exit 2 ;;
 esac
