@@ -21,3 +21,13 @@ def eta(seconds: float | None) -> str:
     if s >= 60:
         return f"{s // 60}m{s % 60:02d}s"
     return f"{s}s"
+
+
+def update_rate(rate: float | None, chunk_rate: float, chunks_done: int) -> float:
+    """The smoothed rate behind an ETA, after `chunks_done` chunks of this process (this one
+    included). The first chunk pays for compilation, so its rate is only a pessimistic first
+    guess (an ETA on screen at once, too long); the second chunk's replaces it outright, and
+    later ones average in."""
+    if rate is None or chunks_done <= 2:
+        return chunk_rate
+    return 0.5 * rate + 0.5 * chunk_rate

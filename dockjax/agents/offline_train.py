@@ -421,7 +421,7 @@ def run(
         step = int(state.step)
         _truncate_metrics(metrics_path, step)
 
-        rate, compiled = None, False
+        rate, chunks_run = None, 0
         while step < total_updates:
             n = min(chunk_updates, total_updates - step)
             t0 = time.perf_counter()
@@ -430,10 +430,8 @@ def run(
             dt = time.perf_counter() - t0
             step = int(state.step)
             chunk_rate = n / max(dt, 1e-9)
-            # The first chunk of a process includes compilation; keep it out of the ETA.
-            if compiled:
-                rate = chunk_rate if rate is None else 0.5 * rate + 0.5 * chunk_rate
-            compiled = True
+            chunks_run += 1
+            rate = progress.update_rate(rate, chunk_rate, chunks_run)
             chunk_idx = math.ceil(step / chunk_updates)
             last = step >= total_updates
 

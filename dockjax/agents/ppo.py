@@ -702,7 +702,7 @@ def train(
         step = int(state.step)
         ot._truncate_metrics(metrics_path, step)
 
-        rate, compiled, t_start = None, False, time.perf_counter()
+        rate, chunks_run, t_start = None, 0, time.perf_counter()
         while step < total:
             n = min(chunk_rounds, total - step)
             t0 = time.perf_counter()
@@ -712,10 +712,8 @@ def train(
             dt = time.perf_counter() - t0
             step = int(state.step)
             chunk_rate = n * config.steps_per_round / max(dt, 1e-9)
-            # The first chunk of a process includes compilation; keep it out of the ETA.
-            if compiled:
-                rate = chunk_rate if rate is None else 0.5 * rate + 0.5 * chunk_rate
-            compiled = True
+            chunks_run += 1
+            rate = progress.update_rate(rate, chunk_rate, chunks_run)
             chunk_idx = math.ceil(step / chunk_rounds)
             last = step >= total
 
@@ -853,7 +851,7 @@ def train_group(
         stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
         warmups = jnp.asarray([c.critic_warmup_rounds for c in configs], jnp.int32)
 
-        rate, compiled, t_start = None, False, time.perf_counter()
+        rate, chunks_run, t_start = None, 0, time.perf_counter()
         while step < total:
             n = min(chunk_rounds, total - step)
             t0 = time.perf_counter()
@@ -862,9 +860,8 @@ def train_group(
             dt = time.perf_counter() - t0
             step = int(stacked.step[0])
             chunk_rate = n * config.steps_per_round / max(dt, 1e-9)  # each run's own steps
-            if compiled:
-                rate = chunk_rate if rate is None else 0.5 * rate + 0.5 * chunk_rate
-            compiled = True
+            chunks_run += 1
+            rate = progress.update_rate(rate, chunk_rate, chunks_run)
             last = step >= total
             left = None if rate is None else (total - step) * config.steps_per_round / rate
             save = math.ceil(step / chunk_rounds) % checkpoint_every == 0 or last
