@@ -54,7 +54,10 @@ def main() -> None:
     row = {"card": card, "policies": len(actors), "episodes": args.episodes,
            "alone_s": alone_s, "together_s": together_s, "warm_up_s": warm_s,
            "first_together_s": first_together, "same_results": agree,
-           "success_noise_on": [r[1]["success_rate"] for r in together]}
+           # Per policy and condition (off, on): (success rate, mean steps) each way. A GPU run
+           # is not bit-repeatable, so "alone" and "together" may differ by a few episodes.
+           "alone": [[(r["success_rate"], r["mean_steps"]) for r in a] for a in alone],
+           "together": [[(r["success_rate"], r["mean_steps"]) for r in a] for a in together]}
     print(row)
     print(f"\ncard: {card}; {len(actors)} policies x 2 conditions x {args.episodes} episodes\n")
     # `sweep` builds its jitted program per call, so each policy alone pays a compile (or a
@@ -63,7 +66,12 @@ def main() -> None:
     print("|---|---:|---:|")
     print(f"| one after another | {alone_s:.1f} | |")
     print(f"| side by side | {first_together:.1f} | {together_s:.1f} |")
-    print(f"\nsame results either way: {agree}")
+    print(f"\nsame results either way: {agree}\n")
+    print("| policy | noise on, alone | on, side by side | noise off, alone | off, side by side |")
+    print("|---|---:|---:|---:|---:|")
+    for p, a, t in zip(paths, alone, together, strict=True):
+        print(f"| {p} | {a[1]['success_rate']:.1%} | {t[1]['success_rate']:.1%} | "
+              f"{a[0]['success_rate']:.1%} | {t[0]['success_rate']:.1%} |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(row, f, indent=2)

@@ -147,12 +147,12 @@ levers)
     timeout 70 $PP --json $OUT/ppo_graphs.json > $OUT/ppo_graphs.log 2>&1
   echo "ppo graphs rc $? at $(el) s"; show $OUT/ppo_graphs.log 3
   timeout 170 python bench/evaluate.py --json $OUT/evalgroup.json > $OUT/evalgroup.log 2>&1
-  echo "evalgroup rc $? at $(el) s"; show $OUT/evalgroup.log 9
+  echo "evalgroup rc $? at $(el) s"; show $OUT/evalgroup.log 16
   ;;
 evalgroup)
   # Four shipped actors evaluated one after another and side by side (the evaluate stage's way).
   timeout 170 python bench/evaluate.py --json $OUT/evalgroup.json > $OUT/evalgroup.log 2>&1
-  echo "evalgroup rc $? at $(el) s"; show $OUT/evalgroup.log 9
+  echo "evalgroup rc $? at $(el) s"; show $OUT/evalgroup.log 16
   ;;
 finetune)
   # /tmp/ft outlives the command on a warm machine: a second call resumes a cut-off run.
