@@ -74,7 +74,7 @@ def time_group(cfg, env, norm, state, k: int, rounds: int, reps: int) -> dict:
     cfg = ot._freeze(cfg)
     stacked = jax.tree.map(lambda x: jnp.stack([x] * k), state)
     warmups = jnp.zeros((k,), jnp.int32)
-    chunk = lambda s: ppo._train_group_chunk(cfg, env, norm, s, warmups, rounds)[0]
+    chunk = lambda s: ppo._train_group_chunk(cfg, env, norm, s, warmups, rounds, jnp.int32(rounds))[0]
     return {"group": k, "group_round_s": _timed(chunk, stacked, reps) / rounds}
 
 

@@ -145,7 +145,7 @@ def ppo_check(devices, out: str) -> dict:
     state = ppo.place_state(ppo.init(c, env, jax.random.PRNGKey(0)), mesh)
     _save(os.path.join(out, "ppo_init.npz"), state)
     text = ppo._sharded_train_chunk(mesh).lower(
-        ppo.ot._freeze(c), env, sharding.replicate(nz, mesh), state, 1, None, None
+        ppo.ot._freeze(c), env, sharding.replicate(nz, mesh), state, 1, None, None, jnp.int32(1)
     ).compile().as_text()
     res["ppo_collectives"] = sorted(set(re.findall(COLLECTIVES, text)))
     times["ppo_lower_mesh2"] = time.perf_counter() - t0

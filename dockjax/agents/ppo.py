@@ -492,11 +492,43 @@ def train_round(config, env, normalizer: Normalizer, state: TrainState, reward_h
     return state, metrics
 
 
+def _rounds(round_fn, state, num_rounds, capacity: int):
+    """`num_rounds` (traced, at most `capacity`) rounds of `round_fn(state) -> (state, metrics)`
+    -> (state, metrics stacked to (capacity, ...), rows from num_rounds on zero).
+
+    One compiled program serves every chunk length up to `capacity`, so a run's last, shorter
+    chunk (842 rounds in chunks of 50 ends with 42) does not compile again: that cost about
+    20 s of a GPU fine-tune. The loop's trip count is traced, so it is a while loop, whose
+    per-trip host round trip is nothing beside a round.
+    """
+    shapes = jax.eval_shape(lambda s: round_fn(s)[1], state)
+    rows = jax.tree.map(lambda x: jnp.zeros((capacity,) + x.shape, x.dtype), shapes)
+
+    def body(i, carry):
+        s, rows = carry
+        s, m = round_fn(s)
+        return s, jax.tree.map(lambda r, v: r.at[i].set(v), rows, m)
+
+    return jax.lax.fori_loop(0, num_rounds, body, (state, rows))
+
+
 @functools.partial(jax.jit, static_argnums=(0, 1, 4, 5))
-def _train_chunk(config, env, normalizer, state, num_rounds, reward_hook, hook_data):
-    return jax.lax.scan(
-        lambda s, _: train_round(config, env, normalizer, s, reward_hook, hook_data), state, None,
-        length=num_rounds)
+def _train_chunk(config, env, normalizer, state, capacity, reward_hook, hook_data, num_rounds):
+    return _rounds(lambda s: train_round(config, env, normalizer, s, reward_hook, hook_data),
+                   state, num_rounds, capacity)
+
+
+def _chunk_length(num_rounds: int, capacity: int | None) -> tuple[int, int]:
+    n, cap = int(num_rounds), int(capacity or num_rounds)
+    if not 1 <= n <= cap:
+        raise ValueError(f"num_rounds = {n}: must be in [1, capacity = {cap}]")
+    return n, cap
+
+
+def _first_rows(metrics, n: int, cap: int, axis: int = 0):
+    if n == cap:
+        return metrics
+    return jax.tree.map(lambda x: jax.lax.slice_in_dim(x, 0, n, axis=axis), metrics)
 
 
 # The TrainState leaves with a leading num_envs axis: split over 'data' under a mesh.
@@ -536,32 +568,37 @@ def _sharded_train_chunk(mesh):
     # One jit object per mesh (equal meshes hash alike), so chunks hit its compile cache.
     rep, st = sharding.replicated(mesh), state_shardings(mesh)
 
-    def chunk(config, env, normalizer, state, num_rounds, reward_hook, hook_data):
-        return jax.lax.scan(
-            lambda s, _: train_round(config, env, normalizer, s, reward_hook, hook_data, mesh),
-            state, None, length=num_rounds)
+    def chunk(config, env, normalizer, state, capacity, reward_hook, hook_data, num_rounds):
+        return _rounds(
+            lambda s: train_round(config, env, normalizer, s, reward_hook, hook_data, mesh),
+            state, num_rounds, capacity)
 
-    return jax.jit(chunk, static_argnums=(0, 1, 4, 5), in_shardings=(rep, st, rep),
+    return jax.jit(chunk, static_argnums=(0, 1, 4, 5), in_shardings=(rep, st, rep, rep),
                    out_shardings=(st, rep))
 
 
 def train_chunk(config, env, normalizer: Normalizer, state: TrainState, num_rounds: int,
-                reward_hook=None, hook_data=None, mesh=None):
-    """`num_rounds` rounds as one jitted scan -> (state, per-round metrics stacked (R,)).
-    `reward_hook` must be hashable (it is static); `hook_data` is traced.
+                reward_hook=None, hook_data=None, mesh=None, capacity: int | None = None):
+    """`num_rounds` rounds as one jitted program -> (state, per-round metrics stacked (R,)).
+    `reward_hook` must be hashable (it is static); `hook_data` is traced. `capacity` (default
+    num_rounds) is the longest chunk the compiled program serves: the host loop passes its
+    chunk length, so that the last, shorter chunk reuses the program (`_rounds`).
 
     With `mesh` (`dockjax.sharding.data_mesh`), the chunk runs data-parallel over its 'data'
     axis (see the module docstring); the state is placed with `place_state` (a no-op when
     it already is) and comes back placed the same way, the metrics replicated.
     """
     config = ot._freeze(config)
+    n, cap = _chunk_length(num_rounds, capacity)
     if mesh is None:
-        return _train_chunk(config, env, normalizer, state, int(num_rounds), reward_hook,
-                            hook_data)
+        state, metrics = _train_chunk(config, env, normalizer, state, cap, reward_hook, hook_data,
+                                      jnp.int32(n))
+        return state, _first_rows(metrics, n, cap)
     check_mesh(config, mesh)
     normalizer, hook_data = sharding.replicate((normalizer, hook_data), mesh)
-    return _sharded_train_chunk(mesh)(config, env, normalizer, place_state(state, mesh),
-                                      int(num_rounds), reward_hook, hook_data)
+    state, metrics = _sharded_train_chunk(mesh)(config, env, normalizer, place_state(state, mesh),
+                                                cap, reward_hook, hook_data, jnp.int32(n))
+    return state, _first_rows(metrics, n, cap)
 
 
 def summarize_chunk(metrics: dict) -> dict[str, float | None]:
@@ -707,7 +744,7 @@ def train(
             n = min(chunk_rounds, total - step)
             t0 = time.perf_counter()
             state, metrics = train_chunk(config, env, normalizer, state, n, reward_hook, hook_data,
-                                         mesh)
+                                         mesh, capacity=chunk_rounds)
             metrics = jax.device_get(metrics)
             dt = time.perf_counter() - t0
             step = int(state.step)
@@ -743,13 +780,13 @@ def train(
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 5))
-def _train_group_chunk(config, env, normalizer, states, warmups, num_rounds):
+def _train_group_chunk(config, env, normalizer, states, warmups, capacity, num_rounds):
     def one_run(state, warmup):
-        return jax.lax.scan(
-            lambda s, _: train_round(config, env, normalizer, s, critic_warmup_rounds=warmup),
-            state, None, length=num_rounds)
+        return _rounds(
+            lambda s: train_round(config, env, normalizer, s, critic_warmup_rounds=warmup),
+            state, num_rounds, capacity)
 
-    return jax.vmap(one_run)(states, warmups)
+    return jax.vmap(one_run, in_axes=(0, 0))(states, warmups)
 
 
 def _with_warmup(config, warmup: int) -> ml_collections.FrozenConfigDict:
@@ -855,8 +892,10 @@ def train_group(
         while step < total:
             n = min(chunk_rounds, total - step)
             t0 = time.perf_counter()
-            stacked, metrics = _train_group_chunk(config, env, normalizer, stacked, warmups, n)
-            metrics = jax.device_get(metrics)  # leaves (K, n)
+            stacked, metrics = _train_group_chunk(config, env, normalizer, stacked, warmups,
+                                                  chunk_rounds, jnp.int32(n))
+            metrics = jax.device_get(metrics)  # leaves (K, chunk_rounds): rows past n unused
+            metrics = {key: v[:, :n] for key, v in metrics.items()}
             dt = time.perf_counter() - t0
             step = int(stacked.step[0])
             chunk_rate = n * config.steps_per_round / max(dt, 1e-9)  # each run's own steps

@@ -461,3 +461,19 @@ def test_group_checks_its_arguments():
         ppo.train_group(GROUP_CFG, ENV, ["a", "b"], [0], print_fn=_quiet)
     with pytest.raises(ValueError, match="critic_warmup_rounds"):
         ppo.train_group(GROUP_CFG, ENV, ["a"], [5], print_fn=_quiet)
+
+
+def test_last_shorter_chunk_reuses_the_compiled_program(tmp_path):
+    """4 rounds in chunks of 3: the last chunk of 1 round runs the same program."""
+    before = ppo._train_chunk._cache_size()
+    state, _ = ppo.train(GROUP_CFG, ENV, str(tmp_path), chunk_rounds=3, print_fn=_quiet)
+    assert ppo._train_chunk._cache_size() == before + 1
+    assert int(state.step) == GROUP_CFG.rounds
+    records = _records(str(tmp_path))
+    assert [r["step"] for r in records] == [3, 4]
+    nz = normalization.identity(ENV.observation_size, ENV.action_size)
+    one, metrics = ppo.train_chunk(GROUP_CFG, ENV, nz, state, 1, capacity=3)
+    assert int(one.step) == int(state.step) + 1
+    assert all(np.shape(v)[0] == 1 for v in jax.tree_util.tree_leaves(metrics))
+    with pytest.raises(ValueError, match="capacity"):
+        ppo.train_chunk(GROUP_CFG, ENV, nz, state, 4, capacity=3)
