@@ -14,8 +14,10 @@ TD3BC actor ran 222,000 env-steps/s, against 412,583 in this bench from a fresh 
 
 `--phases` also times a round's two halves apart, each as its own jitted scan of `--rounds`: the
 rollout (`ppo.collect`: actor, MJX steps, auto-reset) and the learning (`ppo.make_batch` and
-`ppo.update` on one fixed rollout). Their sum against the whole round says what fusing them costs
-or saves; the rollout's share says whether the simulator or the updates bound the 34 M budget.
+`ppo.update` on one fixed rollout), and the rollout once more without auto-reset (ended envs
+freeze, as in evaluation), which prices the reset. Their sum against the whole round says what
+fusing them costs or saves; the rollout's share says whether the simulator or the updates bound
+the 34 M budget.
 `--group K` times K copies of the run side by side in one vmapped program, as the pipeline trains
 the fine-tune and its warm-up ablation (`ppo.train_group`).
 """
@@ -29,7 +31,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from dockjax import normalization
+from dockjax import normalization, rollout
 from dockjax.agents import offline_train as ot
 from dockjax.agents import ppo
 from dockjax.sim import DockingEnv
@@ -54,6 +56,19 @@ def time_phases(cfg, env, norm, state, rounds: int, reps: int) -> dict:
         return jax.lax.scan(lambda s, _: (ppo.collect(cfg, env, norm, s)[0], None), s, None,
                             length=rounds)[0]
 
+    # The same rollout without auto-reset (ended envs freeze, as in evaluation): against
+    # `collect`, what resetting ended envs every step costs.
+    policy = ppo.make_policy()
+
+    @jax.jit
+    def frozen_scan(s):
+        def body(s, _):
+            k, rng = jax.random.split(s.rng)
+            final, carry, _ = rollout.rollout(env, policy, (s.actor_params, s.log_std, norm),
+                                              s.carry, s.env_state, k, cfg.rollout_steps)
+            return s.replace(env_state=final, carry=carry, rng=rng), None
+        return jax.lax.scan(body, s, None, length=rounds)[0]
+
     _, traj = jax.jit(lambda s: ppo.collect(cfg, env, norm, s))(state)
 
     @jax.jit
@@ -66,6 +81,7 @@ def time_phases(cfg, env, norm, state, rounds: int, reps: int) -> dict:
         return jax.lax.scan(body, s, None, length=rounds)[0]
 
     return {"collect_s": _timed(collect_scan, state, reps) / rounds,
+            "frozen_rollout_s": _timed(frozen_scan, state, reps) / rounds,
             "update_s": _timed(update_scan, state, reps) / rounds}
 
 
@@ -140,11 +156,12 @@ def main() -> None:
         print(f"| {r['num_envs']} x {r['rollout_steps']} | {r['env_steps_per_s']:,.0f} | "
               f"{r['round_s']:.3f} | {r['budget_34m_s']:.0f} s | {r['first_chunk_s']:.0f} s |")
     if args.phases:
-        print("\n| envs x steps | round | rollout | updates | rollout share |")
-        print("|---|---:|---:|---:|---:|")
+        print("\n| envs x steps | round | rollout | rollout, no auto-reset | updates | rollout share |")
+        print("|---|---:|---:|---:|---:|---:|")
         for r in rows:
             print(f"| {r['num_envs']} x {r['rollout_steps']} | {1e3 * r['round_s']:.1f} ms | "
-                  f"{1e3 * r['collect_s']:.1f} ms | {1e3 * r['update_s']:.1f} ms | "
+                  f"{1e3 * r['collect_s']:.1f} ms | {1e3 * r['frozen_rollout_s']:.1f} ms | "
+                  f"{1e3 * r['update_s']:.1f} ms | "
                   f"{r['collect_s'] / (r['collect_s'] + r['update_s']):.0%} |")
     if args.group > 1:
         print(f"\n| envs x steps | {args.group} runs side by side: s per round | vs one run | "

@@ -170,10 +170,13 @@ def test_actors_in_one_call_are_their_own_sweeps(env):
     actors = [(spinner, nz), (hover, nz)]
     conds = [evaluate.condition(), evaluate.condition(noise=1.0)]
     together = evaluate.sweep_actors(env, actors, conds, episodes=3, seed=2, num_steps=STEPS)
-    alone = [evaluate.sweep(env, evaluate.actor_spec(p, n), conds, episodes=3, seed=2,
-                            num_steps=STEPS) for p, n in actors]
-    assert together == alone
-    assert alone[0][0]["failures"]["tilt"] == 3 and alone[1][0]["failures"]["timeout"] == 3
+    # One actor alone is enough to compare episodes (each alone sweep is another compile); the
+    # other's opposite outcome shows that each actor drove its own envs.
+    alone = evaluate.sweep(env, evaluate.actor_spec(spinner, nz), conds, episodes=3, seed=2,
+                           num_steps=STEPS)
+    assert together[0] == alone
+    assert all(r["failures"]["tilt"] == 3 for r in together[0])
+    assert all(r["failures"]["timeout"] == 3 for r in together[1])
     with pytest.raises(ValueError, match="differ in their parameter trees or shapes"):
         small = Actor(action_dim=env.action_size, hidden_sizes=(8,))
         evaluate.sweep_actors(env, actors[:1] + [(small.init(
