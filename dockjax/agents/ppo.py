@@ -660,6 +660,19 @@ def _progress_line(tag: str, record: dict, total: int, left: float | None) -> st
             + (f" eval {record['eval/success']:.3f}" if "eval/success" in record else ""))
 
 
+def _starting_actor(env, init_policy_file: str | None, normalizer: Normalizer | None):
+    """(actor params or None for a fresh actor, normaliser) of a run: a policy file brings
+    both; otherwise the given normaliser, or an identity one."""
+    if init_policy_file is not None:
+        if normalizer is not None:
+            raise ValueError("init_policy_file brings its own normalizer; pass one or the other")
+        actor_params, normalizer, _ = load_init_policy(init_policy_file, env)
+        return actor_params, normalizer
+    if normalizer is None:
+        normalizer = normalization.identity(env.observation_size, env.action_size)
+    return None, normalizer
+
+
 def _checkpoint_config(config) -> ml_collections.ConfigDict:
     # `rounds` only says where to stop: a run may be extended without refusing its checkpoint.
     c = ml_collections.ConfigDict(config.to_dict())
@@ -709,14 +722,7 @@ def train(
     if chunk_rounds <= 0:
         raise ValueError("chunk_rounds must be positive")
     total = int(config.rounds)
-    if init_policy_file is not None:
-        if normalizer is not None:
-            raise ValueError("init_policy_file brings its own normalizer; pass one or the other")
-        actor_params, normalizer, _ = load_init_policy(init_policy_file, env)
-    else:
-        actor_params = None
-        if normalizer is None:
-            normalizer = normalization.identity(env.observation_size, env.action_size)
+    actor_params, normalizer = _starting_actor(env, init_policy_file, normalizer)
     ckpt_config = _checkpoint_config(config)
 
     os.makedirs(workdir, exist_ok=True)
@@ -856,14 +862,7 @@ def train_group(
                       max_to_keep=max_to_keep, export_path=e, print_fn=print_fn)[0]
                 for c, d, e in zip(configs, workdirs, exports, strict=True)]
 
-    if init_policy_file is not None:
-        if normalizer is not None:
-            raise ValueError("init_policy_file brings its own normalizer; pass one or the other")
-        actor_params, normalizer, _ = load_init_policy(init_policy_file, env)
-    else:
-        actor_params = None
-        if normalizer is None:
-            normalizer = normalization.identity(env.observation_size, env.action_size)
+    actor_params, normalizer = _starting_actor(env, init_policy_file, normalizer)
     ckpt_configs = [_checkpoint_config(c) for c in configs]
     metrics_paths = [os.path.join(d, "metrics.jsonl") for d in workdirs]
     boards = []
