@@ -395,8 +395,8 @@ def stage_evaluate(config, env, workdir, policies: dict[str, str], log) -> dict:
                 + (f" for {len(names)} policies side by side)" if len(names) > 1 else ")"))
         _write_json(out, results)  # after each call, so a kill loses at most one
         for name in names:
-            meta_path = (todo[name] or "")[:-4] + ".json"
-            if todo[name] is not None and os.path.exists(meta_path):
+            meta_path = todo[name] and todo[name][:-4] + ".json"  # the expert has no file
+            if meta_path and os.path.exists(meta_path):
                 with open(meta_path) as f:
                     meta = json.load(f)
                 meta["evaluation"] = results[name]

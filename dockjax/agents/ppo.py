@@ -4,8 +4,8 @@ A round: `rollout.rollout_autoreset` collects `num_envs x rollout_steps` transit
 Gaussian policy N(actor(obs_n), exp(log_std)) in the normalised action space, GAE runs as a
 reverse scan, then `update_epochs` epochs of `num_minibatches` minibatches, each epoch behind
 a `lax.cond` so that the KL early stop skips work without leaving the jitted program. Many
-rounds are one `lax.scan` (a chunk); the host loop in `train` only logs, checkpoints (orbax,
-through the offline learners' helpers) and draws progress.
+rounds are one jitted loop (a chunk, `_rounds`); the host loop in `train` only logs,
+checkpoints (orbax, through the offline learners' helpers) and draws progress.
 
 The actor is the shared `networks.Actor` on NOISY observations, normalised with the
 dataset's `Normalizer` carried over from the TD3BC policy file; the critic (3x128 LeakyReLU)
@@ -497,8 +497,8 @@ def _rounds(round_fn, state, num_rounds, capacity: int):
     -> (state, metrics stacked to (capacity, ...), rows from num_rounds on zero).
 
     One compiled program serves every chunk length up to `capacity`, so a run's last, shorter
-    chunk (842 rounds in chunks of 50 ends with 42) does not compile again: that cost about
-    20 s of a GPU fine-tune. The loop's trip count is traced, so it is a while loop, whose
+    chunk (842 rounds in chunks of 50 ends with 42) does not compile again: in an H200
+    fine-tune that recompile cost about 16 s. The loop's trip count is traced, so it is a while loop, whose
     per-trip host round trip is nothing beside a round.
     """
     shapes = jax.eval_shape(lambda s: round_fn(s)[1], state)
@@ -525,10 +525,10 @@ def _chunk_length(num_rounds: int, capacity: int | None) -> tuple[int, int]:
     return n, cap
 
 
-def _first_rows(metrics, n: int, cap: int, axis: int = 0):
+def _first_rows(metrics, n: int, cap: int):
     if n == cap:
         return metrics
-    return jax.tree.map(lambda x: jax.lax.slice_in_dim(x, 0, n, axis=axis), metrics)
+    return jax.tree.map(lambda x: x[:n], metrics)
 
 
 # The TrainState leaves with a leading num_envs axis: split over 'data' under a mesh.
