@@ -37,7 +37,9 @@ def get_config():
     c.finetune = ml_collections.ConfigDict()
     c.finetune.init_from = "td3bc"  # [P]
     c.finetune.ppo = ppo.default_config()  # Table 3: 842 rounds of 40 000 steps
-    c.finetune.chunk_rounds = 10  # rounds per jitted chunk between progress lines
+    # [D] Rounds per jitted chunk between progress lines and checkpoints (also the baselines'):
+    # 50 is what the GPU timings in BENCHMARKS.md ran with, about 8 s a chunk on an H100/H200.
+    c.finetune.chunk_rounds = 50
     c.finetune.noise = True  # [P §4.3] fine-tune with sensor noise on
     # [SPEC §8] the ablation: the same run again with this many critic-only rounds first (0: off)
     c.finetune.warmup_ablation_rounds = 20
