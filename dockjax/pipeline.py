@@ -567,6 +567,13 @@ def run(config: ml_collections.ConfigDict, workdir: str, log=print) -> dict:
                     results = json.load(f)
             out["table4"] = stage_report(config, env, workdir, results, policies, log)
         timings[stage] = time.perf_counter() - t0
+        log(f"[pipeline] {stage}: {timings[stage]:.1f} s")
+        # After each stage, not only at the end: a run killed later still says what each
+        # finished stage cost. timings.jsonl keeps every invocation's, as a resumed run
+        # rewrites timings.json with its own (near zero for the stages it skips).
+        _write_json(os.path.join(workdir, "timings.json"), timings)
+        with open(os.path.join(workdir, "timings.jsonl"), "a") as f:
+            f.write(json.dumps({"stage": stage, "seconds": round(timings[stage], 2),
+                                "finished_at": round(time.time(), 1), "pid": os.getpid()}) + "\n")
     out.update(dataset=dataset_dir, policies=policies, results=results, timings=timings)
-    _write_json(os.path.join(workdir, "timings.json"), timings)
     return out

@@ -22,6 +22,8 @@
 #                                        #   CUDA graphs, evaluation side by side (the gist of the three above)
 #   bash scripts/gpu_visit.sh evalgroup  # ~2.5 min: four actors evaluated one by one and side by side
 #   bash scripts/gpu_visit.sh ft8000     # ~4 min: the fine-tune as 8000 envs x 5 steps a round, evaluated
+#   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
+#                                        #   process, run over as many calls as it takes (see there)
 # Sizes can be shrunk for a CPU smoke run, e.g.
 #   OUT=/tmp/o EPISODES=4 CHUNK=4 UPD=40 ROUNDS=2 EVAL=4 HEAT=2 BUDGET=3000 \
 #   SIMARGS="--batches 8 --steps 5 --reps 1 --skip-cpu" PPOARGS="--rounds 1 --reps 1 --num-envs 8 --steps-per-round 320" \
@@ -198,5 +200,26 @@ pipeline)
   echo "train rc $? at $(el) s"; du -sh /tmp/ds
   find $OUT/run -name "*.tmp" -delete; show $OUT/train.log 45
   ;;
-*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline"; exit 2 ;;
+full)
+  # The whole paper-scale pipeline as ONE `python train.py` process, started in the background so
+  # that it can outlive this call on a warm machine (a call is capped at 10 min, the pipeline is
+  # not). Each call starts it unless it is running or has finished; a process that did not
+  # survive is started again and resumes from its workdir. Then the call waits up to WAIT s and
+  # copies back what there is. Call again at once (the machine goes back after 30 s idle).
+  W=${FULLDIR:-/tmp/full}; mkdir -p $W
+  export JAX_COMPILATION_CACHE_DIR=$W/jaxcache  # a restarted process reuses compiled programs
+  if [ ! -f $W/rc ] && ! { [ -f $W/pid ] && kill -0 $(cat $W/pid) 2>/dev/null; }; then
+    echo "$(date +%s) start, commit ${C:-?}" >> $W/starts
+    setsid nohup bash -c "python train.py --config=${CONFIG:-configs/pipeline_alpha025.py} \
+      --workdir=$W/run ${FULLARGS} >> $W/train.log 2>&1; echo \$? > $W/rc" > /dev/null 2>&1 &
+    echo $! > $W/pid
+  fi
+  while [ ! -f $W/rc ] && [ $(el) -lt ${WAIT:-540} ]; do sleep 5; done
+  echo "full: rc $(cat $W/rc 2>/dev/null || echo running) at $(el) s"; cat $W/starts
+  mkdir -p $OUT/full; cp $W/train.log $W/starts $OUT/full/ 2>/dev/null
+  (cd $W/run 2>/dev/null && cp *.json *.jsonl *.md *.csv $OUT/full/ 2>/dev/null
+   cp -r figures $OUT/full/ 2>/dev/null; mkdir -p $OUT/full/policies; cp policies/*.json $OUT/full/policies/ 2>/dev/null)
+  grep -v "^\s*$" $W/train.log | tail -${TAIL:-30}
+  ;;
+*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full"; exit 2 ;;
 esac

@@ -116,6 +116,9 @@ def test_pipeline_runs_and_resumes(finished):
     results = json.loads((tmp_path / "eval.json").read_text())
     assert results["expert"]["noise_on"]["episodes"] == 3
     assert set(out["timings"]) == set(pipeline.STAGES)
+    assert json.loads((tmp_path / "timings.json").read_text()).keys() == out["timings"].keys()
+    lines = [json.loads(x) for x in (tmp_path / "timings.jsonl").read_text().splitlines()]
+    assert [x["stage"] for x in lines] == list(pipeline.STAGES)  # one line a stage, in order
 
     # Started again on the same workdir, every stage finds its output and skips.
     mtime = os.path.getmtime(tmp_path / "policies/td3bc.npz")
