@@ -216,9 +216,9 @@ full)
   fi
   while [ ! -f $W/rc ] && [ $(el) -lt ${WAIT:-540} ]; do sleep 5; done
   echo "full: rc $(cat $W/rc 2>/dev/null || echo running) at $(el) s"; cat $W/starts
-  mkdir -p $OUT/full; cp $W/train.log $W/starts $OUT/full/ 2>/dev/null
-  (cd $W/run 2>/dev/null && cp *.json *.jsonl *.md *.csv $OUT/full/ 2>/dev/null
-   cp -r figures $OUT/full/ 2>/dev/null; mkdir -p $OUT/full/policies; cp policies/*.json $OUT/full/policies/ 2>/dev/null)
+  # One archive: the fetch brings back only a handful of files (8 came back in one call).
+  (cd $W && tar czf $OUT/full.tgz train.log starts $(cd $W && ls -d run/*.json run/*.jsonl run/*.md \
+    run/*.csv run/figures run/policies/*.json run/policies/*.npz 2>/dev/null))
   grep -v "^\s*$" $W/train.log | tail -${TAIL:-30}
   ;;
 *) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full"; exit 2 ;;
