@@ -22,6 +22,8 @@
 #                                        #   CUDA graphs, evaluation side by side (the gist of the three above)
 #   bash scripts/gpu_visit.sh evalgroup  # ~2.5 min: four actors evaluated one by one and side by side
 #   bash scripts/gpu_visit.sh ft8000     # ~4 min: the fine-tune as 8000 envs x 5 steps a round, evaluated
+#   bash scripts/gpu_visit.sh warp       # ~3 min: bench/warp_step.py, MJX's JAX step against its Warp step
+#                                        #   (after scripts/warp_parts.sh has put warp-lang on the machine)
 #   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
 #                                        #   process, run over as many calls as it takes (see there)
 # Sizes can be shrunk for a CPU smoke run, e.g.
@@ -200,6 +202,13 @@ pipeline)
   echo "train rc $? at $(el) s"; du -sh /tmp/ds
   find $OUT/run -name "*.tmp" -delete; show $OUT/train.log 45
   ;;
+warp)
+  # Physics alone, MJX's JAX step against its Warp step at PPO's batch (needs warp-lang in
+  # /tmp/site: scripts/warp_parts.sh). Small steps first: Warp compiles its kernels on first use.
+  timeout ${BUDGET:-300} python bench/warp_step.py --batches ${WBATCH:-1000,4096} --steps ${WSTEPS:-100} \
+    --json $OUT/warp.json > $OUT/warp.log 2>&1
+  echo "warp rc $? at $(el) s"; grep -v "^Warp\|^Module\|^   " $OUT/warp.log | tail -14
+  ;;
 full)
   # The whole paper-scale pipeline as ONE `python train.py` process, started in the background so
   # that it can outlive this call on a warm machine (a call is capped at 10 min, the pipeline is
@@ -221,5 +230,5 @@ full)
     run/*.csv run/figures run/policies/*.json run/policies/*.npz 2>/dev/null))
   grep -v "^\s*$" $W/train.log | tail -${TAIL:-30}
   ;;
-*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full"; exit 2 ;;
+*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full|warp"; exit 2 ;;
 esac
