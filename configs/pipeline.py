@@ -59,6 +59,9 @@ def get_config():
     c.baselines.ppo.init_log_std = -0.5
     c.baselines.ppo.rounds = c.finetune.ppo.get_ref("rounds")  # the same budget, one flag to set
     c.baselines.predock_fraction = 0.5  # [D] share of the rounds spent in stage 1 (pre-dock)
+    # [D] PPO from scratch and PPO with the curriculum side by side in one vmapped program, the
+    # curriculum's task a per-run flag: the same runs either way (ppo.train_group).
+    c.baselines.group_runs = True
     c.baselines.amp = amp.default_config()
     c.baselines.amp_max_transitions = 2_000_000  # [D] expert pairs kept for the discriminator
 

@@ -299,10 +299,18 @@ def stage_baselines(config, env, workdir, dataset_dir, log) -> dict[str, str]:
     dock_env = env.variant(noise=bool(b.noise))
     predock_env = env.variant(noise=bool(b.noise), task="predock")
     stage1 = predock_rounds(b)
+    outs = {name: os.path.join(workdir, "policies", f"{name}.npz") for name in b.runs}
+    grouped = set()
+    if b.group_runs and {"ppo_scratch", "ppo_curriculum"} <= set(b.runs) and \
+            not any(os.path.exists(outs[n]) for n in ("ppo_scratch", "ppo_curriculum")):
+        _plain_baselines_side_by_side(config, dock_env, workdir, normalizer, stage1, outs, log)
+        grouped = {"ppo_scratch", "ppo_curriculum"}
     expert = None
     for name in b.runs:
-        out = os.path.join(workdir, "policies", f"{name}.npz")
+        out = outs[name]
         paths[name] = out
+        if name in grouped:
+            continue
         if os.path.exists(out):
             log(f"[{name}] policy found at {out}: skipped")
             continue
@@ -345,6 +353,45 @@ def stage_baselines(config, env, workdir, dataset_dir, log) -> dict[str, str]:
         _write_json(out[:-4] + ".json", meta)
         log(f"[{name}] exported {out}")
     return paths
+
+
+def _plain_baselines_side_by_side(config, dock_env, workdir, normalizer, stage1, outs, log) -> None:
+    """PPO from scratch and PPO with the curriculum in one vmapped program (ppo.train_group),
+    in two halves: scratch's first `stage1` rounds beside the curriculum's pre-dock stage (a
+    per-run task flag), then the rest of scratch beside the docking stage, which starts from
+    the pre-dock stage's policy. Each run gets what it would get alone, up to float summation
+    order, and its folders hold what the one-by-one path writes."""
+    from dockjax.agents import ppo
+
+    b = config.baselines
+    total = int(b.ppo.rounds)
+    scratch_dir = os.path.join(workdir, "baselines", "ppo_scratch")
+    cl_dir = os.path.join(workdir, "baselines", "ppo_curriculum")
+    first = os.path.join(cl_dir, "stage1.npz")
+    names = ["ppo_scratch", "ppo_curriculum"]
+    warmups = [int(b.ppo.critic_warmup_rounds)] * 2
+    common = dict(seed=config.seed, chunk_rounds=config.finetune.chunk_rounds, print_fn=log)
+    t0 = time.perf_counter()
+    if not os.path.exists(first):
+        log(f"[baselines] side by side: ppo_scratch's rounds 1-{stage1} (docking) and ppo_curriculum's "
+            f"stage 1 ({stage1} rounds of pre-dock flight)")
+        ppo.train_group(b.ppo, dock_env, [scratch_dir, os.path.join(cl_dir, "stage1")], warmups,
+                        normalizer=normalizer, export_paths=[outs["ppo_scratch"], first],
+                        names=["ppo_scratch", "ppo_curriculum stage 1"], tasks=["dock", "predock"],
+                        rounds=[total, stage1], until=[stage1, stage1], **common)
+    log(f"[baselines] side by side: ppo_scratch's rounds {stage1 + 1}-{total} and ppo_curriculum's "
+        f"stage 2 ({total - stage1} rounds of docking from stage 1's policy)")
+    # The same tasks argument as above, so that this half reuses the first half's program.
+    ppo.train_group(b.ppo, dock_env, [scratch_dir, os.path.join(cl_dir, "stage2")], warmups,
+                    normalizer=normalizer, init_policy_files=[None, first],
+                    export_paths=[outs["ppo_scratch"], outs["ppo_curriculum"]],
+                    names=["ppo_scratch", "ppo_curriculum stage 2"], tasks=["dock", "dock"],
+                    rounds=[total, total - stage1], **common)
+    for name in names:
+        meta = {"algo": name, "config": b.to_dict(), "commit": _commit(), "seed": int(config.seed),
+                "train_seconds": time.perf_counter() - t0, "trained_with": names}
+        _write_json(outs[name][:-4] + ".json", meta)
+        log(f"[{name}] exported {outs[name]}")
 
 
 def stage_evaluate(config, env, workdir, policies: dict[str, str], log) -> dict:

@@ -131,18 +131,29 @@ def test_pipeline_runs_and_resumes(finished):
     assert json.loads((tmp_path / "eval.json").read_text()) == results
 
 
-def test_baselines_wiring(tmp_path, monkeypatch):
-    """What the baselines stage hands to PPO, with PPO itself replaced by a recorder."""
+def _fake_metrics_and_export(workdir, rounds, steps_per_round, export_path, first_round=1):
+    os.makedirs(workdir, exist_ok=True)
+    with open(os.path.join(workdir, "metrics.jsonl"), "a") as f:
+        for r in range(first_round, rounds + 1):
+            f.write(json.dumps({"step": r, "env_steps": r * steps_per_round,
+                                "episode_return": float(r)}) + "\n")
+    if export_path is not None:
+        with open(export_path, "wb") as f:
+            f.write(b"policy")
+
+
+def _baselines_case(tmp_path, monkeypatch, group_runs):
+    """The baselines stage's config and dataset, with ppo.train (and ppo.train_group)
+    replaced by recorders that write what the pipeline reads back."""
     import numpy as np
 
     from dockjax import data
-    from dockjax.agents import amp, ppo
-    from dockjax.sim import DockingEnv
+    from dockjax.agents import ppo
     from tests.test_data import SEEDS, make_traj
 
     ds = tmp_path / "dataset"
     data.write_minari(ds, make_traj(np.random.default_rng(0)), SEEDS)
-    calls = []
+    calls, group_calls = [], []
 
     def fake_train(config, env, workdir, init_policy_file=None, normalizer=None, export_path=None,
                    reward_hook=None, hook_aux=None, hook_data=None, **_):
@@ -150,25 +161,48 @@ def test_baselines_wiring(tmp_path, monkeypatch):
                       "noise": env.config.noise, "init": init_policy_file, "hook": reward_hook,
                       "pairs": None if hook_data is None else hook_data.obs.shape[0],
                       "mean": None if normalizer is None else np.asarray(normalizer.obs_mean)})
-        os.makedirs(workdir, exist_ok=True)
-        with open(os.path.join(workdir, "metrics.jsonl"), "w") as f:
-            for r in range(1, config.rounds + 1):
-                f.write(json.dumps({"step": r, "env_steps": r * config.steps_per_round,
-                                    "episode_return": float(r)}) + "\n")
-        with open(export_path, "wb") as f:
-            f.write(b"policy")
+        _fake_metrics_and_export(workdir, config.rounds, config.steps_per_round, export_path)
         return None, normalizer
 
+    def fake_train_group(config, env, workdirs, warmup_rounds, normalizer=None, export_paths=None,
+                         tasks=None, init_policy_files=None, rounds=None, until=None, **_):
+        until = until or rounds
+        group_calls.append({"dirs": [os.path.relpath(d, tmp_path) for d in workdirs], "tasks": tasks,
+                            "rounds": rounds, "until": until, "init": init_policy_files,
+                            "noise": env.config.noise, "env_task": env.config.task,
+                            "mean": np.asarray(normalizer.obs_mean), "lr": config.actor_lr})
+        for i, d in enumerate(workdirs):
+            done = len(open(os.path.join(d, "metrics.jsonl")).readlines()) \
+                if os.path.exists(os.path.join(d, "metrics.jsonl")) else 0
+            _fake_metrics_and_export(d, until[i], config.steps_per_round,
+                                     export_paths[i] if until[i] == rounds[i] else None, done + 1)
+
     monkeypatch.setattr(ppo, "train", fake_train)
+    monkeypatch.setattr(ppo, "train_group", fake_train_group)
     c = _tiny()
     c.baselines.runs = pipeline.BASELINES
     c.baselines.ppo.rounds = c.finetune.ppo.rounds = 10
     c.baselines.predock_fraction = 0.3
     c.baselines.amp_max_transitions = 20
+    c.baselines.group_runs = group_runs
     os.makedirs(tmp_path / "policies")
     pipeline.validate(c)
+    return c, ds, calls, group_calls
+
+
+def test_baselines_wiring(tmp_path, monkeypatch):
+    """What the baselines stage hands to PPO, one run after another, with PPO itself
+    replaced by a recorder."""
+    import numpy as np
+
+    from dockjax import data
+    from dockjax.agents import amp
+    from dockjax.sim import DockingEnv
+
+    c, ds, calls, group_calls = _baselines_case(tmp_path, monkeypatch, group_runs=False)
     paths = pipeline.stage_baselines(c, DockingEnv(c.env), str(tmp_path), str(ds), lambda _: None)
     assert sorted(paths) == sorted(pipeline.BASELINES) and all(os.path.exists(p) for p in paths.values())
+    assert group_calls == []
     stats = data.read_stats(ds)
     assert [(k["rounds"], k["task"], k["hook"] is not None) for k in calls] == [
         (10, "dock", False),  # scratch: the whole budget on docking
@@ -192,6 +226,43 @@ def test_baselines_wiring(tmp_path, monkeypatch):
     calls.clear()
     pipeline.stage_baselines(c, DockingEnv(c.env), str(tmp_path), str(ds), lambda _: None)
     assert calls == []
+
+
+def test_baselines_side_by_side_wiring(tmp_path, monkeypatch):
+    """The default: PPO from scratch and PPO with the curriculum in one program, in two halves
+    (scratch's first 30 % beside the pre-dock stage, then the rest beside the docking stage
+    from the pre-dock stage's policy); AMP alone after them."""
+    import numpy as np
+
+    from dockjax import data
+    from dockjax.sim import DockingEnv
+
+    c, ds, calls, group_calls = _baselines_case(tmp_path, monkeypatch, group_runs=True)
+    paths = pipeline.stage_baselines(c, DockingEnv(c.env), str(tmp_path), str(ds), lambda _: None)
+    assert all(os.path.exists(p) for p in paths.values())
+    scratch, cl = "baselines/ppo_scratch", "baselines/ppo_curriculum"
+    assert [(g["dirs"], g["tasks"], g["rounds"], g["until"]) for g in group_calls] == [
+        ([scratch, cl + "/stage1"], ["dock", "predock"], [10, 3], [3, 3]),
+        ([scratch, cl + "/stage2"], ["dock", "dock"], [10, 7], [10, 7])]
+    assert group_calls[0]["init"] is None
+    assert group_calls[1]["init"][0] is None and group_calls[1]["init"][1].endswith(cl + "/stage1.npz")
+    stats = data.read_stats(ds)
+    for g in group_calls:
+        assert g["noise"] and g["env_task"] == "dock" and g["lr"] == c.baselines.ppo.actor_lr
+        np.testing.assert_allclose(g["mean"], stats["obs_mean"], rtol=1e-6)
+    assert [(k["rounds"], k["task"], k["hook"] is not None) for k in calls] == [
+        (3, "predock", True), (7, "dock", True)]  # AMP, one stage after the other
+    meta = json.loads(open(paths["ppo_scratch"][:-4] + ".json").read())
+    assert meta["trained_with"] == ["ppo_scratch", "ppo_curriculum"]
+    spr = c.baselines.ppo.steps_per_round
+    curves = pipeline.baseline_curves(str(tmp_path))
+    np.testing.assert_array_equal(curves["PPO"][0], spr * np.arange(1, 11))  # one run over both halves
+    np.testing.assert_array_equal(curves["PPO CL"][0], spr * np.arange(1, 11))
+    # A second call finds every policy and trains nothing.
+    calls.clear()
+    group_calls.clear()
+    pipeline.stage_baselines(c, DockingEnv(c.env), str(tmp_path), str(ds), lambda _: None)
+    assert calls == [] and group_calls == []
 
 
 @pytest.mark.parametrize("group_runs", [False, True])

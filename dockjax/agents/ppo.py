@@ -786,20 +786,29 @@ def train(
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 5))
-def _train_group_chunk(config, env, normalizer, states, warmups, capacity, num_rounds):
-    def one_run(state, warmup):
+def _train_group_chunk(config, env, normalizer, states, warmups, capacity, num_rounds, predock=None):
+    """`predock` (K,) bools, or None for every run on `env`'s own task."""
+    def one_run(state, warmup, task):
+        run_env = env if task is None else env.with_task_flag(task)
         return _rounds(
-            lambda s: train_round(config, env, normalizer, s, critic_warmup_rounds=warmup),
+            lambda s: train_round(config, run_env, normalizer, s, critic_warmup_rounds=warmup),
             state, num_rounds, capacity)
 
-    return jax.vmap(one_run, in_axes=(0, 0))(states, warmups)
+    return jax.vmap(one_run, in_axes=(0, 0, None if predock is None else 0))(states, warmups, predock)
 
 
-def _with_warmup(config, warmup: int) -> ml_collections.FrozenConfigDict:
+def _with_warmup(config, warmup: int, rounds: int | None = None) -> ml_collections.FrozenConfigDict:
     c = ml_collections.ConfigDict(config.to_dict())
     c.critic_warmup_rounds = int(warmup)
+    if rounds is not None:
+        c.rounds = int(rounds)
     validate(c)
     return ot._freeze(c)
+
+
+def _same_normalizer(a: Normalizer, b: Normalizer) -> bool:
+    return a.eps == b.eps and all(np.array_equal(np.asarray(x), np.asarray(y))
+                                  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
 
 
 def train_group(
@@ -816,64 +825,89 @@ def train_group(
     export_paths: list[str] | None = None,
     print_fn: Callable = print,
     names: list[str] | None = None,
+    tasks: list[str] | None = None,
+    init_policy_files: list[str | None] | None = None,
+    rounds: list[int] | None = None,
+    until: list[int] | None = None,
 ) -> list[TrainState]:
-    """Several runs of `train` that differ only in `critic_warmup_rounds`, in lockstep as one
-    vmapped program.
+    """Several runs of `train`, in lockstep as one vmapped program.
 
     At Table 3's 1000 envs one run leaves most of a GPU idle (MJX's steps are bound by kernel
     latency, not arithmetic), so K runs side by side cost far less than K runs in turn. Run k
-    is exactly `train(config with critic_warmup_rounds=warmup_rounds[k], env, workdirs[k],
-    ...)`: the same initial state and RNG stream (the same seed), and its workdir gets what
-    `train` writes (checkpoints, metrics, TensorBoard, the export at `export_paths[k]`), so
-    either function resumes the other's run. Under `vmap` the KL early stop's skipped epochs
-    are computed and discarded, which changes the cost, not the result. When the runs'
-    checkpoints stand at different rounds, they are finished one after another with `train`.
-    `names` tag the runs' progress lines (default: the workdirs' last parts). Returns the
-    runs' final states.
+    is exactly `train(config with critic_warmup_rounds=warmup_rounds[k] and rounds=rounds[k],
+    env.variant(task=tasks[k]), workdirs[k], init_policy_file=init_policy_files[k], ...)`:
+    the same initial state and RNG stream (the same seed), and its workdir gets what `train`
+    writes (checkpoints, metrics, TensorBoard, the export at `export_paths[k]`), so either
+    function resumes the other's run. The runs may differ only in those four things.
+
+    - `tasks` ("dock" / "predock"; default: `env`'s own task for all) lets a curriculum's
+      stage share a program with a docking run (`DockingEnv.with_task_flag`).
+    - `init_policy_files` (default: `init_policy_file` for all) gives each run its starting
+      actor. A run from a file takes the file's normalizer, which must then equal the others'.
+    - `rounds` (default: `config.rounds` for all) are the runs' lengths. `until` (default:
+      `rounds`) says where this call stops each run: a run that stops short of its length is
+      checkpointed, not exported, and a later call continues it.
+
+    Runs advance together while they all have rounds to go before their `until`. When one
+    stops, the rest continue as a smaller group, so runs that stand at different rounds (a
+    kill between two runs' saves) still finish. Under `vmap` the KL early stop's skipped
+    epochs are computed and discarded, which changes the cost, not the result. `names` tag
+    the runs' progress lines (default: the workdirs' last parts). Returns the runs' states.
     """
     config = ot._freeze(config)
     validate(config)
     k = len(workdirs)
-    if k == 0 or len(warmup_rounds) != k:
-        raise ValueError(f"train_group: {k} workdirs and {len(warmup_rounds)} warm-up counts; "
-                         "give one warm-up count per workdir, at least one")
-    if export_paths is not None and len(export_paths) != k:
-        raise ValueError(f"train_group: {len(export_paths)} export paths for {k} runs")
+    per_run = {"warmup_rounds": warmup_rounds, "export_paths": export_paths, "names": names,
+               "tasks": tasks, "init_policy_files": init_policy_files, "rounds": rounds,
+               "until": until}
+    for field, values in per_run.items():
+        if values is not None and len(values) != k:
+            raise ValueError(f"train_group: {len(values)} {field} for {k} workdirs; give one per run")
+    if k == 0:
+        raise ValueError("train_group: no workdirs; give at least one run")
     chunk_rounds = int(chunk_rounds)
     if chunk_rounds <= 0:
         raise ValueError("chunk_rounds must be positive")
-    configs = [_with_warmup(config, w) for w in warmup_rounds]
+    totals = [int(r) for r in (rounds or [config.rounds] * k)]
+    stops = [int(u) for u in (until or totals)]
+    for i in range(k):
+        if not 0 <= stops[i] <= totals[i]:
+            raise ValueError(f"train_group: until[{i}] = {stops[i]} must be in "
+                             f"[0, rounds[{i}] = {totals[i]}]")
+    # With `tasks` the program takes per-run task flags, even when all are alike, so that the
+    # calls of a curriculum's two halves share one program.
+    bad = [t for t in (tasks or []) if t not in ("dock", "predock")]
+    if bad:
+        raise ValueError(f"train_group: tasks {bad}: each must be 'dock' or 'predock'")
+    files = list(init_policy_files or [init_policy_file] * k)
+    configs = [_with_warmup(config, w, r) for w, r in zip(warmup_rounds, totals, strict=True)]
     exports = export_paths or [os.path.join(d, "policy.npz") for d in workdirs]
     names = names or [os.path.basename(os.path.normpath(d)) for d in workdirs]
-    if len(names) != k:
-        raise ValueError(f"train_group: {len(names)} names for {k} runs")
-    total = int(config.rounds)
 
+    starting = [_starting_actor(env, f, None if f else normalizer) for f in files]
+    normalizer = starting[0][1]
+    for i, (_, norm) in enumerate(starting):
+        if not _same_normalizer(norm, normalizer):
+            raise ValueError(f"train_group: run {i} ({names[i]}) brings another normalizer than run 0's; "
+                             "runs side by side share one")
+    predock = None if tasks is None else jnp.asarray([t == "predock" for t in tasks])
     for d in workdirs:
         os.makedirs(d, exist_ok=True)
-    mngrs = [ot.checkpoint_manager(d, max_to_keep) for d in workdirs]
-    starts = [m.latest_step() or 0 for m in mngrs]
-    if len(set(starts)) > 1:
-        for m in mngrs:
-            m.close()
-        print_fn(f"[{ALGO}] the runs stand at rounds {starts}: finishing them one by one")
-        return [train(c, env, d, init_policy_file=init_policy_file, normalizer=normalizer,
-                      seed=seed, chunk_rounds=chunk_rounds, checkpoint_every=checkpoint_every,
-                      max_to_keep=max_to_keep, export_path=e, print_fn=print_fn)[0]
-                for c, d, e in zip(configs, workdirs, exports, strict=True)]
-
-    actor_params, normalizer = _starting_actor(env, init_policy_file, normalizer)
     ckpt_configs = [_checkpoint_config(c) for c in configs]
     metrics_paths = [os.path.join(d, "metrics.jsonl") for d in workdirs]
+    mngrs = [ot.checkpoint_manager(d, max_to_keep) for d in workdirs]
     boards = []
     try:
         for m, c in zip(mngrs, ckpt_configs, strict=True):
             if m.latest_step() is not None:  # fail fast, before resetting (and compiling) the envs
                 ot.check_checkpoint(m, ALGO, c, normalizer, seed)
-        # The warm-up enters no initial value: one fresh state serves every run.
-        fresh = init(configs[0], env, jax.random.PRNGKey(seed), actor_params)
+        # The warm-up and the task enter no initial value: runs from one actor share a fresh state.
+        fresh_by_file = {}
         states = []
-        for m, c, d in zip(mngrs, ckpt_configs, workdirs, strict=True):
+        for i, (m, c, d) in enumerate(zip(mngrs, ckpt_configs, workdirs, strict=True)):
+            if files[i] not in fresh_by_file:
+                fresh_by_file[files[i]] = init(configs[i], env, jax.random.PRNGKey(seed), starting[i][0])
+            fresh = fresh_by_file[files[i]]
             if m.latest_step() is None:
                 states.append(fresh)
                 continue
@@ -881,38 +915,50 @@ def train_group(
             states.append(_from_checkpoint_view(view, fresh))
             print_fn(f"[{ALGO}] resumed from round {int(states[-1].step)} in {d}")
         boards = [ot._open_tensorboard(os.path.join(d, "tb")) for d in workdirs]
-        step = starts[0]
-        for path in metrics_paths:
+        steps = [int(st.step) for st in states]
+        for path, step in zip(metrics_paths, steps, strict=True):
             ot._truncate_metrics(path, step)
-        stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
+        if len({stops[i] - steps[i] for i in range(k) if steps[i] < stops[i]}) > 1:  # a kill between saves
+            print_fn(f"[{ALGO}] the runs stand at rounds {steps}: the ones behind go on in a smaller group")
         warmups = jnp.asarray([c.critic_warmup_rounds for c in configs], jnp.int32)
 
-        rate, chunks_run, t_start = None, 0, time.perf_counter()
-        while step < total:
-            n = min(chunk_rounds, total - step)
-            t0 = time.perf_counter()
-            stacked, metrics = _train_group_chunk(config, env, normalizer, stacked, warmups,
-                                                  chunk_rounds, jnp.int32(n))
-            metrics = jax.device_get(metrics)  # leaves (K, chunk_rounds): rows past n unused
-            metrics = {key: v[:, :n] for key, v in metrics.items()}
-            dt = time.perf_counter() - t0
-            step = int(stacked.step[0])
-            chunk_rate = n * config.steps_per_round / max(dt, 1e-9)  # each run's own steps
-            chunks_run += 1
-            rate = progress.update_rate(rate, chunk_rate, chunks_run)
-            last = step >= total
-            left = None if rate is None else (total - step) * config.steps_per_round / rate
-            save = math.ceil(step / chunk_rounds) % checkpoint_every == 0 or last
-            for i in range(k):
-                record = _chunk_record(config, step, {key: v[i] for key, v in metrics.items()},
-                                       chunk_rate, t_start)
-                ot.write_record(metrics_paths[i], boards[i][0], ALGO, record)
-                print_fn(_progress_line(f"[{ALGO} {names[i]}]", record, total, left))
-                if save:
-                    run_state = jax.tree.map(lambda x, i=i: x[i], stacked)
-                    ot.save_checkpoint(mngrs[i], ALGO, ckpt_configs[i],
-                                       _checkpoint_view(run_state), normalizer, seed)
-        states = [jax.tree.map(lambda x, i=i: x[i], stacked) for i in range(k)]
+        t_start = time.perf_counter()
+        while True:
+            active = [i for i in range(k) if steps[i] < stops[i]]
+            if not active:
+                break
+            todo = min(stops[i] - steps[i] for i in active)
+            stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *[states[i] for i in active])
+            sel = jnp.asarray(active)
+            group_warmups = warmups[sel]
+            group_predock = None if predock is None else predock[sel]
+            rate, chunks_run, done = None, 0, 0
+            while done < todo:
+                n = min(chunk_rounds, todo - done)
+                t0 = time.perf_counter()
+                stacked, metrics = _train_group_chunk(config, env, normalizer, stacked, group_warmups,
+                                                      chunk_rounds, jnp.int32(n), group_predock)
+                metrics = jax.device_get(metrics)  # leaves (K, chunk_rounds): rows past n unused
+                metrics = {key: v[:, :n] for key, v in metrics.items()}
+                dt = time.perf_counter() - t0
+                done += n
+                chunk_rate = n * config.steps_per_round / max(dt, 1e-9)  # each run's own steps
+                chunks_run += 1
+                rate = progress.update_rate(rate, chunk_rate, chunks_run)
+                left = None if rate is None else (todo - done) * config.steps_per_round / rate
+                for j, i in enumerate(active):
+                    steps[i] = int(stacked.step[j])
+                    record = _chunk_record(config, steps[i], {key: v[j] for key, v in metrics.items()},
+                                           chunk_rate, t_start)
+                    ot.write_record(metrics_paths[i], boards[i][0], ALGO, record)
+                    print_fn(_progress_line(f"[{ALGO} {names[i]}]", record, totals[i], left))
+                    last = done >= todo
+                    if math.ceil(done / chunk_rounds) % checkpoint_every == 0 or last:
+                        ot.save_checkpoint(mngrs[i], ALGO, ckpt_configs[i],
+                                           _checkpoint_view(jax.tree.map(lambda x, j=j: x[j], stacked)),
+                                           normalizer, seed)
+            for j, i in enumerate(active):
+                states[i] = jax.tree.map(lambda x, j=j: x[j], stacked)
     finally:
         for m in mngrs:
             m.wait_until_finished()
@@ -920,6 +966,7 @@ def train_group(
         for _, close_tb in boards:
             if close_tb is not None:
                 close_tb()
-    for state, path in zip(states, exports, strict=True):
-        export_policy(path, state, normalizer, {"seed": int(seed), "init_policy_file": init_policy_file})
+    for i, (state, path) in enumerate(zip(states, exports, strict=True)):
+        if steps[i] >= totals[i]:  # a run stopped short by `until` is continued later, not exported
+            export_policy(path, state, normalizer, {"seed": int(seed), "init_policy_file": files[i]})
     return states

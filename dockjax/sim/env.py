@@ -7,6 +7,7 @@ all jit and vmap. Everything carried from step to step lives in `State.pipeline_
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import chex
@@ -45,6 +46,14 @@ class State:
 _STATE_FIELDS = ("qpos", "qvel", "act", "qacc_warmstart", "time")
 
 
+def _task_select(predock, if_predock, if_dock):
+    """`if_predock()` or `if_dock()`: by Python branch for a Python bool (one task's program),
+    else both, selected elementwise (runs of both tasks side by side)."""
+    if isinstance(predock, bool):
+        return if_predock() if predock else if_dock()
+    return jnp.where(predock, if_predock(), if_dock())
+
+
 @struct.dataclass
 class SimState:
     data: mjx.Data
@@ -79,11 +88,9 @@ class DockingEnv:
         self.reward_params = reward.make_params(cfg)
         self._a_target = jnp.asarray(cfg.a_target, jnp.float32)
         self._b_target = self._a_target - jnp.array([0.0, cfg.docked_offset, 0.0], jnp.float32)
+        # The task: a Python bool here; `with_task_flag` makes it a traced one.
         self._predock = cfg.task == "predock"
-        # B's goal: the docked pose, or in the pre-dock task a hover behind it. Observations
-        # stay relative to the docked pose in both, so a policy carries over between stages.
-        standoff = cfg.predock_standoff if self._predock else 0.0
-        self._b_goal = self._b_target - jnp.array([0.0, standoff, 0.0], jnp.float32)
+        self._b_goal = self._goal(self._predock)
         self._mouth = jnp.asarray(cfg.barrel_mouth, jnp.float32)
         self._tip_end = jnp.asarray(cfg.tip_end, jnp.float32)
         self._start_low = jnp.asarray(cfg.b_start_low, jnp.float32)
@@ -104,6 +111,22 @@ class DockingEnv:
             cfg.update(dict(changed))
             self._variants[changed] = DockingEnv(cfg)
         return self._variants[changed]
+
+    def _goal(self, predock) -> jax.Array:
+        # B's goal: the docked pose, or in the pre-dock task a hover behind it. Observations
+        # stay relative to the docked pose in both, so a policy carries over between stages.
+        standoff = jnp.where(predock, self.config.predock_standoff, 0.0)
+        return self._b_target - jnp.array([0.0, 1.0, 0.0], jnp.float32) * standoff
+
+    def with_task_flag(self, predock: jax.Array) -> DockingEnv:
+        """This env with its task chosen by `predock`, a bool that may be traced: runs side
+        by side in one vmapped program can then fly different tasks (ppo.train_group). Only
+        `task` differs from the config's; for use inside a traced function, as the copy is
+        not a static argument to jit (it would not hash like its original)."""
+        env = copy.copy(self)
+        env._predock = jnp.asarray(predock, bool)
+        env._b_goal = self._goal(env._predock)
+        return env
 
     # Brax's Env properties.
     @property
@@ -233,14 +256,16 @@ class DockingEnv:
         steps = ps.step + 1
         tilt_a, tilt_b = kin["tilt_a"], kin["tilt_b"]
         upright = (tilt_a <= c.success_tilt_deg) & (tilt_b <= c.success_tilt_deg)
-        if self._predock:
-            in_region = (
-                (jnp.linalg.norm(kin["pos_b"] - self._b_goal) <= c.predock_tolerance)
-                & (jnp.linalg.norm(kin["vel_b"]) <= c.predock_max_speed)
-                & upright
-            )
-        else:
-            in_region = (kin["depth"] >= c.success_depth) & (kin["lateral"] <= c.success_lateral) & upright
+        predock = self._predock  # a Python bool (one task) or a traced one (both computed)
+
+        def in_predock_region():
+            return ((jnp.linalg.norm(kin["pos_b"] - self._b_goal) <= c.predock_tolerance)
+                    & (jnp.linalg.norm(kin["vel_b"]) <= c.predock_max_speed) & upright)
+
+        def in_dock_region():
+            return (kin["depth"] >= c.success_depth) & (kin["lateral"] <= c.success_lateral) & upright
+
+        in_region = _task_select(predock, in_predock_region, in_dock_region)
         hold = jnp.where(in_region, ps.hold + 1, 0)
         jam = jnp.where(summary.dock_contact & (kin["depth"] < 0.0), ps.jam + 1, 0)
 
@@ -256,7 +281,7 @@ class DockingEnv:
                 (tilt_a > c.fail_tilt_deg) | (tilt_b > c.fail_tilt_deg),
                 out_of_box,
                 # The pre-dock stage is contact-free flight: any touch of A is a collision.
-                summary.frame_contact | (summary.dock_contact if self._predock else False),
+                summary.frame_contact | (summary.dock_contact & predock),
                 jam > c.jam_steps,
                 ~(action_ok & state_ok),
             ]
@@ -281,9 +306,9 @@ class DockingEnv:
             wrench[1],
             summary.dock_contact,
         )
-        if self._predock:  # no barrel to guide into, no contact force to track
-            terms = {**terms, "r_guide": jnp.zeros_like(terms["r_guide"]),
-                     "r_force": jnp.zeros_like(terms["r_force"])}
+        # The pre-dock task has no barrel to guide into and no contact force to track.
+        terms = {**terms, **{k: _task_select(predock, lambda v=terms[k]: jnp.zeros_like(v),
+                                             lambda v=terms[k]: v) for k in ("r_guide", "r_force")}}
         rew = reward.total(self.reward_params, terms, failed)
 
         clean = self._observation(kin, wrench)

@@ -427,10 +427,10 @@ def test_group_runs_are_the_separate_runs(group_and_separate):
         assert os.path.exists(os.path.join(d, "policy.npz"))
 
 
-def test_group_killed_between_runs_resumes_one_by_one(group_and_separate, tmp_path):
+def test_group_killed_between_runs_resumes(group_and_separate, tmp_path):
     """Killed after the first run saved round 2 but before the second did: the checkpoints
-    disagree, so the runs are finished one after another, and they end where the
-    uninterrupted group did."""
+    disagree, so the two go on together until the first is done, then the second alone, and
+    they end where the uninterrupted group did."""
     _, grouped, _, _ = group_and_separate
     dirs = [str(tmp_path / f"w{w}") for w in GROUP_WARMUPS]
     calls = []
@@ -446,8 +446,8 @@ def test_group_killed_between_runs_resumes_one_by_one(group_and_separate, tmp_pa
     lines = []
     states = ppo.train_group(GROUP_CFG, ENV, dirs, GROUP_WARMUPS, seed=3,
                              chunk_rounds=GROUP_CHUNK, print_fn=lines.append)
-    assert lines[0] == "[ppo] the runs stand at rounds [2, 0]: finishing them one by one"
-    assert lines[1].startswith("[ppo] resumed from round 2")
+    assert lines[0].startswith("[ppo] resumed from round 2")
+    assert lines[1] == "[ppo] the runs stand at rounds [2, 0]: the ones behind go on in a smaller group"
     for s, g in zip(states, grouped, strict=True):
         assert int(s.step) == GROUP_CFG.rounds
         for a, b in zip(_leaves(s.actor_params), _leaves(g.actor_params), strict=True):
@@ -456,11 +456,42 @@ def test_group_killed_between_runs_resumes_one_by_one(group_and_separate, tmp_pa
         assert [r["step"] for r in _records(d)] == [2, 4]
 
 
+def test_group_in_halves_with_a_run_from_another_file(group_and_separate, tmp_path):
+    """The baselines' schedule: run A (4 rounds) beside run B1 (2 rounds), stopped at round 2
+    (`until`); then A's last 2 rounds beside B2, which starts from B1's export
+    (`init_policy_files`). A ends where it does alone, and so does B2."""
+    _, _, separate, _ = group_and_separate
+    a, b1, b2 = (str(tmp_path / n) for n in ("a", "b1", "b2"))
+    common = dict(seed=3, chunk_rounds=GROUP_CHUNK, print_fn=_quiet)
+    ppo.train_group(GROUP_CFG, ENV, [a, b1], [0, 0], rounds=[4, 2], until=[2, 2], **common)
+    assert not os.path.exists(os.path.join(a, "policy.npz"))  # stopped short: continued later
+    assert os.path.exists(os.path.join(b1, "policy.npz"))
+    states = ppo.train_group(GROUP_CFG, ENV, [a, b2], [0, 0], rounds=[4, 2],
+                             init_policy_files=[None, os.path.join(b1, "policy.npz")], **common)
+    assert [int(st.step) for st in states] == [4, 2]
+    assert [r["step"] for r in _records(a)] == [2, 4] and [r["step"] for r in _records(b2)] == [2]
+    alone_b1 = str(tmp_path / "alone_b1")
+    fresh_b1, _ = ppo.train(_config(rounds=2), ENV, alone_b1, **common)
+    alone_b2, _ = ppo.train(_config(rounds=2), ENV, str(tmp_path / "alone_b2"),
+                            init_policy_file=os.path.join(alone_b1, "policy.npz"), **common)
+    for got, want in ((states[0], separate[0]), (states[1], alone_b2)):
+        for x, y in zip(_leaves((got.actor_params, got.critic_params, got.log_std)),
+                        _leaves((want.actor_params, want.critic_params, want.log_std)), strict=True):
+            np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
+    # B2 started from B1's actor: from a fresh one, it would be the 2-round run from scratch.
+    assert not np.allclose(_leaves(states[1].actor_params)[0], _leaves(fresh_b1.actor_params)[0],
+                           rtol=1e-4, atol=1e-5)
+
+
 def test_group_checks_its_arguments():
-    with pytest.raises(ValueError, match="one warm-up count per workdir"):
+    with pytest.raises(ValueError, match="1 warmup_rounds for 2 workdirs"):
         ppo.train_group(GROUP_CFG, ENV, ["a", "b"], [0], print_fn=_quiet)
     with pytest.raises(ValueError, match="critic_warmup_rounds"):
         ppo.train_group(GROUP_CFG, ENV, ["a"], [5], print_fn=_quiet)
+    with pytest.raises(ValueError, match=r"until\[0\] = 5 must be in \[0, rounds\[0\] = 4\]"):
+        ppo.train_group(GROUP_CFG, ENV, ["a"], [0], until=[5], print_fn=_quiet)
+    with pytest.raises(ValueError, match="tasks \\['hover'\\]"):
+        ppo.train_group(GROUP_CFG, ENV, ["a"], [0], tasks=["hover"], print_fn=_quiet)
 
 
 def test_last_shorter_chunk_reuses_the_compiled_program(tmp_path):

@@ -79,3 +79,32 @@ def test_variant_is_one_object_per_setting():
     assert env.variant(task="dock") is env  # nothing changed
     with pytest.raises(ValueError, match="unknown env config"):
         env.variant(taks="predock")
+
+
+def test_a_traced_task_flag_flies_either_task(predock_run):
+    """`with_task_flag` (runs of both tasks side by side, ppo.train_group): under a traced
+    flag, a step is the docking env's step where the flag is off and the pre-dock env's where
+    it is on, from the same states (B near the docked pose and at the pre-dock pose)."""
+    pre, _ = predock_run
+    dock = pre.variant(task="dock")
+    c = pre.config
+    docked = jnp.asarray(c.a_target) - jnp.array([0.0, c.docked_offset + 0.002, 0.0])
+    starts = jnp.stack([docked, docked - jnp.array([0.0, c.predock_standoff, 0.0])] * 2)
+    states = jax.vmap(pre.reset_to)(jax.random.split(jax.random.PRNGKey(1), 4), starts)
+    actions = jnp.zeros((4, 8))
+    flags = jnp.array([False, False, True, True])
+
+    @jax.jit
+    def steps(states, actions, flags):
+        flagged = jax.vmap(lambda s, a, f: dock.with_task_flag(f).step(s, a))(states, actions, flags)
+        return jax.vmap(dock.step)(states, actions), jax.vmap(pre.step)(states, actions), flagged
+
+    as_dock, as_pre, flagged = jax.device_get(steps(states, actions, flags))
+    pick = lambda tree, rows: jax.tree.map(lambda x: x[rows], tree)
+    out = lambda s: (s.reward, s.done, s.obs, s.metrics, s.info["success"], s.info["failure"])
+    for want, rows in ((as_dock, slice(0, 2)), (as_pre, slice(2, 4))):
+        for x, y in zip(jax.tree.leaves(out(pick(flagged, rows))), jax.tree.leaves(out(pick(want, rows))),
+                        strict=True):
+            np.testing.assert_array_equal(x, y)
+    # The two tasks do differ from these states (B's goal is 0.2 m apart), so the check can fail.
+    assert not np.allclose(as_dock.metrics["r_pos"], as_pre.metrics["r_pos"])
