@@ -284,12 +284,34 @@ def predock_rounds(baselines) -> int:
     return int(round(baselines.ppo.rounds * baselines.predock_fraction))
 
 
+def _amp_hook(config, env, dataset_dir) -> dict:
+    """`train`'s hook arguments for AMP: the discriminator's hook, its fresh state and the
+    expert's clean transitions (subsampled to `baselines.amp_max_transitions`)."""
+    from dockjax import data
+    from dockjax.agents import amp
+
+    b = config.baselines
+    _, _, info = data.load_transitions(dataset_dir, observation="clean", keep=("clean",))
+    obs, nxt = info["clean_observations"], info["next_clean_observations"]
+    if len(obs) > b.amp_max_transitions:  # a uniform subsample bounds device memory
+        idx = np.random.default_rng(config.seed).choice(len(obs), b.amp_max_transitions, replace=False)
+        obs, nxt = obs[idx], nxt[idx]
+    # D sees clean observations in the dataset's own eq. (9) frame, eps included.
+    clean = data.read_normalizer(dataset_dir, observation="clean")
+    return dict(reward_hook=amp.RewardHook(b.amp),
+                hook_aux=amp.init(b.amp, jax.random.PRNGKey(config.seed + 5), env.observation_size,
+                                  clean.obs_mean, clean.obs_std + clean.eps),
+                hook_data=amp.make_expert(obs, nxt))
+
+
 def stage_baselines(config, env, workdir, dataset_dir, log) -> dict[str, str]:
     """The online baselines of Table 4, each with the fine-tune run's step budget: PPO from
     scratch; PPO with the two-stage curriculum (contact-free flight to the pre-dock pose,
-    then docking from that stage's policy); AMP with the same curriculum."""
+    then docking from that stage's policy); AMP with the same curriculum. With
+    `baselines.group_runs`, the ones not yet trained train side by side
+    (`_baselines_side_by_side`), else one after another."""
     from dockjax import data
-    from dockjax.agents import amp, ppo
+    from dockjax.agents import ppo
 
     b = config.baselines
     paths = {}
@@ -300,39 +322,21 @@ def stage_baselines(config, env, workdir, dataset_dir, log) -> dict[str, str]:
     predock_env = env.variant(noise=bool(b.noise), task="predock")
     stage1 = predock_rounds(b)
     outs = {name: os.path.join(workdir, "policies", f"{name}.npz") for name in b.runs}
-    grouped = set()
-    if b.group_runs and {"ppo_scratch", "ppo_curriculum"} <= set(b.runs) and \
-            not any(os.path.exists(outs[n]) for n in ("ppo_scratch", "ppo_curriculum")):
-        _plain_baselines_side_by_side(config, dock_env, workdir, normalizer, stage1, outs, log)
-        grouped = {"ppo_scratch", "ppo_curriculum"}
-    expert = None
     for name in b.runs:
+        paths[name] = outs[name]
+        if os.path.exists(outs[name]):
+            log(f"[{name}] policy found at {outs[name]}: skipped")
+    todo = [n for n in b.runs if not os.path.exists(outs[n])]
+    hook = _amp_hook(config, env, dataset_dir) if any(n.startswith("amp") for n in todo) else {}
+    if b.group_runs and len(todo) > 1:
+        _baselines_side_by_side(config, dock_env, workdir, normalizer, stage1, todo, outs, hook, log)
+        return paths
+    for name in todo:
         out = outs[name]
-        paths[name] = out
-        if name in grouped:
-            continue
-        if os.path.exists(out):
-            log(f"[{name}] policy found at {out}: skipped")
-            continue
         run_dir = os.path.join(workdir, "baselines", name)
-        hook = {}
-        if name.startswith("amp"):
-            if expert is None:
-                _, _, info = data.load_transitions(dataset_dir, observation="clean", keep=("clean",))
-                obs, nxt = info["clean_observations"], info["next_clean_observations"]
-                if len(obs) > b.amp_max_transitions:  # a uniform subsample bounds device memory
-                    idx = np.random.default_rng(config.seed).choice(len(obs), b.amp_max_transitions,
-                                                                    replace=False)
-                    obs, nxt = obs[idx], nxt[idx]
-                expert = amp.make_expert(obs, nxt)
-            # D sees clean observations in the dataset's own eq. (9) frame, eps included.
-            clean = data.read_normalizer(dataset_dir, observation="clean")
-            hook = dict(reward_hook=amp.RewardHook(b.amp),
-                        hook_aux=amp.init(b.amp, jax.random.PRNGKey(config.seed + 5), env.observation_size,
-                                          clean.obs_mean, clean.obs_std + clean.eps),
-                        hook_data=expert)
         t0 = time.perf_counter()
-        common = dict(seed=config.seed, chunk_rounds=config.finetune.chunk_rounds, print_fn=log, **hook)
+        common = dict(seed=config.seed, chunk_rounds=config.finetune.chunk_rounds, print_fn=log,
+                      **(hook if name.startswith("amp") else {}))
         if name == "ppo_scratch":
             ppo.train(b.ppo, dock_env, run_dir, normalizer=normalizer, export_path=out, **common)
         else:
@@ -348,50 +352,67 @@ def stage_baselines(config, env, workdir, dataset_dir, log) -> dict[str, str]:
             log(f"[{name}] stage 2: docking, {cfg2.rounds} rounds")
             ppo.train(cfg2, dock_env, os.path.join(run_dir, "stage2"), init_policy_file=first,
                       export_path=out, **common)
-        meta = {"algo": name, "config": b.to_dict(), "commit": _commit(), "seed": int(config.seed),
-                "train_seconds": time.perf_counter() - t0}
-        _write_json(out[:-4] + ".json", meta)
-        log(f"[{name}] exported {out}")
+        _baseline_meta(config, name, out, time.perf_counter() - t0, log)
     return paths
 
 
-def _plain_baselines_side_by_side(config, dock_env, workdir, normalizer, stage1, outs, log) -> None:
-    """PPO from scratch and PPO with the curriculum in one vmapped program (ppo.train_group),
-    in two halves: scratch's first `stage1` rounds beside the curriculum's pre-dock stage (a
-    per-run task flag), then the rest of scratch beside the docking stage, which starts from
-    the pre-dock stage's policy. Each run gets what it would get alone, up to float summation
-    order, and its folders hold what the one-by-one path writes."""
+def _baseline_meta(config, name, out, seconds, log, trained_with=None) -> None:
+    meta = {"algo": name, "config": config.baselines.to_dict(), "commit": _commit(),
+            "seed": int(config.seed), "train_seconds": seconds}
+    if trained_with:
+        meta["trained_with"] = trained_with  # one program: train_seconds is the group's
+    _write_json(out[:-4] + ".json", meta)
+    log(f"[{name}] exported {out}")
+
+
+def _baselines_side_by_side(config, dock_env, workdir, normalizer, stage1, todo, outs, hook, log):
+    """The baselines in `todo` in one vmapped program (ppo.train_group), in two halves: first
+    PPO from scratch's first `stage1` rounds beside the curricula's pre-dock stages (the task
+    a per-run flag), then the rest of scratch beside the docking stages, which start from
+    their pre-dock stage's policy. AMP's hook is on in its runs only. Each run gets what it
+    would get alone, up to float summation order, and its folders hold what the one-by-one
+    path writes, so either path resumes the other's runs."""
     from dockjax.agents import ppo
 
     b = config.baselines
     total = int(b.ppo.rounds)
-    scratch_dir = os.path.join(workdir, "baselines", "ppo_scratch")
-    cl_dir = os.path.join(workdir, "baselines", "ppo_curriculum")
-    first = os.path.join(cl_dir, "stage1.npz")
-    names = ["ppo_scratch", "ppo_curriculum"]
-    warmups = [int(b.ppo.critic_warmup_rounds)] * 2
-    common = dict(seed=config.seed, chunk_rounds=config.finetune.chunk_rounds, print_fn=log)
+    run_dir = lambda n: os.path.join(workdir, "baselines", n)
+    first = {n: os.path.join(run_dir(n), "stage1.npz") for n in todo if n != "ppo_scratch"}
+    common = dict(seed=config.seed, chunk_rounds=config.finetune.chunk_rounds, print_fn=log, **hook,
+                  warmup_rounds=[int(b.ppo.critic_warmup_rounds)] * len(todo))
     t0 = time.perf_counter()
-    if not os.path.exists(first):
-        log(f"[baselines] side by side: ppo_scratch's rounds 1-{stage1} (docking) and ppo_curriculum's "
-            f"stage 1 ({stage1} rounds of pre-dock flight)")
-        ppo.train_group(b.ppo, dock_env, [scratch_dir, os.path.join(cl_dir, "stage1")], warmups,
-                        normalizer=normalizer, export_paths=[outs["ppo_scratch"], first],
-                        names=["ppo_scratch", "ppo_curriculum stage 1"], tasks=["dock", "predock"],
-                        rounds=[total, stage1], until=[stage1, stage1], **common)
-    log(f"[baselines] side by side: ppo_scratch's rounds {stage1 + 1}-{total} and ppo_curriculum's "
-        f"stage 2 ({total - stage1} rounds of docking from stage 1's policy)")
+    # Half 1: scratch (if it is in `todo`) up to stage 1's end, beside every pre-dock stage.
+    # A curriculum whose stage 1 is done (its export exists) is left out; so is the half when
+    # none is left (scratch then does all its rounds in half 2).
+    half1 = [n for n in todo if n == "ppo_scratch" or not os.path.exists(first[n])]
+    if any(n != "ppo_scratch" for n in half1):
+        log(f"[baselines] side by side, half 1: {', '.join(half1)} (the curricula's pre-dock stages, "
+            f"{stage1} rounds)")
+        common1 = {**common, "warmup_rounds": common["warmup_rounds"][:len(half1)]}
+        ppo.train_group(b.ppo, dock_env,
+                        [run_dir(n) if n == "ppo_scratch" else os.path.join(run_dir(n), "stage1")
+                         for n in half1],
+                        normalizer=normalizer,
+                        export_paths=[outs[n] if n == "ppo_scratch" else first[n] for n in half1],
+                        names=[n if n == "ppo_scratch" else f"{n} stage 1" for n in half1],
+                        tasks=["dock" if n == "ppo_scratch" else "predock" for n in half1],
+                        rounds=[total if n == "ppo_scratch" else stage1 for n in half1],
+                        until=[stage1] * len(half1),
+                        hooked=[n.startswith("amp") for n in half1], **common1)
+    log(f"[baselines] side by side, half 2: {', '.join(todo)} (the curricula's docking stages, "
+        f"{total - stage1} rounds)")
     # The same tasks argument as above, so that this half reuses the first half's program.
-    ppo.train_group(b.ppo, dock_env, [scratch_dir, os.path.join(cl_dir, "stage2")], warmups,
-                    normalizer=normalizer, init_policy_files=[None, first],
-                    export_paths=[outs["ppo_scratch"], outs["ppo_curriculum"]],
-                    names=["ppo_scratch", "ppo_curriculum stage 2"], tasks=["dock", "dock"],
-                    rounds=[total, total - stage1], **common)
-    for name in names:
-        meta = {"algo": name, "config": b.to_dict(), "commit": _commit(), "seed": int(config.seed),
-                "train_seconds": time.perf_counter() - t0, "trained_with": names}
-        _write_json(outs[name][:-4] + ".json", meta)
-        log(f"[{name}] exported {outs[name]}")
+    ppo.train_group(b.ppo, dock_env,
+                    [run_dir(n) if n == "ppo_scratch" else os.path.join(run_dir(n), "stage2") for n in todo],
+                    normalizer=normalizer,
+                    init_policy_files=[None if n == "ppo_scratch" else first[n] for n in todo],
+                    export_paths=[outs[n] for n in todo],
+                    names=[n if n == "ppo_scratch" else f"{n} stage 2" for n in todo],
+                    tasks=["dock"] * len(todo),
+                    rounds=[total if n == "ppo_scratch" else total - stage1 for n in todo],
+                    hooked=[n.startswith("amp") for n in todo], **common)
+    for name in todo:
+        _baseline_meta(config, name, outs[name], time.perf_counter() - t0, log, trained_with=todo)
 
 
 def stage_evaluate(config, env, workdir, policies: dict[str, str], log) -> dict:

@@ -165,10 +165,13 @@ def _baselines_case(tmp_path, monkeypatch, group_runs):
         return None, normalizer
 
     def fake_train_group(config, env, workdirs, warmup_rounds, normalizer=None, export_paths=None,
-                         tasks=None, init_policy_files=None, rounds=None, until=None, **_):
+                         tasks=None, init_policy_files=None, rounds=None, until=None, hooked=None,
+                         reward_hook=None, hook_data=None, **_):
         until = until or rounds
         group_calls.append({"dirs": [os.path.relpath(d, tmp_path) for d in workdirs], "tasks": tasks,
                             "rounds": rounds, "until": until, "init": init_policy_files,
+                            "hooked": hooked, "hook": reward_hook,
+                            "pairs": None if hook_data is None else hook_data.obs.shape[0],
                             "noise": env.config.noise, "env_task": env.config.task,
                             "mean": np.asarray(normalizer.obs_mean), "lr": config.actor_lr})
         for i, d in enumerate(workdirs):
@@ -229,35 +232,40 @@ def test_baselines_wiring(tmp_path, monkeypatch):
 
 
 def test_baselines_side_by_side_wiring(tmp_path, monkeypatch):
-    """The default: PPO from scratch and PPO with the curriculum in one program, in two halves
-    (scratch's first 30 % beside the pre-dock stage, then the rest beside the docking stage
-    from the pre-dock stage's policy); AMP alone after them."""
+    """The default: the three baselines in one program, in two halves (scratch's first 30 %
+    beside the two pre-dock stages, then the rest beside the two docking stages, each from its
+    pre-dock stage's policy), with AMP's hook on in its own runs only."""
     import numpy as np
 
     from dockjax import data
+    from dockjax.agents import amp
     from dockjax.sim import DockingEnv
 
     c, ds, calls, group_calls = _baselines_case(tmp_path, monkeypatch, group_runs=True)
     paths = pipeline.stage_baselines(c, DockingEnv(c.env), str(tmp_path), str(ds), lambda _: None)
     assert all(os.path.exists(p) for p in paths.values())
-    scratch, cl = "baselines/ppo_scratch", "baselines/ppo_curriculum"
-    assert [(g["dirs"], g["tasks"], g["rounds"], g["until"]) for g in group_calls] == [
-        ([scratch, cl + "/stage1"], ["dock", "predock"], [10, 3], [3, 3]),
-        ([scratch, cl + "/stage2"], ["dock", "dock"], [10, 7], [10, 7])]
+    assert calls == []  # nothing one by one
+    scratch, cl, am = "baselines/ppo_scratch", "baselines/ppo_curriculum", "baselines/amp_curriculum"
+    assert [(g["dirs"], g["tasks"], g["rounds"], g["until"], g["hooked"]) for g in group_calls] == [
+        ([scratch, cl + "/stage1", am + "/stage1"], ["dock", "predock", "predock"], [10, 3, 3], [3, 3, 3],
+         [False, False, True]),
+        ([scratch, cl + "/stage2", am + "/stage2"], ["dock"] * 3, [10, 7, 7], [10, 7, 7],
+         [False, False, True])]
     assert group_calls[0]["init"] is None
-    assert group_calls[1]["init"][0] is None and group_calls[1]["init"][1].endswith(cl + "/stage1.npz")
+    init2 = group_calls[1]["init"]
+    assert init2[0] is None and init2[1].endswith(cl + "/stage1.npz")
+    assert init2[2].endswith(am + "/stage1.npz")
     stats = data.read_stats(ds)
     for g in group_calls:
         assert g["noise"] and g["env_task"] == "dock" and g["lr"] == c.baselines.ppo.actor_lr
+        assert isinstance(g["hook"], amp.RewardHook) and g["pairs"] == 20
         np.testing.assert_allclose(g["mean"], stats["obs_mean"], rtol=1e-6)
-    assert [(k["rounds"], k["task"], k["hook"] is not None) for k in calls] == [
-        (3, "predock", True), (7, "dock", True)]  # AMP, one stage after the other
     meta = json.loads(open(paths["ppo_scratch"][:-4] + ".json").read())
-    assert meta["trained_with"] == ["ppo_scratch", "ppo_curriculum"]
+    assert meta["trained_with"] == list(pipeline.BASELINES)
     spr = c.baselines.ppo.steps_per_round
     curves = pipeline.baseline_curves(str(tmp_path))
-    np.testing.assert_array_equal(curves["PPO"][0], spr * np.arange(1, 11))  # one run over both halves
-    np.testing.assert_array_equal(curves["PPO CL"][0], spr * np.arange(1, 11))
+    for label in ("PPO", "PPO CL", "AMP CL"):  # scratch over both halves; the curricula's two stages
+        np.testing.assert_array_equal(curves[label][0], spr * np.arange(1, 11))
     # A second call finds every policy and trains nothing.
     calls.clear()
     group_calls.clear()

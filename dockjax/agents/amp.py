@@ -17,7 +17,7 @@ separate traced argument, so they are neither checkpointed nor baked into the pr
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, ClassVar
 
 import chex
 import jax
@@ -181,6 +181,9 @@ class RewardHook:
     `config` is frozen, which `__post_init__` ensures."""
 
     config: Any
+    # The metrics this hook adds to a round's (ppo.train_group leaves them out of the records
+    # of runs side by side that have no hook).
+    metric_prefix: ClassVar[str] = "amp/"
 
     def __post_init__(self):
         if not isinstance(self.config, ml_collections.FrozenConfigDict):

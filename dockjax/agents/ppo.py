@@ -449,7 +449,7 @@ def _episode_stats(state: TrainState, traj: rollout.Trajectory):
 
 
 def train_round(config, env, normalizer: Normalizer, state: TrainState, reward_hook=None,
-                hook_data=None, mesh=None, critic_warmup_rounds=None):
+                hook_data=None, mesh=None, critic_warmup_rounds=None, hook_on=None):
     """Collect, estimate advantages, update: one round -> (state, metrics).
 
     `reward_hook(state.aux, hook_data, traj, key) -> (aux, rewards (T, B), metrics)`, when
@@ -458,7 +458,10 @@ def train_round(config, env, normalizer: Normalizer, state: TrainState, reward_h
     env's task reward, so runs with and without a hook compare on the same scale. `mesh`:
     see the module docstring (the state must already be placed with `place_state`).
     `critic_warmup_rounds`, when given (it may be traced), replaces the config's, so that runs
-    differing only in their warm-up can share one vmapped program (`train_group`).
+    differing only in their warm-up can share one vmapped program (`train_group`). `hook_on`,
+    when given (a traced bool), keeps the hook's effects only where it is true: where it is
+    false the round is exactly one without a hook (its rewards, RNG stream and `aux`), so runs
+    with and without a hook can share one program too.
     """
     state, traj = collect(config, env, normalizer, state)
     state, ep = _episode_stats(state, traj)
@@ -467,6 +470,9 @@ def train_round(config, env, normalizer: Normalizer, state: TrainState, reward_h
         rng, k_hook = jax.random.split(state.rng)
         aux, rewards, hook_metrics = reward_hook(state.aux, hook_data, traj, k_hook)
         chex.assert_equal_shape([rewards, traj.reward])
+        if hook_on is not None:
+            aux, rng = _tree_where(hook_on, (aux, rng), (state.aux, state.rng))
+            rewards = jnp.where(hook_on, rewards, traj.reward)
         state = state.replace(aux=aux, rng=rng)
         train_traj = traj.replace(reward=rewards)
     # `collect` moved only the envs: the params are still the behaviour policy's.
@@ -785,16 +791,20 @@ def train(
 # Runs in lockstep
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 5))
-def _train_group_chunk(config, env, normalizer, states, warmups, capacity, num_rounds, predock=None):
-    """`predock` (K,) bools, or None for every run on `env`'s own task."""
-    def one_run(state, warmup, task):
+@functools.partial(jax.jit, static_argnums=(0, 1, 5, 8))
+def _train_group_chunk(config, env, normalizer, states, warmups, capacity, num_rounds, predock=None,
+                       reward_hook=None, hook_data=None, hook_on=None):
+    """`predock` (K,) bools, or None for every run on `env`'s own task; `hook_on` (K,) bools,
+    or None for the hook (if any) on in every run."""
+    def one_run(state, warmup, task, on):
         run_env = env if task is None else env.with_task_flag(task)
         return _rounds(
-            lambda s: train_round(config, run_env, normalizer, s, critic_warmup_rounds=warmup),
+            lambda s: train_round(config, run_env, normalizer, s, reward_hook, hook_data,
+                                  critic_warmup_rounds=warmup, hook_on=on),
             state, num_rounds, capacity)
 
-    return jax.vmap(one_run, in_axes=(0, 0, None if predock is None else 0))(states, warmups, predock)
+    axes = (0, 0, None if predock is None else 0, None if hook_on is None else 0)
+    return jax.vmap(one_run, in_axes=axes)(states, warmups, predock, hook_on)
 
 
 def _with_warmup(config, warmup: int, rounds: int | None = None) -> ml_collections.FrozenConfigDict:
@@ -804,6 +814,12 @@ def _with_warmup(config, warmup: int, rounds: int | None = None) -> ml_collectio
         c.rounds = int(rounds)
     validate(c)
     return ot._freeze(c)
+
+
+def _run_state(stacked: TrainState, j: int, hooked: bool) -> TrainState:
+    """Run j of a stacked group; a run without the hook loses the stand-in hook state."""
+    state = jax.tree.map(lambda x: x[j], stacked)
+    return state if hooked else state.replace(aux=None)
 
 
 def _same_normalizer(a: Normalizer, b: Normalizer) -> bool:
@@ -829,6 +845,10 @@ def train_group(
     init_policy_files: list[str | None] | None = None,
     rounds: list[int] | None = None,
     until: list[int] | None = None,
+    reward_hook: Callable | None = None,
+    hook_aux=None,
+    hook_data=None,
+    hooked: list[bool] | None = None,
 ) -> list[TrainState]:
     """Several runs of `train`, in lockstep as one vmapped program.
 
@@ -847,6 +867,10 @@ def train_group(
     - `rounds` (default: `config.rounds` for all) are the runs' lengths. `until` (default:
       `rounds`) says where this call stops each run: a run that stops short of its length is
       checkpointed, not exported, and a later call continues it.
+    - `reward_hook`, `hook_aux`, `hook_data` are `train`'s; `hooked` (default: all) says which
+      runs have the hook. A run without it is `train` without a hook: its rounds drop the
+      hook's effects (`train_round`'s `hook_on`), its checkpoints hold no hook state, and its
+      records leave out the hook's metrics (those under `reward_hook.metric_prefix`).
 
     Runs advance together while they all have rounds to go before their `until`. When one
     stops, the rest continue as a smaller group, so runs that stand at different rounds (a
@@ -859,7 +883,7 @@ def train_group(
     k = len(workdirs)
     per_run = {"warmup_rounds": warmup_rounds, "export_paths": export_paths, "names": names,
                "tasks": tasks, "init_policy_files": init_policy_files, "rounds": rounds,
-               "until": until}
+               "until": until, "hooked": hooked}
     for field, values in per_run.items():
         if values is not None and len(values) != k:
             raise ValueError(f"train_group: {len(values)} {field} for {k} workdirs; give one per run")
@@ -880,6 +904,16 @@ def train_group(
     if bad:
         raise ValueError(f"train_group: tasks {bad}: each must be 'dock' or 'predock'")
     files = list(init_policy_files or [init_policy_file] * k)
+    hooked = [bool(h) for h in (hooked or [reward_hook is not None] * k)]
+    if any(hooked) and reward_hook is None:
+        raise ValueError("train_group: hooked runs but no reward_hook")
+    hook_on = None  # the hook in every run, or in none
+    if reward_hook is not None and not all(hooked):
+        if not getattr(reward_hook, "metric_prefix", None):
+            raise ValueError("train_group: runs without the hook need reward_hook.metric_prefix, to "
+                             "leave the hook's metrics out of their records")
+        hook_on = jnp.asarray(hooked)
+    hook_keys = lambda key: hook_on is not None and key.startswith(reward_hook.metric_prefix)
     configs = [_with_warmup(config, w, r) for w, r in zip(warmup_rounds, totals, strict=True)]
     exports = export_paths or [os.path.join(d, "policy.npz") for d in workdirs]
     names = names or [os.path.basename(os.path.normpath(d)) for d in workdirs]
@@ -907,13 +941,16 @@ def train_group(
         for i, (m, c, d) in enumerate(zip(mngrs, ckpt_configs, workdirs, strict=True)):
             if files[i] not in fresh_by_file:
                 fresh_by_file[files[i]] = init(configs[i], env, jax.random.PRNGKey(seed), starting[i][0])
-            fresh = fresh_by_file[files[i]]
+            # A run without the hook holds none of its state (as under `train`): the template.
+            fresh = fresh_by_file[files[i]].replace(aux=hook_aux if hooked[i] else None)
             if m.latest_step() is None:
                 states.append(fresh)
-                continue
-            view = ot.restore_checkpoint(m, ALGO, c, _checkpoint_view(fresh), normalizer, seed)
-            states.append(_from_checkpoint_view(view, fresh))
-            print_fn(f"[{ALGO}] resumed from round {int(states[-1].step)} in {d}")
+            else:
+                view = ot.restore_checkpoint(m, ALGO, c, _checkpoint_view(fresh), normalizer, seed)
+                states.append(_from_checkpoint_view(view, fresh))
+                print_fn(f"[{ALGO}] resumed from round {int(states[-1].step)} in {d}")
+            if reward_hook is not None and not hooked[i]:  # one pytree for all: a stand-in, kept as is
+                states[-1] = states[-1].replace(aux=hook_aux)
         boards = [ot._open_tensorboard(os.path.join(d, "tb")) for d in workdirs]
         steps = [int(st.step) for st in states]
         for path, step in zip(metrics_paths, steps, strict=True):
@@ -936,8 +973,9 @@ def train_group(
             while done < todo:
                 n = min(chunk_rounds, todo - done)
                 t0 = time.perf_counter()
-                stacked, metrics = _train_group_chunk(config, env, normalizer, stacked, group_warmups,
-                                                      chunk_rounds, jnp.int32(n), group_predock)
+                stacked, metrics = _train_group_chunk(
+                    config, env, normalizer, stacked, group_warmups, chunk_rounds, jnp.int32(n),
+                    group_predock, reward_hook, hook_data, None if hook_on is None else hook_on[sel])
                 metrics = jax.device_get(metrics)  # leaves (K, chunk_rounds): rows past n unused
                 metrics = {key: v[:, :n] for key, v in metrics.items()}
                 dt = time.perf_counter() - t0
@@ -948,17 +986,17 @@ def train_group(
                 left = None if rate is None else (todo - done) * config.steps_per_round / rate
                 for j, i in enumerate(active):
                     steps[i] = int(stacked.step[j])
-                    record = _chunk_record(config, steps[i], {key: v[j] for key, v in metrics.items()},
-                                           chunk_rate, t_start)
+                    own = {key: v[j] for key, v in metrics.items() if hooked[i] or not hook_keys(key)}
+                    record = _chunk_record(config, steps[i], own, chunk_rate, t_start)
                     ot.write_record(metrics_paths[i], boards[i][0], ALGO, record)
                     print_fn(_progress_line(f"[{ALGO} {names[i]}]", record, totals[i], left))
                     last = done >= todo
                     if math.ceil(done / chunk_rounds) % checkpoint_every == 0 or last:
                         ot.save_checkpoint(mngrs[i], ALGO, ckpt_configs[i],
-                                           _checkpoint_view(jax.tree.map(lambda x, j=j: x[j], stacked)),
+                                           _checkpoint_view(_run_state(stacked, j, hooked[i])),
                                            normalizer, seed)
-            for j, i in enumerate(active):
-                states[i] = jax.tree.map(lambda x, j=j: x[j], stacked)
+            for j, i in enumerate(active):  # stand-ins kept until the end: a later group stacks them
+                states[i] = _run_state(stacked, j, True)
     finally:
         for m in mngrs:
             m.wait_until_finished()
@@ -966,6 +1004,7 @@ def train_group(
         for _, close_tb in boards:
             if close_tb is not None:
                 close_tb()
+    states = [st if hooked[i] else st.replace(aux=None) for i, st in enumerate(states)]
     for i, (state, path) in enumerate(zip(states, exports, strict=True)):
         if steps[i] >= totals[i]:  # a run stopped short by `until` is continued later, not exported
             export_policy(path, state, normalizer, {"seed": int(seed), "init_policy_file": files[i]})

@@ -141,7 +141,8 @@ def _toy_expert(n, seed=0):
     return np.concatenate([p, v], 1), np.concatenate([p + ENV.dt * v, v_next], 1)
 
 
-def test_ppo_with_amp_runs_logs_and_checkpoints(tmp_path):
+def _ppo_amp_case():
+    """A 4-round PPO config on the point mass, and the AMP hook's arguments for `train`."""
     c = ppo.default_config()
     c.num_envs, c.rollout_steps, c.steps_per_round = 16, 16, 256
     c.num_minibatches, c.update_epochs = 1, 1
@@ -150,12 +151,15 @@ def test_ppo_with_amp_runs_logs_and_checkpoints(tmp_path):
     c.critic_hidden_sizes = (32, 32)
     c.rounds = 4
     dc = _disc_config(hidden_sizes=(32, 32), batch_size=64, updates_per_round=3)
-    hook = amp.RewardHook(dc)
-    expert = amp.make_expert(*_toy_expert(1024))
     aux = amp.init(dc, jax.random.PRNGKey(2), ENV.observation_size)
+    return c, dict(reward_hook=amp.RewardHook(dc), hook_aux=aux,
+                   hook_data=amp.make_expert(*_toy_expert(1024)))
+
+
+def test_ppo_with_amp_runs_logs_and_checkpoints(tmp_path):
+    c, hook_kw = _ppo_amp_case()
     workdir = str(tmp_path / "ppo_amp")
-    kw = dict(chunk_rounds=2, print_fn=lambda *_: None, reward_hook=hook, hook_aux=aux,
-              hook_data=expert)
+    kw = dict(chunk_rounds=2, print_fn=lambda *_: None, **hook_kw)
     state, _ = ppo.train(c, ENV, workdir, **kw)
     assert int(state.step) == 4 and int(state.aux.step) == 4 * 3
     with open(os.path.join(workdir, "metrics.jsonl")) as f:
@@ -171,3 +175,30 @@ def test_ppo_with_amp_runs_logs_and_checkpoints(tmp_path):
     for a, b in zip(jax.tree_util.tree_leaves(again.aux), jax.tree_util.tree_leaves(state.aux),
                     strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_runs_with_and_without_the_hook_side_by_side(tmp_path):
+    """ppo.train_group with the AMP hook on in one run only: each run is `train` alone, the
+    one without the hook exactly as if no hook existed (rewards, RNG, no hook state, no
+    amp/ metrics), and its checkpoint resumes under `train` without a hook."""
+    c, hook_kw = _ppo_amp_case()
+    quiet = dict(chunk_rounds=2, print_fn=lambda *_: None)
+    dirs = [str(tmp_path / "plain"), str(tmp_path / "amp")]
+    grouped = ppo.train_group(c, ENV, dirs, [0, 0], hooked=[False, True], **hook_kw, **quiet)
+    plain, _ = ppo.train(c, ENV, str(tmp_path / "alone_plain"), **quiet)
+    with_amp, _ = ppo.train(c, ENV, str(tmp_path / "alone_amp"), **hook_kw, **quiet)
+    assert grouped[0].aux is None and int(grouped[1].aux.step) == 4 * 3
+    for got, want in ((grouped[0], plain), (grouped[1], with_amp)):
+        for a, b in zip(jax.tree_util.tree_leaves((got.actor_params, got.critic_params, got.aux)),
+                        jax.tree_util.tree_leaves((want.actor_params, want.critic_params, want.aux)),
+                        strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    # The hook changed the AMP run, so the check above can tell the two apart.
+    assert not np.allclose(jax.tree_util.tree_leaves(plain.actor_params)[0],
+                           jax.tree_util.tree_leaves(with_amp.actor_params)[0])
+    records = [json.loads(x) for x in open(os.path.join(dirs[0], "metrics.jsonl"))]
+    assert records and not any(k.startswith("amp/") for r in records for k in r)
+    first_amp = json.loads(open(os.path.join(dirs[1], "metrics.jsonl")).readline())
+    assert any(k.startswith("amp/") for k in first_amp)
+    again, _ = ppo.train(c, ENV, dirs[0], **quiet)  # a plain checkpoint: resumes at its end
+    assert int(again.step) == 4 and again.aux is None
