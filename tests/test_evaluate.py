@@ -11,6 +11,7 @@ from dockjax import evaluate, rollout
 from dockjax.sim import FAILURE_NAMES, DockingEnv
 
 STEPS = 150
+COUNT_EPISODES = 12  # test_counts_match_python_loop's batch, and the sweep test's
 
 
 def _spinning_policy():
@@ -35,7 +36,7 @@ def env():
 
 def test_counts_match_python_loop(env):
     spec = _spinning_policy()
-    n = 12
+    n = COUNT_EPISODES
     keys = jax.random.split(jax.random.PRNGKey(4), n)
     cond = jax.tree.map(lambda x: jnp.repeat(x[None], n), evaluate.condition())
     out = evaluate.make_run(env, spec, STEPS)(None, keys, cond)
@@ -83,11 +84,13 @@ def test_wilson_interval_known_values():
 def test_sweep_conditions_in_one_call(env):
     spec = _spinning_policy()
     conds = [evaluate.condition(), evaluate.condition(noise=1.0, box_scale=0.0, mass_scale=1.2)]
-    res = evaluate.sweep(env, spec, conds, episodes=4, seed=0, num_steps=STEPS)
-    assert len(res) == 2 and all(r["episodes"] == 4 for r in res)
-    # box_scale 0 puts every B at the box centre: all four spin identically.
+    # 2 x 6 episodes: the batch of test_counts_match_python_loop, so that the compiled program
+    # is the same one (a hit in the compilation cache instead of another MJX compile).
+    res = evaluate.sweep(env, spec, conds, episodes=COUNT_EPISODES // 2, seed=0, num_steps=STEPS)
+    assert len(res) == 2 and all(r["episodes"] == COUNT_EPISODES // 2 for r in res)
+    # box_scale 0 puts every B at the box centre: all six spin identically.
     cnt = res[1]["failures"]
-    assert max(cnt.values()) == 4
+    assert max(cnt.values()) == COUNT_EPISODES // 2
     s = env.reset_with(jax.random.PRNGKey(0), 0.0, 1.0, 1.2)
     np.testing.assert_allclose(np.asarray(s.pipeline_state.data.qpos[7:10]),
                                0.5 * (np.asarray(env.config.b_start_low) +
