@@ -9,6 +9,7 @@ the same jitted, vmapped call.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import sys
@@ -59,16 +60,18 @@ def _no_carry(params, env_state):
     return jnp.zeros(())
 
 
-def actor_spec(actor_params, normalizer) -> PolicySpec:
-    """A deterministic actor (TD3BC, IQL, BC, PPO's mean) from a policy file's contents."""
+def _actor_act(params, carry, env_state, key):
     from dockjax.agents.policy_io import actor_apply
 
-    def fn(params, carry, env_state, key):
-        del key
-        return actor_apply(params[0], params[1], env_state.obs), carry
+    del key
+    return actor_apply(params[0], params[1], env_state.obs), carry
 
-    return PolicySpec(fn=fn, init_carry=_no_carry,
-                      params=(actor_params, normalizer))
+
+def actor_spec(actor_params, normalizer) -> PolicySpec:
+    """A deterministic actor (TD3BC, IQL, BC, PPO's mean) from a policy file's contents."""
+    # One module-level fn for every actor, so that evaluations of actors reuse one traced
+    # program (make_run's cache) instead of tracing the same rollout again.
+    return PolicySpec(fn=_actor_act, init_carry=_no_carry, params=(actor_params, normalizer))
 
 
 def gaussian_spec(actor_params, normalizer, log_std) -> PolicySpec:
@@ -100,16 +103,22 @@ def make_run(env: DockingEnv, spec: PolicySpec, num_steps: int | None = None, me
     params replicated; N is padded up to a multiple of the device count (repeating the last
     episode) and the padding dropped from the outcomes. A padded batch draws different
     per-step policy keys (they are split over the whole batch), which only a stochastic
-    policy would notice.
+    policy would notice. Asked again for the same env, policy functions, steps and mesh, it
+    returns the same function, whose traced programs jit keeps.
     """
-    steps = int(num_steps or env.config.max_steps)
+    return _make_run(env, spec.fn, spec.init_carry, int(num_steps or env.config.max_steps), mesh)
 
+
+# A bounded memo of jitted functions, like jit's own cache one level up: a pipeline's
+# evaluations (and a resumed run's) then trace each rollout once instead of once a call.
+@functools.lru_cache(maxsize=32)
+def _make_run(env: DockingEnv, fn, init_carry, steps: int, mesh):
     def run(params, keys, cond: Condition):
         reset_keys, roll_key = keys, jax.random.fold_in(keys[0], 7)
         states = jax.vmap(env.reset_with)(reset_keys, cond.box_scale, cond.noise_scale,
                                           cond.mass_scale)
-        carry = jax.vmap(spec.init_carry, in_axes=(None, 0))(params, states)
-        final, _, _ = rollout.rollout(env, spec.fn, params, carry, states, roll_key, steps,
+        carry = jax.vmap(init_carry, in_axes=(None, 0))(params, states)
+        final, _, _ = rollout.rollout(env, fn, params, carry, states, roll_key, steps,
                                       record=False)
         return outcomes(final)
 
@@ -216,10 +225,15 @@ def sweep_actors(
     params = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]),
                           *[s.params for s in specs])
     keys, cond = _episodes(conditions, episodes, seed)
-    run = jax.jit(jax.vmap(make_run(env, specs[0], num_steps), in_axes=(0, None, None)))
-    out = run(params, keys, cond)
+    out = _actors_run(make_run(env, specs[0], num_steps))(params, keys, cond)
     return [_summaries(jax.tree.map(lambda x, i=i: x[i], out), len(conditions), episodes)
             for i in range(len(actors))]
+
+
+@functools.lru_cache(maxsize=8)
+def _actors_run(run):
+    """`run` over a leading axis of actors' params (sweep_actors), memoized as `_make_run` is."""
+    return jax.jit(jax.vmap(run, in_axes=(0, None, None)))
 
 
 def format_table(rows: list[tuple[str, dict[str, Any]]]) -> str:
