@@ -81,11 +81,12 @@ def test_variant_is_one_object_per_setting():
         env.variant(taks="predock")
 
 
-def test_a_traced_task_flag_flies_either_task(predock_run):
+def test_a_traced_task_flag_flies_either_task():
     """`with_task_flag` (runs of both tasks side by side, ppo.train_group): under a traced
     flag, a step is the docking env's step where the flag is off and the pre-dock env's where
-    it is on, from the same states (B near the docked pose and at the pre-dock pose)."""
-    pre, _ = predock_run
+    it is on, from the same states (B near the docked pose and at the pre-dock pose). One
+    physics substep: the task logic does not depend on it, and the program compiles faster."""
+    pre = DockingEnv({"task": "predock", "substeps": 1})
     dock = pre.variant(task="dock")
     c = pre.config
     docked = jnp.asarray(c.a_target) - jnp.array([0.0, c.docked_offset + 0.002, 0.0])
