@@ -117,19 +117,31 @@ def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action
 
 def target_actions(config, actor_target_params, next_obs, action_low, action_high, key):
     """Eq. (10): a' = clip(pi_target(s') + clip(eps, -c, c), a_min, a_max), eps ~ N(0, sigma)."""
+    return _target_actions(config, actor_target_params, next_obs, action_low, action_high, key[None])
+
+
+def _target_actions(config, actor_target_params, next_obs, action_low, action_high, keys):
+    # `next_obs` is len(keys) batches of equal size end to end; batch i draws its noise from
+    # keys[i] exactly as `target_actions` would from that key alone.
     act_dim = action_low.shape[-1]
     pi = _actor(config, act_dim).apply({"params": actor_target_params}, next_obs)
-    noise = config.policy_noise * jax.random.normal(key, pi.shape, pi.dtype)
-    noise = jnp.clip(noise, -config.noise_clip, config.noise_clip)
+    shape = (pi.shape[0] // keys.shape[0], act_dim)
+    noise = jax.vmap(lambda k: jax.random.normal(k, shape, pi.dtype))(keys).reshape(pi.shape)
+    noise = jnp.clip(config.policy_noise * noise, -config.noise_clip, config.noise_clip)
     return jnp.clip(pi + noise, action_low, action_high)
 
 
 def critic_targets(config, state: TrainState, batch: Transitions, key):
     """r + gamma * (1 - terminated) * min(Q1', Q2')(s', a'); truncation still bootstraps."""
-    next_a = target_actions(
-        config, state.actor_target_params, batch.next_observations,
-        state.action_low, state.action_high, key,
-    )
+    return _targets(config, state, batch, key[None])
+
+
+def _targets(config, state: TrainState, batch: Transitions, keys):
+    """Critic targets of `k` batches of equal size laid end to end (`batch` holds k * n rows),
+    the i-th drawing its target-action noise from keys[i]: the target networks see all rows in
+    one pass, and each row gets what `critic_targets` of its own batch would give it."""
+    next_a = _target_actions(config, state.actor_target_params, batch.next_observations,
+                             state.action_low, state.action_high, keys)
     q_next = _critic(config).apply(
         {"params": state.critic_target_params}, batch.next_observations, next_a
     )
@@ -139,12 +151,18 @@ def critic_targets(config, state: TrainState, batch: Transitions, key):
 
 def critic_update(config, state: TrainState, batch: Transitions):
     """One critic step (both twins); advances `step` and the RNG. Returns (state, metrics)."""
+    rng, k_noise = jax.random.split(state.rng)
+    target = critic_targets(config, state, batch, k_noise)
+    return critic_step(config, state.replace(rng=rng), batch, target)
+
+
+def critic_step(config, state: TrainState, batch: Transitions, target):
+    """Regress both twins on the given targets; advances `step`, leaves the RNG alone."""
     n, act_dim = batch.actions.shape
     chex.assert_shape(batch.observations, (n, None))
-    chex.assert_shape([batch.rewards, batch.terminated], (n,))
+    chex.assert_shape([batch.rewards, batch.terminated, target], (n,))
     critic = _critic(config)
-    rng, k_noise = jax.random.split(state.rng)
-    target = jax.lax.stop_gradient(critic_targets(config, state, batch, k_noise))
+    target = jax.lax.stop_gradient(target)
 
     def critic_loss_fn(params):
         q = critic.apply({"params": params}, batch.observations, batch.actions)
@@ -160,7 +178,7 @@ def critic_update(config, state: TrainState, batch: Transitions):
     )
     critic_params = optax.apply_updates(state.critic_params, updates)
     state = state.replace(critic_params=critic_params, critic_opt_state=critic_opt_state,
-                          step=state.step + 1, rng=rng)
+                          step=state.step + 1)
     return state, {"critic_loss": critic_loss, "q_mean": jnp.mean(q), "target_q_mean": jnp.mean(target)}
 
 
@@ -213,11 +231,24 @@ def update_block(config, state: TrainState, draw):
     `draw(state) -> (state, batch)` samples a minibatch (advancing the state's RNG), and is
     called where the caller of `update` would call it, so both paths give the same state.
     Without `update`'s `lax.cond`: on a GPU the conditional makes the host read its predicate
-    back every update, which drains the queue of kernels."""
-    critic_metrics = []
+    back every update, which drains the queue of kernels.
+
+    The target networks move only in the actor step, so every critic step of a block regresses
+    on targets from the same networks: they are computed for all the block's batches in one
+    pass (half the target-network kernels at policy_delay 2; the same numbers)."""
+    batches, keys = [], []
     for _ in range(block_size(config)):
         state, batch = draw(state)
-        state, m = critic_update(config, state, batch)
+        rng, k_noise = jax.random.split(state.rng)  # where `critic_update` splits it
+        state = state.replace(rng=rng)
+        batches.append(batch)
+        keys.append(k_noise)
+    n = batches[0].rewards.shape[0]
+    stacked = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=0), *batches)
+    targets = _targets(config, state, stacked, jnp.stack(keys))
+    critic_metrics = []
+    for i, batch in enumerate(batches):
+        state, m = critic_step(config, state, batch, targets[i * n:(i + 1) * n])
         critic_metrics.append(m)
     state, actor_metrics = actor_update(config, state, batch)
     mean = jax.tree_util.tree_map(lambda *xs: sum(xs) / len(xs), *critic_metrics)
