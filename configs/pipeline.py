@@ -31,7 +31,9 @@ def get_config():
     c.offline.updates = 1_000_000
     c.offline.chunk_updates = 10_000
     c.offline.scan_unroll = 1  # [D] lax.scan unroll of a chunk: speed only, the same numbers
-    c.offline.eval_every = 10  # chunks between evaluations during training (0: none)
+    # Chunks between evaluations during training (0: none). [D] 25: every 250 k updates, four
+    # success rates per learner; at 10 the ten evaluations took 130 s of the H100's offline stage.
+    c.offline.eval_every = 25
     c.offline.eval_episodes = 256
 
     c.finetune = ml_collections.ConfigDict()
