@@ -14,6 +14,7 @@ that output is already there, so a killed run resumes where it stopped:
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import subprocess
@@ -481,8 +482,6 @@ DISPLAY = {"expert": "Expert", "bc": "BC", "td3bc": "TD3BC", "iql": "IQL", "td3b
 def _figures(config, env, workdir, policies: dict[str, str], log) -> list[str]:
     """Figs. 7-9 and a video from one noisy expert docking; Fig. 6 from the PPO log; the
     robustness heat-map from one sweep of the best policy over start-box scale x noise."""
-    import functools
-
     from dockjax import evaluate, expert, render, report, rollout
     from dockjax.agents import policy_io
 
@@ -598,15 +597,23 @@ def stage_report(config, env, workdir, results: dict, policies: dict[str, str], 
     return md
 
 
-def run(config: ml_collections.ConfigDict, workdir: str, log=print) -> dict:
-    """Run the configured stages in order; returns what each produced."""
+@functools.lru_cache(maxsize=2)
+def _docking_env(env_json: str):
+    # Jitted programs take the env as a static argument, hashed by identity: a run started
+    # again in the same process (a notebook, a test killing and resuming one) gets the same
+    # env object back for the same env config, so it reuses what the first run compiled.
     from dockjax.sim import DockingEnv
 
+    return DockingEnv(ml_collections.ConfigDict(json.loads(env_json)))
+
+
+def run(config: ml_collections.ConfigDict, workdir: str, log=print) -> dict:
+    """Run the configured stages in order; returns what each produced."""
     validate(config)
     stages = parse_stages(config.stages)
     os.makedirs(workdir, exist_ok=True)
     _write_json(os.path.join(workdir, "config.json"), config.to_dict())
-    env = DockingEnv(config.env)
+    env = _docking_env(json.dumps(config.env.to_dict(), sort_keys=True))
     out: dict[str, Any] = {}
     timings = {}
     dataset_dir = dataset_path(config, workdir)
