@@ -21,7 +21,7 @@ import re
 import time
 
 import jax
-from offline import MODULES, make_config, synthetic  # bench/offline.py, beside this file
+from offline import MODULES, make_config, parse_overrides, synthetic  # bench/offline.py, beside this file
 
 from dockjax.agents import offline_train as ot
 
@@ -89,13 +89,14 @@ def main():
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--process", default=r"/device:GPU",
                     help="regex of the trace's process whose events are summed (CPU: /host:CPU)")
+    ap.add_argument("--set", default="", help="config overrides, e.g. critic_impl=einsum")
     ap.add_argument("--json")
     args = ap.parse_args()
     if args.updates < 2 or args.updates % 2:
         raise SystemExit(f"--updates = {args.updates}: an even number >= 2 (TD3BC's blocks)")
 
     mod = MODULES[args.algo]
-    config = make_config(args.algo)
+    config = make_config(args.algo, None, parse_overrides(args.set))
     tr = synthetic(args.size)
     low, high = ot.action_range(tr.actions)
     state = mod.init(config, jax.random.PRNGKey(0), tr.obs_dim, tr.act_dim, None, low, high)
@@ -113,7 +114,9 @@ def main():
     out.update(algo=args.algo, batch=int(config.batch_size), updates=args.updates,
                card=jax.devices()[0].device_kind, wall_us_per_update=1e6 * wall / args.updates)
 
-    print(f"\n{args.algo}, batch {out['batch']}, {args.updates} updates a chunk, on {out['card']}")
+    out["set"] = args.set or "-"
+    print(f"\n{args.algo} ({out['set']}), batch {out['batch']}, {args.updates} updates a chunk, "
+          f"on {out['card']}")
     print(f"(kernels from the trace line {out['line']}; events per update by line: "
           f"{out['events_per_update_by_line']})\n")
     print("| wall per update | GPU busy per update | busy share | kernels per update |")
