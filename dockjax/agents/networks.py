@@ -94,27 +94,13 @@ class EnsembleCritic(nn.Module):
 
     Output has a leading ensemble axis: shape (num_critics, *batch). Vectorising over parameters
     (instead of two submodules) keeps one fused kernel per layer for the twin Q of TD3/IQL.
-
-    `impl` picks how (the parameter tree is the same, critics/mlp/hidden_i/{kernel, bias} with
-    the ensemble axis first, so either reads the other's checkpoints):
-    - "vmap": Flax's nn.vmap of `Critic`. Its activations come out batch-major,
-      (batch, num_critics, features), and on an H100 the backward pass's bias sums and weight
-      gradients over that layout were a third of a TD3BC update (BENCHMARKS.md, the profile).
-    - "einsum": the same layers as explicit einsums over ensemble-major activations,
-      (num_critics, batch, features). Its initial parameters are drawn differently (one key
-      per layer, not one per critic), from the same distributions.
     """
 
     hidden_sizes: Sequence[int] = (512, 256)
     num_critics: int = 2
-    impl: str = "vmap"
 
     @nn.compact
     def __call__(self, obs, action):
-        if self.impl == "einsum":
-            return _EnsembleMLP(tuple(self.hidden_sizes), self.num_critics, name="critics")(obs, action)
-        if self.impl != "vmap":
-            raise ValueError(f"EnsembleCritic.impl = {self.impl!r}: 'vmap' or 'einsum'")
         ensemble = nn.vmap(
             Critic,
             variable_axes={"params": 0},
@@ -124,46 +110,6 @@ class EnsembleCritic(nn.Module):
             axis_size=self.num_critics,
         )
         return ensemble(self.hidden_sizes, name="critics")(obs, action)
-
-
-class _EnsembleDense(nn.Module):
-    """`num` Dense layers side by side: kernel (num, in, out), bias (num, out); input (num,
-    batch, in), or (batch, in) shared by all."""
-
-    features: int
-    num: int
-
-    @nn.compact
-    def __call__(self, x):
-        fan_in = x.shape[-1]
-        # Dense's defaults per member: LeCun-normal kernels (fan-in = `in`), zero biases.
-        init = nn.initializers.variance_scaling(1.0, "fan_in", "truncated_normal", in_axis=-2,
-                                                out_axis=-1, batch_axis=(0,))
-        kernel = self.param("kernel", init, (self.num, fan_in, self.features))
-        bias = self.param("bias", nn.initializers.zeros, (self.num, self.features))
-        y = jnp.einsum("bi,eio->ebo" if x.ndim == 2 else "ebi,eio->ebo", x, kernel)
-        return y + bias[:, None, :]
-
-
-class _EnsembleMLP(nn.Module):
-    hidden_sizes: tuple
-    num: int
-
-    @nn.compact
-    def __call__(self, obs, action):
-        x = jnp.concatenate([obs, action], axis=-1)
-        return _EnsembleStack(self.hidden_sizes, self.num, name="mlp")(x)
-
-
-class _EnsembleStack(nn.Module):
-    hidden_sizes: tuple
-    num: int
-
-    @nn.compact
-    def __call__(self, x):
-        for i, size in enumerate(self.hidden_sizes):
-            x = nn.relu(_EnsembleDense(size, self.num, name=f"hidden_{i}")(x))
-        return _EnsembleDense(1, self.num, name="out")(x)[..., 0]
 
 
 def first_critic(hidden_sizes, ensemble_params, obs, action):

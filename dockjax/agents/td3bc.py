@@ -41,9 +41,6 @@ def default_config() -> ml_collections.ConfigDict:
     # [D] precision of the learner's float32 matmuls on a GPU (offline_train.MATMUL_PRECISIONS);
     # None: JAX's default. The CPU computes in float32 whatever this says.
     c.matmul_precision = None
-    # [D] how the twin critics are vectorised (networks.EnsembleCritic.impl): the same network
-    # and parameter tree either way; "einsum" keeps the activations ensemble-major.
-    c.critic_impl = "vmap"
     return c
 
 
@@ -72,8 +69,7 @@ def _actor(config, act_dim) -> Actor:
 
 
 def _critic(config) -> EnsembleCritic:
-    return EnsembleCritic(hidden_sizes=tuple(config.hidden_sizes), num_critics=2,
-                          impl=config.get("critic_impl", "vmap"))
+    return EnsembleCritic(hidden_sizes=tuple(config.hidden_sizes), num_critics=2)
 
 
 def _polyak(target, online, tau, flat=False):
@@ -84,14 +80,14 @@ def _polyak(target, online, tau, flat=False):
     return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2, 4))
-def _init_params(hidden_sizes, obs_dim, act_dim, key, critic_impl="vmap"):
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _init_params(hidden_sizes, obs_dim, act_dim, key):
     # Jitted and keyed on the architecture only: eager Flax init compiles every random op
     # separately, and configs that differ in e.g. alpha share one compiled init.
     k_actor, k_critic = jax.random.split(key)
     obs0, act0 = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
     actor = Actor(action_dim=act_dim, hidden_sizes=hidden_sizes)
-    critic = EnsembleCritic(hidden_sizes=hidden_sizes, num_critics=2, impl=critic_impl)
+    critic = EnsembleCritic(hidden_sizes=hidden_sizes, num_critics=2)
     return actor.init(k_actor, obs0)["params"], critic.init(k_critic, obs0, act0)["params"]
 
 
@@ -103,8 +99,7 @@ def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action
     action_high = jnp.broadcast_to(jnp.asarray(action_high, jnp.float32), (act_dim,))
     key, k_params = jax.random.split(key)
     actor_params, critic_params = _init_params(
-        tuple(config.hidden_sizes), int(obs_dim), int(act_dim), k_params,
-        config.get("critic_impl", "vmap"),
+        tuple(config.hidden_sizes), int(obs_dim), int(act_dim), k_params
     )
     return TrainState(
         actor_params=actor_params,
