@@ -82,12 +82,16 @@ def time_algo(name: str, tr: od.Transitions, chunk: int, reps: int, seeds: int, 
     cfg = make_config(name, batch, overrides)
     keys = jax.random.split(jax.random.PRNGKey(1), seeds)
     low, high = jnp.min(tr.actions, 0), jnp.max(tr.actions, 0)
-    state = jax.vmap(lambda k: mod.init(cfg, k, tr.obs_dim, tr.act_dim, action_low=low,
-                                        action_high=high))(keys)
+    init = lambda k: mod.init(cfg, k, tr.obs_dim, tr.act_dim, action_low=low, action_high=high)  # noqa: E731
+    chunk_fn = lambda s, t: ot.train_chunk(update, cfg, s, t, chunk, unroll=unroll)  # noqa: E731
     # Every seed samples its own minibatches from the same on-device table. The table is an
-    # argument: closed over, jit would bake gigabytes into the program as constants.
-    run = jax.jit(jax.vmap(lambda s, t: ot.train_chunk(update, cfg, s, t, chunk, unroll=unroll),
-                           in_axes=(0, None)))
+    # argument: closed over, jit would bake gigabytes into the program as constants. One seed
+    # runs the pipeline's own program, not a vmap over one seed: on an H100 that vmap ran 2,867
+    # updates/s against 3,220 for the plain chunk (BENCHMARKS.md, the profile).
+    if seeds == 1:
+        state, run = init(keys[0]), jax.jit(chunk_fn)
+    else:
+        state, run = jax.vmap(init)(keys), jax.jit(jax.vmap(chunk_fn, in_axes=(0, None)))
     t0 = time.perf_counter()
     state, m = run(state, tr)
     jax.block_until_ready(state)
