@@ -24,6 +24,8 @@
 #   bash scripts/gpu_visit.sh ft8000     # ~4 min: the fine-tune as 8000 envs x 5 steps a round, evaluated
 #   bash scripts/gpu_visit.sh warp       # ~3 min: bench/warp_step.py, MJX's JAX step against its Warp step
 #                                        #   (after scripts/warp_parts.sh has put warp-lang on the machine)
+#   bash scripts/gpu_visit.sh offflags   # ~2.5 min: TD3BC's profile under XLA flags (cuBLAS GEMMs, no
+#                                        #   block-level fusions), default first and last
 #   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
 #                                        #   process, run over as many calls as it takes (see there)
 # Sizes can be shrunk for a CPU smoke run, e.g.
@@ -209,6 +211,19 @@ warp)
     --json $OUT/warp.json > $OUT/warp.log 2>&1
   echo "warp rc $? at $(el) s"; grep -v "^Warp\|^Module\|^   " $OUT/warp.log | tail -14
   ;;
+offflags)
+  # TD3BC's GPU time per update under XLA flags that change how its kernels are emitted (the
+  # profile found the GPU busy 100 % of the time, mostly in Triton GEMM fusions and slow bias
+  # sums). The same process is run per flag set, default first and last; an unknown flag just
+  # fails its row.
+  i=0
+  for f in "" "--xla_gpu_enable_triton_gemm=false" \
+      "--xla_gpu_experimental_enable_fusion_block_level_rewriter=false" ""; do
+    i=$((i+1)); XLA_FLAGS="$f" timeout 90 python bench/profile_offline.py --algo td3bc --updates 2000 \
+      --top 8 --trace-dir /tmp/offflags_$i --json $OUT/offflags_$i.json > $OUT/offflags_$i.log 2>&1
+    echo "flags [${f:-default}] rc $? at $(el) s"; grep -A2 "wall per" $OUT/offflags_$i.log | tail -1
+  done
+  ;;
 full)
   # The whole paper-scale pipeline as ONE `python train.py` process, started in the background so
   # that it can outlive this call on a warm machine (a call is capped at 10 min, the pipeline is
@@ -230,5 +245,5 @@ full)
     run/*.csv run/figures run/policies/*.json run/policies/*.npz 2>/dev/null))
   grep -v "^\s*$" $W/train.log | tail -${TAIL:-30}
   ;;
-*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full|warp"; exit 2 ;;
+*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full|warp|offflags"; exit 2 ;;
 esac
