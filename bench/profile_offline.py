@@ -12,72 +12,14 @@ The perfetto trace stays in --trace-dir for a closer look (ui.perfetto.dev opens
 from __future__ import annotations
 
 import argparse
-import collections
-import glob
-import gzip
 import json
-import os
-import re
 import time
 
 import jax
-from offline import MODULES, make_config, parse_overrides, synthetic  # bench/offline.py, beside this file
+import trace_summary as ts  # beside this file, as is bench/offline.py
+from offline import MODULES, make_config, parse_overrides, synthetic
 
 from dockjax.agents import offline_train as ot
-
-
-def _trace_events(trace_dir: str) -> tuple[list[dict], dict[int, str]]:
-    paths = sorted(glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True))
-    if not paths:
-        raise SystemExit(f"no perfetto_trace.json.gz under {trace_dir}")
-    with gzip.open(paths[-1]) as f:
-        data = json.load(f)
-    events = data["traceEvents"] if isinstance(data, dict) else data
-    names = {e["pid"]: e.get("args", {}).get("name", "") for e in events
-             if e.get("ph") == "M" and e.get("name") == "process_name"}
-    return events, names
-
-
-def _busy(intervals: list[tuple[float, float]]) -> float:
-    """Length of the union of [start, end) intervals (kernels on several streams overlap)."""
-    total, end = 0.0, float("-inf")
-    for s, e in sorted(intervals):
-        if s > end:
-            total, end = total + (e - s), e
-        elif e > end:
-            total, end = total + (e - end), e
-    return total
-
-
-def summarise(events, names, updates: int, top: int, process: str = r"/device:GPU") -> dict:
-    gpu_pids = {p for p, n in names.items() if re.search(process, n)}
-    kernels = [e for e in events if e.get("ph") == "X" and e.get("pid") in gpu_pids and "dur" in e]
-    if not kernels:
-        raise SystemExit(f"no events of a process matching {process!r} in the trace; "
-                         f"processes: {sorted(set(names.values()))}")
-    # The profiler's device lines repeat kernels at several levels (XLA ops, then the CUDA
-    # kernels under them): keep the lowest level, the line (tid) with the most events.
-    per_line = collections.Counter((e["pid"], e["tid"]) for e in kernels)
-    line = per_line.most_common(1)[0][0]
-    lines = {f"{names.get(p, p)} / {t}": n / updates for (p, t), n in per_line.most_common(6)}
-    kernels = [e for e in kernels if (e["pid"], e["tid"]) == line]
-    start = min(e["ts"] for e in kernels)
-    end = max(e["ts"] + e["dur"] for e in kernels)
-    busy = _busy([(e["ts"], e["ts"] + e["dur"]) for e in kernels])
-    by_name = collections.defaultdict(lambda: [0, 0.0])
-    for e in kernels:
-        by_name[e["name"]][0] += 1
-        by_name[e["name"]][1] += e["dur"]
-    rows = sorted(by_name.items(), key=lambda kv: -kv[1][1])
-    return {
-        "line": f"{names.get(line[0], line[0])} / {line[1]}",
-        "events_per_update_by_line": lines,
-        "span_us_per_update": (end - start) / updates,
-        "busy_us_per_update": busy / updates,
-        "kernels_per_update": len(kernels) / updates,
-        "top": [{"kernel": k, "per_update": c / updates, "us_per_update": d / updates,
-                 "share": d / busy} for k, (c, d) in rows[:top]],
-    }
 
 
 def main():
@@ -110,15 +52,19 @@ def main():
     with jax.profiler.trace(args.trace_dir, create_perfetto_trace=True):
         state, _ = run(state)
         jax.block_until_ready(state)
-    out = summarise(*_trace_events(args.trace_dir), args.updates, args.top, args.process)
-    out.update(algo=args.algo, batch=int(config.batch_size), updates=args.updates,
-               card=jax.devices()[0].device_kind, wall_us_per_update=1e6 * wall / args.updates)
+    found, lines = ts.kernels(*ts.trace_events(args.trace_dir), args.process)
+    summary = ts.summarise(found, args.updates, args.top)
+    out = {"algo": args.algo, "set": args.set or "-", "batch": int(config.batch_size),
+           "updates": args.updates, "card": jax.devices()[0].device_kind,
+           "wall_us_per_update": 1e6 * wall / args.updates,
+           "busy_us_per_update": summary["busy_us_per"],
+           "kernels_per_update": summary["kernels_per"],
+           "events_per_update_by_line": {k: v / args.updates for k, v in lines.items()},
+           "top": summary["top"]}
 
-    out["set"] = args.set or "-"
     print(f"\n{args.algo} ({out['set']}), batch {out['batch']}, {args.updates} updates a chunk, "
           f"on {out['card']}")
-    print(f"(kernels from the trace line {out['line']}; events per update by line: "
-          f"{out['events_per_update_by_line']})\n")
+    print(f"(events per update by trace line: {out['events_per_update_by_line']})\n")
     print("| wall per update | GPU busy per update | busy share | kernels per update |")
     print("|---:|---:|---:|---:|")
     print(f"| {out['wall_us_per_update']:.1f} us | {out['busy_us_per_update']:.1f} us | "
@@ -126,8 +72,7 @@ def main():
     print("\n| kernel | per update | us per update | share of busy |")
     print("|---|---:|---:|---:|")
     for r in out["top"]:
-        print(f"| `{r['kernel'][:70]}` | {r['per_update']:.2f} | {r['us_per_update']:.2f} "
-              f"| {r['share']:.1%} |")
+        print(f"| `{r['kernel'][:70]}` | {r['per']:.2f} | {r['us_per']:.2f} | {r['share']:.1%} |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)

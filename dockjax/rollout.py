@@ -140,15 +140,18 @@ def rollout_autoreset(
 
     def one_env_step(p, c, s, k):
         k_act, k_reset = jax.random.split(k)
-        action, c_next = policy(p, c, s, k_act)
-        s_next = env.step(s, action)
+        with jax.named_scope("policy"):
+            action, c_next = policy(p, c, s, k_act)
+        with jax.named_scope("env_step"):
+            s_next = env.step(s, action)
         # Reset unconditionally and select: under vmap a cond would run both branches anyway.
-        s_new = env.reset(k_reset)
-        c_new = reset_carry(p, s_new)
-        ended = s_next.done > 0
-        pick = lambda new, cont: jnp.where(ended, new, cont)
-        s_out = jax.tree.map(pick, s_new, s_next)
-        c_out = jax.tree.map(pick, c_new, c_next)
+        with jax.named_scope("auto_reset"):
+            s_new = env.reset(k_reset)
+            c_new = reset_carry(p, s_new)
+            ended = s_next.done > 0
+            pick = lambda new, cont: jnp.where(ended, new, cont)
+            s_out = jax.tree.map(pick, s_new, s_next)
+            c_out = jax.tree.map(pick, c_new, c_next)
         return action, s_next, s_out, c_out
 
     step_batch = jax.vmap(one_env_step, in_axes=(None, 0, 0, 0))

@@ -24,6 +24,8 @@
 #   bash scripts/gpu_visit.sh ft8000     # ~4 min: the fine-tune as 8000 envs x 5 steps a round, evaluated
 #   bash scripts/gpu_visit.sh warp       # ~3 min: bench/warp_step.py, MJX's JAX step against its Warp step
 #                                        #   (after scripts/warp_parts.sh has put warp-lang on the machine)
+#   bash scripts/gpu_visit.sh profile    # ~2 min: a PPO round's GPU time by region (bench/profile_ppo.py),
+#                                        #   and a TD3BC update's (bench/profile_offline.py)
 #   bash scripts/gpu_visit.sh offflags   # ~2.5 min: TD3BC's profile under XLA flags (cuBLAS GEMMs, no
 #                                        #   block-level fusions), default first and last
 #   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
@@ -211,6 +213,16 @@ warp)
     --json $OUT/warp.json > $OUT/warp.log 2>&1
   echo "warp rc $? at $(el) s"; grep -v "^Warp\|^Module\|^   " $OUT/warp.log | tail -14
   ;;
+profile)
+  # Where a PPO round's GPU time goes, by named scope (physics, contact geometry, auto-reset,
+  # update...), from the H100 TD3BC actor at Table 3's split; then TD3BC's update.
+  timeout 200 python bench/profile_ppo.py --rounds ${PROUNDS:-3} --json $OUT/prof_ppo.json \
+    > $OUT/prof_ppo.log 2>&1
+  echo "profile_ppo rc $? at $(el) s"; grep -v -i warp $OUT/prof_ppo.log | tail -40
+  timeout 90 python bench/profile_offline.py --algo td3bc --updates 2000 --top 10 \
+    --json $OUT/prof_td3bc.json > $OUT/prof_td3bc.log 2>&1
+  echo "profile_offline rc $? at $(el) s"; grep -A2 "wall per" $OUT/prof_td3bc.log | tail -1
+  ;;
 offflags)
   # TD3BC's GPU time per update under XLA flags that change how its kernels are emitted (the
   # profile found the GPU busy 100 % of the time, mostly in Triton GEMM fusions and slow bias
@@ -245,5 +257,5 @@ full)
     run/*.csv run/figures run/policies/*.json run/policies/*.npz 2>/dev/null))
   grep -v "^\s*$" $W/train.log | tail -${TAIL:-30}
   ;;
-*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full|warp|offflags"; exit 2 ;;
+*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full|warp|offflags|profile"; exit 2 ;;
 esac

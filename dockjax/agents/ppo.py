@@ -463,12 +463,15 @@ def train_round(config, env, normalizer: Normalizer, state: TrainState, reward_h
     false the round is exactly one without a hook (its rewards, RNG stream and `aux`), so runs
     with and without a hook can share one program too.
     """
-    state, traj = collect(config, env, normalizer, state)
+    # The named scopes label the kernels of a profile (bench/profile_ppo.py).
+    with jax.named_scope("rollout"):
+        state, traj = collect(config, env, normalizer, state)
     state, ep = _episode_stats(state, traj)
     train_traj, hook_metrics = traj, {}
     if reward_hook is not None:
         rng, k_hook = jax.random.split(state.rng)
-        aux, rewards, hook_metrics = reward_hook(state.aux, hook_data, traj, k_hook)
+        with jax.named_scope("reward_hook"):
+            aux, rewards, hook_metrics = reward_hook(state.aux, hook_data, traj, k_hook)
         chex.assert_equal_shape([rewards, traj.reward])
         if hook_on is not None:
             aux, rng = _tree_where(hook_on, (aux, rng), (state.aux, state.rng))
@@ -476,7 +479,8 @@ def train_round(config, env, normalizer: Normalizer, state: TrainState, reward_h
         state = state.replace(aux=aux, rng=rng)
         train_traj = traj.replace(reward=rewards)
     # `collect` moved only the envs: the params are still the behaviour policy's.
-    batch, value_stats = make_batch(config, normalizer, state, train_traj)
+    with jax.named_scope("advantages"):
+        batch, value_stats = make_batch(config, normalizer, state, train_traj)
     if mesh is not None:
         # The flattened (T * B) batch interleaves every device's envs: gather it once, so that
         # each epoch's global permutation is a local gather (into minibatches split again).
@@ -485,7 +489,8 @@ def train_round(config, env, normalizer: Normalizer, state: TrainState, reward_h
     if critic_warmup_rounds is None:
         critic_warmup_rounds = config.critic_warmup_rounds
     train_actor = state.step >= critic_warmup_rounds
-    state, m = update(config, state.replace(rng=rng), batch, k_update, train_actor, mesh)
+    with jax.named_scope("update"):
+        state, m = update(config, state.replace(rng=rng), batch, k_update, train_actor, mesh)
     state = state.replace(step=state.step + 1)
     m.pop("epoch_kl")
     m.pop("epoch_active")

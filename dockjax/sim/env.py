@@ -234,12 +234,15 @@ class DockingEnv:
 
         qvel = ps.data.qvel
         rates = jnp.stack([qvel[3:6], qvel[9:12]])  # free-joint angular velocity is local
-        ctrl = jax.vmap(controller.step, in_axes=(None, 0, 0, 0))(
-            self.ctrl_params, ps.ctrl, rates, action
-        )
+        # The named scopes label each part's kernels in a profile (bench/profile_ppo.py).
+        with jax.named_scope("controller"):
+            ctrl = jax.vmap(controller.step, in_axes=(None, 0, 0, 0))(
+                self.ctrl_params, ps.ctrl, rates, action
+            )
         data = ps.data.replace(ctrl=ctrl.thrust.reshape(8))
-        mx = self._scaled_model(ps.mass_scale)
-        data = jax.lax.fori_loop(0, c.substeps, lambda _, d: mjx.step(mx, d), data)
+        with jax.named_scope("physics"):
+            mx = self._scaled_model(ps.mass_scale)
+            data = jax.lax.fori_loop(0, c.substeps, lambda _, d: mjx.step(mx, d), data)
 
         state_ok = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
         # A blown-up state never reaches an observation: keep the last good one, end there.
@@ -249,9 +252,10 @@ class DockingEnv:
                                for f in _STATE_FIELDS})
         ctrl = jax.tree.map(lambda new, old: jnp.where(state_ok, new, old), ctrl, ps.ctrl)
 
-        kin = self._kinematics(data.qpos, data.qvel)
-        summary = geometry.contact_summary(self.layout, data, kin["mouth_world"])
-        wrench = jnp.where(state_ok, summary.wrench, 0.0)
+        with jax.named_scope("contact_geometry"):
+            kin = self._kinematics(data.qpos, data.qvel)
+            summary = geometry.contact_summary(self.layout, data, kin["mouth_world"])
+            wrench = jnp.where(state_ok, summary.wrench, 0.0)
 
         steps = ps.step + 1
         tilt_a, tilt_b = kin["tilt_a"], kin["tilt_b"]
@@ -295,24 +299,26 @@ class DockingEnv:
         terminated = failed | success
         truncation = (steps >= c.max_steps) & ~terminated
 
-        terms = reward.terms(
-            self.reward_params,
-            kin["angle_a"],
-            kin["angle_b"],
-            kin["pos_a"] - self._a_target,
-            kin["pos_b"] - self._b_goal,
-            kin["depth"],
-            kin["lateral"],
-            wrench[1],
-            summary.dock_contact,
-        )
-        # The pre-dock task has no barrel to guide into and no contact force to track.
-        terms = {**terms, **{k: _task_select(predock, lambda v=terms[k]: jnp.zeros_like(v),
-                                             lambda v=terms[k]: v) for k in ("r_guide", "r_force")}}
-        rew = reward.total(self.reward_params, terms, failed)
+        with jax.named_scope("reward"):
+            terms = reward.terms(
+                self.reward_params,
+                kin["angle_a"],
+                kin["angle_b"],
+                kin["pos_a"] - self._a_target,
+                kin["pos_b"] - self._b_goal,
+                kin["depth"],
+                kin["lateral"],
+                wrench[1],
+                summary.dock_contact,
+            )
+            # The pre-dock task has no barrel to guide into and no contact force to track.
+            terms = {**terms, **{k: _task_select(predock, lambda v=terms[k]: jnp.zeros_like(v),
+                                                 lambda v=terms[k]: v) for k in ("r_guide", "r_force")}}
+            rew = reward.total(self.reward_params, terms, failed)
 
-        clean = self._observation(kin, wrench)
-        obs, key = self._noisy(clean, ps.key, ps.noise_scale)
+        with jax.named_scope("observation"):
+            clean = self._observation(kin, wrench)
+            obs, key = self._noisy(clean, ps.key, ps.noise_scale)
         ps = ps.replace(data=data, ctrl=ctrl, step=steps, hold=hold, jam=jam, wrench=wrench, key=key)
         f32 = lambda x: x.astype(jnp.float32)
         metrics = dict(terms)
