@@ -117,36 +117,38 @@ def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action
 
 def target_actions(config, actor_target_params, next_obs, action_low, action_high, key):
     """Eq. (10): a' = clip(pi_target(s') + clip(eps, -c, c), a_min, a_max), eps ~ N(0, sigma)."""
-    return _target_actions(config, actor_target_params, next_obs, action_low, action_high, key[None])
+    return _target_actions(config, actor_target_params, next_obs[None], action_low, action_high,
+                           key[None])[0]
 
 
 def _target_actions(config, actor_target_params, next_obs, action_low, action_high, keys):
-    # `next_obs` is len(keys) batches of equal size end to end; batch i draws its noise from
-    # keys[i] exactly as `target_actions` would from that key alone.
+    # `next_obs` is (k, n, obs_dim): k batches stacked, batch i drawing its noise from keys[i]
+    # exactly as `target_actions` would from that key alone.
     act_dim = action_low.shape[-1]
     pi = _actor(config, act_dim).apply({"params": actor_target_params}, next_obs)
-    shape = (pi.shape[0] // keys.shape[0], act_dim)
-    noise = jax.vmap(lambda k: jax.random.normal(k, shape, pi.dtype))(keys).reshape(pi.shape)
+    noise = jax.vmap(lambda k: jax.random.normal(k, pi.shape[1:], pi.dtype))(keys)
     noise = jnp.clip(config.policy_noise * noise, -config.noise_clip, config.noise_clip)
     return jnp.clip(pi + noise, action_low, action_high)
 
 
 def critic_targets(config, state: TrainState, batch: Transitions, key):
     """r + gamma * (1 - terminated) * min(Q1', Q2')(s', a'); truncation still bootstraps."""
-    return _targets(config, state, batch, key[None])
+    stacked = jax.tree_util.tree_map(lambda x: x[None], batch)
+    return _targets(config, state, stacked, key[None])[0]
 
 
-def _targets(config, state: TrainState, batch: Transitions, keys):
-    """Critic targets of `k` batches of equal size laid end to end (`batch` holds k * n rows),
-    the i-th drawing its target-action noise from keys[i]: the target networks see all rows in
-    one pass, and each row gets what `critic_targets` of its own batch would give it."""
-    next_a = _target_actions(config, state.actor_target_params, batch.next_observations,
+def _targets(config, state: TrainState, batches: Transitions, keys):
+    """Critic targets (k, n) of k batches stacked on a leading axis, the i-th drawing its
+    target-action noise from keys[i]: the target networks see all of them in one pass, and each
+    row gets what `critic_targets` of its own batch would give it. Stacked, not concatenated:
+    on a mesh each batch is split along its rows, and a stack keeps that split in place."""
+    next_a = _target_actions(config, state.actor_target_params, batches.next_observations,
                              state.action_low, state.action_high, keys)
     q_next = _critic(config).apply(
-        {"params": state.critic_target_params}, batch.next_observations, next_a
+        {"params": state.critic_target_params}, batches.next_observations, next_a
     )
     q_next = jnp.min(q_next, axis=0)
-    return batch.rewards + config.gamma * (1.0 - batch.terminated) * q_next
+    return batches.rewards + config.gamma * (1.0 - batches.terminated) * q_next
 
 
 def critic_update(config, state: TrainState, batch: Transitions):
@@ -243,12 +245,11 @@ def update_block(config, state: TrainState, draw):
         state = state.replace(rng=rng)
         batches.append(batch)
         keys.append(k_noise)
-    n = batches[0].rewards.shape[0]
-    stacked = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=0), *batches)
+    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *batches)
     targets = _targets(config, state, stacked, jnp.stack(keys))
     critic_metrics = []
     for i, batch in enumerate(batches):
-        state, m = critic_step(config, state, batch, targets[i * n:(i + 1) * n])
+        state, m = critic_step(config, state, batch, targets[i])
         critic_metrics.append(m)
     state, actor_metrics = actor_update(config, state, batch)
     mean = jax.tree_util.tree_map(lambda *xs: sum(xs) / len(xs), *critic_metrics)
