@@ -96,13 +96,16 @@ def validate(config: ml_collections.ConfigDict) -> None:
     if config.expert.compression not in data.COMPRESSION_NAMES:
         raise ValueError(f"config.expert.compression = {config.expert.compression!r}: "
                          f"one of {', '.join(data.COMPRESSION_NAMES)}")
-    from dockjax.agents import offline_train
+    from dockjax.agents import networks, offline_train
 
     for a in algos:
         b = config.offline[a].batch_size
         if not (isinstance(b, int) and b >= 1):
             raise ValueError(f"config.offline.{a}.batch_size = {b!r}: must be an integer >= 1")
         offline_train.check_matmul_precision(config.offline[a], f"config.offline.{a}")
+        g = config.offline[a].get("bias_grad", "reduce")
+        if g not in networks.BIAS_GRADS:
+            raise ValueError(f"config.offline.{a}.bias_grad = {g!r}: one of {networks.BIAS_GRADS}")
 
 
 def _commit() -> str:

@@ -26,8 +26,8 @@
 #                                        #   (after scripts/warp_parts.sh has put warp-lang on the machine)
 #   bash scripts/gpu_visit.sh profile    # ~2 min: a PPO round's GPU time by region (bench/profile_ppo.py),
 #                                        #   and a TD3BC update's (bench/profile_offline.py)
-#   bash scripts/gpu_visit.sh offflags   # ~2.5 min: TD3BC's profile under XLA flags (cuBLAS GEMMs, no
-#                                        #   block-level fusions), default first and last
+#   bash scripts/gpu_visit.sh offflags   # ~3.5 min: TD3BC's profile with bias_grad=gemm and under XLA
+#                                        #   flags (cuBLAS GEMMs, no block-level fusions), default first and last
 #   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
 #                                        #   process, run over as many calls as it takes (see there)
 # Sizes can be shrunk for a CPU smoke run, e.g.
@@ -228,12 +228,14 @@ offflags)
   # profile found the GPU busy 100 % of the time, mostly in Triton GEMM fusions and slow bias
   # sums). The same process is run per flag set, default first and last; an unknown flag just
   # fails its row.
+  # Rows "set=..." change a config field instead (bias_grad=gemm: the bias sums as GEMMs).
   i=0
-  for f in "" "--xla_gpu_enable_triton_gemm=false" \
-      "--xla_gpu_experimental_enable_fusion_block_level_rewriter=false" ""; do
-    i=$((i+1)); XLA_FLAGS="$f" timeout 90 python bench/profile_offline.py --algo td3bc --updates 2000 \
+  for f in "" "set=bias_grad=gemm" "--xla_gpu_enable_triton_gemm=false" \
+      "--xla_gpu_experimental_enable_fusion_block_level_rewriter=false" "set=bias_grad=gemm" ""; do
+    i=$((i+1)); x="$f"; s=""; case "$f" in set=*) x=""; s="--set ${f#set=}" ;; esac
+    XLA_FLAGS="$x" timeout 90 python bench/profile_offline.py --algo td3bc --updates 2000 $s \
       --top 8 --trace-dir /tmp/offflags_$i --json $OUT/offflags_$i.json > $OUT/offflags_$i.log 2>&1
-    echo "flags [${f:-default}] rc $? at $(el) s"; grep -A2 "wall per" $OUT/offflags_$i.log | tail -1
+    echo "[${f:-default}] rc $? at $(el) s"; grep -A2 "wall per" $OUT/offflags_$i.log | tail -1
   done
   ;;
 full)

@@ -327,6 +327,7 @@ def test_finetune_warmup_ablation(tmp_path, monkeypatch, group_runs):
     ("baselines.runs", ("ppo_scratch", "sac"), "config.baselines.runs"),
     ("baselines.predock_fraction", 1.5, "config.baselines.predock_fraction"),
     ("offline.td3bc.matmul_precision", "tf32", "config.offline.td3bc.matmul_precision"),
+    ("offline.td3bc.bias_grad", "sum", "config.offline.td3bc.bias_grad"),
 ])
 def test_bad_config_names_the_field(field, value, needle):
     c = _tiny()

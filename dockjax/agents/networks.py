@@ -25,6 +25,57 @@ _ACTIVATIONS = {
 }
 
 
+BIAS_GRADS = ("reduce", "gemm")
+
+
+@jax.custom_vjp
+def _add_bias_gemm_grad(y, bias):
+    return y + bias
+
+
+def _add_bias_fwd(y, bias):
+    return y + bias, y.shape
+
+
+def _add_bias_bwd(shape, g):
+    # The bias gradient is g summed over every row. XLA emits that sum as a column reduction,
+    # which on an H100 ran at a fifth of HBM speed with 512 outputs (BENCHMARKS.md, the TD3BC
+    # profile). Here it is a small GEMM, ones (8, rows) @ g (rows, features), row 0 kept: a
+    # GEMM spreads the rows over the whole card. The barrier keeps XLA from folding the ones
+    # back into a reduction; HIGHEST keeps the sum in float32, as the reduction's is.
+    g2 = g.reshape(-1, shape[-1])
+    ones = jax.lax.optimization_barrier(jnp.ones((8, g2.shape[0]), g.dtype))
+    db = jnp.dot(ones, g2, precision=jax.lax.Precision.HIGHEST)[0]
+    return g, db
+
+
+_add_bias_gemm_grad.defvjp(_add_bias_fwd, _add_bias_bwd)
+
+
+class GemmBiasDense(nn.Module):
+    """nn.Dense's layer (the same parameters, initialisers and forward values) whose bias
+    gradient is the GEMM sum of `_add_bias_bwd`. Only the backward pass differs, up to float
+    summation order."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x):
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        y = jax.lax.dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ())))
+        return _add_bias_gemm_grad(y, bias)
+
+
+def dense(features: int, bias_grad: str, name: str) -> nn.Module:
+    """The layer of our networks: nn.Dense, or with bias_grad "gemm" its `GemmBiasDense` twin."""
+    if bias_grad == "reduce":
+        return nn.Dense(features, name=name)
+    if bias_grad == "gemm":
+        return GemmBiasDense(features, name=name)
+    raise ValueError(f"bias_grad = {bias_grad!r}: one of {BIAS_GRADS}")
+
+
 def get_activation(name: str):
     try:
         return _ACTIVATIONS[name]
@@ -38,13 +89,14 @@ class MLP(nn.Module):
     hidden_sizes: Sequence[int]
     out_dim: int
     activation: str = "relu"
+    bias_grad: str = "reduce"
 
     @nn.compact
     def __call__(self, x):
         act = get_activation(self.activation)
         for i, size in enumerate(self.hidden_sizes):
-            x = act(nn.Dense(size, name=f"hidden_{i}")(x))
-        return nn.Dense(self.out_dim, name="out")(x)
+            x = act(dense(size, self.bias_grad, f"hidden_{i}")(x))
+        return dense(self.out_dim, self.bias_grad, "out")(x)
 
 
 class Actor(nn.Module):
@@ -52,13 +104,14 @@ class Actor(nn.Module):
 
     action_dim: int
     hidden_sizes: Sequence[int] = (512, 256)
+    bias_grad: str = "reduce"  # how the backward pass sums bias gradients (`dense`)
 
     @nn.compact
     def __call__(self, obs):
         x = obs
         for i, size in enumerate(self.hidden_sizes):
-            x = nn.relu(nn.Dense(size, name=f"hidden_{i}")(x))
-        return nn.Dense(self.action_dim, name="out")(x)
+            x = nn.relu(dense(size, self.bias_grad, f"hidden_{i}")(x))
+        return dense(self.action_dim, self.bias_grad, "out")(x)
 
 
 def actor_from_params(actor_params) -> Actor:
@@ -82,11 +135,12 @@ class Critic(nn.Module):
     """Q(s, a): concat(obs, action) -> scalar."""
 
     hidden_sizes: Sequence[int] = (512, 256)
+    bias_grad: str = "reduce"
 
     @nn.compact
     def __call__(self, obs, action):
         x = jnp.concatenate([obs, action], axis=-1)
-        return MLP(self.hidden_sizes, 1, name="mlp")(x)[..., 0]
+        return MLP(self.hidden_sizes, 1, bias_grad=self.bias_grad, name="mlp")(x)[..., 0]
 
 
 class EnsembleCritic(nn.Module):
@@ -98,6 +152,7 @@ class EnsembleCritic(nn.Module):
 
     hidden_sizes: Sequence[int] = (512, 256)
     num_critics: int = 2
+    bias_grad: str = "reduce"
 
     @nn.compact
     def __call__(self, obs, action):
@@ -109,14 +164,15 @@ class EnsembleCritic(nn.Module):
             out_axes=0,
             axis_size=self.num_critics,
         )
-        return ensemble(self.hidden_sizes, name="critics")(obs, action)
+        return ensemble(self.hidden_sizes, self.bias_grad, name="critics")(obs, action)
 
 
-def first_critic(hidden_sizes, ensemble_params, obs, action):
+def first_critic(hidden_sizes, ensemble_params, obs, action, bias_grad: str = "reduce"):
     """Q1 alone, from an `EnsembleCritic`'s parameters: TD3's actor loss needs only the first
     twin, and slicing the stacked parameters skips the second twin's forward pass."""
     params = jax.tree_util.tree_map(lambda x: x[0], ensemble_params["critics"])
-    return Critic(hidden_sizes=tuple(hidden_sizes)).apply({"params": params}, obs, action)
+    critic = Critic(hidden_sizes=tuple(hidden_sizes), bias_grad=bias_grad)
+    return critic.apply({"params": params}, obs, action)
 
 
 class ValueMLP(nn.Module):

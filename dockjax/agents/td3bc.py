@@ -41,6 +41,10 @@ def default_config() -> ml_collections.ConfigDict:
     # [D] precision of the learner's float32 matmuls on a GPU (offline_train.MATMUL_PRECISIONS);
     # None: JAX's default. The CPU computes in float32 whatever this says.
     c.matmul_precision = None
+    # [D] how the networks' backward passes sum bias gradients (networks.dense): "reduce" is
+    # XLA's column reduction, "gemm" a small GEMM. Speed only: the same gradients up to float
+    # summation order.
+    c.bias_grad = "reduce"
     return c
 
 
@@ -65,11 +69,13 @@ class TrainState:
 
 
 def _actor(config, act_dim) -> Actor:
-    return Actor(action_dim=act_dim, hidden_sizes=tuple(config.hidden_sizes))
+    return Actor(action_dim=act_dim, hidden_sizes=tuple(config.hidden_sizes),
+                 bias_grad=config.get("bias_grad", "reduce"))
 
 
 def _critic(config) -> EnsembleCritic:
-    return EnsembleCritic(hidden_sizes=tuple(config.hidden_sizes), num_critics=2)
+    return EnsembleCritic(hidden_sizes=tuple(config.hidden_sizes), num_critics=2,
+                          bias_grad=config.get("bias_grad", "reduce"))
 
 
 def _polyak(target, online, tau, flat=False):
@@ -190,7 +196,8 @@ def actor_update(config, state: TrainState, batch: Transitions):
 
     def actor_loss_fn(params):
         pi = actor.apply({"params": params}, batch.observations)
-        q1 = first_critic(config.hidden_sizes, state.critic_params, batch.observations, pi)
+        q1 = first_critic(config.hidden_sizes, state.critic_params, batch.observations, pi,
+                          config.get("bias_grad", "reduce"))
         lmbda = jax.lax.stop_gradient(config.alpha / (jnp.mean(jnp.abs(q1)) + 1e-8))
         bc = jnp.mean(jnp.square(pi - batch.actions))
         return -lmbda * jnp.mean(q1) + bc, (bc, lmbda)

@@ -1,6 +1,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from dockjax import normalization
 from dockjax.agents import networks
@@ -65,3 +66,37 @@ def test_first_critic_is_the_ensembles_first_twin():
     q = critic.apply({"params": params}, obs, act)
     np.testing.assert_allclose(networks.first_critic((16, 8), params, obs, act), q[0], rtol=1e-5, atol=1e-6)
     assert not np.allclose(q[0], q[1])  # the twins differ, so the slice picked the first
+
+
+def test_gemm_bias_grad_changes_the_backward_sum_only():
+    """bias_grad="gemm" keeps nn.Dense's parameters (names, shapes, initial values) and forward
+    values, and gives the same gradients: only how the bias gradient is summed differs."""
+    obs = jax.random.normal(jax.random.PRNGKey(1), (33, 5))
+    act = jax.random.normal(jax.random.PRNGKey(2), (33, 3))
+    for make in (lambda g: networks.EnsembleCritic(hidden_sizes=(16, 8), bias_grad=g),
+                 lambda g: networks.Critic(hidden_sizes=(16, 8), bias_grad=g)):
+        ref, gemm = make("reduce"), make("gemm")
+        p_ref = ref.init(jax.random.PRNGKey(0), obs, act)["params"]
+        p_gemm = gemm.init(jax.random.PRNGKey(0), obs, act)["params"]
+        assert jax.tree_util.tree_structure(p_ref) == jax.tree_util.tree_structure(p_gemm)
+        for a, b in zip(jax.tree_util.tree_leaves(p_ref), jax.tree_util.tree_leaves(p_gemm), strict=True):
+            np.testing.assert_array_equal(a, b)
+        # Non-zero biases, so that a dropped or misplaced bias would show in the outputs.
+        p = jax.tree_util.tree_map(lambda x: x + 0.1, p_ref)
+
+        def loss(model, params, o, a):
+            return jnp.sum(jnp.sin(model.apply({"params": params}, o, a)))
+
+        np.testing.assert_allclose(gemm.apply({"params": p}, obs, act), ref.apply({"params": p}, obs, act),
+                                   rtol=1e-6, atol=1e-6)
+        g_ref = jax.grad(loss, argnums=(1, 2, 3))(ref, p, obs, act)
+        g_gemm = jax.grad(loss, argnums=(1, 2, 3))(gemm, p, obs, act)
+        for a, b in zip(jax.tree_util.tree_leaves(g_ref), jax.tree_util.tree_leaves(g_gemm), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+        bias_grads = [x for path, x in jax.tree_util.tree_flatten_with_path(g_ref[0])[0]
+                      if "bias" in jax.tree_util.keystr(path)]
+        assert all(float(jnp.max(jnp.abs(b))) > 0 for b in bias_grads)  # the sums compared are real
+    actor = networks.Actor(action_dim=3, hidden_sizes=(16,), bias_grad="gemm")
+    assert actor.init(jax.random.PRNGKey(0), obs)["params"]["out"]["bias"].shape == (3,)
+    with pytest.raises(ValueError, match="bias_grad"):
+        networks.Actor(action_dim=3, bias_grad="sum").init(jax.random.PRNGKey(0), obs)

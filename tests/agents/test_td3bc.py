@@ -217,3 +217,24 @@ def test_matmul_precision_reaches_every_dot_of_a_chunk(linear_data):
     c.matmul_precision = "tf32"
     with pytest.raises(ValueError, match="matmul_precision"):
         offline_train.train_chunk(td3bc.update, c, state, tr, 4)
+
+
+def test_gemm_bias_grad_changes_speed_only(linear_data):
+    """bias_grad="gemm" sums the networks' bias gradients as a GEMM: the same trained networks
+    as the default's reductions, up to float summation order."""
+    c, c_gemm = _small_td3bc(batch_size=64), _small_td3bc(batch_size=64)
+    c_gemm.bias_grad = "gemm"
+    c, c_gemm = offline_train._freeze(c), offline_train._freeze(c_gemm)
+    nz = normalization.from_data(linear_data.observations, linear_data.actions)
+    tr = offline_data.normalize(linear_data.transitions(), nz)
+    low, high = offline_train.action_range(tr.actions)
+    init = dict(obs_dim=linear_data.obs_dim, act_dim=linear_data.act_dim, normalizer=nz,
+                action_low=low, action_high=high)
+    start = td3bc.init(c, jax.random.PRNGKey(6), **init)
+    a, _ = offline_train.train_chunk(td3bc.update, c, start, tr, 8)
+    b, _ = offline_train.train_chunk(td3bc.update, c_gemm, td3bc.init(c_gemm, jax.random.PRNGKey(6), **init),
+                                     tr, 8)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
+    moved = jax.tree_util.tree_leaves(a.critic_params)[0] - jax.tree_util.tree_leaves(start.critic_params)[0]
+    assert float(jnp.max(jnp.abs(moved))) > 0  # a critic bias: its gradient was summed
