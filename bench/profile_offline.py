@@ -69,10 +69,7 @@ def main():
     print("|---:|---:|---:|---:|")
     print(f"| {out['wall_us_per_update']:.1f} us | {out['busy_us_per_update']:.1f} us | "
           f"{out['busy_us_per_update'] / out['wall_us_per_update']:.0%} | {out['kernels_per_update']:.1f} |")
-    print("\n| kernel | per update | us per update | share of busy |")
-    print("|---|---:|---:|---:|")
-    for r in out["top"]:
-        print(f"| `{r['kernel'][:70]}` | {r['per']:.2f} | {r['us_per']:.2f} | {r['share']:.1%} |")
+    ts.print_kernels(out["top"], "update")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)

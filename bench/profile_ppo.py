@@ -95,10 +95,7 @@ def main():
     print("|---|---:|---:|")
     for k, v in out["ms_per_round_by_scope"].items():
         print(f"| {k} | {v:.2f} | {v / busy:.1%} |")
-    print("\n| kernel | per round | ms per round | share of busy |")
-    print("|---|---:|---:|---:|")
-    for r in out["top"]:
-        print(f"| `{r['kernel'][:70]}` | {r['per']:.1f} | {r['us_per'] / 1e3:.2f} | {r['share']:.1%} |")
+    ts.print_kernels(out["top"], "round", "ms", 1e-3)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)

@@ -93,3 +93,11 @@ def summarise(found: list[dict], per: int, top: int) -> dict:
             "kernels_per": len(found) / per,
             "top": [{"kernel": k, "per": c / per, "us_per": d / per, "share": d / total}
                     for k, (c, d) in rows[:top]]}
+
+
+def print_kernels(top: list[dict], per_name: str, unit: str = "us", scale: float = 1.0) -> None:
+    """The `summarise` top kernels as a markdown table; times are µs times `scale`, in `unit`."""
+    print(f"\n| kernel | per {per_name} | {unit} per {per_name} | share of busy |")
+    print("|---|---:|---:|---:|")
+    for r in top:
+        print(f"| `{r['kernel'][:70]}` | {r['per']:.2f} | {r['us_per'] * scale:.2f} | {r['share']:.1%} |")

@@ -170,21 +170,27 @@ def test_scan_unroll_changes_speed_only(linear_data):
         offline_train.train_chunk(td3bc.update, c, state, tr, 8, unroll=0)
 
 
-def test_flat_params_changes_layout_only(linear_data):
-    """flat_params runs Adam and the Polyak averages over one vector per network: the
-    parameters must come out as the per-layer path gives them (up to float rounding)."""
-    c = _small_td3bc(batch_size=64)
-    c_flat = _small_td3bc(batch_size=64)
-    c_flat.flat_params = True
-    c, c_flat = offline_train._freeze(c), offline_train._freeze(c_flat)
+def _trained_with_and_without(linear_data, seed, **override):
+    """8 updates from one initial state with the default config and with `override`:
+    (default's state, override's state, the default's initial state)."""
+    c, c_other = _small_td3bc(batch_size=64), _small_td3bc(batch_size=64, **override)
+    c, c_other = offline_train._freeze(c), offline_train._freeze(c_other)
     nz = normalization.from_data(linear_data.observations, linear_data.actions)
     tr = offline_data.normalize(linear_data.transitions(), nz)
     low, high = offline_train.action_range(tr.actions)
     init = dict(obs_dim=linear_data.obs_dim, act_dim=linear_data.act_dim, normalizer=nz,
                 action_low=low, action_high=high)
-    a, _ = offline_train.train_chunk(td3bc.update, c, td3bc.init(c, jax.random.PRNGKey(5), **init), tr, 8)
-    b, _ = offline_train.train_chunk(td3bc.update, c_flat,
-                                     td3bc.init(c_flat, jax.random.PRNGKey(5), **init), tr, 8)
+    start = td3bc.init(c, jax.random.PRNGKey(seed), **init)
+    a, _ = offline_train.train_chunk(td3bc.update, c, start, tr, 8)
+    b, _ = offline_train.train_chunk(td3bc.update, c_other,
+                                     td3bc.init(c_other, jax.random.PRNGKey(seed), **init), tr, 8)
+    return a, b, start
+
+
+def test_flat_params_changes_layout_only(linear_data):
+    """flat_params runs Adam and the Polyak averages over one vector per network: the
+    parameters must come out as the per-layer path gives them (up to float rounding)."""
+    a, b, start = _trained_with_and_without(linear_data, 5, flat_params=True)
     # The optimizer states differ in layout (one vector against a tree); the networks do not.
     for name in ("actor_params", "actor_target_params", "critic_params", "critic_target_params"):
         x, y = getattr(a, name), getattr(b, name)
@@ -192,8 +198,7 @@ def test_flat_params_changes_layout_only(linear_data):
         for u, v in zip(jax.tree_util.tree_leaves(x), jax.tree_util.tree_leaves(y), strict=True):
             np.testing.assert_allclose(np.asarray(u), np.asarray(v), rtol=1e-4, atol=1e-6)
     assert jax.tree_util.tree_leaves(b.critic_opt_state)[1].ndim == 1  # Adam's moments, flat
-    moved = jax.tree_util.tree_leaves(a.actor_params)[0] - jax.tree_util.tree_leaves(
-        td3bc.init(c, jax.random.PRNGKey(5), **init).actor_params)[0]
+    moved = jax.tree_util.tree_leaves(a.actor_params)[0] - jax.tree_util.tree_leaves(start.actor_params)[0]
     assert float(jnp.max(jnp.abs(moved))) > 0  # the comparison is of trained networks
 
 
@@ -222,18 +227,7 @@ def test_matmul_precision_reaches_every_dot_of_a_chunk(linear_data):
 def test_gemm_bias_grad_changes_speed_only(linear_data):
     """bias_grad="gemm" sums the networks' bias gradients as a GEMM: the same trained networks
     as the default's reductions, up to float summation order."""
-    c, c_gemm = _small_td3bc(batch_size=64), _small_td3bc(batch_size=64)
-    c_gemm.bias_grad = "gemm"
-    c, c_gemm = offline_train._freeze(c), offline_train._freeze(c_gemm)
-    nz = normalization.from_data(linear_data.observations, linear_data.actions)
-    tr = offline_data.normalize(linear_data.transitions(), nz)
-    low, high = offline_train.action_range(tr.actions)
-    init = dict(obs_dim=linear_data.obs_dim, act_dim=linear_data.act_dim, normalizer=nz,
-                action_low=low, action_high=high)
-    start = td3bc.init(c, jax.random.PRNGKey(6), **init)
-    a, _ = offline_train.train_chunk(td3bc.update, c, start, tr, 8)
-    b, _ = offline_train.train_chunk(td3bc.update, c_gemm, td3bc.init(c_gemm, jax.random.PRNGKey(6), **init),
-                                     tr, 8)
+    a, b, start = _trained_with_and_without(linear_data, 6, bias_grad="gemm")
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
     moved = jax.tree_util.tree_leaves(a.critic_params)[0] - jax.tree_util.tree_leaves(start.critic_params)[0]
