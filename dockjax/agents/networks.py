@@ -34,16 +34,16 @@ def _add_bias_gemm_grad(y, bias):
 
 
 def _add_bias_fwd(y, bias):
-    return y + bias, y.shape
+    return y + bias, None
 
 
-def _add_bias_bwd(shape, g):
+def _add_bias_bwd(_, g):
     # The bias gradient is g summed over every row. XLA emits that sum as a column reduction,
     # which on an H100 ran at a fifth of HBM speed with 512 outputs (BENCHMARKS.md, the TD3BC
     # profile). Here it is a small GEMM, ones (8, rows) @ g (rows, features), row 0 kept: a
     # GEMM spreads the rows over the whole card. The barrier keeps XLA from folding the ones
     # back into a reduction; HIGHEST keeps the sum in float32, as the reduction's is.
-    g2 = g.reshape(-1, shape[-1])
+    g2 = g.reshape(-1, g.shape[-1])
     ones = jax.lax.optimization_barrier(jnp.ones((8, g2.shape[0]), g.dtype))
     db = jnp.dot(ones, g2, precision=jax.lax.Precision.HIGHEST)[0]
     return g, db
