@@ -21,6 +21,7 @@ import jax
 import trace_summary as ts  # beside this file
 
 from dockjax import normalization
+from dockjax.agents import offline_train as ot
 from dockjax.agents import ppo
 from dockjax.sim import DockingEnv
 
@@ -65,7 +66,7 @@ def main():
     with jax.profiler.trace(args.trace_dir, create_perfetto_trace=True):
         state = jax.block_until_ready(run(state))
 
-    frozen = ppo.ot._freeze(cfg)
+    frozen = ot._freeze(cfg)
     n, cap = ppo._chunk_length(args.rounds, None)
     hlo = ppo._train_chunk.lower(frozen, env, norm, state, cap, None, None,
                                  jax.numpy.int32(n)).compile().as_text()
