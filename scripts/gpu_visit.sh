@@ -228,14 +228,15 @@ offflags)
   # profile found the GPU busy 100 % of the time, mostly in Triton GEMM fusions and slow bias
   # sums). The same process is run per flag set, default first and last; an unknown flag just
   # fails its row.
-  # Rows "set=..." change a config field instead (bias_grad=gemm: the bias sums as GEMMs).
-  i=0
-  for f in "" "set=bias_grad=gemm" "--xla_gpu_enable_triton_gemm=false" \
-      "--xla_gpu_experimental_enable_fusion_block_level_rewriter=false" "set=bias_grad=gemm" ""; do
-    i=$((i+1)); x="$f"; s=""; case "$f" in set=*) x=""; s="--set ${f#set=}" ;; esac
+  # A row is "FIELD=VALUE|XLA_FLAGS" (either part may be empty): bias_grad=gemm takes the bias
+  # sums as GEMMs; --xla_gpu_enable_triton_gemm=false sends the GEMMs to cuBLAS.
+  i=0; NOTRITON="--xla_gpu_enable_triton_gemm=false"
+  for row in "|" "bias_grad=gemm|" "|$NOTRITON" "bias_grad=gemm|$NOTRITON" \
+      "|--xla_gpu_experimental_enable_fusion_block_level_rewriter=false" "|"; do
+    i=$((i+1)); s=${row%%|*}; x=${row#*|}; [ -n "$s" ] && s="--set $s"
     XLA_FLAGS="$x" timeout 90 python bench/profile_offline.py --algo td3bc --updates 2000 $s \
       --top 8 --trace-dir /tmp/offflags_$i --json $OUT/offflags_$i.json > $OUT/offflags_$i.log 2>&1
-    echo "[${f:-default}] rc $? at $(el) s"; grep -A2 "wall per" $OUT/offflags_$i.log | tail -1
+    echo "[$row] rc $? at $(el) s"; grep -A2 "wall per" $OUT/offflags_$i.log | tail -1
   done
   ;;
 full)
