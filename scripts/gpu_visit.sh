@@ -28,6 +28,7 @@
 #                                        #   and a TD3BC update's (bench/profile_offline.py)
 #   bash scripts/gpu_visit.sh offflags   # ~3.5 min: TD3BC's profile with bias_grad=gemm and under XLA
 #                                        #   flags (cuBLAS GEMMs, no block-level fusions), default first and last
+#   bash scripts/gpu_visit.sh unroll     # ~4 min: PPO's real case with and without XLA's full while-loop unrolling
 #   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
 #                                        #   process, run over as many calls as it takes (see there)
 # Sizes can be shrunk for a CPU smoke run, e.g.
@@ -223,6 +224,17 @@ profile)
     --json $OUT/prof_td3bc.json > $OUT/prof_td3bc.log 2>&1
   echo "profile_offline rc $? at $(el) s"; grep -A2 "wall per" $OUT/prof_td3bc.log | tail -1
   ;;
+unroll)
+  # PPO's real case (Table 3's split, from the TD3BC actor, KL stop on) with XLA unrolling every
+  # while loop whose trip count it knows and whose body is small (MJX's line-search scan, the
+  # substep loop), against the default, default first.
+  for f in "" "--xla_gpu_enable_while_loop_unrolling=WHILE_LOOP_UNROLLING_FULL_UNROLL"; do
+    tag=${f:+unroll}; tag=${tag:-default}
+    XLA_FLAGS="$f" timeout 150 python bench/ppo.py --rounds 10 --reps 1 --num-envs 1000 --kl \
+      --init policies/td3bc_a025_h100_5000ep.npz --json $OUT/ppo_$tag.json > $OUT/ppo_$tag.log 2>&1
+    echo "ppo $tag rc $? at $(el) s"; show $OUT/ppo_$tag.log 6
+  done
+  ;;
 offflags)
   # TD3BC's GPU time per update under XLA flags that change how its kernels are emitted (the
   # profile found the GPU busy 100 % of the time, mostly in Triton GEMM fusions and slow bias
@@ -260,5 +272,5 @@ full)
     run/*.csv run/figures run/policies/*.json run/policies/*.npz 2>/dev/null))
   grep -v "^\s*$" $W/train.log | tail -${TAIL:-30}
   ;;
-*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full|warp|offflags|profile"; exit 2 ;;
+*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full|warp|offflags|profile|unroll"; exit 2 ;;
 esac
