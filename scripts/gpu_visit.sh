@@ -243,8 +243,10 @@ offflags)
   # A row is "FIELD=VALUE|XLA_FLAGS" (either part may be empty): bias_grad=gemm takes the bias
   # sums as GEMMs; --xla_gpu_enable_triton_gemm=false sends the GEMMs to cuBLAS.
   i=0; NOTRITON="--xla_gpu_enable_triton_gemm=false"
-  for row in "|" "bias_grad=gemm|" "|$NOTRITON" "bias_grad=gemm|$NOTRITON" \
-      "|--xla_gpu_experimental_enable_fusion_block_level_rewriter=false" "|"; do
+  ROWS=("|" "bias_grad=gemm|" "|$NOTRITON" "bias_grad=gemm|$NOTRITON"
+        "|--xla_gpu_experimental_enable_fusion_block_level_rewriter=false" "|")
+  [ -n "$SHORT" ] && ROWS=("|" "bias_grad=gemm|" "bias_grad=gemm|$NOTRITON" "|")  # ~2.5 min
+  for row in "${ROWS[@]}"; do
     i=$((i+1)); s=${row%%|*}; x=${row#*|}; [ -n "$s" ] && s="--set $s"
     XLA_FLAGS="$x" timeout 90 python bench/profile_offline.py --algo td3bc --updates 2000 $s \
       --top 8 --trace-dir /tmp/offflags_$i --json $OUT/offflags_$i.json > $OUT/offflags_$i.log 2>&1
