@@ -246,6 +246,7 @@ offflags)
   ROWS=("|" "bias_grad=gemm|" "|$NOTRITON" "bias_grad=gemm|$NOTRITON"
         "|--xla_gpu_experimental_enable_fusion_block_level_rewriter=false" "|")
   [ -n "$SHORT" ] && ROWS=("|" "bias_grad=gemm|" "bias_grad=gemm|$NOTRITON" "|")  # ~2.5 min
+  [ "$SHORT" = 2 ] && ROWS=("|" "bias_grad=gemm|")  # ~1.2 min
   for row in "${ROWS[@]}"; do
     i=$((i+1)); s=${row%%|*}; x=${row#*|}; [ -n "$s" ] && s="--set $s"
     XLA_FLAGS="$x" timeout 90 python bench/profile_offline.py --algo td3bc --updates 2000 $s \
