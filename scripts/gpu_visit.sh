@@ -27,7 +27,8 @@
 #   bash scripts/gpu_visit.sh profile    # ~2 min: a PPO round's GPU time by region (bench/profile_ppo.py),
 #                                        #   and a TD3BC update's (bench/profile_offline.py)
 #   bash scripts/gpu_visit.sh offflags   # ~3.5 min: TD3BC's profile with bias_grad=gemm and under XLA
-#                                        #   flags (cuBLAS GEMMs, no block-level fusions), default first and last
+#                                        #   flags (cuBLAS GEMMs, no block-level fusions), default first and last;
+#                                        #   SHORT=1: four rows (~2.5 min), SHORT=2: default and gemm (~1.2 min)
 #   bash scripts/gpu_visit.sh unroll     # ~4 min: PPO's real case with and without XLA's full while-loop unrolling
 #   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
 #                                        #   process, run over as many calls as it takes (see there)
