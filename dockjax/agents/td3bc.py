@@ -68,14 +68,19 @@ class TrainState:
     rng: jax.Array
 
 
+def _bias_grad(config) -> str:
+    # A config written before the field existed (a saved run's) keeps XLA's reduction.
+    return config.get("bias_grad", "reduce")
+
+
 def _actor(config, act_dim) -> Actor:
     return Actor(action_dim=act_dim, hidden_sizes=tuple(config.hidden_sizes),
-                 bias_grad=config.get("bias_grad", "reduce"))
+                 bias_grad=_bias_grad(config))
 
 
 def _critic(config) -> EnsembleCritic:
     return EnsembleCritic(hidden_sizes=tuple(config.hidden_sizes), num_critics=2,
-                          bias_grad=config.get("bias_grad", "reduce"))
+                          bias_grad=_bias_grad(config))
 
 
 def _polyak(target, online, tau, flat=False):
@@ -197,7 +202,7 @@ def actor_update(config, state: TrainState, batch: Transitions):
     def actor_loss_fn(params):
         pi = actor.apply({"params": params}, batch.observations)
         q1 = first_critic(config.hidden_sizes, state.critic_params, batch.observations, pi,
-                          config.get("bias_grad", "reduce"))
+                          _bias_grad(config))
         lmbda = jax.lax.stop_gradient(config.alpha / (jnp.mean(jnp.abs(q1)) + 1e-8))
         bc = jnp.mean(jnp.square(pi - batch.actions))
         return -lmbda * jnp.mean(q1) + bc, (bc, lmbda)
@@ -258,7 +263,7 @@ def update_block(config, state: TrainState, draw):
     for i, batch in enumerate(batches):
         state, m = critic_step(config, state, batch, targets[i])
         critic_metrics.append(m)
-    state, actor_metrics = actor_update(config, state, batch)
+    state, actor_metrics = actor_update(config, state, batches[-1])
     mean = jax.tree_util.tree_map(lambda *xs: sum(xs) / len(xs), *critic_metrics)
     return state, {**mean, **actor_metrics}
 
