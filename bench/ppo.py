@@ -30,11 +30,12 @@ import time
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 
 from dockjax import normalization, rollout
 from dockjax.agents import offline_train as ot
 from dockjax.agents import ppo
-from dockjax.sim import DockingEnv
+from dockjax.sim import DockingEnv, parse_overrides
 
 
 def _timed(fn, carry, reps: int) -> float:
@@ -106,11 +107,16 @@ def main() -> None:
     ap.add_argument("--phases", action="store_true", help="also time rollout and updates apart")
     ap.add_argument("--group", type=int, default=1,
                     help="also time this many runs side by side (ppo.train_group's program)")
+    ap.add_argument("--env", default="",
+                    help="env config overrides, e.g. solver_ls_iterations=3 (physics levers)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
+    overrides = parse_overrides(args.env)  # a bad name or value fails before any compile
     card = jax.devices()[0].device_kind
     print(f"device: {jax.default_backend()} {card}")
-    env = DockingEnv()
+    env = DockingEnv(ml_collections.ConfigDict(overrides) if overrides else None)
+    if overrides:
+        print(f"env overrides: {overrides}")
     norm = normalization.identity(env.observation_size, env.action_size)
     if args.init:  # fail before any compile on a bad file
         ppo.load_init_policy(args.init, env)
@@ -140,7 +146,8 @@ def main() -> None:
         phases = time_phases(cfg, env, norm, state, args.rounds, args.reps) if args.phases else {}
         if args.group > 1:
             phases.update(time_group(cfg, env, norm, state, args.group, args.rounds, args.reps))
-        rows.append({**phases, "init": args.init, "kl_stop": bool(args.kl), "num_envs": n,
+        rows.append({**phases, "env_overrides": overrides, "init": args.init,
+                     "kl_stop": bool(args.kl), "num_envs": n,
                      "rollout_steps": cfg.rollout_steps,
                      "steps_per_round": cfg.steps_per_round,
                      "env_steps_per_s": cfg.steps_per_round / per_round, "round_s": per_round,
@@ -149,7 +156,8 @@ def main() -> None:
         print(rows[-1], flush=True)
     start = f"actor from {args.init}" if args.init else "a fresh actor"
     epochs = "Table 3's KL early stop" if args.kl else "all 16 epochs every round"
-    print(f"\ncard: {card}; {args.rounds} rounds per scan, {epochs}, {start}\n")
+    env_note = f", env {args.env}" if overrides else ""
+    print(f"\ncard: {card}; {args.rounds} rounds per scan, {epochs}, {start}{env_note}\n")
     print("| envs x steps | env-steps/s (rollout + updates) | s per round | 34 M steps | first chunk |")
     print("|---|---:|---:|---:|---:|")
     for r in rows:

@@ -29,7 +29,8 @@
 #   bash scripts/gpu_visit.sh offflags   # ~3.5 min: TD3BC's profile with bias_grad=gemm and under XLA
 #                                        #   flags (cuBLAS GEMMs, no block-level fusions), default first and last;
 #                                        #   SHORT=1: four rows (~2.5 min), SHORT=2: default and gemm (~1.2 min)
-#   bash scripts/gpu_visit.sh unroll     # ~4 min: PPO's real case with and without XLA's full while-loop unrolling
+#   bash scripts/gpu_visit.sh unroll     # ~4 min: PPO's real case by default, with 3 line-search trips,
+#                                        #   and with XLA's full while-loop unrolling
 #   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
 #                                        #   process, run over as many calls as it takes (see there)
 # Sizes can be shrunk for a CPU smoke run, e.g.
@@ -226,14 +227,18 @@ profile)
   echo "profile_offline rc $? at $(el) s"; grep -A2 "wall per" $OUT/prof_td3bc.log | tail -1
   ;;
 unroll)
-  # PPO's real case (Table 3's split, from the TD3BC actor, KL stop on) with XLA unrolling every
-  # while loop whose trip count it knows and whose body is small (MJX's line-search scan, the
-  # substep loop), against the default, default first.
-  for f in "" "--xla_gpu_enable_while_loop_unrolling=WHILE_LOOP_UNROLLING_FULL_UNROLL"; do
-    tag=${f:+unroll}; tag=${tag:-default}
-    XLA_FLAGS="$f" timeout 150 python bench/ppo.py --rounds 10 --reps 1 --num-envs 1000 --kl \
-      --init policies/td3bc_a025_h100_5000ep.npz --json $OUT/ppo_$tag.json > $OUT/ppo_$tag.log 2>&1
-    echo "ppo $tag rc $? at $(el) s"; show $OUT/ppo_$tag.log 6
+  # PPO's real case (Table 3's split, from the TD3BC actor, KL stop on) under two levers on the
+  # solver's loops, default first: the line search cut from 6 to 3 trips (SPEC's [D] value; the
+  # physics tests pass with it on the CPU), and XLA unrolling every while loop whose trip count it
+  # knows (MJX's line-search scan, the substep loop). A row is "ENV_OVERRIDES|XLA_FLAGS".
+  ROWS=("|" "solver_ls_iterations=3|" "|--xla_gpu_enable_while_loop_unrolling=WHILE_LOOP_UNROLLING_FULL_UNROLL")
+  i=0
+  for row in "${ROWS[@]}"; do
+    i=$((i+1)); e=${row%%|*}; x=${row#*|}
+    XLA_FLAGS="$x" timeout 150 python bench/ppo.py --rounds 10 --reps 1 --num-envs 1000 --kl \
+      --init policies/td3bc_a025_h100_5000ep.npz ${e:+--env $e} --json $OUT/ppo_lever_$i.json \
+      > $OUT/ppo_lever_$i.log 2>&1
+    echo "ppo [$row] rc $? at $(el) s"; show $OUT/ppo_lever_$i.log 3
   done
   ;;
 offflags)
