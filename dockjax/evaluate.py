@@ -18,11 +18,12 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 from flax import struct
 
 from dockjax import expert, rollout, sharding
-from dockjax.sim import FAILURE_NAMES, DockingEnv
+from dockjax.sim import FAILURE_NAMES, DockingEnv, parse_overrides
 
 # Failure causes as reported (the env's codes, plus the time limit).
 CAUSES = ("tilt", "crash", "collision", "jam", "nonfinite", "timeout")
@@ -260,8 +261,14 @@ def _parse(argv):
     ap.add_argument("--sample", action="store_true",
                     help="a PPO policy file's actions drawn with its log_std (as in training), "
                          "not its mean")
+    ap.add_argument("--env", default="",
+                    help="env config overrides, e.g. solver_ls_iterations=3 (a physics variant)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     args = ap.parse_args(argv)
+    try:
+        args.env_overrides = parse_overrides(args.env)
+    except ValueError as e:
+        ap.error(f"--env: {e}")
     if args.episodes < 1:
         ap.error(f"--episodes={args.episodes}: must be >= 1")
     if args.steps is not None and args.steps < 1:
@@ -277,7 +284,8 @@ def _parse(argv):
 
 def main(argv=None) -> int:
     args = _parse(sys.argv[1:] if argv is None else argv)
-    env = DockingEnv()
+    over = args.env_overrides
+    env = DockingEnv(ml_collections.ConfigDict(over) if over else None)
     if args.policy == "expert":
         spec, label = expert_spec(env), "expert"
     else:
@@ -301,6 +309,7 @@ def main(argv=None) -> int:
     result["noise"] = bool(args.noise)
     result["seed"] = args.seed
     result["sampled"] = bool(args.sample)
+    result["env_overrides"] = over
     result["seconds"] = round(time.time() - t0, 2)
     if args.json:
         print(json.dumps(result))

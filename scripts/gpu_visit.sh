@@ -30,7 +30,8 @@
 #                                        #   flags (cuBLAS GEMMs, no block-level fusions), default first and last;
 #                                        #   SHORT=1: four rows (~2.5 min), SHORT=2: default and gemm (~1.2 min)
 #   bash scripts/gpu_visit.sh unroll     # ~4 min: PPO's real case by default, with 3 line-search trips,
-#                                        #   and with XLA's full while-loop unrolling
+#                                        #   and with XLA's full while-loop unrolling; then the expert's
+#                                        #   and the fine-tune's success with 3 trips (~7 min; NOEVAL=1: ~4)
 #   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
 #                                        #   process, run over as many calls as it takes (see there)
 # Sizes can be shrunk for a CPU smoke run, e.g.
@@ -239,6 +240,17 @@ unroll)
       --init policies/td3bc_a025_h100_5000ep.npz ${e:+--env $e} --json $OUT/ppo_lever_$i.json \
       > $OUT/ppo_lever_$i.log 2>&1
     echo "ppo [$row] rc $? at $(el) s"; show $OUT/ppo_lever_$i.log 3
+  done
+  # Does the cut line search keep the docking? The expert and the shipped fine-tune, 1000 noisy
+  # episodes each, on the same episodes with 6 and with 3 trips.
+  [ -n "$NOEVAL" ] && exit 0
+  for pol in expert policies/td3bc_a025_ppo_h100_842r.npz; do
+    for e in "" "solver_ls_iterations=3"; do
+      a="--policy=expert"; [ "$pol" != expert ] && a="--checkpoint=$pol"
+      timeout 100 python -m dockjax.evaluate $a --episodes ${EVAL:-1000} --noise --seed 1000 \
+        ${e:+--env $e} --json > $OUT/ev_$(basename $pol .npz)_${e:+ls3}.json 2>/dev/null
+      echo "eval $pol [${e:-default}] rc $? at $(el) s: $(tail -c 400 $OUT/ev_$(basename $pol .npz)_${e:+ls3}.json)"
+    done
   done
   ;;
 offflags)

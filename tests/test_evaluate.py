@@ -104,6 +104,14 @@ def test_cli_rejects_bad_flags(capsys):
     assert "--episodes=0" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         evaluate.main(["--policy=actor"])
+    capsys.readouterr()
+    # An env override is checked by name and type before any env is built.
+    with pytest.raises(SystemExit):
+        evaluate.main(["--env=solver_ls_iteratons=3"])
+    assert "solver_ls_iteratons" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        evaluate.main(["--env=solver_ls_iterations=three"])
+    assert "must be of type int" in capsys.readouterr().err
 
 
 def test_summary_json_keys():

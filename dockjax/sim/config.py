@@ -228,7 +228,7 @@ def parse_overrides(spec: str) -> dict:
             try:
                 out[key] = kind(value)
             except ValueError:
-                raise ValueError(f"env override {key}={value!r}: must be a {kind.__name__}") from None
+                raise ValueError(f"env override {key}={value!r}: must be of type {kind.__name__}") from None
         else:
             raise ValueError(f"env override {key!r}: a {kind.__name__} field cannot be set here")
     return out
