@@ -247,9 +247,11 @@ unroll)
   for pol in expert policies/td3bc_a025_ppo_h100_842r.npz; do
     for e in "" "solver_ls_iterations=3"; do
       a="--policy=expert"; [ "$pol" != expert ] && a="--checkpoint=$pol"
+      j=$OUT/ev_$(basename $pol .npz)_${e:-ls6}.json
       timeout 100 python -m dockjax.evaluate $a --episodes ${EVAL:-1000} --noise --seed 1000 \
-        ${e:+--env $e} --json > $OUT/ev_$(basename $pol .npz)_${e:+ls3}.json 2>/dev/null
-      echo "eval $pol [${e:-default}] rc $? at $(el) s: $(tail -c 400 $OUT/ev_$(basename $pol .npz)_${e:+ls3}.json)"
+        ${e:+--env $e} --json > $j 2>/dev/null
+      echo "eval $pol [${e:-default}] rc $? at $(el) s: $(python3 -c "import json; r = json.load(open('$j'))
+print({k: r[k] for k in ('success_rate', 'ci_low', 'ci_high', 'mean_steps', 'failures', 'seconds')})" 2>&1 | tail -1)"
     done
   done
   ;;
