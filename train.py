@@ -32,7 +32,10 @@ def main(argv) -> None:
     config = _CONFIG.value
     from dockjax import pipeline
 
-    pipeline.validate(config)  # bad fields fail here, before anything compiles
+    try:
+        pipeline.validate(config)  # bad fields fail here, before anything compiles
+    except ValueError as e:  # a bad value is the user's to fix: the message, not a traceback
+        raise app.UsageError(str(e)) from None
     import jax
 
     workdir = _WORKDIR.value or os.path.join(

@@ -44,7 +44,8 @@ def validate(c: ml_collections.ConfigDict) -> None:
         if not (isinstance(v, int | float) and v > 0):
             raise ValueError(f"expert.{name} = {v!r}: must be a number > 0")
     if not c.slow_speed <= c.approach_speed:
-        raise ValueError("expert.slow_speed must be <= expert.approach_speed")
+        raise ValueError(f"expert.slow_speed = {c.slow_speed!r}: must be <= expert.approach_speed "
+                         f"= {c.approach_speed!r}")
     for name in ("slow_margin", "force_target"):
         if not (isinstance(c[name], int | float) and c[name] >= 0):
             raise ValueError(f"expert.{name} = {c[name]!r}: must be a number >= 0")

@@ -44,14 +44,26 @@ def parse_stages(spec: str) -> list[str]:
     return names
 
 
+def _within(path: str, check, node, own: str = "config.") -> None:
+    """Run a sub-config's own check, naming its fields by their path from the top, so that the
+    message reads as the flag to fix (`config.env.ctrl_dt`, not `config.ctrl_dt`)."""
+    try:
+        check(node)
+    except ValueError as e:
+        msg = str(e)
+        if msg.startswith(own):  # the check's own name for its fields
+            raise ValueError(f"{path}.{msg[len(own):]}") from None
+        raise ValueError(f"{path}: {msg}") from None
+
+
 def validate(config: ml_collections.ConfigDict) -> None:
     """Check the pipeline's own fields before anything compiles (the env checks its own)."""
     from dockjax import expert
     from dockjax.sim import config as env_config
 
     parse_stages(config.stages)
-    env_config.validate(config.env)
-    expert.validate(config.expert.policy)
+    _within("config.env", env_config.validate, config.env)
+    _within("config.expert.policy", expert.validate, config.expert.policy, own="expert.")
     for path, v in (("expert.episodes", config.expert.episodes), ("expert.chunk", config.expert.chunk),
                     ("offline.updates", config.offline.updates),
                     ("offline.chunk_updates", config.offline.chunk_updates),
@@ -62,7 +74,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
             raise ValueError(f"config.{path} = {v!r}: must be an integer >= 1")
     from dockjax.agents import ppo
 
-    ppo.validate(config.finetune.ppo)
+    _within("config.finetune.ppo", ppo.validate, config.finetune.ppo)
     if config.finetune.init_from not in OFFLINE_ALGOS:
         raise ValueError(f"config.finetune.init_from = {config.finetune.init_from!r}: one of {OFFLINE_ALGOS}")
     w = config.finetune.warmup_ablation_rounds
@@ -75,7 +87,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
     bad = [r for r in b.runs if r not in BASELINES]
     if bad:
         raise ValueError(f"config.baselines.runs = {tuple(b.runs)!r}: each must be one of {BASELINES}")
-    ppo.validate(b.ppo)
+    _within("config.baselines.ppo", ppo.validate, b.ppo)
     if b.ppo.rounds != config.finetune.ppo.rounds:
         raise ValueError(f"config.baselines.ppo.rounds = {b.ppo.rounds}: must equal "
                          f"config.finetune.ppo.rounds ({config.finetune.ppo.rounds}), the same budget")

@@ -2,6 +2,7 @@
 
 import json
 import os
+import subprocess
 import sys
 
 import jax
@@ -323,7 +324,10 @@ def test_finetune_warmup_ablation(tmp_path, monkeypatch, group_runs):
     ("stages", "expert,train", "config.stages"),
     ("expert.episodes", 0, "config.expert.episodes"),
     ("offline.algos", ("td3bc", "sac"), "config.offline.algos"),
-    ("env.ctrl_dt", -1.0, "config.ctrl_dt"),
+    ("env.ctrl_dt", -1.0, "config.env.ctrl_dt = -1.0"),
+    ("env.solver_ls_iterations", 0, "config.env.solver_ls_iterations = 0: must be an integer >= 1"),
+    ("expert.policy.approach_speed", 0.0, "config.expert.policy.approach_speed = 0.0"),
+    ("finetune.ppo.num_minibatches", 7, "config.finetune.ppo: steps_per_round"),
     ("baselines.runs", ("ppo_scratch", "sac"), "config.baselines.runs"),
     ("baselines.predock_fraction", 1.5, "config.baselines.predock_fraction"),
     ("offline.td3bc.matmul_precision", "tf32", "config.offline.td3bc.matmul_precision"),
@@ -367,3 +371,18 @@ def test_expert_stage_killed_between_chunks_resumes_to_the_same_dataset(tmp_path
     other.expert.episodes = 4
     with pytest.raises(ValueError, match="episodes"):
         pipeline.stage_expert(other, env, str(tmp_path / "whole"), log=lambda m: None)
+
+
+def test_train_py_rejects_a_bad_value_before_any_work(tmp_path):
+    """`python train.py` with a value out of range exits with the field's path and its range,
+    without a traceback and without creating the workdir."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    workdir = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, os.path.join(root, "train.py"), f"--workdir={workdir}",
+         "--config.env.solver_ls_iterations=0"],
+        capture_output=True, text=True, cwd=root, timeout=300)
+    assert proc.returncode != 0
+    assert "config.env.solver_ls_iterations = 0: must be an integer >= 1" in proc.stderr + proc.stdout
+    assert "Traceback" not in proc.stderr
+    assert not workdir.exists()
