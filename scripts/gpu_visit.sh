@@ -29,9 +29,9 @@
 #   bash scripts/gpu_visit.sh offflags   # ~3.5 min: TD3BC's profile with bias_grad=gemm and under XLA
 #                                        #   flags (cuBLAS GEMMs, no block-level fusions), default first and last;
 #                                        #   SHORT=1: four rows (~2.5 min), SHORT=2: default and gemm (~1.2 min)
-#   bash scripts/gpu_visit.sh unroll     # ~4 min: PPO's real case by default, with 3 line-search trips,
-#                                        #   and with XLA's full while-loop unrolling; then the expert's
-#                                        #   and the fine-tune's success with 3 trips (~7 min; NOEVAL=1: ~4)
+#   bash scripts/gpu_visit.sh unroll     # ~3.5 min: PPO's real case by default and with 3 line-search trips,
+#                                        #   then the expert's and the fine-tune's success with 6 and 3
+#                                        #   (NOEVAL=1: the PPO rows only, ~1.5 min)
 #   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
 #                                        #   process, run over as many calls as it takes (see there)
 # Sizes can be shrunk for a CPU smoke run, e.g.
@@ -228,11 +228,12 @@ profile)
   echo "profile_offline rc $? at $(el) s"; grep -A2 "wall per" $OUT/prof_td3bc.log | tail -1
   ;;
 unroll)
-  # PPO's real case (Table 3's split, from the TD3BC actor, KL stop on) under two levers on the
-  # solver's loops, default first: the line search cut from 6 to 3 trips (SPEC's [D] value; the
-  # physics tests pass with it on the CPU), and XLA unrolling every while loop whose trip count it
-  # knows (MJX's line-search scan, the substep loop). A row is "ENV_OVERRIDES|XLA_FLAGS".
-  ROWS=("|" "solver_ls_iterations=3|" "|--xla_gpu_enable_while_loop_unrolling=WHILE_LOOP_UNROLLING_FULL_UNROLL")
+  # PPO's real case (Table 3's split, from the TD3BC actor, KL stop on) with the line search cut
+  # from 6 to 3 trips (SPEC's [D] value; the physics tests pass with it), default first. A row is
+  # "ENV_OVERRIDES|XLA_FLAGS". XLA's full while-loop unrolling
+  # (--xla_gpu_enable_while_loop_unrolling=WHILE_LOOP_UNROLLING_FULL_UNROLL) was a third row: on
+  # the H100 its compile ran past the row's 150 s, so it is dropped.
+  ROWS=("|" "solver_ls_iterations=3|")
   i=0
   for row in "${ROWS[@]}"; do
     i=$((i+1)); e=${row%%|*}; x=${row#*|}
@@ -247,7 +248,7 @@ unroll)
   for pol in expert policies/td3bc_a025_ppo_h100_842r.npz; do
     for e in "" "solver_ls_iterations=3"; do
       a="--policy=expert"; [ "$pol" != expert ] && a="--checkpoint=$pol"
-      j=$OUT/ev_$(basename $pol .npz)_${e:-ls6}.json
+      j=$OUT/ev_$(basename $pol .npz)_ls${e##*=}.json; [ -z "$e" ] && j=$OUT/ev_$(basename $pol .npz)_ls6.json
       timeout 100 python -m dockjax.evaluate $a --episodes ${EVAL:-1000} --noise --seed 1000 \
         ${e:+--env $e} --json > $j 2>/dev/null
       echo "eval $pol [${e:-default}] rc $? at $(el) s: $(python3 -c "import json; r = json.load(open('$j'))
