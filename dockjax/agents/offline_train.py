@@ -47,7 +47,10 @@ def _freeze(config) -> ml_collections.FrozenConfigDict:
 
 
 # Values of a learner config's `matmul_precision` (jax.default_matmul_precision's names).
-MATMUL_PRECISIONS = (None, "bfloat16", "tensorfloat32", "float32")
+# "bfloat16" is JAX's name for Precision.DEFAULT, which a GPU already runs as TF32; the
+# dot-algorithm preset "BF16_BF16_F32" is what asks for bfloat16 operands (float32 storage
+# and accumulation), at twice TF32's tensor-core rate.
+MATMUL_PRECISIONS = (None, "bfloat16", "tensorfloat32", "float32", "BF16_BF16_F32")
 
 
 def check_matmul_precision(config, where: str = "config") -> None:

@@ -210,15 +210,17 @@ def test_matmul_precision_reaches_every_dot_of_a_chunk(linear_data):
     state = td3bc.init(offline_train._freeze(c), jax.random.PRNGKey(6), linear_data.obs_dim,
                        linear_data.act_dim, nz, low, high)
 
-    def dots(config):
+    def dots(config, mark="precision=(Precision.HIGH, Precision.HIGH)"):
         text = str(jax.make_jaxpr(lambda s: offline_train._chunk(
             td3bc.update, offline_train._freeze(config), s, tr, 4))(state))
-        return text.count("dot_general["), text.count("precision=(Precision.HIGH, Precision.HIGH)")
+        return text.count("dot_general["), text.count(mark)
 
     n, marked = dots(c)
     assert n > 0 and marked == 0  # JAX's default: no precision on the dots
     c.matmul_precision = "tensorfloat32"
     assert dots(c) == (n, n)  # every matmul of the chunk, forward and backward
+    c.matmul_precision = "BF16_BF16_F32"  # bfloat16 operands: a dot algorithm, not a Precision
+    assert dots(c, "BF16_BF16_F32") == (n, n)
     c.matmul_precision = "tf32"
     with pytest.raises(ValueError, match="matmul_precision"):
         offline_train.train_chunk(td3bc.update, c, state, tr, 4)
