@@ -109,9 +109,12 @@ def main() -> None:
                     help="also time this many runs side by side (ppo.train_group's program)")
     ap.add_argument("--env", default="",
                     help="env config overrides, e.g. solver_ls_iterations=3 (physics levers)")
+    ap.add_argument("--set", default="",
+                    help="PPO config overrides, e.g. kl_stop_by=mask,matmul_precision=BF16_BF16_F32")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     overrides = parse_overrides(args.env)  # a bad name or value fails before any compile
+    ppo_overrides = parse_overrides(args.set, ppo.default_config(), "ppo")
     card = jax.devices()[0].device_kind
     print(f"device: {jax.default_backend()} {card}")
     env = DockingEnv(ml_collections.ConfigDict(overrides) if overrides else None)
@@ -123,6 +126,7 @@ def main() -> None:
     rows = []
     for n in (int(x) for x in args.num_envs.split(",")):
         cfg = ppo.default_config()
+        cfg.update(ppo_overrides)
         total = args.steps_per_round or cfg.steps_per_round
         if total % n:
             raise SystemExit(f"--num-envs {n} does not divide --steps-per-round {total}")
@@ -146,7 +150,8 @@ def main() -> None:
         phases = time_phases(cfg, env, norm, state, args.rounds, args.reps) if args.phases else {}
         if args.group > 1:
             phases.update(time_group(cfg, env, norm, state, args.group, args.rounds, args.reps))
-        rows.append({**phases, "env_overrides": overrides, "init": args.init,
+        rows.append({**phases, "env_overrides": overrides, "ppo_overrides": ppo_overrides,
+                     "init": args.init,
                      "kl_stop": bool(args.kl), "num_envs": n,
                      "rollout_steps": cfg.rollout_steps,
                      "steps_per_round": cfg.steps_per_round,
@@ -156,7 +161,7 @@ def main() -> None:
         print(rows[-1], flush=True)
     start = f"actor from {args.init}" if args.init else "a fresh actor"
     epochs = "Table 3's KL early stop" if args.kl else "all 16 epochs every round"
-    env_note = f", env {args.env}" if overrides else ""
+    env_note = (f", env {args.env}" if overrides else "") + (f", ppo {args.set}" if ppo_overrides else "")
     print(f"\ncard: {card}; {args.rounds} rounds per scan, {epochs}, {start}{env_note}\n")
     print("| envs x steps | env-steps/s (rollout + updates) | s per round | 34 M steps | first chunk |")
     print("|---|---:|---:|---:|---:|")

@@ -59,7 +59,7 @@ def check_matmul_precision(config, where: str = "config") -> None:
         raise ValueError(f"{where}.matmul_precision = {value!r}: one of {MATMUL_PRECISIONS}")
 
 
-def _matmul_precision(config):
+def matmul_precision_scope(config):
     # Read when the chunk is traced: the config is a static jit argument, so each precision
     # compiles its own program.
     value = config.get("matmul_precision")
@@ -67,7 +67,7 @@ def _matmul_precision(config):
 
 
 def _chunk(update_fn, config, state, transitions, num_updates, unroll=1, mesh=None):
-    with _matmul_precision(config):
+    with matmul_precision_scope(config):
         return _chunk_scans(update_fn, config, state, transitions, num_updates, unroll, mesh)
 
 

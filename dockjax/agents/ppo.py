@@ -75,7 +75,19 @@ def default_config() -> ml_collections.ConfigDict:
     c.actor_hidden_sizes = (512, 256)  # used only when starting from scratch
     c.critic_hidden_sizes = (128, 128, 128)
     c.critic_activation = "leaky_relu"
+    # [D] Speed only, the same arithmetic (tested): how a KL-stopped epoch is skipped. "cond"
+    # branches around it (no work); "mask" computes it and keeps the old parameters, which
+    # spares a GPU the host read of each epoch's predicate when, as with Table 3's small
+    # learning rate, the stop seldom fires.
+    c.kl_stop_by = "cond"
+    c.minibatch_unroll = 1  # [D] unroll of the scan over an epoch's minibatches (speed only)
+    # [D] precision of the update's float32 matmuls on a GPU (offline_train.MATMUL_PRECISIONS);
+    # the rollout (the physics) keeps JAX's default. The CPU computes in float32 whatever it says.
+    c.matmul_precision = None
     return c
+
+
+KL_STOP_MODES = ("cond", "mask")
 
 
 def validate(config) -> None:
@@ -91,6 +103,12 @@ def validate(config) -> None:
         )
     if not 0 <= config.critic_warmup_rounds <= config.rounds:
         raise ValueError("critic_warmup_rounds must be in [0, rounds]")
+    if config.get("kl_stop_by", "cond") not in KL_STOP_MODES:
+        raise ValueError(f"config.kl_stop_by = {config.kl_stop_by!r}: one of {KL_STOP_MODES}")
+    unroll = config.get("minibatch_unroll", 1)
+    if not isinstance(unroll, int) or isinstance(unroll, bool) or unroll < 1:
+        raise ValueError(f"config.minibatch_unroll = {unroll!r}: must be an integer >= 1")
+    ot.check_matmul_precision(config)
 
 
 @struct.dataclass
@@ -342,7 +360,7 @@ def update(config, state: TrainState, batch: Batch, key, train_actor, mesh=None)
         mbs = jax.tree.map(lambda x: x[perm].reshape((num_mb, mb_size) + x.shape[1:]), batch)
         if mesh is not None:  # (num_mb, mb_size, ...): each minibatch split over 'data'
             mbs = jax.lax.with_sharding_constraint(mbs, sharding.batch_sharding(mesh, 1))
-        params, m = jax.lax.scan(minibatch, params, mbs)
+        params, m = jax.lax.scan(minibatch, params, mbs, unroll=config.get("minibatch_unroll", 1))
         return params, jax.tree.map(jnp.mean, m)
 
     metric_shape = jax.eval_shape(
@@ -357,9 +375,17 @@ def update(config, state: TrainState, batch: Batch, key, train_actor, mesh=None)
 
     target_kl = config.target_kl
 
+    def masked_epoch(stopped, params, k):
+        new, m = run_epoch(params, k)
+        _, skipped = skip_epoch(params, k)
+        return _tree_where(stopped, (params, skipped), (new, m))
+
     def epoch(carry, k):
         params, stopped = carry
-        params, m = jax.lax.cond(stopped, skip_epoch, run_epoch, params, k)
+        if config.get("kl_stop_by", "cond") == "mask":
+            params, m = masked_epoch(stopped, params, k)
+        else:
+            params, m = jax.lax.cond(stopped, skip_epoch, run_epoch, params, k)
         active = ~stopped
         if target_kl is not None:
             # NaN (a skipped epoch) compares False, so `stopped` never flips back.
@@ -489,7 +515,7 @@ def train_round(config, env, normalizer: Normalizer, state: TrainState, reward_h
     if critic_warmup_rounds is None:
         critic_warmup_rounds = config.critic_warmup_rounds
     train_actor = state.step >= critic_warmup_rounds
-    with jax.named_scope("update"):
+    with jax.named_scope("update"), ot.matmul_precision_scope(config):
         state, m = update(config, state.replace(rng=rng), batch, k_update, train_actor, mesh)
     state = state.replace(step=state.step + 1)
     m.pop("epoch_kl")

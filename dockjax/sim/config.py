@@ -211,24 +211,28 @@ def validate(c: ml_collections.ConfigDict) -> None:
         raise ValueError("config.max_steps must be >= config.success_hold_steps")
 
 
-def parse_overrides(spec: str) -> dict:
+def parse_overrides(spec: str, defaults=None, what: str = "env") -> dict:
     """'substeps=1,barrel_staves=6' -> {'substeps': 1, 'barrel_staves': 6}, each value cast to
-    the type of the default it replaces, so a typo or a bad value fails here, before a compile."""
-    defaults, out = default_config(), {}
+    the type of the default it replaces, so a typo or a bad value fails here, before a compile.
+    `defaults`: the config to check against (the env's by default); a field whose default is
+    None takes a string ("none" for None)."""
+    defaults, out = default_config() if defaults is None else defaults, {}
     for item in filter(None, (kv.strip() for kv in spec.split(","))):
         if "=" not in item:
-            raise ValueError(f"env override {item!r}: expected name=value")
+            raise ValueError(f"{what} override {item!r}: expected name=value")
         key, value = (x.strip() for x in item.split("=", 1))
         if key not in defaults:
-            raise ValueError(f"env override {key!r}: no such field in the env config")
+            raise ValueError(f"{what} override {key!r}: no such field in the {what} config")
         kind = type(defaults[key])
-        if kind is bool:
+        if defaults[key] is None:
+            out[key] = None if value.lower() == "none" else value
+        elif kind is bool:
             out[key] = value.lower() in ("1", "true", "yes")
         elif kind in (int, float, str):
             try:
                 out[key] = kind(value)
             except ValueError:
-                raise ValueError(f"env override {key}={value!r}: must be of type {kind.__name__}") from None
+                raise ValueError(f"{what} override {key}={value!r}: must be of type {kind.__name__}") from None
         else:
-            raise ValueError(f"env override {key!r}: a {kind.__name__} field cannot be set here")
+            raise ValueError(f"{what} override {key!r}: a {kind.__name__} field cannot be set here")
     return out

@@ -183,6 +183,43 @@ def test_kl_early_stop_skips_later_epochs(huge_lr_update):
     assert float(m["epochs_run"]) == first + 1
 
 
+@pytest.mark.parametrize("field,value", [("kl_stop_by", "mask"), ("minibatch_unroll", 2)])
+def test_speed_options_keep_the_update(huge_lr_update, field, value):
+    """Masking a stopped epoch instead of branching around it, and unrolling the minibatch
+    scan, change the program, not its result: the same KL stop (it fires here), parameters,
+    optimiser counts and metrics."""
+    config, state, batch, fn = huge_lr_update
+    ref_state, ref_m = fn(state, batch, True)
+    assert not np.all(np.asarray(ref_m["epoch_active"]))  # the stop fired, so masking matters
+    other = _config(actor_lr=1.0, critic_lr=1e-3, **{field: value})
+    new, m = jax.jit(lambda s, b: ppo.update(other, s, b, jax.random.PRNGKey(1), True))(state, batch)
+    np.testing.assert_array_equal(np.asarray(m["epoch_active"]), np.asarray(ref_m["epoch_active"]))
+    for a, b in zip(_leaves((new.actor_params, new.log_std, new.critic_params, new.actor_opt_state,
+                             new.critic_opt_state)),
+                    _leaves((ref_state.actor_params, ref_state.log_std, ref_state.critic_params,
+                             ref_state.actor_opt_state, ref_state.critic_opt_state)), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(m["epoch_kl"]), np.asarray(ref_m["epoch_kl"]), rtol=1e-5)
+
+
+def test_update_matmul_precision_reaches_its_dots_only():
+    """The update's matmuls take the configured precision; the rollout's keep JAX's default."""
+    state = ppo.init(CFG, ENV, jax.random.PRNGKey(0))
+    config = _config(matmul_precision="BF16_BF16_F32")
+    norm = normalization.identity(ENV.observation_size, ENV.action_size)
+    text = str(jax.make_jaxpr(lambda s: ppo.train_round(config, ENV, norm, s))(state))
+    marked, total = text.count("precision=BF16_BF16_F32"), text.count("dot_general[")
+    assert 0 < marked < total  # the rollout actor's dots are not marked
+    default = str(jax.make_jaxpr(lambda s: ppo.train_round(CFG, ENV, norm, s))(state))
+    assert default.count("dot_general[") == total and "BF16" not in default
+    with pytest.raises(ValueError, match="matmul_precision"):
+        ppo.validate(_config(matmul_precision="bf16"))
+    with pytest.raises(ValueError, match="kl_stop_by"):
+        ppo.validate(_config(kl_stop_by="skip"))
+    with pytest.raises(ValueError, match="minibatch_unroll"):
+        ppo.validate(_config(minibatch_unroll=0))
+
+
 def test_critic_warmup_freezes_actor_and_never_stops(huge_lr_update):
     config, state, batch, fn = huge_lr_update
     new, m = fn(state, batch, False)
