@@ -232,7 +232,8 @@ def parse_overrides(spec: str, defaults=None, what: str = "env") -> dict:
             try:
                 out[key] = kind(value)
             except ValueError:
-                raise ValueError(f"{what} override {key}={value!r}: must be of type {kind.__name__}") from None
+                raise ValueError(
+                    f"{what} override {key}={value!r}: must be of type {kind.__name__}") from None
         else:
             raise ValueError(f"{what} override {key!r}: a {kind.__name__} field cannot be set here")
     return out
