@@ -32,6 +32,9 @@
 #   bash scripts/gpu_visit.sh unroll     # ~3.5 min: PPO's real case by default and with 3 line-search trips,
 #                                        #   then the expert's and the fine-tune's success with 6 and 3
 #                                        #   (NOEVAL=1: the PPO rows only, ~1.5 min)
+#   bash scripts/gpu_visit.sh precision  # ~3 min: PPO's real case with 3 trips, by default and with the update's
+#                                        #   speed options (masked KL stop, unrolled minibatches, bfloat16
+#                                        #   GEMM operands); TD3BC's update by default and with bfloat16 operands
 #   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
 #                                        #   process, run over as many calls as it takes (see there)
 # Sizes can be shrunk for a CPU smoke run, e.g.
@@ -275,6 +278,25 @@ offflags)
     echo "[$row] rc $? at $(el) s"; grep -A2 "wall per" $OUT/offflags_$i.log | tail -1
   done
   ;;
+precision)
+  # Rows of one part compare; a row is "PPO_OVERRIDES". All with 3 line-search trips (the lever
+  # that brought 34 M steps to the bar's edge).
+  ROWS=("" "kl_stop_by=mask,minibatch_unroll=4,matmul_precision=BF16_BF16_F32" ${PPOROWS})
+  i=0
+  for row in "${ROWS[@]}"; do
+    i=$((i+1))
+    timeout 120 python bench/ppo.py --rounds 10 --reps 1 --num-envs 1000 --kl \
+      --init policies/td3bc_a025_h100_5000ep.npz --env solver_ls_iterations=3 ${row:+--set $row} \
+      --json $OUT/ppo_prec_$i.json > $OUT/ppo_prec_$i.log 2>&1
+    echo "ppo [$row] rc $? at $(el) s"; show $OUT/ppo_prec_$i.log 3
+  done
+  for s in "" "matmul_precision=BF16_BF16_F32"; do
+    i=$((i+1))
+    timeout 90 python bench/profile_offline.py --algo td3bc --updates 2000 ${s:+--set $s} \
+      --top 8 --json $OUT/off_prec_$i.json > $OUT/off_prec_$i.log 2>&1
+    echo "td3bc [$s] rc $? at $(el) s"; grep -A2 "wall per" $OUT/off_prec_$i.log | tail -1
+  done
+  ;;
 full)
   # The whole paper-scale pipeline as ONE `python train.py` process, started in the background so
   # that it can outlive this call on a warm machine (a call is capped at 10 min, the pipeline is
@@ -296,5 +318,5 @@ full)
     run/*.csv run/figures run/policies/*.json run/policies/*.npz 2>/dev/null))
   grep -v "^\s*$" $W/train.log | tail -${TAIL:-30}
   ;;
-*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full|warp|offflags|profile|unroll"; exit 2 ;;
+*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full|warp|offflags|profile|unroll|precision"; exit 2 ;;
 esac
