@@ -380,7 +380,10 @@ def test_train_py_rejects_a_bad_value_before_any_work(tmp_path):
     workdir = tmp_path / "run"
     proc = subprocess.run(
         [sys.executable, os.path.join(root, "train.py"), f"--workdir={workdir}",
-         "--config.env.solver_ls_iterations=0"],
+         "--config.env.solver_ls_iterations=0",
+         # A field whose default is None still takes a flag (else flag parsing fails first).
+         "--config.offline.td3bc.matmul_precision=BF16_BF16_F32",
+         "--config.finetune.ppo.matmul_precision=BF16_BF16_F32"],
         capture_output=True, text=True, cwd=root, timeout=300)
     assert proc.returncode != 0
     assert "config.env.solver_ls_iterations = 0: must be an integer >= 1" in proc.stderr + proc.stdout

@@ -35,7 +35,7 @@ def default_config() -> ml_collections.ConfigDict:
     c.hidden_sizes = (512, 256)
     # [D] precision of the learner's float32 matmuls on a GPU (offline_train.MATMUL_PRECISIONS);
     # None: JAX's default. The CPU computes in float32 whatever this says.
-    c.matmul_precision = None
+    c.matmul_precision = ml_collections.config_dict.placeholder(str)  # None until set
     return c
 
 

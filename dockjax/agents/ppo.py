@@ -83,7 +83,7 @@ def default_config() -> ml_collections.ConfigDict:
     c.minibatch_unroll = 1  # [D] unroll of the scan over an epoch's minibatches (speed only)
     # [D] precision of the update's float32 matmuls on a GPU (offline_train.MATMUL_PRECISIONS);
     # the rollout (the physics) keeps JAX's default. The CPU computes in float32 whatever it says.
-    c.matmul_precision = None
+    c.matmul_precision = ml_collections.config_dict.placeholder(str)  # None until set
     return c
 
 

@@ -40,7 +40,7 @@ def default_config() -> ml_collections.ConfigDict:
     c.flat_params = False
     # [D] precision of the learner's float32 matmuls on a GPU (offline_train.MATMUL_PRECISIONS);
     # None: JAX's default. The CPU computes in float32 whatever this says.
-    c.matmul_precision = None
+    c.matmul_precision = ml_collections.config_dict.placeholder(str)  # None until set
     # [D] how the networks' backward passes sum bias gradients (networks.dense): "reduce" is
     # XLA's column reduction, "gemm" a small GEMM. Speed only: the same gradients up to float
     # summation order.
