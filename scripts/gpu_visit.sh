@@ -281,8 +281,18 @@ offflags)
 precision)
   # Rows of one part compare; a row is "PPO_OVERRIDES". All with 3 line-search trips (the lever
   # that brought 34 M steps to the bar's edge).
+  # PREC=td3bc: TD3BC's rows first (then PPO's, as time allows).
   ROWS=("" "kl_stop_by=mask,minibatch_unroll=4,matmul_precision=BF16_BF16_F32" ${PPOROWS})
   i=0
+  td3bc_rows() {
+  for s in "" "matmul_precision=BF16_BF16_F32"; do
+    i=$((i+1))
+    timeout 90 python bench/profile_offline.py --algo td3bc --updates 2000 ${s:+--set $s} \
+      --top 8 --json $OUT/off_prec_$i.json > $OUT/off_prec_$i.log 2>&1
+    echo "td3bc [$s] rc $? at $(el) s"; grep -A2 "wall per" $OUT/off_prec_$i.log | tail -1
+  done
+  }
+  [ "$PREC" = td3bc ] && td3bc_rows
   for row in "${ROWS[@]}"; do
     i=$((i+1))
     timeout 120 python bench/ppo.py --rounds 10 --reps 1 --num-envs 1000 --kl \
@@ -290,12 +300,7 @@ precision)
       --json $OUT/ppo_prec_$i.json > $OUT/ppo_prec_$i.log 2>&1
     echo "ppo [$row] rc $? at $(el) s"; show $OUT/ppo_prec_$i.log 3
   done
-  for s in "" "matmul_precision=BF16_BF16_F32"; do
-    i=$((i+1))
-    timeout 90 python bench/profile_offline.py --algo td3bc --updates 2000 ${s:+--set $s} \
-      --top 8 --json $OUT/off_prec_$i.json > $OUT/off_prec_$i.log 2>&1
-    echo "td3bc [$s] rc $? at $(el) s"; grep -A2 "wall per" $OUT/off_prec_$i.log | tail -1
-  done
+  [ "$PREC" != td3bc ] && td3bc_rows
   ;;
 full)
   # The whole paper-scale pipeline as ONE `python train.py` process, started in the background so
