@@ -712,8 +712,11 @@ def _starting_actor(env, init_policy_file: str | None, normalizer: Normalizer | 
 
 def _checkpoint_config(config) -> ml_collections.ConfigDict:
     # `rounds` only says where to stop: a run may be extended without refusing its checkpoint.
+    # The speed-only fields give the same run either way, so a run may resume with other ones.
     c = ml_collections.ConfigDict(config.to_dict())
-    del c["rounds"]
+    for key in ("rounds", "kl_stop_by", "minibatch_unroll"):
+        if key in c:
+            del c[key]
     return c
 
 

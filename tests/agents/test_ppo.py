@@ -360,6 +360,11 @@ def test_resume_refuses_a_different_config(reference):
     with pytest.raises(ValueError, match="seed"):
         ppo.train(CFG, ENV, workdir, seed=1, chunk_rounds=CHUNK, print_fn=_quiet)
     assert _records(workdir) == before
+    # The speed-only options change the program, not the run: the finished run is accepted.
+    lines = []
+    state, _ = ppo.train(_config(kl_stop_by="mask", minibatch_unroll=2), ENV, workdir,
+                         chunk_rounds=CHUNK, print_fn=lines.append)
+    assert int(state.step) == CFG.rounds and _records(workdir) == before
 
 
 def test_config_product_is_checked():
