@@ -103,9 +103,9 @@ def validate(config) -> None:
         )
     if not 0 <= config.critic_warmup_rounds <= config.rounds:
         raise ValueError("critic_warmup_rounds must be in [0, rounds]")
-    if config.get("kl_stop_by", "cond") not in KL_STOP_MODES:
+    if config.kl_stop_by not in KL_STOP_MODES:
         raise ValueError(f"config.kl_stop_by = {config.kl_stop_by!r}: one of {KL_STOP_MODES}")
-    unroll = config.get("minibatch_unroll", 1)
+    unroll = config.minibatch_unroll
     if not isinstance(unroll, int) or isinstance(unroll, bool) or unroll < 1:
         raise ValueError(f"config.minibatch_unroll = {unroll!r}: must be an integer >= 1")
     ot.check_matmul_precision(config)
@@ -360,7 +360,7 @@ def update(config, state: TrainState, batch: Batch, key, train_actor, mesh=None)
         mbs = jax.tree.map(lambda x: x[perm].reshape((num_mb, mb_size) + x.shape[1:]), batch)
         if mesh is not None:  # (num_mb, mb_size, ...): each minibatch split over 'data'
             mbs = jax.lax.with_sharding_constraint(mbs, sharding.batch_sharding(mesh, 1))
-        params, m = jax.lax.scan(minibatch, params, mbs, unroll=config.get("minibatch_unroll", 1))
+        params, m = jax.lax.scan(minibatch, params, mbs, unroll=config.minibatch_unroll)
         return params, jax.tree.map(jnp.mean, m)
 
     metric_shape = jax.eval_shape(
@@ -382,7 +382,7 @@ def update(config, state: TrainState, batch: Batch, key, train_actor, mesh=None)
 
     def epoch(carry, k):
         params, stopped = carry
-        if config.get("kl_stop_by", "cond") == "mask":
+        if config.kl_stop_by == "mask":
             params, m = masked_epoch(stopped, params, k)
         else:
             params, m = jax.lax.cond(stopped, skip_epoch, run_epoch, params, k)
@@ -715,8 +715,7 @@ def _checkpoint_config(config) -> ml_collections.ConfigDict:
     # The speed-only fields give the same run either way, so a run may resume with other ones.
     c = ml_collections.ConfigDict(config.to_dict())
     for key in ("rounds", "kl_stop_by", "minibatch_unroll"):
-        if key in c:
-            del c[key]
+        del c[key]
     return c
 
 

@@ -361,9 +361,8 @@ def test_resume_refuses_a_different_config(reference):
         ppo.train(CFG, ENV, workdir, seed=1, chunk_rounds=CHUNK, print_fn=_quiet)
     assert _records(workdir) == before
     # The speed-only options change the program, not the run: the finished run is accepted.
-    lines = []
     state, _ = ppo.train(_config(kl_stop_by="mask", minibatch_unroll=2), ENV, workdir,
-                         chunk_rounds=CHUNK, print_fn=lines.append)
+                         chunk_rounds=CHUNK, print_fn=_quiet)
     assert int(state.step) == CFG.rounds and _records(workdir) == before
 
 
