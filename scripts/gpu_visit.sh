@@ -35,6 +35,7 @@
 #   bash scripts/gpu_visit.sh precision  # ~3 min: PPO's real case with 3 trips, by default and with the update's
 #                                        #   speed options (masked KL stop, unrolled minibatches, bfloat16
 #                                        #   GEMM operands); TD3BC's update by default and with bfloat16 operands
+#   bash scripts/gpu_visit.sh render     # seconds: one short docking video with EGL on the card
 #   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
 #                                        #   process, run over as many calls as it takes (see there)
 # Sizes can be shrunk for a CPU smoke run, e.g.
@@ -42,6 +43,14 @@
 #   SIMARGS="--batches 8 --steps 5 --reps 1 --skip-cpu" PPOARGS="--rounds 1 --reps 1 --num-envs 8 --steps-per-round 320" \
 #   OFFARGS="--size 2000 --chunk 5 --reps 1 --seeds 1" bash scripts/gpu_visit.sh bench
 nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/gpu.txt 2>/dev/null; nproc >> $OUT/gpu.txt
+# The image has no libEGL: carry the GL loaders as .gl/*.deb (device README) so that the
+# report's video renders with EGL on the card.
+if ls .gl/*.deb > /dev/null 2>&1; then
+  for f in .gl/*.deb; do dpkg -x $f /; done; ldconfig
+  egl=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json
+  [ -f $egl ] && export __EGL_VENDOR_LIBRARY_FILENAMES=$egl
+  export MUJOCO_GL=egl
+fi
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 T0=$(date +%s); el() { echo $(( $(date +%s)-T0 )); }
 show() { grep -v warp "$1" | grep -v "^{" | grep -v "^\s*$" | tail -${2:-14}; }
@@ -301,6 +310,19 @@ precision)
     echo "ppo [$row] rc $? at $(el) s"; show $OUT/ppo_prec_$i.log 3
   done
   [ "$PREC" != td3bc ] && td3bc_rows
+  ;;
+render)
+  timeout 90 python - > $OUT/render.log 2>&1 <<PY
+import numpy as np
+from dockjax import render
+from dockjax.sim import DockingEnv
+env = DockingEnv()
+print("backend", render.gl_backend()[0])
+q = np.tile(np.asarray(env.mj_model.qpos0, np.float64), (24, 1))
+q[:, 8] += np.linspace(0.0, 0.5, 24)
+print("wrote", render.render_episode(env, q, "$OUT/render_ep.mp4", fps=10, width=480, height=360, stride=2))
+PY
+  echo "render rc $? at $(el) s (MUJOCO_GL=${MUJOCO_GL:-unset})"; tail -3 $OUT/render.log
   ;;
 full)
   # The whole paper-scale pipeline as ONE `python train.py` process, started in the background so
