@@ -55,7 +55,7 @@ def test_wrench_is_steady_under_constant_push(closed_run, env):
 
     Held at 1 N the tip rests about 0.1 um deep, so rounding alone can read the contact open
     for a single step: one development CPU (AVX-512) did so once, at step 199 of the 427 after
-    first contact, where earlier machines never did. Chatter is the contact opening again and
+    first contact, where the machines of earlier runs did not inside this window. Chatter is the contact opening again and
     again or staying open, and that is what fails here."""
     tr = row(closed_run, "push1")
     tail = slice(100, 200)  # after the first contact transient, before the success ends it
