@@ -36,6 +36,9 @@
 #                                        #   speed options (masked KL stop, unrolled minibatches, bfloat16
 #                                        #   GEMM operands); TD3BC's update by default and with bfloat16 operands
 #   bash scripts/gpu_visit.sh render     # seconds: one short docking video with EGL on the card
+#   bash scripts/gpu_visit.sh ls3        # ~9.5 min: the fine-tune trained and evaluated with 3 line-search
+#                                        #   trips and PPO's exact speed options, then `precision` with
+#                                        #   TD3BC first and `profile`, packed into $OUT/all.tgz
 #   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
 #                                        #   process, run over as many calls as it takes (see there)
 # Sizes can be shrunk for a CPU smoke run, e.g.
@@ -328,6 +331,15 @@ print("wrote", render.render_episode(env, q, "$OUT/render_ep.mp4", fps=10, width
 PY
   echo "render rc $? at $(el) s (MUJOCO_GL=${MUJOCO_GL:-unset})"; tail -3 $OUT/render.log
   ;;
+ls3)
+  # Issue 5's lever in one call: is 3-trip training as good as 6, and where does the round go.
+  # A call returns a handful of files, so everything is packed into one archive at the end.
+  INIT=${INIT:-td3bc_a025_h100_5000ep} BUDGET=${BUDGET:-330} FTARGS="--config.env.solver_ls_iterations=3 \
+    --config.finetune.ppo.kl_stop_by=mask --config.finetune.ppo.minibatch_unroll=4" bash $0 finetune
+  PREC=td3bc timeout 150 bash $0 precision
+  timeout 70 bash $0 profile
+  (cd $OUT && tar czf /tmp/ls3.tgz --exclude=ls3.tgz * && rm -rf $OUT/* && mv /tmp/ls3.tgz $OUT/all.tgz)
+  ;;
 full)
   # The whole paper-scale pipeline as ONE `python train.py` process, started in the background so
   # that it can outlive this call on a warm machine (a call is capped at 10 min, the pipeline is
@@ -349,5 +361,5 @@ full)
     run/*.csv run/figures run/policies/*.json run/policies/*.npz 2>/dev/null))
   grep -v "^\s*$" $W/train.log | tail -${TAIL:-30}
   ;;
-*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full|warp|offflags|profile|unroll|precision"; exit 2 ;;
+*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full|warp|offflags|profile|unroll|precision|render|ls3"; exit 2 ;;
 esac
