@@ -338,7 +338,7 @@ ls3)
     --config.finetune.ppo.kl_stop_by=mask --config.finetune.ppo.minibatch_unroll=4" bash $0 finetune
   PREC=td3bc timeout 150 bash $0 precision
   timeout 70 bash $0 profile
-  (cd $OUT && tar czf /tmp/ls3.tgz --exclude=ls3.tgz * && rm -rf $OUT/* && mv /tmp/ls3.tgz $OUT/all.tgz)
+  (cd $OUT && tar czf /tmp/ls3.tgz * && rm -rf $OUT/* && mv /tmp/ls3.tgz $OUT/all.tgz)
   ;;
 full)
   # The whole paper-scale pipeline as ONE `python train.py` process, started in the background so
