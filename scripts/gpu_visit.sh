@@ -39,6 +39,9 @@
 #   bash scripts/gpu_visit.sh ls3        # ~9.5 min: the fine-tune trained and evaluated with 3 line-search
 #                                        #   trips and PPO's exact speed options, then `precision` with
 #                                        #   TD3BC first and `profile`, packed into $OUT/all.tgz
+#   bash scripts/gpu_visit.sh td3bc16    # ~8 min: TD3BC's update by default and with bfloat16 GEMM operands,
+#                                        #   then 1 M bfloat16 updates from 5000 fresh expert episodes and
+#                                        #   their 1000-episode evaluation, packed into $OUT/all.tgz
 #   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
 #                                        #   process, run over as many calls as it takes (see there)
 # Sizes can be shrunk for a CPU smoke run, e.g.
@@ -340,6 +343,26 @@ ls3)
   timeout 70 bash $0 profile
   (cd $OUT && tar czf /tmp/ls3.tgz * && rm -rf $OUT/* && mv /tmp/ls3.tgz $OUT/all.tgz)
   ;;
+td3bc16)
+  # Issue 4's lever in one call: TD3BC's update with bfloat16 GEMM operands timed beside the
+  # default, then 1 M such updates at paper scale from fresh expert data, and their evaluation
+  # (the CPU study, scripts/bf16_operands_cpu.py, found the rounding harmless at CPU scale).
+  i=0
+  for s in "" "matmul_precision=BF16_BF16_F32"; do
+    i=$((i+1))
+    timeout 60 python bench/profile_offline.py --algo td3bc --updates 2000 ${s:+--set $s} \
+      --top 8 --json $OUT/t16_prof_$i.json > $OUT/t16_prof_$i.log 2>&1
+    echo "td3bc [$s] rc $? at $(el) s"; grep -A2 "wall per" $OUT/t16_prof_$i.log | tail -1
+  done
+  timeout ${BUDGET:-420} python train.py --config=configs/pipeline_alpha025.py --workdir=/tmp/t16 \
+    --config.stages=expert,offline,evaluate --config.offline.algos=td3bc \
+    --config.offline.td3bc.matmul_precision=BF16_BF16_F32 --config.offline.eval_every=0 \
+    ${T16ARGS} > $OUT/t16.log 2>&1
+  echo "td3bc16 rc $? at $(el) s"; mkdir -p $OUT/t16
+  cp -r /tmp/t16/policies /tmp/t16/*.json /tmp/t16/offline/td3bc/metrics.jsonl $OUT/t16/ 2>/dev/null
+  show $OUT/t16.log 30
+  (cd $OUT && tar czf /tmp/t16.tgz * && rm -rf $OUT/* && mv /tmp/t16.tgz $OUT/all.tgz)
+  ;;
 full)
   # The whole paper-scale pipeline as ONE `python train.py` process, started in the background so
   # that it can outlive this call on a warm machine (a call is capped at 10 min, the pipeline is
@@ -361,5 +384,5 @@ full)
     run/*.csv run/figures run/policies/*.json run/policies/*.npz 2>/dev/null))
   grep -v "^\s*$" $W/train.log | tail -${TAIL:-30}
   ;;
-*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full|warp|offflags|profile|unroll|precision|render|ls3"; exit 2 ;;
+*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full|warp|offflags|profile|unroll|precision|render|ls3|td3bc16"; exit 2 ;;
 esac
