@@ -43,7 +43,8 @@
 #                                        #   then 1 M bfloat16 updates from 5000 fresh expert episodes and
 #                                        #   their 1000-episode evaluation, packed into $OUT/all.tgz
 #   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
-#                                        #   process, run over as many calls as it takes (see there)
+#                                        #   process, run over as many calls as it takes (see there);
+#                                        #   LEVERS=1 sets the speed options not yet default
 # Sizes can be shrunk for a CPU smoke run, e.g.
 #   OUT=/tmp/o EPISODES=4 CHUNK=4 UPD=40 ROUNDS=2 EVAL=4 HEAT=2 BUDGET=3000 \
 #   SIMARGS="--batches 8 --steps 5 --reps 1 --skip-cpu" PPOARGS="--rounds 1 --reps 1 --num-envs 8 --steps-per-round 320" \
@@ -370,6 +371,13 @@ full)
   # survive is started again and resumes from its workdir. Then the call waits up to WAIT s and
   # copies back what there is. Call again at once (the machine goes back after 30 s idle).
   W=${FULLDIR:-/tmp/full}; mkdir -p $W
+  # LEVERS=1: the speed options not yet default, all at once (3 line-search trips, PPO's exact
+  # masked KL stop and unrolled minibatches, TD3BC's bfloat16 GEMM operands), so that one run
+  # answers issues 4, 5 and 6 together.
+  [ -n "$LEVERS" ] && FULLARGS="$FULLARGS --config.env.solver_ls_iterations=3 \
+    --config.finetune.ppo.kl_stop_by=mask --config.finetune.ppo.minibatch_unroll=4 \
+    --config.baselines.ppo.kl_stop_by=mask --config.baselines.ppo.minibatch_unroll=4 \
+    --config.offline.td3bc.matmul_precision=BF16_BF16_F32"
   export JAX_COMPILATION_CACHE_DIR=$W/jaxcache  # a restarted process reuses compiled programs
   if [ ! -f $W/rc ] && ! { [ -f $W/pid ] && kill -0 $(cat $W/pid) 2>/dev/null; }; then
     echo "$(date +%s) start, commit ${C:-?}" >> $W/starts
