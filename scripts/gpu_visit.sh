@@ -65,6 +65,16 @@ fi
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 T0=$(date +%s); el() { echo $(( $(date +%s)-T0 )); }
 show() { grep -v warp "$1" | grep -v "^{" | grep -v "^\s*$" | tail -${2:-14}; }
+td3bc_precision_rows() {
+  # TD3BC's update by default and with bfloat16 GEMM operands: files $OUT/$1_$i, $2 s a row
+  # (bumps the caller's row counter i).
+  for s in "" "matmul_precision=BF16_BF16_F32"; do
+    i=$((i+1))
+    timeout $2 python bench/profile_offline.py --algo td3bc --updates 2000 ${s:+--set $s} \
+      --top 8 --json $OUT/$1_$i.json > $OUT/$1_$i.log 2>&1
+    echo "td3bc [$s] rc $? at $(el) s"; grep -A2 "wall per" $OUT/$1_$i.log | tail -1
+  done
+}
 offline_part() {
   # TD3BC's two paths in one run (blocks without lax.cond, and one update per scan step), then 4 seeds.
   timeout 100 python bench/offline.py --algos td3bc,iql --seeds 1 --paths block,per-update --reps 2 \
@@ -304,15 +314,7 @@ precision)
   # PREC=td3bc: TD3BC's rows first (then PPO's, as time allows).
   ROWS=("" "kl_stop_by=mask,minibatch_unroll=4,matmul_precision=BF16_BF16_F32" ${PPOROWS})
   i=0
-  td3bc_rows() {
-  for s in "" "matmul_precision=BF16_BF16_F32"; do
-    i=$((i+1))
-    timeout 90 python bench/profile_offline.py --algo td3bc --updates 2000 ${s:+--set $s} \
-      --top 8 --json $OUT/off_prec_$i.json > $OUT/off_prec_$i.log 2>&1
-    echo "td3bc [$s] rc $? at $(el) s"; grep -A2 "wall per" $OUT/off_prec_$i.log | tail -1
-  done
-  }
-  [ "$PREC" = td3bc ] && td3bc_rows
+  [ "$PREC" = td3bc ] && td3bc_precision_rows off_prec 90
   for row in "${ROWS[@]}"; do
     i=$((i+1))
     timeout 120 python bench/ppo.py --rounds 10 --reps 1 --num-envs 1000 --kl \
@@ -320,7 +322,7 @@ precision)
       --json $OUT/ppo_prec_$i.json > $OUT/ppo_prec_$i.log 2>&1
     echo "ppo [$row] rc $? at $(el) s"; show $OUT/ppo_prec_$i.log 3
   done
-  [ "$PREC" != td3bc ] && td3bc_rows
+  [ "$PREC" != td3bc ] && td3bc_precision_rows off_prec 90
   ;;
 render)
   timeout 90 python - > $OUT/render.log 2>&1 <<PY
@@ -349,12 +351,7 @@ td3bc16)
   # default, then 1 M such updates at paper scale from fresh expert data, and their evaluation
   # (the CPU study, scripts/bf16_operands_cpu.py, found the rounding harmless at CPU scale).
   i=0
-  for s in "" "matmul_precision=BF16_BF16_F32"; do
-    i=$((i+1))
-    timeout 60 python bench/profile_offline.py --algo td3bc --updates 2000 ${s:+--set $s} \
-      --top 8 --json $OUT/t16_prof_$i.json > $OUT/t16_prof_$i.log 2>&1
-    echo "td3bc [$s] rc $? at $(el) s"; grep -A2 "wall per" $OUT/t16_prof_$i.log | tail -1
-  done
+  td3bc_precision_rows t16_prof 60
   timeout ${BUDGET:-420} python train.py --config=configs/pipeline_alpha025.py --workdir=/tmp/t16 \
     --config.stages=expert,offline,evaluate --config.offline.algos=td3bc \
     --config.offline.td3bc.matmul_precision=BF16_BF16_F32 --config.offline.eval_every=0 \
