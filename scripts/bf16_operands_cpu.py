@@ -12,10 +12,11 @@ differs from the card's.
 One variant per process (the jit cache does not see the patch):
 
     python scripts/bf16_operands_cpu.py --dataset DIR --out DIR --variant float32|bf16 \
-        [--updates 20000 --batch 256 --alpha 0.25 --seed 0]
+        [--updates 20000 --batch 256 --seed 0]
 
-It trains TD3BC and exports `DIR/td3bc_VARIANT.npz`; evaluate it with `python -m
-dockjax.evaluate --checkpoint=... --episodes=N --noise --json`. The CPU scale (64 episodes, batch
+It trains TD3BC as `configs/pipeline_alpha025.py` sets it up (alpha 0.25), at `--batch`, and
+exports `DIR/td3bc_VARIANT.npz`; evaluate it with `python -m dockjax.evaluate --checkpoint=...
+--episodes=N --noise --json`. The CPU scale (64 episodes, batch
 256, 20k updates) is that of `policies/td3bc_a025_cpu_64ep.npz`, not the paper's.
 """
 
@@ -26,6 +27,7 @@ import contextlib
 import functools
 import json
 import os
+import sys
 import time
 
 import jax
@@ -101,22 +103,21 @@ def main():
     p.add_argument("--updates", type=int, default=20_000)
     p.add_argument("--chunk", type=int, default=1_000)
     p.add_argument("--batch", type=int, default=256)
-    p.add_argument("--alpha", type=float, default=0.25)
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args()
     for name in ("updates", "chunk", "batch"):
         if getattr(a, name) < 1:
             p.error(f"--{name} = {getattr(a, name)}: must be >= 1")
-    if not a.alpha > 0:
-        p.error(f"--alpha = {a.alpha}: must be > 0")
 
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # configs/
+    from configs import pipeline_alpha025
     from dockjax import data
-    from dockjax.agents import offline_train, policy_io, td3bc
+    from dockjax.agents import offline_train, policy_io
 
     _self_check()
-    cfg = td3bc.default_config()
-    cfg.alpha, cfg.batch_size = a.alpha, a.batch
-    transitions, normalizer, meta = data.load_transitions_to_device(a.dataset, observation="noisy")
+    cfg = pipeline_alpha025.get_config().offline.td3bc
+    cfg.batch_size = a.batch
+    transitions, normalizer, _ = data.load_transitions_to_device(a.dataset, observation="noisy")
     os.makedirs(a.out, exist_ok=True)
     scope = bf16_operands() if a.variant == "bf16" else contextlib.nullcontext()
     t0 = time.perf_counter()
