@@ -65,6 +65,8 @@ fi
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 T0=$(date +%s); el() { echo $(( $(date +%s)-T0 )); }
 show() { grep -v warp "$1" | grep -v "^{" | grep -v "^\s*$" | tail -${2:-14}; }
+# A call brings back only a handful of files: everything under $OUT as one archive, all.tgz.
+pack_out() { (cd $OUT && tar czf /tmp/pack_out.tgz * && rm -rf $OUT/* && mv /tmp/pack_out.tgz $OUT/all.tgz); }
 td3bc_precision_rows() {
   # TD3BC's update by default and with bfloat16 GEMM operands: files $OUT/$1_$i, $2 s a row
   # (bumps the caller's row counter i).
@@ -339,12 +341,11 @@ PY
   ;;
 ls3)
   # Issue 5's lever in one call: is 3-trip training as good as 6, and where does the round go.
-  # A call returns a handful of files, so everything is packed into one archive at the end.
   INIT=${INIT:-td3bc_a025_h100_5000ep} BUDGET=${BUDGET:-330} FTARGS="--config.env.solver_ls_iterations=3 \
     --config.finetune.ppo.kl_stop_by=mask --config.finetune.ppo.minibatch_unroll=4" bash $0 finetune
   PREC=td3bc timeout 150 bash $0 precision
   timeout 70 bash $0 profile
-  (cd $OUT && tar czf /tmp/ls3.tgz * && rm -rf $OUT/* && mv /tmp/ls3.tgz $OUT/all.tgz)
+  pack_out
   ;;
 td3bc16)
   # Issue 4's lever in one call: TD3BC's update with bfloat16 GEMM operands timed beside the
@@ -359,7 +360,7 @@ td3bc16)
   echo "td3bc16 rc $? at $(el) s"; mkdir -p $OUT/t16
   cp -r /tmp/t16/policies /tmp/t16/*.json /tmp/t16/offline/td3bc/metrics.jsonl $OUT/t16/ 2>/dev/null
   show $OUT/t16.log 30
-  (cd $OUT && tar czf /tmp/t16.tgz * && rm -rf $OUT/* && mv /tmp/t16.tgz $OUT/all.tgz)
+  pack_out
   ;;
 full)
   # The whole paper-scale pipeline as ONE `python train.py` process, started in the background so
