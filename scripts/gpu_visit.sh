@@ -42,6 +42,7 @@
 #   bash scripts/gpu_visit.sh td3bc16    # ~8 min: TD3BC's update by default and with bfloat16 GEMM operands,
 #                                        #   then 1 M bfloat16 updates from 5000 fresh expert episodes and
 #                                        #   their 1000-episode evaluation, packed into $OUT/all.tgz
+#                                        #   (NOPROF=1: without the two profile rows, ~6 min)
 #   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
 #                                        #   process, run over as many calls as it takes (see there);
 #                                        #   LEVERS=1 sets the speed options not yet default
@@ -351,14 +352,15 @@ td3bc16)
   # Issue 4's lever in one call: TD3BC's update with bfloat16 GEMM operands timed beside the
   # default, then 1 M such updates at paper scale from fresh expert data, and their evaluation
   # (the CPU study, scripts/bf16_operands_cpu.py, found the rounding harmless at CPU scale).
+  # NOPROF=1 skips the two profile rows (2 min) when little device time is left.
   i=0
-  td3bc_precision_rows t16_prof 60
+  [ -z "$NOPROF" ] && td3bc_precision_rows t16_prof 60
   timeout ${BUDGET:-420} python train.py --config=configs/pipeline_alpha025.py --workdir=/tmp/t16 \
     --config.stages=expert,offline,evaluate --config.offline.algos=td3bc \
     --config.offline.td3bc.matmul_precision=BF16_BF16_F32 --config.offline.eval_every=0 \
     ${T16ARGS} > $OUT/t16.log 2>&1
   echo "td3bc16 rc $? at $(el) s"; mkdir -p $OUT/t16
-  cp -r /tmp/t16/policies /tmp/t16/*.json /tmp/t16/offline/td3bc/metrics.jsonl $OUT/t16/ 2>/dev/null
+  cp -r /tmp/t16/policies /tmp/t16/*.json /tmp/t16/*.jsonl /tmp/t16/offline/td3bc/metrics.jsonl $OUT/t16/ 2>/dev/null
   show $OUT/t16.log 30
   pack_out
   ;;
