@@ -42,7 +42,7 @@
 #   bash scripts/gpu_visit.sh td3bc16    # ~8 min: TD3BC's update by default and with bfloat16 GEMM operands,
 #                                        #   then 1 M bfloat16 updates from 5000 fresh expert episodes and
 #                                        #   their 1000-episode evaluation, packed into $OUT/all.tgz
-#                                        #   (NOPROF=1: without the two profile rows, ~6 min)
+#                                        #   (NOPROF=1: without the two profile rows, ~8 min, all of it evaluated)
 #   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
 #                                        #   process, run over as many calls as it takes (see there);
 #                                        #   LEVERS=1 sets the speed options not yet default
@@ -352,10 +352,12 @@ td3bc16)
   # Issue 4's lever in one call: TD3BC's update with bfloat16 GEMM operands timed beside the
   # default, then 1 M such updates at paper scale from fresh expert data, and their evaluation
   # (the CPU study, scripts/bf16_operands_cpu.py, found the rounding harmless at CPU scale).
-  # NOPROF=1 skips the two profile rows (2 min) when little device time is left.
-  i=0
-  [ -z "$NOPROF" ] && td3bc_precision_rows t16_prof 60
-  timeout ${BUDGET:-420} python train.py --config=configs/pipeline_alpha025.py --workdir=/tmp/t16 \
+  # NOPROF=1 skips the two profile rows (2 min) when little device time is left, and gives the
+  # run 60 s more: at 420 s its evaluate stage was cut off after the expert rows (H100, 2026-12-14),
+  # as it will be with the profile rows, which leave no room for more under the 600 s cap.
+  i=0; budget=420
+  if [ -z "$NOPROF" ]; then td3bc_precision_rows t16_prof 60; else budget=480; fi
+  timeout ${BUDGET:-$budget} python train.py --config=configs/pipeline_alpha025.py --workdir=/tmp/t16 \
     --config.stages=expert,offline,evaluate --config.offline.algos=td3bc \
     --config.offline.td3bc.matmul_precision=BF16_BF16_F32 --config.offline.eval_every=0 \
     ${T16ARGS} > $OUT/t16.log 2>&1
