@@ -425,22 +425,35 @@ def run(
         _truncate_metrics(metrics_path, step)
 
         rate, chunks_run = None, 0
-        while step < total_updates:
+        # Chunk k+1 is dispatched before chunk k's metrics are read, so the device works
+        # through the host's logging and checkpointing instead of waiting on them (the same
+        # state either way: chunk k+1 starts from chunk k's output). Not across an evaluation:
+        # its device work would queue behind chunk k+1 and be counted in that chunk's rate.
+        def dispatch(state, step):
+            if step >= total_updates:
+                return None
             n = min(chunk_updates, total_updates - step)
-            t0 = time.perf_counter()
-            state, metrics = train_chunk(module.update, config, state, data, n, mesh, unroll)
+            return (*train_chunk(module.update, config, state, data, n, mesh, unroll), n)
+
+        t_prev = time.perf_counter()
+        pending = dispatch(state, step)
+        while pending is not None:
+            state, metrics, n = pending
+            step += n
+            chunk_idx = math.ceil(step / chunk_updates)
+            last = step >= total_updates
+            evaluate = eval_fn is not None and (chunk_idx % eval_every == 0 or last)
+            pending = None if evaluate else dispatch(state, step)
             metrics = jax.device_get(metrics)
-            dt = time.perf_counter() - t0
-            step = int(state.step)
+            t_now = time.perf_counter()
+            dt, t_prev = t_now - t_prev, t_now
             chunk_rate = n / max(dt, 1e-9)
             chunks_run += 1
             rate = progress.update_rate(rate, chunk_rate, chunks_run)
-            chunk_idx = math.ceil(step / chunk_updates)
-            last = step >= total_updates
 
             record = {"step": step, **{k: _json_value(v) for k, v in metrics.items()}}
             record["updates_per_s"] = chunk_rate
-            if eval_fn is not None and (chunk_idx % eval_every == 0 or last):
+            if evaluate:
                 record["eval/success"] = float(eval_fn(state.actor_params, normalizer))
             write_record(metrics_path, scalar, name, record)
 
@@ -456,6 +469,11 @@ def run(
                 )
             if chunk_idx % checkpoint_every == 0 or last:
                 save_checkpoint(mngr, name, config, state, normalizer, seed)
+            if evaluate:
+                t_prev = time.perf_counter()
+                pending = dispatch(state, step)
+        if int(state.step) != step:  # the host counted chunks without reading the device
+            raise RuntimeError(f"state.step {int(state.step)} != {step} counted on the host")
     finally:
         mngr.wait_until_finished()
         mngr.close()
