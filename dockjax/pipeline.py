@@ -14,6 +14,7 @@ that output is already there, so a killed run resumes where it stopped:
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import json
 import os
@@ -187,13 +188,35 @@ def _actor_eval_fn(env, episodes: int, seed: int, noise: float):
     return eval_fn
 
 
+def _timed(fn, *args) -> float:
+    t0 = time.perf_counter()
+    fn(*args)
+    return time.perf_counter() - t0
+
+
 def stage_offline(config, env, workdir, dataset_dir, log) -> dict[str, str]:
     from dockjax import data
     from dockjax.agents import offline_train, policy_io
 
+    t_stage = time.perf_counter()
     os.makedirs(os.path.join(workdir, "policies"), exist_ok=True)
     paths = {}
     loaded = None
+    todo = [a for a in config.offline.algos
+            if not os.path.exists(os.path.join(workdir, "policies", f"{a}.npz"))]
+    # Each learner's chunk program is compiled in a thread while the dataset loads (and the
+    # next learner's while the first trains): a chunk's shapes are known from the dataset's
+    # metadata alone, and XLA compiles outside the GIL.
+    pool = concurrent.futures.ThreadPoolExecutor(1)
+    compiling = {}
+    if todo:
+        n = int(data.read_metadata(dataset_dir)["total_steps"])
+        for algo in todo:
+            compiling[algo] = pool.submit(
+                _timed, offline_train.compile_chunk, algo, config.offline[algo], data.OBS_DIM,
+                data.ACT_DIM, n, min(int(config.offline.chunk_updates), int(config.offline.updates)),
+                int(config.offline.scan_unroll))
+    pool.shutdown(wait=False)
     for algo in config.offline.algos:
         policy_path = os.path.join(workdir, "policies", f"{algo}.npz")
         paths[algo] = policy_path
@@ -208,6 +231,8 @@ def stage_offline(config, env, workdir, dataset_dir, log) -> dict[str, str]:
             log(f"[offline] dataset loaded: {loaded[0].observations.shape[0]:,} transitions in "
                 f"{time.perf_counter() - t0:.1f} s")
         transitions, normalizer, _ = loaded
+        log(f"[{algo}] chunk program compiled in {compiling[algo].result():.1f} s, "
+            f"{time.perf_counter() - t_stage:.1f} s into the stage")
         eval_fn = None
         if config.offline.eval_every > 0:
             eval_fn = _actor_eval_fn(env, config.offline.eval_episodes, config.seed + 17,

@@ -117,6 +117,28 @@ def place(tree, mesh):
     return sharding.replicate(tree, mesh)
 
 
+def compile_chunk(algo, config, obs_dim: int, act_dim: int, num_transitions: int,
+                  num_updates: int, unroll: int = 1) -> None:
+    """Compile the program of a `num_updates` chunk that `run` will call (one device), from
+    shapes alone, before the dataset exists on the device. XLA compiles outside the GIL, so a
+    thread can do it while the dataset loads; `run`'s first chunk then finds it compiled."""
+    _, module = _resolve(algo)
+    config = _freeze(config)
+    check_matmul_precision(config)
+
+    def f32(*shape):
+        return jax.ShapeDtypeStruct(shape, jnp.float32)
+
+    n = int(num_transitions)
+    data = od.Transitions(observations=f32(n, obs_dim), actions=f32(n, act_dim), rewards=f32(n),
+                          next_observations=f32(n, obs_dim), terminated=f32(n), truncated=f32(n))
+    state = jax.eval_shape(
+        lambda low, high: module.init(config, jax.random.PRNGKey(0), obs_dim, act_dim, None,
+                                      low, high),
+        f32(act_dim), f32(act_dim))
+    _train_chunk.lower(module.update, config, state, data, int(num_updates), int(unroll)).compile()
+
+
 def train_chunk(update_fn, config, state, transitions: od.Transitions, num_updates: int,
                 mesh=None, unroll: int = 1):
     """`num_updates` calls of `update_fn(config, state, batch)` with batches drawn from

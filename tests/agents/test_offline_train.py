@@ -1,4 +1,5 @@
 import json
+import logging
 import os
 import shutil
 
@@ -178,3 +179,19 @@ def test_mesh_needs_a_divisible_batch():
     three = jax.sharding.AbstractMesh((3,), ("data",))
     with pytest.raises(ValueError, match=r"batch size 64 .* 3 devices"):
         offline_train.train_chunk(td3bc.update, _config(), None, None, 1, mesh=three)
+
+
+def test_compile_chunk_builds_the_program_run_calls(linear_data, tmp_path, caplog):
+    # A config no other test compiles, so the only compilation run could find is compile_chunk's.
+    config = _config(hidden_sizes=(24, 16))
+    tr = linear_data.transitions()
+    offline_train.compile_chunk("td3bc", config, tr.obs_dim, tr.act_dim, tr.size, CHUNK)
+    with caplog.at_level(logging.WARNING), jax.log_compiles():
+        _run(tmp_path, linear_data, 2 * CHUNK, config=config)
+    chunk_compiles = [r for r in caplog.records if "XLA compilation of jit(_chunk)" in r.getMessage()]
+    assert not chunk_compiles, chunk_compiles[0].getMessage()
+    # and without it, the same run compiles its chunk (so the log check can fail)
+    caplog.clear()
+    with caplog.at_level(logging.WARNING), jax.log_compiles():
+        _run(tmp_path / "b", linear_data, 2 * CHUNK, config=_config(hidden_sizes=(16, 24)))
+    assert any("XLA compilation of jit(_chunk)" in r.getMessage() for r in caplog.records)
