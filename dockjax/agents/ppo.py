@@ -785,22 +785,34 @@ def train(
         ot._truncate_metrics(metrics_path, step)
 
         rate, chunks_run, t_start = None, 0, time.perf_counter()
-        while step < total:
+        # As in the offline loop: chunk k+1 is dispatched before chunk k's metrics are read,
+        # except across an evaluation, so the device runs through the host's logging and
+        # checkpointing.
+        def dispatch(state, step):
+            if step >= total:
+                return None
             n = min(chunk_rounds, total - step)
-            t0 = time.perf_counter()
-            state, metrics = train_chunk(config, env, normalizer, state, n, reward_hook, hook_data,
-                                         mesh, capacity=chunk_rounds)
+            return (*train_chunk(config, env, normalizer, state, n, reward_hook, hook_data,
+                                 mesh, capacity=chunk_rounds), n)
+
+        t_prev = t_start
+        pending = dispatch(state, step)
+        while pending is not None:
+            state, metrics, n = pending
+            step += n
+            chunk_idx = math.ceil(step / chunk_rounds)
+            last = step >= total
+            evaluate = eval_fn is not None and (chunk_idx % eval_every == 0 or last)
+            pending = None if evaluate else dispatch(state, step)
             metrics = jax.device_get(metrics)
-            dt = time.perf_counter() - t0
-            step = int(state.step)
+            t_now = time.perf_counter()
+            dt, t_prev = t_now - t_prev, t_now
             chunk_rate = n * config.steps_per_round / max(dt, 1e-9)
             chunks_run += 1
             rate = progress.update_rate(rate, chunk_rate, chunks_run)
-            chunk_idx = math.ceil(step / chunk_rounds)
-            last = step >= total
 
             record = _chunk_record(config, step, metrics, chunk_rate, t_start)
-            if eval_fn is not None and (chunk_idx % eval_every == 0 or last):
+            if evaluate:
                 record["eval/success"] = float(eval_fn(state.actor_params, normalizer))
             ot.write_record(metrics_path, scalar, ALGO, record)
 
@@ -810,6 +822,11 @@ def train(
             if chunk_idx % checkpoint_every == 0 or last:
                 ot.save_checkpoint(mngr, ALGO, ckpt_config, _checkpoint_view(state), normalizer,
                                    seed)
+            if evaluate:
+                t_prev = time.perf_counter()
+                pending = dispatch(state, step)
+        if int(state.step) != step:  # the host counted rounds without reading the device
+            raise RuntimeError(f"state.step {int(state.step)} != {step} counted on the host")
     finally:
         mngr.wait_until_finished()
         mngr.close()
