@@ -42,7 +42,8 @@
 #   bash scripts/gpu_visit.sh td3bc16    # ~8 min: TD3BC's update by default and with bfloat16 GEMM operands,
 #                                        #   then 1 M bfloat16 updates from 5000 fresh expert episodes and
 #                                        #   their 1000-episode evaluation, packed into $OUT/all.tgz
-#                                        #   (NOPROF=1: without the two profile rows, ~8 min, all of it evaluated)
+#                                        #   (NOPROF=1: without the two profile rows, ~8 min, all of it evaluated;
+#                                        #   T16STAGES=expert,offline: no evaluation, ~6.5 min)
 #   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
 #                                        #   process, run over as many calls as it takes (see there);
 #                                        #   LEVERS=1 sets the speed options not yet default
@@ -358,7 +359,7 @@ td3bc16)
   i=0; budget=420
   if [ -z "$NOPROF" ]; then td3bc_precision_rows t16_prof 60; else budget=480; fi
   timeout ${BUDGET:-$budget} python train.py --config=configs/pipeline_alpha025.py --workdir=/tmp/t16 \
-    --config.stages=expert,offline,evaluate --config.offline.algos=td3bc \
+    --config.stages=${T16STAGES:-expert,offline,evaluate} --config.offline.algos=td3bc \
     --config.offline.td3bc.matmul_precision=BF16_BF16_F32 --config.offline.eval_every=0 \
     ${T16ARGS} > $OUT/t16.log 2>&1
   echo "td3bc16 rc $? at $(el) s"; mkdir -p $OUT/t16
