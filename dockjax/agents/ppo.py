@@ -1020,22 +1020,34 @@ def train_group(
             group_warmups = warmups[sel]
             group_predock = None if predock is None else predock[sel]
             rate, chunks_run, done = None, 0, 0
-            while done < todo:
+
+            group_hook_on = None if hook_on is None else hook_on[sel]
+
+            # As in `train`: chunk k+1 is queued before chunk k's metrics are read.
+            def dispatch(stacked, done, todo=todo, warm=group_warmups, pre=group_predock,
+                         on=group_hook_on):
+                if done >= todo:
+                    return None
                 n = min(chunk_rounds, todo - done)
-                t0 = time.perf_counter()
-                stacked, metrics = _train_group_chunk(
-                    config, env, normalizer, stacked, group_warmups, chunk_rounds, jnp.int32(n),
-                    group_predock, reward_hook, hook_data, None if hook_on is None else hook_on[sel])
+                return (*_train_group_chunk(config, env, normalizer, stacked, warm, chunk_rounds,
+                                            jnp.int32(n), pre, reward_hook, hook_data, on), n)
+
+            t_prev = time.perf_counter()
+            pending = dispatch(stacked, done)
+            while pending is not None:
+                stacked, metrics, n = pending
+                done += n
+                pending = dispatch(stacked, done)
                 metrics = jax.device_get(metrics)  # leaves (K, chunk_rounds): rows past n unused
                 metrics = {key: v[:, :n] for key, v in metrics.items()}
-                dt = time.perf_counter() - t0
-                done += n
+                t_now = time.perf_counter()
+                dt, t_prev = t_now - t_prev, t_now
                 chunk_rate = n * config.steps_per_round / max(dt, 1e-9)  # each run's own steps
                 chunks_run += 1
                 rate = progress.update_rate(rate, chunk_rate, chunks_run)
                 left = None if rate is None else (todo - done) * config.steps_per_round / rate
                 for j, i in enumerate(active):
-                    steps[i] = int(stacked.step[j])
+                    steps[i] += n
                     own = {key: v[j] for key, v in metrics.items() if hooked[i] or not hook_keys(key)}
                     record = _chunk_record(config, steps[i], own, chunk_rate, t_start)
                     ot.write_record(metrics_paths[i], boards[i][0], ALGO, record)
@@ -1045,6 +1057,9 @@ def train_group(
                         ot.save_checkpoint(mngrs[i], ALGO, ckpt_configs[i],
                                            _checkpoint_view(_run_state(stacked, j, hooked[i])),
                                            normalizer, seed)
+            if [int(x) for x in stacked.step] != [steps[i] for i in active]:
+                raise RuntimeError(f"rounds {stacked.step} != {[steps[i] for i in active]} "
+                                   "counted on the host")
             for j, i in enumerate(active):  # stand-ins kept until the end: a later group stacks them
                 states[i] = _run_state(stacked, j, True)
     finally:
