@@ -44,6 +44,8 @@
 #                                        #   their 1000-episode evaluation, packed into $OUT/all.tgz
 #                                        #   (NOPROF=1: without the two profile rows, ~8 min, all of it evaluated;
 #                                        #   T16STAGES=expert,offline: no evaluation, ~6.5 min)
+#   bash scripts/gpu_visit.sh overlap    # ~4.5 min: TD3BC's bfloat16 and float32 profile rows, then a short
+#                                        #   offline stage that times the host loop's overlap
 #   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
 #                                        #   process, run over as many calls as it takes (see there);
 #                                        #   LEVERS=1 sets the speed options not yet default
@@ -367,6 +369,20 @@ td3bc16)
   show $OUT/t16.log 30
   pack_out
   ;;
+overlap)
+  # ~4.5 min: TD3BC's update by default and with bfloat16 GEMM operands (the in-run comparison),
+  # then a short offline stage (500 expert episodes, 300 k bfloat16 updates): do the host loop's
+  # overlap and the chunk compiled during the load bring train_seconds down to the chunks' own time?
+  i=0; td3bc_precision_rows ov_prof 65
+  timeout ${BUDGET:-150} python train.py --config=configs/pipeline_alpha025.py --workdir=/tmp/ov \
+    --config.stages=expert,offline --config.offline.algos=td3bc --config.expert.episodes=500 \
+    --config.offline.updates=300000 --config.offline.td3bc.matmul_precision=BF16_BF16_F32 \
+    --config.offline.eval_every=0 ${OVARGS} > $OUT/ov.log 2>&1
+  echo "overlap rc $? at $(el) s"; mkdir -p $OUT/ov
+  cp /tmp/ov/*.json /tmp/ov/*.jsonl /tmp/ov/policies/*.json /tmp/ov/offline/td3bc/metrics.jsonl $OUT/ov/ 2>/dev/null
+  show $OUT/ov.log 12
+  pack_out
+  ;;
 full)
   # The whole paper-scale pipeline as ONE `python train.py` process, started in the background so
   # that it can outlive this call on a warm machine (a call is capped at 10 min, the pipeline is
@@ -395,5 +411,5 @@ full)
     run/*.csv run/figures run/policies/*.json run/policies/*.npz 2>/dev/null))
   grep -v "^\s*$" $W/train.log | tail -${TAIL:-30}
   ;;
-*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full|warp|offflags|profile|unroll|precision|render|ls3|td3bc16"; exit 2 ;;
+*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full|warp|offflags|profile|unroll|precision|render|ls3|td3bc16|overlap"; exit 2 ;;
 esac
