@@ -375,6 +375,32 @@ def action_range(normalized_actions):
 # Host loop
 
 
+def overlapped_chunks(dispatch: Callable, state, step: int, evaluates: Callable):
+    """Run chunks until `dispatch(state, step)` (which queues one chunk and returns
+    (state, metrics, n), or None when done) says there are no more; yield (state, host
+    metrics, n, step after it, seconds, evaluates(step)) per chunk.
+
+    Chunk k+1 is queued before chunk k's metrics are read, so the device works through the
+    caller's logging and checkpointing (the same states either way: chunk k+1 starts from
+    chunk k's output). Not after a chunk where `evaluates(step)`: the evaluation's device work
+    would queue behind chunk k+1 and be counted in its seconds, so the next chunk is queued
+    only when the caller asks for it, after the evaluation."""
+    t_prev = time.perf_counter()
+    pending = dispatch(state, step)
+    while pending is not None:
+        state, metrics, n = pending
+        step += n
+        evaluate = bool(evaluates(step))
+        pending = None if evaluate else dispatch(state, step)
+        metrics = jax.device_get(metrics)
+        t_now = time.perf_counter()
+        seconds, t_prev = t_now - t_prev, t_now
+        yield state, metrics, n, step, seconds, evaluate
+        if evaluate:
+            t_prev = time.perf_counter()
+            pending = dispatch(state, step)
+
+
 def write_record(metrics_path: str, scalar, prefix: str, record: dict) -> None:
     """One JSON line, and each scalar to TensorBoard when a writer is open."""
     with open(metrics_path, "a") as f:
@@ -447,28 +473,20 @@ def run(
         _truncate_metrics(metrics_path, step)
 
         rate, chunks_run = None, 0
-        # Chunk k+1 is dispatched before chunk k's metrics are read, so the device works
-        # through the host's logging and checkpointing instead of waiting on them (the same
-        # state either way: chunk k+1 starts from chunk k's output). Not across an evaluation:
-        # its device work would queue behind chunk k+1 and be counted in that chunk's rate.
         def dispatch(state, step):
             if step >= total_updates:
                 return None
             n = min(chunk_updates, total_updates - step)
             return (*train_chunk(module.update, config, state, data, n, mesh, unroll), n)
 
-        t_prev = time.perf_counter()
-        pending = dispatch(state, step)
-        while pending is not None:
-            state, metrics, n = pending
-            step += n
+        def evaluates(step):
+            due = math.ceil(step / chunk_updates) % eval_every == 0 or step >= total_updates
+            return eval_fn is not None and due
+
+        chunks = overlapped_chunks(dispatch, state, step, evaluates)
+        for state, metrics, n, step, dt, evaluate in chunks:
             chunk_idx = math.ceil(step / chunk_updates)
             last = step >= total_updates
-            evaluate = eval_fn is not None and (chunk_idx % eval_every == 0 or last)
-            pending = None if evaluate else dispatch(state, step)
-            metrics = jax.device_get(metrics)
-            t_now = time.perf_counter()
-            dt, t_prev = t_now - t_prev, t_now
             chunk_rate = n / max(dt, 1e-9)
             chunks_run += 1
             rate = progress.update_rate(rate, chunk_rate, chunks_run)
@@ -491,9 +509,6 @@ def run(
                 )
             if chunk_idx % checkpoint_every == 0 or last:
                 save_checkpoint(mngr, name, config, state, normalizer, seed)
-            if evaluate:
-                t_prev = time.perf_counter()
-                pending = dispatch(state, step)
         if int(state.step) != step:  # the host counted chunks without reading the device
             raise RuntimeError(f"state.step {int(state.step)} != {step} counted on the host")
     finally:

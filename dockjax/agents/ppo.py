@@ -785,9 +785,6 @@ def train(
         ot._truncate_metrics(metrics_path, step)
 
         rate, chunks_run, t_start = None, 0, time.perf_counter()
-        # As in the offline loop: chunk k+1 is dispatched before chunk k's metrics are read,
-        # except across an evaluation, so the device runs through the host's logging and
-        # checkpointing.
         def dispatch(state, step):
             if step >= total:
                 return None
@@ -795,18 +792,14 @@ def train(
             return (*train_chunk(config, env, normalizer, state, n, reward_hook, hook_data,
                                  mesh, capacity=chunk_rounds), n)
 
-        t_prev = t_start
-        pending = dispatch(state, step)
-        while pending is not None:
-            state, metrics, n = pending
-            step += n
+        def evaluates(step):
+            due = math.ceil(step / chunk_rounds) % eval_every == 0 or step >= total
+            return eval_fn is not None and due
+
+        chunks = ot.overlapped_chunks(dispatch, state, step, evaluates)  # chunk k+1 queued early
+        for state, metrics, n, step, dt, evaluate in chunks:
             chunk_idx = math.ceil(step / chunk_rounds)
             last = step >= total
-            evaluate = eval_fn is not None and (chunk_idx % eval_every == 0 or last)
-            pending = None if evaluate else dispatch(state, step)
-            metrics = jax.device_get(metrics)
-            t_now = time.perf_counter()
-            dt, t_prev = t_now - t_prev, t_now
             chunk_rate = n * config.steps_per_round / max(dt, 1e-9)
             chunks_run += 1
             rate = progress.update_rate(rate, chunk_rate, chunks_run)
@@ -822,9 +815,6 @@ def train(
             if chunk_idx % checkpoint_every == 0 or last:
                 ot.save_checkpoint(mngr, ALGO, ckpt_config, _checkpoint_view(state), normalizer,
                                    seed)
-            if evaluate:
-                t_prev = time.perf_counter()
-                pending = dispatch(state, step)
         if int(state.step) != step:  # the host counted rounds without reading the device
             raise RuntimeError(f"state.step {int(state.step)} != {step} counted on the host")
     finally:
@@ -1023,7 +1013,6 @@ def train_group(
 
             group_hook_on = None if hook_on is None else hook_on[sel]
 
-            # As in `train`: chunk k+1 is queued before chunk k's metrics are read.
             def dispatch(stacked, done, todo=todo, warm=group_warmups, pre=group_predock,
                          on=group_hook_on):
                 if done >= todo:
@@ -1032,16 +1021,9 @@ def train_group(
                 return (*_train_group_chunk(config, env, normalizer, stacked, warm, chunk_rounds,
                                             jnp.int32(n), pre, reward_hook, hook_data, on), n)
 
-            t_prev = time.perf_counter()
-            pending = dispatch(stacked, done)
-            while pending is not None:
-                stacked, metrics, n = pending
-                done += n
-                pending = dispatch(stacked, done)
-                metrics = jax.device_get(metrics)  # leaves (K, chunk_rounds): rows past n unused
-                metrics = {key: v[:, :n] for key, v in metrics.items()}
-                t_now = time.perf_counter()
-                dt, t_prev = t_now - t_prev, t_now
+            chunks = ot.overlapped_chunks(dispatch, stacked, done, lambda _: False)
+            for stacked, metrics, n, done, dt, _ in chunks:
+                metrics = {key: v[:, :n] for key, v in metrics.items()}  # (K, chunk_rounds) rows
                 chunk_rate = n * config.steps_per_round / max(dt, 1e-9)  # each run's own steps
                 chunks_run += 1
                 rate = progress.update_rate(rate, chunk_rate, chunks_run)

@@ -195,3 +195,22 @@ def test_compile_chunk_builds_the_program_run_calls(linear_data, tmp_path, caplo
     with caplog.at_level(logging.WARNING), jax.log_compiles():
         _run(tmp_path / "b", linear_data, 2 * CHUNK, config=_config(hidden_sizes=(16, 24)))
     assert any("XLA compilation of jit(_chunk)" in r.getMessage() for r in caplog.records)
+
+
+def test_overlapped_chunks_queues_ahead_except_after_an_evaluation():
+    events = []
+
+    def dispatch(state, step):
+        if step >= 4:
+            return None
+        events.append(f"queue {step}")
+        return state + 1, {"m": np.float32(step)}, 1
+
+    for state, metrics, n, step, seconds, evaluate in offline_train.overlapped_chunks(
+            dispatch, 0, 0, lambda s: s == 2):
+        events.append(f"got {step}{' eval' if evaluate else ''}")
+        assert state == step and n == 1 and float(metrics["m"]) == step - 1 and seconds >= 0
+    # The chunk after k is queued before k reaches the caller (queue 1 before got 1), except
+    # after the evaluation at step 2, where it waits until the caller is done with it.
+    assert events == ["queue 0", "queue 1", "got 1", "got 2 eval", "queue 2", "queue 3", "got 3",
+                      "got 4"]
