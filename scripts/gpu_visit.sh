@@ -373,10 +373,10 @@ overlap)
   # ~4.5 min: TD3BC's update by default and with bfloat16 GEMM operands (the in-run comparison),
   # then a short offline stage (500 expert episodes, 300 k bfloat16 updates): do the host loop's
   # overlap and the chunk compiled during the load bring train_seconds down to the chunks' own time?
-  i=0; td3bc_precision_rows ov_prof 65
+  i=0; [ -z "$NOPROF" ] && td3bc_precision_rows ov_prof 65  # NOPROF=1: the short stage alone
   timeout ${BUDGET:-150} python train.py --config=configs/pipeline_alpha025.py --workdir=/tmp/ov \
     --config.stages=expert,offline --config.offline.algos=td3bc --config.expert.episodes=500 \
-    --config.offline.updates=300000 --config.offline.td3bc.matmul_precision=BF16_BF16_F32 \
+    --config.offline.updates=${UPD:-300000} --config.offline.td3bc.matmul_precision=BF16_BF16_F32 \
     --config.offline.eval_every=0 ${OVARGS} > $OUT/ov.log 2>&1
   echo "overlap rc $? at $(el) s"; mkdir -p $OUT/ov
   cp /tmp/ov/*.json /tmp/ov/*.jsonl /tmp/ov/policies/*.json /tmp/ov/offline/td3bc/metrics.jsonl $OUT/ov/ 2>/dev/null
