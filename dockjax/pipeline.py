@@ -207,16 +207,16 @@ def stage_offline(config, env, workdir, dataset_dir, log) -> dict[str, str]:
     # Each learner's chunk program is compiled in a thread while the dataset loads (and the
     # next learner's while the first trains): a chunk's shapes are known from the dataset's
     # metadata alone, and XLA compiles outside the GIL.
-    pool = concurrent.futures.ThreadPoolExecutor(1)
     compiling = {}
     if todo:
+        pool = concurrent.futures.ThreadPoolExecutor(1)
         n = int(data.read_metadata(dataset_dir)["total_steps"])
         for algo in todo:
             compiling[algo] = pool.submit(
                 _timed, offline_train.compile_chunk, algo, config.offline[algo], data.OBS_DIM,
                 data.ACT_DIM, n, min(int(config.offline.chunk_updates), int(config.offline.updates)),
                 int(config.offline.scan_unroll))
-    pool.shutdown(wait=False)
+        pool.shutdown(wait=False)
     for algo in config.offline.algos:
         policy_path = os.path.join(workdir, "policies", f"{algo}.npz")
         paths[algo] = policy_path

@@ -375,30 +375,37 @@ def action_range(normalized_actions):
 # Host loop
 
 
-def overlapped_chunks(dispatch: Callable, state, step: int, evaluates: Callable):
-    """Run chunks until `dispatch(state, step)` (which queues one chunk and returns
-    (state, metrics, n), or None when done) says there are no more; yield (state, host
-    metrics, n, step after it, seconds, evaluates(step)) per chunk.
+def overlapped_chunks(run_chunk: Callable, state, step: int, total: int, chunk: int,
+                      evaluates: Callable):
+    """Chunks of up to `chunk` steps from `step` to `total`: `run_chunk(state, n)` queues one
+    and returns (state, metrics). Yields (state, host metrics, n, step after it, seconds,
+    evaluates(step)) per chunk.
 
     Chunk k+1 is queued before chunk k's metrics are read, so the device works through the
     caller's logging and checkpointing (the same states either way: chunk k+1 starts from
     chunk k's output). Not after a chunk where `evaluates(step)`: the evaluation's device work
     would queue behind chunk k+1 and be counted in its seconds, so the next chunk is queued
     only when the caller asks for it, after the evaluation."""
+    def queue(state, step):
+        if step >= total:
+            return None
+        n = min(chunk, total - step)
+        return (*run_chunk(state, n), n)
+
     t_prev = time.perf_counter()
-    pending = dispatch(state, step)
+    pending = queue(state, step)
     while pending is not None:
         state, metrics, n = pending
         step += n
         evaluate = bool(evaluates(step))
-        pending = None if evaluate else dispatch(state, step)
+        pending = None if evaluate else queue(state, step)
         metrics = jax.device_get(metrics)
         t_now = time.perf_counter()
         seconds, t_prev = t_now - t_prev, t_now
         yield state, metrics, n, step, seconds, evaluate
         if evaluate:
             t_prev = time.perf_counter()
-            pending = dispatch(state, step)
+            pending = queue(state, step)
 
 
 def write_record(metrics_path: str, scalar, prefix: str, record: dict) -> None:
@@ -473,17 +480,14 @@ def run(
         _truncate_metrics(metrics_path, step)
 
         rate, chunks_run = None, 0
-        def dispatch(state, step):
-            if step >= total_updates:
-                return None
-            n = min(chunk_updates, total_updates - step)
-            return (*train_chunk(module.update, config, state, data, n, mesh, unroll), n)
+        def run_chunk(state, n):
+            return train_chunk(module.update, config, state, data, n, mesh, unroll)
 
         def evaluates(step):
             due = math.ceil(step / chunk_updates) % eval_every == 0 or step >= total_updates
             return eval_fn is not None and due
 
-        chunks = overlapped_chunks(dispatch, state, step, evaluates)
+        chunks = overlapped_chunks(run_chunk, state, step, total_updates, chunk_updates, evaluates)
         for state, metrics, n, step, dt, evaluate in chunks:
             chunk_idx = math.ceil(step / chunk_updates)
             last = step >= total_updates

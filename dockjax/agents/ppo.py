@@ -785,18 +785,16 @@ def train(
         ot._truncate_metrics(metrics_path, step)
 
         rate, chunks_run, t_start = None, 0, time.perf_counter()
-        def dispatch(state, step):
-            if step >= total:
-                return None
-            n = min(chunk_rounds, total - step)
-            return (*train_chunk(config, env, normalizer, state, n, reward_hook, hook_data,
-                                 mesh, capacity=chunk_rounds), n)
+        def run_chunk(state, n):
+            return train_chunk(config, env, normalizer, state, n, reward_hook, hook_data, mesh,
+                               capacity=chunk_rounds)
 
         def evaluates(step):
             due = math.ceil(step / chunk_rounds) % eval_every == 0 or step >= total
             return eval_fn is not None and due
 
-        chunks = ot.overlapped_chunks(dispatch, state, step, evaluates)  # chunk k+1 queued early
+        # chunk k+1 is queued before chunk k's metrics are read
+        chunks = ot.overlapped_chunks(run_chunk, state, step, total, chunk_rounds, evaluates)
         for state, metrics, n, step, dt, evaluate in chunks:
             chunk_idx = math.ceil(step / chunk_rounds)
             last = step >= total
@@ -1013,15 +1011,12 @@ def train_group(
 
             group_hook_on = None if hook_on is None else hook_on[sel]
 
-            def dispatch(stacked, done, todo=todo, warm=group_warmups, pre=group_predock,
-                         on=group_hook_on):
-                if done >= todo:
-                    return None
-                n = min(chunk_rounds, todo - done)
-                return (*_train_group_chunk(config, env, normalizer, stacked, warm, chunk_rounds,
-                                            jnp.int32(n), pre, reward_hook, hook_data, on), n)
+            def run_chunk(stacked, n, warm=group_warmups, pre=group_predock, on=group_hook_on):
+                return _train_group_chunk(config, env, normalizer, stacked, warm, chunk_rounds,
+                                          jnp.int32(n), pre, reward_hook, hook_data, on)
 
-            chunks = ot.overlapped_chunks(dispatch, stacked, done, lambda _: False)
+            chunks = ot.overlapped_chunks(run_chunk, stacked, done, todo, chunk_rounds,
+                                          lambda _: False)
             for stacked, metrics, n, done, dt, _ in chunks:
                 metrics = {key: v[:, :n] for key, v in metrics.items()}  # (K, chunk_rounds) rows
                 chunk_rate = n * config.steps_per_round / max(dt, 1e-9)  # each run's own steps

@@ -200,14 +200,12 @@ def test_compile_chunk_builds_the_program_run_calls(linear_data, tmp_path, caplo
 def test_overlapped_chunks_queues_ahead_except_after_an_evaluation():
     events = []
 
-    def dispatch(state, step):
-        if step >= 4:
-            return None
-        events.append(f"queue {step}")
-        return state + 1, {"m": np.float32(step)}, 1
+    def run_chunk(state, n):
+        events.append(f"queue {state}")
+        return state + n, {"m": np.float32(state)}
 
     for state, metrics, n, step, seconds, evaluate in offline_train.overlapped_chunks(
-            dispatch, 0, 0, lambda s: s == 2):
+            run_chunk, 0, 0, 4, 1, lambda s: s == 2):
         events.append(f"got {step}{' eval' if evaluate else ''}")
         assert state == step and n == 1 and float(metrics["m"]) == step - 1 and seconds >= 0
     # The chunk after k is queued before k reaches the caller (queue 1 before got 1), except
