@@ -194,7 +194,11 @@ def _timed(fn, *args) -> float:
     return time.perf_counter() - t0
 
 
-def stage_offline(config, env, workdir, dataset_dir, log) -> dict[str, str]:
+def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
+                  later=()) -> dict[str, str]:
+    """`compiling` (a dict, filled here): name -> future of each program compiled in the
+    background; `later`: (name, fn) compile jobs of later stages, queued after the learners'
+    own, so that they run while the device trains and the host would idle."""
     from dockjax import data
     from dockjax.agents import offline_train, policy_io
 
@@ -207,15 +211,19 @@ def stage_offline(config, env, workdir, dataset_dir, log) -> dict[str, str]:
     # Each learner's chunk program is compiled in a thread while the dataset loads (and the
     # next learner's while the first trains): a chunk's shapes are known from the dataset's
     # metadata alone, and XLA compiles outside the GIL.
-    compiling = {}
-    if todo:
+    compiling = {} if compiling is None else compiling
+    if todo or later:
         pool = concurrent.futures.ThreadPoolExecutor(1)
+    if todo:
         n = int(data.read_metadata(dataset_dir)["total_steps"])
         for algo in todo:
             compiling[algo] = pool.submit(
                 _timed, offline_train.compile_chunk, algo, config.offline[algo], data.OBS_DIM,
                 data.ACT_DIM, n, min(int(config.offline.chunk_updates), int(config.offline.updates)),
                 int(config.offline.scan_unroll))
+    for name, job in later:
+        compiling[name] = pool.submit(_timed, job)
+    if todo or later:
         pool.shutdown(wait=False)
     for algo in config.offline.algos:
         policy_path = os.path.join(workdir, "policies", f"{algo}.npz")
@@ -268,8 +276,35 @@ def finetune_runs(config) -> dict[str, int]:
     return runs
 
 
-def stage_finetune(config, env, workdir, policies: dict[str, str], log) -> dict[str, str]:
-    """PPO from the exported offline actor and its normalization [P §3.2]."""
+def _finetune_groups(config, workdir) -> list[list[str]]:
+    """The fine-tune runs still to train, as the groups that train side by side in one
+    vmapped program (ppo.train_group), or one run a group, one after another."""
+    todo = [n for n in finetune_runs(config)
+            if not os.path.exists(os.path.join(workdir, "policies", f"{n}.npz"))]
+    return [todo] if config.finetune.group_runs and len(todo) > 1 else [[n] for n in todo]
+
+
+def finetune_compile_job(config, env, workdir):
+    """A job that compiles the fine-tune's first chunk program from shapes alone (None when
+    nothing is left to fine-tune), for the pipeline to run during the offline stage."""
+    from dockjax.agents import ppo
+
+    groups = _finetune_groups(config, workdir)
+    if not groups:
+        return None
+    runs, names = finetune_runs(config), groups[0]
+    cfg = config.finetune.ppo.copy_and_resolve_references()
+    if len(names) == 1:  # `train`: the run's warm-up is in its config
+        cfg.critic_warmup_rounds = runs[names[0]]
+    warmups = [runs[n] for n in names] if len(names) > 1 else None
+    env = env.variant(noise=bool(config.finetune.noise))
+    return functools.partial(ppo.compile_chunk, cfg, env, int(config.finetune.chunk_rounds), warmups)
+
+
+def stage_finetune(config, env, workdir, policies: dict[str, str], log,
+                   compiled=None) -> dict[str, str]:
+    """PPO from the exported offline actor and its normalization [P §3.2]. `compiled`: the
+    future of `finetune_compile_job`'s job, waited for before the first chunk runs."""
     from dockjax.agents import ppo
 
     src = config.finetune.init_from
@@ -287,8 +322,10 @@ def stage_finetune(config, env, workdir, policies: dict[str, str], log) -> dict[
         else:
             todo[name] = warmup
     run_dir = lambda name, w: os.path.join(workdir, "ppo" if name == f"{src}_ppo" else f"ppo_warmup{w}")
-    # Runs side by side in one vmapped program (ppo.train_group), or one after another.
-    groups = [list(todo)] if config.finetune.group_runs and len(todo) > 1 else [[n] for n in todo]
+    groups = _finetune_groups(config, workdir)
+    if compiled is not None and groups:
+        # Waited for, not raced: the same program compiled twice at once would cost both.
+        log(f"[finetune] chunk program compiled in {compiled.result():.1f} s during the offline stage")
     for names in groups:
         warmups = [todo[n] for n in names]
         cfg = config.finetune.ppo.copy_and_resolve_references()
@@ -663,14 +700,18 @@ def run(config: ml_collections.ConfigDict, workdir: str, log=print) -> dict:
         if os.path.exists(path):  # made by an earlier run; the stages add what they make
             policies[name] = path
     results = None
+    compiling: dict[str, concurrent.futures.Future] = {}  # programs compiled ahead, by stage
     for stage in stages:
         t0 = time.perf_counter()
         if stage == "expert":
             dataset_dir = stage_expert(config, env, workdir, log)
         elif stage == "offline":
-            policies = {**policies, **stage_offline(config, env, workdir, dataset_dir, log)}
+            job = finetune_compile_job(config, env, workdir) if "finetune" in stages else None
+            policies = {**policies, **stage_offline(config, env, workdir, dataset_dir, log, compiling,
+                                                    later=[("finetune", job)] if job else [])}
         elif stage == "finetune":
-            policies = {**policies, **stage_finetune(config, env, workdir, policies, log)}
+            policies = {**policies, **stage_finetune(config, env, workdir, policies, log,
+                                                     compiling.get("finetune"))}
         elif stage == "baselines":
             policies = {**policies, **stage_baselines(config, env, workdir, dataset_dir, log)}
         elif stage == "evaluate":

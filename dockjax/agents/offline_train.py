@@ -15,6 +15,7 @@ device, so N devices give one device's numbers up to the order of float summatio
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import functools
 import json
@@ -385,27 +386,48 @@ def overlapped_chunks(run_chunk: Callable, state, step: int, total: int, chunk: 
     caller's logging and checkpointing (the same states either way: chunk k+1 starts from
     chunk k's output). Not after a chunk where `evaluates(step)`: the evaluation's device work
     would queue behind chunk k+1 and be counted in its seconds, so the next chunk is queued
-    only when the caller asks for it, after the evaluation."""
-    def queue(state, step):
+    only when the caller asks for it, after the evaluation.
+
+    On a GPU, a program with loops returns from its call only when it is nearly done (the
+    host steps each loop), and a read issued after chunk k+1 was queued waited for it too
+    (H200, 2026-12-15: each chunk's seconds were the next one's, the last chunk's near zero).
+    So chunks after the first are queued from a worker thread, and chunk k's metrics start
+    their copy to the host before chunk k+1 is queued. The first chunk, which compiles, runs in
+    the caller's thread, under its JAX settings (jax.log_compiles and the like are per thread)."""
+    pool = concurrent.futures.ThreadPoolExecutor(1)
+
+    def queue(state, step, in_worker):
         if step >= total:
             return None
         n = min(chunk, total - step)
-        return (*run_chunk(state, n), n)
+        if in_worker:
+            return pool.submit(run_chunk, state, n), n
+        done = concurrent.futures.Future()
+        done.set_result(run_chunk(state, n))
+        return done, n
 
-    t_prev = time.perf_counter()
-    pending = queue(state, step)
-    while pending is not None:
-        state, metrics, n = pending
-        step += n
-        evaluate = bool(evaluates(step))
-        pending = None if evaluate else queue(state, step)
-        metrics = jax.device_get(metrics)
-        t_now = time.perf_counter()
-        seconds, t_prev = t_now - t_prev, t_now
-        yield state, metrics, n, step, seconds, evaluate
-        if evaluate:
-            t_prev = time.perf_counter()
-            pending = queue(state, step)
+    try:
+        t_prev = time.perf_counter()
+        pending = queue(state, step, False)
+        while pending is not None:
+            future, n = pending
+            state, metrics = future.result()
+            for x in jax.tree.leaves(metrics):
+                if isinstance(x, jax.Array):
+                    x.copy_to_host_async()
+            step += n
+            evaluate = bool(evaluates(step))
+            pending = None if evaluate else queue(state, step, True)
+            metrics = jax.device_get(metrics)
+            t_now = time.perf_counter()
+            seconds, t_prev = t_now - t_prev, t_now
+            yield state, metrics, n, step, seconds, evaluate
+            if evaluate:
+                t_prev = time.perf_counter()
+                pending = queue(state, step, True)
+    finally:
+        # A caller that stops early (an exception, a kill) leaves at most one chunk running.
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def write_record(metrics_path: str, scalar, prefix: str, record: dict) -> None:

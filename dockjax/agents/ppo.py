@@ -845,6 +845,35 @@ def _train_group_chunk(config, env, normalizer, states, warmups, capacity, num_r
     return jax.vmap(one_run, in_axes=axes)(states, warmups, predock, hook_on)
 
 
+def compile_chunk(config, env, chunk_rounds: int, warmup_rounds: list[int] | None = None,
+                  eps: float = normalization.DEFAULT_EPS) -> None:
+    """Compile, from shapes alone, the chunk program that `train` (no `warmup_rounds`) or
+    `train_group` (one warm-up per run) will call for a run from an offline policy, with no
+    reward hook and no mesh. The pipeline calls it in a thread during the offline stage, whose
+    host idles while the device trains: the fine-tune's first chunk then finds it compiled.
+    `eps` is the normaliser's (a static field, so part of the program's key)."""
+    config = ot._freeze(config)
+    validate(config)
+    obs_dim, act_dim = int(env.observation_size), int(env.action_size)
+    f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)
+    actor = jax.eval_shape(lambda k: _fresh_actor(tuple(config.actor_hidden_sizes), obs_dim,
+                                                   act_dim, k), jax.random.PRNGKey(0))
+    state = jax.eval_shape(lambda k, a: _init_state(config, env, k, a), jax.random.PRNGKey(0), actor)
+    normalizer = Normalizer(obs_mean=f32(obs_dim), obs_std=f32(obs_dim), act_mean=f32(act_dim),
+                            act_std=f32(act_dim), eps=float(eps))
+    n = jax.ShapeDtypeStruct((), jnp.int32)
+    cap = int(chunk_rounds)
+    if warmup_rounds is None:
+        _train_chunk.lower(config, env, normalizer, state, cap, None, None, n).compile()
+        return
+    k = len(warmup_rounds)
+    stacked = jax.tree.map(lambda x: jax.ShapeDtypeStruct((k,) + x.shape, x.dtype), state)
+    warmups = jax.ShapeDtypeStruct((k,), jnp.int32)
+    # Every argument as `train_group` passes it: a default left out keys another program.
+    _train_group_chunk.lower(config, env, normalizer, stacked, warmups, cap, n, None, None, None,
+                             None).compile()
+
+
 def _with_warmup(config, warmup: int, rounds: int | None = None) -> ml_collections.FrozenConfigDict:
     c = ml_collections.ConfigDict(config.to_dict())
     c.critic_warmup_rounds = int(warmup)

@@ -2,6 +2,8 @@ import json
 import logging
 import os
 import shutil
+import threading
+import time
 
 import jax
 import numpy as np
@@ -198,17 +200,29 @@ def test_compile_chunk_builds_the_program_run_calls(linear_data, tmp_path, caplo
 
 
 def test_overlapped_chunks_queues_ahead_except_after_an_evaluation():
-    events = []
+    events, threads = [], []
 
     def run_chunk(state, n):
         events.append(f"queue {state}")
+        threads.append(threading.get_ident())
         return state + n, {"m": np.float32(state)}
+
+    def queued_within(seconds, what):
+        deadline = time.monotonic() + seconds
+        while what not in events and time.monotonic() < deadline:
+            time.sleep(0.005)
+        return what in events
 
     for state, metrics, n, step, seconds, evaluate in offline_train.overlapped_chunks(
             run_chunk, 0, 0, 4, 1, lambda s: s == 2):
-        events.append(f"got {step}{' eval' if evaluate else ''}")
         assert state == step and n == 1 and float(metrics["m"]) == step - 1 and seconds >= 0
-    # The chunk after k is queued before k reaches the caller (queue 1 before got 1), except
-    # after the evaluation at step 2, where it waits until the caller is done with it.
+        if step < 4:
+            # The chunk after k is queued before k reaches the caller (a worker thread makes
+            # the call), except after the evaluation at step 2: that one waits for the caller.
+            queued_ahead = queued_within(0.5 if evaluate else 10.0, f"queue {step}")
+            assert queued_ahead != evaluate, (step, events)
+        events.append(f"got {step}{' eval' if evaluate else ''}")
     assert events == ["queue 0", "queue 1", "got 1", "got 2 eval", "queue 2", "queue 3", "got 3",
                       "got 4"]
+    # The first chunk, which compiles, in the caller's thread; the rest in the worker.
+    assert threads[0] == threading.get_ident() and threading.get_ident() not in threads[1:]

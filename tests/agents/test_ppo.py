@@ -5,6 +5,7 @@ compile once for the module.
 """
 
 import json
+import logging
 import os
 import shutil
 
@@ -549,3 +550,34 @@ def test_last_shorter_chunk_reuses_the_compiled_program(tmp_path):
     assert all(np.shape(v)[0] == 1 for v in jax.tree_util.tree_leaves(metrics))
     with pytest.raises(ValueError, match="capacity"):
         ppo.train_chunk(GROUP_CFG, ENV, nz, state, 4, capacity=3)
+
+
+@pytest.mark.parametrize("warmups", [None, [0, 1]], ids=["train", "train_group"])
+def test_compile_chunk_builds_the_program_a_run_from_a_policy_calls(offline_policy, tmp_path,
+                                                                    caplog, warmups):
+    # A config no other test compiles (its clip), so the only compilation a run could find
+    # is compile_chunk's.
+    cfg = _config(rounds=2, clip_eps=0.0625 if warmups is None else 0.0675)
+    name = "_train_chunk" if warmups is None else "_train_group_chunk"
+
+    def run(config, workdir):
+        if warmups is None:
+            ppo.train(config, ENV, str(workdir), init_policy_file=offline_policy, chunk_rounds=2,
+                      print_fn=_quiet)
+        else:
+            ppo.train_group(config, ENV, [str(workdir / f"w{w}") for w in warmups], warmups,
+                            init_policy_file=offline_policy, chunk_rounds=2, print_fn=_quiet)
+
+    def chunk_compiles():
+        return [r.getMessage() for r in caplog.records
+                if f"XLA compilation of jit({name})" in r.getMessage()]
+
+    ppo.compile_chunk(cfg, ENV, 2, warmups)
+    with caplog.at_level(logging.WARNING), jax.log_compiles():
+        run(cfg, tmp_path / "a")
+    assert not chunk_compiles(), chunk_compiles()[0]
+    # and a run of another config compiles its chunk (so the log check can fail)
+    caplog.clear()
+    with caplog.at_level(logging.WARNING), jax.log_compiles():
+        run(_config(rounds=2, clip_eps=0.0725 if warmups is None else 0.0775), tmp_path / "b")
+    assert chunk_compiles()
