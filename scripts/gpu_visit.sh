@@ -411,5 +411,21 @@ full)
     run/*.csv run/figures run/policies/*.json run/policies/*.npz 2>/dev/null))
   grep -v "^\s*$" $W/train.log | tail -${TAIL:-30}
   ;;
-*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full|warp|offflags|profile|unroll|precision|render|ls3|td3bc16|overlap"; exit 2 ;;
+ahead)
+  # ~2.5 min: a small pipeline (300 expert episodes, 150 k TD3BC updates, two 150-round fine-tunes
+  # side by side, 3 trips): are the chunks' rates their own now (the last one's too), and does the
+  # fine-tune's first chunk find its program compiled during the offline stage?
+  timeout ${BUDGET:-200} python train.py --config=configs/pipeline_alpha025.py --workdir=/tmp/ah \
+    --config.stages=expert,offline,finetune --config.offline.algos=td3bc --config.expert.episodes=300 \
+    --config.offline.updates=150000 --config.offline.eval_every=0 --config.finetune.ppo.rounds=150 \
+    --config.env.solver_ls_iterations=3 --config.offline.td3bc.matmul_precision=BF16_BF16_F32 \
+    ${AHARGS} > $OUT/ah.log 2>&1
+  echo "ahead rc $? at $(el) s"; mkdir -p $OUT/ah
+  cp /tmp/ah/*.json /tmp/ah/policies/*.json $OUT/ah/ 2>/dev/null
+  cp /tmp/ah/offline/td3bc/metrics.jsonl $OUT/ah/td3bc_metrics.jsonl 2>/dev/null
+  cp /tmp/ah/ppo/metrics.jsonl $OUT/ah/ppo_metrics.jsonl 2>/dev/null
+  grep -v "^\[td3bc\] \[\|^\s*expert data" $OUT/ah.log | tail -30; grep "^\[td3bc\] \[\|^\[ppo" $OUT/ah.log | tail -8
+  pack_out
+  ;;
+*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full|warp|offflags|profile|unroll|precision|render|ls3|td3bc16|overlap|ahead"; exit 2 ;;
 esac
