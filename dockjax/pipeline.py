@@ -325,7 +325,10 @@ def stage_finetune(config, env, workdir, policies: dict[str, str], log,
     groups = _finetune_groups(config, workdir)
     if compiled is not None and groups:
         # Waited for, not raced: the same program compiled twice at once would cost both.
-        log(f"[finetune] chunk program compiled in {compiled.result():.1f} s during the offline stage")
+        try:
+            log(f"[finetune] chunk program compiled in {compiled.result():.1f} s during the offline stage")
+        except Exception as e:  # the run compiles its own, and raises then if it must
+            log(f"[finetune] compiling ahead failed ({type(e).__name__}: {e}); the run compiles its own")
     for names in groups:
         warmups = [todo[n] for n in names]
         cfg = config.finetune.ppo.copy_and_resolve_references()

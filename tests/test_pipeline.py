@@ -320,6 +320,44 @@ def test_finetune_warmup_ablation(tmp_path, monkeypatch, group_runs):
         pipeline.validate(c)
 
 
+@pytest.mark.parametrize("group_runs", [False, True])
+def test_finetune_compile_job_compiles_the_program_the_stage_calls(tmp_path, monkeypatch, group_runs):
+    """The job compiles the first group's chunk (`train`'s for one run, with its warm-up in
+    the config; `train_group`'s with one warm-up per run), and none when all runs are done."""
+    from dockjax.agents import ppo
+
+    calls = []
+    monkeypatch.setattr(ppo, "compile_chunk", lambda *args: calls.append(args))
+    c = _tiny()
+    c.finetune.ppo.rounds = c.baselines.ppo.rounds = 10
+    c.finetune.warmup_ablation_rounds = 3
+    c.finetune.group_runs = group_runs
+    env = DockingEnv(c.env)
+    pipeline.finetune_compile_job(c, env, str(tmp_path))()
+    cfg, ft_env, chunk, warmups = calls[0]
+    assert chunk == c.finetune.chunk_rounds and ft_env == env.variant(noise=bool(c.finetune.noise))
+    if group_runs:
+        assert warmups == [0, 3] and cfg.critic_warmup_rounds == c.finetune.ppo.critic_warmup_rounds
+    else:
+        assert warmups is None and cfg.critic_warmup_rounds == 0  # the first run, td3bc_ppo
+    # With the main run done, the ablation alone is left: one run, its warm-up in the config.
+    os.makedirs(tmp_path / "policies")
+    (tmp_path / "policies" / "td3bc_ppo.npz").write_bytes(b"policy")
+    pipeline.finetune_compile_job(c, env, str(tmp_path))()
+    assert calls[1][3] is None and calls[1][0].critic_warmup_rounds == 3
+    (tmp_path / "policies" / "td3bc_ppo_warmup.npz").write_bytes(b"policy")
+    assert pipeline.finetune_compile_job(c, env, str(tmp_path)) is None
+
+
+def test_finetune_program_is_compiled_during_the_offline_stage(finished):
+    _, _, logs = finished
+    ahead = [i for i, m in enumerate(logs) if m.startswith("[finetune] chunk program compiled in")]
+    assert len(ahead) == 1, [m for m in logs if "compil" in m]
+    offline_done = logs.index(next(m for m in logs if m.startswith("[pipeline] offline:")))
+    first_round = logs.index(next(m for m in logs if m.startswith("[ppo] ")))
+    assert offline_done < ahead[0] < first_round
+
+
 @pytest.mark.parametrize("field,value,needle", [
     ("stages", "expert,train", "config.stages"),
     ("expert.episodes", 0, "config.expert.episodes"),
