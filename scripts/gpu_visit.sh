@@ -391,12 +391,12 @@ full)
   # copies back what there is. Call again at once (the machine goes back after 30 s idle).
   W=${FULLDIR:-/tmp/full}; mkdir -p $W
   # LEVERS=1: the speed options not yet default, all at once (3 line-search trips, PPO's exact
-  # masked KL stop and unrolled minibatches, TD3BC's bfloat16 GEMM operands), so that one run
+  # masked KL stop and unrolled minibatches, TD3BC's bfloat16 GEMM operands and GEMM bias sums), so that one run
   # answers issues 4, 5 and 6 together.
   [ -n "$LEVERS" ] && FULLARGS="$FULLARGS --config.env.solver_ls_iterations=3 \
     --config.finetune.ppo.kl_stop_by=mask --config.finetune.ppo.minibatch_unroll=4 \
     --config.baselines.ppo.kl_stop_by=mask --config.baselines.ppo.minibatch_unroll=4 \
-    --config.offline.td3bc.matmul_precision=BF16_BF16_F32"
+    --config.offline.td3bc.matmul_precision=BF16_BF16_F32 --config.offline.td3bc.bias_grad=gemm"
   export JAX_COMPILATION_CACHE_DIR=$W/jaxcache  # a restarted process reuses compiled programs
   if [ ! -f $W/rc ] && ! { [ -f $W/pid ] && kill -0 $(cat $W/pid) 2>/dev/null; }; then
     echo "$(date +%s) start, commit ${C:-?}" >> $W/starts
