@@ -48,6 +48,9 @@ def get_config():
     # [D] Train the fine-tune and its ablation side by side in one vmapped program: at 1000 envs
     # one run leaves most of a GPU idle. The same runs either way (ppo.train_group).
     c.finetune.group_runs = True
+    # [D] Compile the fine-tune's chunk program in a thread during the offline stage, whose host
+    # idles while the device trains (about 30 s off the fine-tune's wall clock on a GPU).
+    c.finetune.compile_ahead = True
 
     # Online baselines of Table 4 [P §4.1], each with the fine-tune run's step budget.
     c.baselines = ml_collections.ConfigDict()

@@ -82,6 +82,8 @@ def validate(config: ml_collections.ConfigDict) -> None:
     if not (isinstance(w, int) and 0 <= w < config.finetune.ppo.rounds):
         raise ValueError(f"config.finetune.warmup_ablation_rounds = {w!r}: an integer in "
                          f"[0, finetune.ppo.rounds = {config.finetune.ppo.rounds})")
+    if not isinstance(config.finetune.get("compile_ahead", True), bool):
+        raise ValueError(f"config.finetune.compile_ahead = {config.finetune.compile_ahead!r}: True or False")
     if not (isinstance(config.finetune.chunk_rounds, int) and config.finetune.chunk_rounds >= 1):
         raise ValueError(f"config.finetune.chunk_rounds = {config.finetune.chunk_rounds!r}: an integer >= 1")
     b = config.baselines
@@ -709,7 +711,8 @@ def run(config: ml_collections.ConfigDict, workdir: str, log=print) -> dict:
         if stage == "expert":
             dataset_dir = stage_expert(config, env, workdir, log)
         elif stage == "offline":
-            job = finetune_compile_job(config, env, workdir) if "finetune" in stages else None
+            ahead = "finetune" in stages and config.finetune.get("compile_ahead", True)
+            job = finetune_compile_job(config, env, workdir) if ahead else None
             policies = {**policies, **stage_offline(config, env, workdir, dataset_dir, log, compiling,
                                                     later=[("finetune", job)] if job else [])}
         elif stage == "finetune":

@@ -349,6 +349,21 @@ def test_finetune_compile_job_compiles_the_program_the_stage_calls(tmp_path, mon
     assert pipeline.finetune_compile_job(c, env, str(tmp_path)) is None
 
 
+def test_finetune_compile_ahead_can_be_turned_off(tmp_path, monkeypatch):
+    seen = []
+    monkeypatch.setattr(pipeline, "finetune_compile_job", lambda *a: seen.append(a))
+    monkeypatch.setattr(pipeline, "stage_offline", lambda *a, **kw: {})
+    c = _tiny()
+    c.stages = "offline,finetune"
+    c.finetune.compile_ahead = False
+    monkeypatch.setattr(pipeline, "stage_finetune", lambda *a, **kw: {})
+    pipeline.run(c, str(tmp_path), log=lambda _: None)
+    assert not seen
+    c.finetune.compile_ahead = True
+    pipeline.run(c, str(tmp_path), log=lambda _: None)
+    assert len(seen) == 1
+
+
 def test_finetune_program_is_compiled_during_the_offline_stage(finished):
     _, _, logs = finished
     ahead = [i for i, m in enumerate(logs) if m.startswith("[finetune] chunk program compiled in")]
