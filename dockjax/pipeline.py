@@ -214,8 +214,7 @@ def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
     # next learner's while the first trains): a chunk's shapes are known from the dataset's
     # metadata alone, and XLA compiles outside the GIL.
     compiling = {} if compiling is None else compiling
-    if todo or later:
-        pool = concurrent.futures.ThreadPoolExecutor(1)
+    pool = concurrent.futures.ThreadPoolExecutor(1)  # starts no thread until a job comes
     if todo:
         n = int(data.read_metadata(dataset_dir)["total_steps"])
         for algo in todo:
@@ -225,8 +224,7 @@ def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
                 int(config.offline.scan_unroll))
     for name, job in later:
         compiling[name] = pool.submit(_timed, job)
-    if todo or later:
-        pool.shutdown(wait=False)
+    pool.shutdown(wait=False)
     for algo in config.offline.algos:
         policy_path = os.path.join(workdir, "policies", f"{algo}.npz")
         paths[algo] = policy_path
@@ -278,12 +276,15 @@ def finetune_runs(config) -> dict[str, int]:
     return runs
 
 
-def _finetune_groups(config, workdir) -> list[list[str]]:
-    """The fine-tune runs still to train, as the groups that train side by side in one
-    vmapped program (ppo.train_group), or one run a group, one after another."""
-    todo = [n for n in finetune_runs(config)
+def _finetune_todo(config, workdir) -> list[str]:
+    return [n for n in finetune_runs(config)
             if not os.path.exists(os.path.join(workdir, "policies", f"{n}.npz"))]
-    return [todo] if config.finetune.group_runs and len(todo) > 1 else [[n] for n in todo]
+
+
+def _finetune_groups(config, todo: list[str]) -> list[list[str]]:
+    """The runs in `todo` as the groups that train side by side in one vmapped program
+    (ppo.train_group), or one run a group, one after another."""
+    return [list(todo)] if config.finetune.group_runs and len(todo) > 1 else [[n] for n in todo]
 
 
 def finetune_compile_job(config, env, workdir):
@@ -291,7 +292,7 @@ def finetune_compile_job(config, env, workdir):
     nothing is left to fine-tune), for the pipeline to run during the offline stage."""
     from dockjax.agents import ppo
 
-    groups = _finetune_groups(config, workdir)
+    groups = _finetune_groups(config, _finetune_todo(config, workdir))
     if not groups:
         return None
     runs, names = finetune_runs(config), groups[0]
@@ -315,16 +316,13 @@ def stage_finetune(config, env, workdir, policies: dict[str, str], log,
                          f"{policies.get(src)}; run the offline stage with it first")
     # PPO's actor learns on noisy observations, its critic on clean ones [P §3.2].
     env = env.variant(noise=bool(config.finetune.noise))
-    paths, todo = {}, {}
-    for name, warmup in finetune_runs(config).items():
-        out = os.path.join(workdir, "policies", f"{name}.npz")
-        paths[name] = out
-        if os.path.exists(out):
-            log(f"[finetune] policy found at {out}: skipped")
-        else:
-            todo[name] = warmup
+    runs = finetune_runs(config)
+    paths = {name: os.path.join(workdir, "policies", f"{name}.npz") for name in runs}
+    todo = {name: runs[name] for name in _finetune_todo(config, workdir)}
+    for name in (n for n in runs if n not in todo):
+        log(f"[finetune] policy found at {paths[name]}: skipped")
     run_dir = lambda name, w: os.path.join(workdir, "ppo" if name == f"{src}_ppo" else f"ppo_warmup{w}")
-    groups = _finetune_groups(config, workdir)
+    groups = _finetune_groups(config, list(todo))
     if compiled is not None and groups:
         # Waited for, not raced: the same program compiled twice at once would cost both.
         try:
