@@ -287,6 +287,16 @@ def _finetune_groups(config, todo: list[str]) -> list[list[str]]:
     return [list(todo)] if config.finetune.group_runs and len(todo) > 1 else [[n] for n in todo]
 
 
+def _finetune_group_config(config, warmups: list[int]):
+    """The PPO config a group of fine-tune runs trains with: `train_group` takes the warm-ups
+    as its own argument; `train`, for one run, finds its warm-up in the config. The compile
+    job builds its program from this too, so both key the same one."""
+    cfg = config.finetune.ppo.copy_and_resolve_references()
+    if len(warmups) == 1:
+        cfg.critic_warmup_rounds = warmups[0]
+    return cfg
+
+
 def finetune_compile_job(config, env, workdir):
     """A job that compiles the fine-tune's first chunk program from shapes alone (None when
     nothing is left to fine-tune), for the pipeline to run during the offline stage."""
@@ -295,13 +305,11 @@ def finetune_compile_job(config, env, workdir):
     groups = _finetune_groups(config, _finetune_todo(config, workdir))
     if not groups:
         return None
-    runs, names = finetune_runs(config), groups[0]
-    cfg = config.finetune.ppo.copy_and_resolve_references()
-    if len(names) == 1:  # `train`: the run's warm-up is in its config
-        cfg.critic_warmup_rounds = runs[names[0]]
-    warmups = [runs[n] for n in names] if len(names) > 1 else None
+    runs = finetune_runs(config)
+    warmups = [runs[n] for n in groups[0]]
     env = env.variant(noise=bool(config.finetune.noise))
-    return functools.partial(ppo.compile_chunk, cfg, env, int(config.finetune.chunk_rounds), warmups)
+    return functools.partial(ppo.compile_chunk, _finetune_group_config(config, warmups), env,
+                             int(config.finetune.chunk_rounds), warmups if len(warmups) > 1 else None)
 
 
 def stage_finetune(config, env, workdir, policies: dict[str, str], log,
@@ -331,7 +339,7 @@ def stage_finetune(config, env, workdir, policies: dict[str, str], log,
             log(f"[finetune] compiling ahead failed ({type(e).__name__}: {e}); the run compiles its own")
     for names in groups:
         warmups = [todo[n] for n in names]
-        cfg = config.finetune.ppo.copy_and_resolve_references()
+        cfg = _finetune_group_config(config, warmups)
         for n, w in zip(names, warmups, strict=True):
             log(f"[finetune] {n}: {cfg.rounds} rounds, {w} of them critic warm-up")
         t0 = time.perf_counter()
@@ -342,7 +350,6 @@ def stage_finetune(config, env, workdir, policies: dict[str, str], log,
                             chunk_rounds=config.finetune.chunk_rounds,
                             export_paths=[paths[n] for n in names], print_fn=log, names=names)
         else:
-            cfg.critic_warmup_rounds = warmups[0]
             ppo.train(cfg, env, run_dir(names[0], warmups[0]), init_policy_file=policies[src],
                       seed=config.seed, chunk_rounds=config.finetune.chunk_rounds,
                       export_path=paths[names[0]], print_fn=log)
