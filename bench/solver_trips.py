@@ -1,0 +1,107 @@
+"""How many Newton iterations MJX's contact solver takes along expert episodes: per env, and
+per vmapped call, where the batch runs as many trips as its slowest env.
+
+MJX's `solver.solve` runs the Newton iterations as a `lax.while_loop` that stops when the cost
+stops improving, at most `solver_iterations` times. Under `vmap` the loop runs until every env
+of the batch is done: an env already converged pays the others' trips as no-ops. On a GPU at
+Table 3's 1000 envs the step is bound by kernel launches, so the batch's trip count, not the
+envs' own, is what the physics costs. This counts both, on any backend: the solver's while
+loop is wrapped (for this process only) so that it also counts its trips and hands the count
+to the host, one value per env per physics substep, in call order.
+
+    python bench/solver_trips.py [--batch 128] [--steps 1000] [--env "solver_iterations=3"] [--json F]
+
+The counts are the same on a CPU and a GPU up to rounding, so this needs no card.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+from jax.experimental import io_callback
+from mujoco.mjx._src import solver
+
+from dockjax import expert, rollout
+from dockjax.sim import DockingEnv, parse_overrides
+
+
+def count_solver_trips(record: list):
+    """Wrap `jax.lax.while_loop` as MJX's solver module sees it, so that each solve appends
+    its trip count to `record`. Returns the function that undoes it."""
+    original = jax.lax.while_loop
+
+    def counting(cond, body, init):
+        if type(init).__name__ != "Context":  # only the Newton loop's carry is a solver Context
+            return original(cond, body, init)
+        out, trips = original(lambda x: cond(x[0]), lambda x: (body(x[0]), x[1] + 1),
+                              (init, jnp.int32(0)))
+        io_callback(lambda n: record.append(int(n)), None, trips, ordered=False)
+        return out
+
+    solver.jax.lax.while_loop = counting
+    return lambda: setattr(solver.jax.lax, "while_loop", original)
+
+
+def trips_along_expert_episodes(env: DockingEnv, batch: int, steps: int, seed: int) -> dict:
+    record: list[int] = []
+    undo = count_solver_trips(record)
+    try:
+        params = expert.make_params(expert.default_config(), env)
+        states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(seed), batch))
+        carry = jax.vmap(expert.init_carry, in_axes=(None, 0))(params, states)
+        run = jax.jit(functools.partial(rollout.rollout, env, expert.policy), static_argnums=(4, 5))
+        final, _, traj = run(params, carry, states, jax.random.PRNGKey(seed + 1), steps, True)
+        jax.block_until_ready(final)
+    finally:
+        undo()
+    per_env = np.asarray(record)
+    cap = int(env.config.solver_iterations)
+    # io_callback under vmap calls once per env, in order: each run of `batch` values is one call.
+    per_call = per_env[: per_env.size // batch * batch].reshape(-1, batch).max(1)
+    valid = np.asarray(traj.valid)
+    return {
+        "batch": batch, "steps": steps, "cap": cap,
+        "solve_calls": int(per_call.size),
+        "per_env_mean": float(per_env.mean()),
+        "per_env_hist": np.bincount(per_env, minlength=cap + 1).tolist(),
+        "per_call_mean": float(per_call.mean()),
+        "per_call_hist": np.bincount(per_call, minlength=cap + 1).tolist(),
+        "success": float(np.asarray(final.info["success"]).mean()),
+        "mean_episode_steps": float(valid.sum(0).mean()),
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--batch", type=int, default=128)
+    p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=5)
+    p.add_argument("--env", default="", help='env overrides, e.g. "solver_iterations=3"')
+    p.add_argument("--json", default=None)
+    a = p.parse_args()
+    over = parse_overrides(a.env)
+    over.setdefault("noise", True)
+    env = DockingEnv(ml_collections.ConfigDict(over))
+    dev = jax.devices()[0]
+    print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, env {over}")
+    r = trips_along_expert_episodes(env, a.batch, a.steps, a.seed)
+    print(f"\nNewton trips along {a.batch} noisy expert episodes of up to {a.steps} steps "
+          f"(success {100 * r['success']:.1f} %, {r['mean_episode_steps']:.0f} steps)\n")
+    print("| trips | per env and substep | per vmapped call |")
+    print("|---:|---:|---:|")
+    for k in range(r["cap"] + 1):
+        print(f"| {k} | {r['per_env_hist'][k]:,} | {r['per_call_hist'][k]:,} |")
+    print(f"| mean | {r['per_env_mean']:.2f} | {r['per_call_mean']:.2f} |")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump({"device": dev.device_kind, **r}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
