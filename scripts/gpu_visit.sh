@@ -49,6 +49,7 @@
 #   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
 #                                        #   process, run over as many calls as it takes (see there);
 #                                        #   LEVERS=1 sets the speed options not yet default
+#                                        #   (LEVERS=2: and 3 Newton iterations)
 # Sizes can be shrunk for a CPU smoke run, e.g.
 #   OUT=/tmp/o EPISODES=4 CHUNK=4 UPD=40 ROUNDS=2 EVAL=4 HEAT=2 BUDGET=3000 \
 #   SIMARGS="--batches 8 --steps 5 --reps 1 --skip-cpu" PPOARGS="--rounds 1 --reps 1 --num-envs 8 --steps-per-round 320" \
@@ -397,6 +398,8 @@ full)
     --config.finetune.ppo.kl_stop_by=mask --config.finetune.ppo.minibatch_unroll=4 \
     --config.baselines.ppo.kl_stop_by=mask --config.baselines.ppo.minibatch_unroll=4 \
     --config.offline.td3bc.matmul_precision=BF16_BF16_F32 --config.offline.td3bc.bias_grad=gemm"
+  # LEVERS=2: those and 3 Newton iterations (physics tests pass; not yet trained with on a card).
+  [ "$LEVERS" = 2 ] && FULLARGS="$FULLARGS --config.env.solver_iterations=3"
   export JAX_COMPILATION_CACHE_DIR=$W/jaxcache  # a restarted process reuses compiled programs
   if [ ! -f $W/rc ] && ! { [ -f $W/pid ] && kill -0 $(cat $W/pid) 2>/dev/null; }; then
     echo "$(date +%s) start, commit ${C:-?}" >> $W/starts
