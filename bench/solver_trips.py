@@ -11,7 +11,7 @@ to the host, one value per env per physics substep, in call order.
 
     python bench/solver_trips.py [--batch 128] [--steps 1000] [--env "solver_iterations=3"] [--json F]
 
-The counts are the same on a CPU and a GPU up to rounding, so this needs no card.
+A backend changes the counts only through its rounding, so a CPU can give them (not checked on a card).
 """
 
 from __future__ import annotations
