@@ -27,7 +27,7 @@ import numpy as np
 from jax.experimental import io_callback
 from mujoco.mjx._src import solver
 
-from dockjax import expert, rollout
+from dockjax import evaluate, rollout
 from dockjax.sim import DockingEnv, parse_overrides
 
 
@@ -52,11 +52,11 @@ def trips_along_expert_episodes(env: DockingEnv, batch: int, steps: int, seed: i
     record: list[int] = []
     undo = count_solver_trips(record)
     try:
-        params = expert.make_params(expert.default_config(), env)
+        spec = evaluate.expert_spec(env)
         states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(seed), batch))
-        carry = jax.vmap(expert.init_carry, in_axes=(None, 0))(params, states)
-        run = jax.jit(functools.partial(rollout.rollout, env, expert.policy), static_argnums=(4, 5))
-        final, _, traj = run(params, carry, states, jax.random.PRNGKey(seed + 1), steps, True)
+        carry = jax.vmap(spec.init_carry, in_axes=(None, 0))(spec.params, states)
+        run = jax.jit(functools.partial(rollout.rollout, env, spec.fn), static_argnums=(4, 5))
+        final, _, traj = run(spec.params, carry, states, jax.random.PRNGKey(seed + 1), steps, True)
         jax.block_until_ready(final)
     finally:
         undo()
