@@ -46,6 +46,8 @@
 #                                        #   T16STAGES=expert,offline: no evaluation, ~6.5 min)
 #   bash scripts/gpu_visit.sh overlap    # ~4.5 min: TD3BC's bfloat16 and float32 profile rows, then a short
 #                                        #   offline stage that times the host loop's overlap
+#   bash scripts/gpu_visit.sh ahead      # ~2.5 min: a small pipeline that checks the chunks' own rates and
+#                                        #   the fine-tune's program compiled during the offline stage
 #   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
 #                                        #   process, run over as many calls as it takes (see there);
 #                                        #   LEVERS=1 sets the speed options not yet default
