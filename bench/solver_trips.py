@@ -10,6 +10,12 @@ loop is wrapped (for this process only) so that it also counts its trips and han
 to the host, one value per env per physics substep, in call order.
 
     python bench/solver_trips.py [--batch 128] [--steps 1000] [--env "solver_iterations=3"] [--json F]
+    python bench/solver_trips.py --policy policies/P.npz [--batch 1000] [--steps 1500] [--skip 500]
+
+With `--policy`, a PPO policy file acts as PPO's rollout does (Gaussian actions about its mean at
+its file's log_std, an env reset as soon as its episode ends), so the envs fall out of step as in
+a fine-tune round; `--skip` leaves the first calls, while the batch is still in step, out of the
+counts.
 
 A backend changes the counts only through its rounding, so a CPU can give them (not checked on a card).
 """
@@ -28,6 +34,7 @@ from jax.experimental import io_callback
 from mujoco.mjx._src import solver
 
 from dockjax import evaluate, rollout
+from dockjax.agents.policy_io import load_policy
 from dockjax.sim import DockingEnv, parse_overrides
 
 
@@ -60,20 +67,54 @@ def trips_along_expert_episodes(env: DockingEnv, batch: int, steps: int, seed: i
         jax.block_until_ready(final)
     finally:
         undo()
-    per_env = np.asarray(record)
-    cap = int(env.config.solver_iterations)
-    # io_callback under vmap calls once per env, in order: each run of `batch` values is one call.
-    per_call = per_env[: per_env.size // batch * batch].reshape(-1, batch).max(1)
     valid = np.asarray(traj.valid)
     return {
-        "batch": batch, "steps": steps, "cap": cap,
+        **_summary(np.asarray(record), env, batch), "steps": steps,
+        "success": float(np.asarray(final.info["success"]).mean()),
+        "mean_episode_steps": float(valid.sum(0).mean()),
+    }
+
+
+def trips_along_policy_rollout(env: DockingEnv, path: str, batch: int, steps: int, skip: int,
+                               seed: int) -> dict:
+    actor, normalizer, meta = load_policy(path, obs_dim=env.observation_size)
+    if "log_std" not in meta:
+        raise ValueError(f"--policy {path}: its meta has no log_std; give a PPO policy file")
+    spec = evaluate.gaussian_spec(actor, normalizer, meta["log_std"])
+    record: list[int] = []
+    undo = count_solver_trips(record)
+    try:
+        states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(seed), batch))
+        carry = jax.vmap(spec.init_carry, in_axes=(None, 0))(spec.params, states)
+        run = jax.jit(functools.partial(rollout.rollout_autoreset, env, spec.fn),
+                      static_argnums=(4, 5))
+        final, _, _, traj = run(spec.params, carry, states, jax.random.PRNGKey(seed + 1), steps,
+                                spec.init_carry)
+        jax.block_until_ready(final)
+    finally:
+        undo()
+    ended = (np.asarray(traj.terminated) > 0) | (np.asarray(traj.truncated) > 0)
+    ended = ended[skip:]
+    return {**_summary(np.asarray(record), env, batch, skip), "steps": steps, "skipped_steps": skip,
+            "episodes_ended": int(ended.sum()),
+            "successes": int((np.asarray(traj.success)[skip:] > 0).sum())}
+
+
+def _summary(per_env: np.ndarray, env: DockingEnv, batch: int, skip: int = 0) -> dict:
+    """The counts per env and per vmapped call, leaving out the first `skip` env-steps' calls."""
+    cap = int(env.config.solver_iterations)
+    calls = per_env.size // batch
+    # io_callback under vmap calls once per env, in order: each run of `batch` values is one call.
+    per_call_all = per_env[: calls * batch].reshape(calls, batch)
+    first = min(skip * int(env.config.substeps), calls)
+    per_env, per_call = per_call_all[first:].ravel(), per_call_all[first:].max(1)
+    return {
+        "batch": batch, "cap": cap, "skipped_calls": first,
         "solve_calls": int(per_call.size),
         "per_env_mean": float(per_env.mean()),
         "per_env_hist": np.bincount(per_env, minlength=cap + 1).tolist(),
         "per_call_mean": float(per_call.mean()),
         "per_call_hist": np.bincount(per_call, minlength=cap + 1).tolist(),
-        "success": float(np.asarray(final.info["success"]).mean()),
-        "mean_episode_steps": float(valid.sum(0).mean()),
     }
 
 
@@ -83,16 +124,26 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--seed", type=int, default=5)
     p.add_argument("--env", default="", help='env overrides, e.g. "solver_iterations=3"')
+    p.add_argument("--policy", default=None, help="a PPO policy file: act as PPO's rollout does")
+    p.add_argument("--skip", type=int, default=0, help="with --policy: env-steps left out of the counts")
     p.add_argument("--json", default=None)
     a = p.parse_args()
+    if not 0 <= a.skip < a.steps:
+        p.error(f"--skip {a.skip}: must be in [0, --steps = {a.steps})")
     over = parse_overrides(a.env)
     over.setdefault("noise", True)
     env = DockingEnv(ml_collections.ConfigDict(over))
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, env {over}")
-    r = trips_along_expert_episodes(env, a.batch, a.steps, a.seed)
-    print(f"\nNewton trips along {a.batch} noisy expert episodes of up to {a.steps} steps "
-          f"(success {100 * r['success']:.1f} %, {r['mean_episode_steps']:.0f} steps)\n")
+    if a.policy:
+        r = trips_along_policy_rollout(env, a.policy, a.batch, a.steps, a.skip, a.seed)
+        print(f"\nNewton trips along {a.batch} envs of {a.policy} acting as PPO's rollout does, "
+              f"env-steps {a.skip}-{a.steps} ({r['episodes_ended']} episodes ended in them, "
+              f"{r['successes']} docked)\n")
+    else:
+        r = trips_along_expert_episodes(env, a.batch, a.steps, a.seed)
+        print(f"\nNewton trips along {a.batch} noisy expert episodes of up to {a.steps} steps "
+              f"(success {100 * r['success']:.1f} %, {r['mean_episode_steps']:.0f} steps)\n")
     print("| trips | per env and substep | per vmapped call |")
     print("|---:|---:|---:|")
     for k in range(r["cap"] + 1):
