@@ -14,8 +14,8 @@ to the host, one value per env per physics substep, in call order.
 
 With `--policy`, a PPO policy file acts as PPO's rollout does (Gaussian actions about its mean at
 its file's log_std, an env reset as soon as its episode ends), so the envs fall out of step as in
-a fine-tune round; `--skip` leaves the first calls, while the batch is still in step, out of the
-counts.
+a fine-tune round; `--skip` leaves the first env-steps' calls (while the batch is still in step)
+out of the counts.
 
 A backend changes the counts only through its rounding, so a CPU can give them (not checked on a card).
 """
@@ -55,7 +55,8 @@ def count_solver_trips(record: list):
     return lambda: setattr(solver.jax.lax, "while_loop", original)
 
 
-def trips_along_expert_episodes(env: DockingEnv, batch: int, steps: int, seed: int) -> dict:
+def trips_along_expert_episodes(env: DockingEnv, batch: int, steps: int, seed: int,
+                                skip: int = 0) -> dict:
     record: list[int] = []
     undo = count_solver_trips(record)
     try:
@@ -69,7 +70,7 @@ def trips_along_expert_episodes(env: DockingEnv, batch: int, steps: int, seed: i
         undo()
     valid = np.asarray(traj.valid)
     return {
-        **_summary(np.asarray(record), env, batch), "steps": steps,
+        **_summary(np.asarray(record), env, batch, skip), "steps": steps,
         "success": float(np.asarray(final.info["success"]).mean()),
         "mean_episode_steps": float(valid.sum(0).mean()),
     }
@@ -125,7 +126,7 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=5)
     p.add_argument("--env", default="", help='env overrides, e.g. "solver_iterations=3"')
     p.add_argument("--policy", default=None, help="a PPO policy file: act as PPO's rollout does")
-    p.add_argument("--skip", type=int, default=0, help="with --policy: env-steps left out of the counts")
+    p.add_argument("--skip", type=int, default=0, help="the first env-steps, left out of the counts")
     p.add_argument("--json", default=None)
     a = p.parse_args()
     if not 0 <= a.skip < a.steps:
@@ -141,7 +142,7 @@ def main() -> None:
               f"env-steps {a.skip}-{a.steps} ({r['episodes_ended']} episodes ended in them, "
               f"{r['successes']} docked)\n")
     else:
-        r = trips_along_expert_episodes(env, a.batch, a.steps, a.seed)
+        r = trips_along_expert_episodes(env, a.batch, a.steps, a.seed, a.skip)
         print(f"\nNewton trips along {a.batch} noisy expert episodes of up to {a.steps} steps "
               f"(success {100 * r['success']:.1f} %, {r['mean_episode_steps']:.0f} steps)\n")
     print("| trips | per env and substep | per vmapped call |")
