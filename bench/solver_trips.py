@@ -23,6 +23,7 @@ A backend changes the counts only through its rounding, so a CPU can give them (
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import json
 
@@ -55,19 +56,30 @@ def count_solver_trips(record: list):
     return lambda: setattr(solver.jax.lax, "while_loop", original)
 
 
-def trips_along_expert_episodes(env: DockingEnv, batch: int, steps: int, seed: int,
-                                skip: int = 0) -> dict:
+@contextlib.contextmanager
+def counted_solver_trips():
+    """The list that the solves inside the block append their trip counts to."""
     record: list[int] = []
     undo = count_solver_trips(record)
     try:
-        spec = evaluate.expert_spec(env)
-        states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(seed), batch))
-        carry = jax.vmap(spec.init_carry, in_axes=(None, 0))(spec.params, states)
+        yield record
+    finally:
+        undo()
+
+
+def _starts(env: DockingEnv, spec, batch: int, seed: int):
+    states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(seed), batch))
+    return states, jax.vmap(spec.init_carry, in_axes=(None, 0))(spec.params, states)
+
+
+def trips_along_expert_episodes(env: DockingEnv, batch: int, steps: int, seed: int,
+                                skip: int = 0) -> dict:
+    spec = evaluate.expert_spec(env)
+    with counted_solver_trips() as record:
+        states, carry = _starts(env, spec, batch, seed)
         run = jax.jit(functools.partial(rollout.rollout, env, spec.fn), static_argnums=(4, 5))
         final, _, traj = run(spec.params, carry, states, jax.random.PRNGKey(seed + 1), steps, True)
         jax.block_until_ready(final)
-    finally:
-        undo()
     valid = np.asarray(traj.valid)
     return {
         **_summary(np.asarray(record), env, batch, skip), "steps": steps,
@@ -82,18 +94,13 @@ def trips_along_policy_rollout(env: DockingEnv, path: str, batch: int, steps: in
     if "log_std" not in meta:
         raise ValueError(f"--policy {path}: its meta has no log_std; give a PPO policy file")
     spec = evaluate.gaussian_spec(actor, normalizer, meta["log_std"])
-    record: list[int] = []
-    undo = count_solver_trips(record)
-    try:
-        states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(seed), batch))
-        carry = jax.vmap(spec.init_carry, in_axes=(None, 0))(spec.params, states)
+    with counted_solver_trips() as record:
+        states, carry = _starts(env, spec, batch, seed)
         run = jax.jit(functools.partial(rollout.rollout_autoreset, env, spec.fn),
                       static_argnums=(4, 5))
         final, _, _, traj = run(spec.params, carry, states, jax.random.PRNGKey(seed + 1), steps,
                                 spec.init_carry)
         jax.block_until_ready(final)
-    finally:
-        undo()
     ended = (np.asarray(traj.terminated) > 0) | (np.asarray(traj.truncated) > 0)
     ended = ended[skip:]
     return {**_summary(np.asarray(record), env, batch, skip), "steps": steps, "skipped_steps": skip,
