@@ -416,6 +416,20 @@ full)
     run/*.csv run/figures run/policies/*.json run/policies/*.npz 2>/dev/null))
   grep -v "^\s*$" $W/train.log | tail -${TAIL:-30}
   ;;
+iters)
+  # ~3 min: the three physics variants in one run, PPO's exact speed options on in each row, so
+  # that the third Newton iteration's gain is measured within one machine (the fine-tune trained
+  # with 3 and 3 came from one call, the defaults' rows from others).
+  ROWS=("" "solver_ls_iterations=3" "solver_iterations=3,solver_ls_iterations=3")
+  i=0
+  for e in "${ROWS[@]}"; do
+    i=$((i+1))
+    timeout 150 python bench/ppo.py --rounds 10 --reps 1 --num-envs 1000 --kl \
+      --init policies/td3bc_a025_h100_5000ep.npz ${e:+--env $e} \
+      --set kl_stop_by=mask,minibatch_unroll=4 --json $OUT/ppo_iters_$i.json > $OUT/ppo_iters_$i.log 2>&1
+    echo "ppo [${e:-default}] rc $? at $(el) s"; show $OUT/ppo_iters_$i.log 3
+  done
+  ;;
 ahead)
   # ~2.5 min: a small pipeline (300 expert episodes, 150 k TD3BC updates, two 150-round fine-tunes
   # side by side, 3 trips): are the chunks' rates their own now (the last one's too), and does the
@@ -432,5 +446,5 @@ ahead)
   grep -v "^\[td3bc\] \[\|^\s*expert data" $OUT/ah.log | tail -30; grep "^\[td3bc\] \[\|^\[ppo" $OUT/ah.log | tail -8
   pack_out
   ;;
-*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full|warp|offflags|profile|unroll|precision|render|ls3|td3bc16|overlap|ahead"; exit 2 ;;
+*) echo "usage: gpu_visit.sh bench|short|data|offline|last|flags|finetune|baselines|ft8000|variants|ppoflags|levers|evalgroup|pipeline|full|warp|offflags|profile|unroll|precision|render|ls3|td3bc16|overlap|ahead|iters"; exit 2 ;;
 esac
