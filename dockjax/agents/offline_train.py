@@ -394,8 +394,9 @@ def overlapped_chunks(run_chunk: Callable, state, step: int, total: int, chunk: 
     or a read issued after chunk k+1 was queued waited for it; which, was not measured. So
     chunks after the first are queued from a worker thread, which covers the first, and chunk
     k's metrics start their copy to the host before chunk k+1 is queued, which covers the
-    second. The first chunk, which compiles, runs in
-    the caller's thread, under its JAX settings (jax.log_compiles and the like are per thread)."""
+    second (on an H100, 2026-12-15, the fine-tune's chunks then each logged their own time).
+    The first chunk, which compiles, runs in the caller's thread, under its JAX settings
+    (jax.log_compiles and the like are per thread)."""
     pool = concurrent.futures.ThreadPoolExecutor(1)
 
     def queue(state, step, in_worker):
