@@ -400,7 +400,8 @@ full)
     --config.finetune.ppo.kl_stop_by=mask --config.finetune.ppo.minibatch_unroll=4 \
     --config.baselines.ppo.kl_stop_by=mask --config.baselines.ppo.minibatch_unroll=4 \
     --config.offline.td3bc.matmul_precision=BF16_BF16_F32 --config.offline.td3bc.bias_grad=gemm"
-  # LEVERS=2: those and 3 Newton iterations (physics tests pass; not yet trained with on a card).
+  # LEVERS=2: those and 3 Newton iterations (physics tests pass; a fine-tune trained with both on
+  # an H100 docked in 98.3 %, 34 M steps in 101 s of steady rounds: BENCHMARKS, PPO section).
   [ "$LEVERS" = 2 ] && FULLARGS="$FULLARGS --config.env.solver_iterations=3"
   export JAX_COMPILATION_CACHE_DIR=$W/jaxcache  # a restarted process reuses compiled programs
   if [ ! -f $W/rc ] && ! { [ -f $W/pid ] && kill -0 $(cat $W/pid) 2>/dev/null; }; then
