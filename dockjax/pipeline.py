@@ -196,6 +196,18 @@ def _timed(fn, *args) -> float:
     return time.perf_counter() - t0
 
 
+def _summing_seconds(fn, total: list):
+    """`fn` that adds each call's seconds to total[0]; its result is read back as a float, so
+    the seconds include the device work (progress evaluations are timed apart with this, so
+    that train_seconds less eval_seconds is the learner's own)."""
+    def timed(*args):
+        t0 = time.perf_counter()
+        out = float(fn(*args))
+        total[0] += time.perf_counter() - t0
+        return out
+    return timed
+
+
 def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
                   later=()) -> dict[str, str]:
     """`compiling` (a dict, filled here): name -> future of each program compiled in the
@@ -241,10 +253,11 @@ def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
         transitions, normalizer, _ = loaded
         log(f"[{algo}] chunk program compiled in {compiling[algo].result():.1f} s, "
             f"{time.perf_counter() - t_stage:.1f} s into the stage")
-        eval_fn = None
+        eval_fn, eval_seconds = None, [0.0]
         if config.offline.eval_every > 0:
-            eval_fn = _actor_eval_fn(env, config.offline.eval_episodes, config.seed + 17,
-                                     1.0 if config.eval.noise_during_training else 0.0)
+            eval_fn = _summing_seconds(_actor_eval_fn(
+                env, config.offline.eval_episodes, config.seed + 17,
+                1.0 if config.eval.noise_during_training else 0.0), eval_seconds)
         t0 = time.perf_counter()
         state = offline_train.run(
             algo, config.offline[algo], transitions, normalizer,
@@ -258,7 +271,8 @@ def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
                 "dataset": os.path.abspath(dataset_dir),
                 "dataset_episodes": int(len(loaded[2]["episode_lengths"])),
                 "dataset_transitions": int(loaded[0].observations.shape[0]),
-                "train_seconds": time.perf_counter() - t0, "device": jax.devices()[0].device_kind}
+                "train_seconds": time.perf_counter() - t0, "eval_seconds": eval_seconds[0],
+                "device": jax.devices()[0].device_kind}
         policy_io.save_policy(policy_path, state.actor_params, normalizer, meta)
         _write_json(policy_path[:-4] + ".json", meta)
         log(f"[{algo}] exported {policy_path}")

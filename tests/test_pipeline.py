@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import jax
 import numpy as np
@@ -98,6 +99,13 @@ def test_pipeline_killed_in_each_stage_finishes_with_the_same_table(finished, tm
     assert _without_seconds(got) == _without_seconds(want)
 
 
+def test_summing_seconds_adds_each_calls_time():
+    total = [0.0]
+    timed = pipeline._summing_seconds(lambda x: time.sleep(0.02) or x / 2, total)
+    assert timed(1) == 0.5 and timed(3) == 1.5
+    assert 0.04 <= total[0] < 1.0
+
+
 def test_pipeline_runs_and_resumes(finished):
     tmp_path, out, logs = finished
     for f in ("dataset/data/metadata.json", "policies/td3bc.npz", "policies/td3bc.json",
@@ -110,6 +118,7 @@ def test_pipeline_runs_and_resumes(finished):
     meta = json.loads((tmp_path / "policies/td3bc.json").read_text())
     assert meta["updates"] == 60 and meta["seed"] == 0 and "evaluation" in meta
     assert meta["dataset_episodes"] == 3 and meta["dataset_transitions"] > 0
+    assert meta["eval_seconds"] == 0.0 < meta["train_seconds"]  # no progress evaluations here
     table = (tmp_path / "table4.md").read_text()
     assert "TD3BC" in table and "Expert" in table and "65%" in table and "TD3BC+PPO" in table
     assert "| PPO |" in table.replace("**", "")

@@ -523,7 +523,10 @@ def run(
             record = {"step": step, **{k: _json_value(v) for k, v in metrics.items()}}
             record["updates_per_s"] = chunk_rate
             if evaluate:
+                t_eval = time.perf_counter()
                 record["eval/success"] = float(eval_fn(state.actor_params, normalizer))
+                # The learner's wall clock (issue 4's bar) is the run's less these seconds.
+                record["eval/seconds"] = time.perf_counter() - t_eval
             write_record(metrics_path, scalar, name, record)
 
             if chunk_idx % log_every == 0 or last:

@@ -56,7 +56,7 @@ def reference(linear_data, tmp_path_factory):
     workdir = tmp_path_factory.mktemp("uninterrupted")
     evals = []
     state = _run(workdir, linear_data, TOTAL, eval_every=2,
-                 eval_fn=lambda p, nz: evals.append(1) or 0.25)
+                 eval_fn=lambda p, nz: evals.append(1) or time.sleep(0.02) or 0.25)
     return workdir, state, len(evals)
 
 
@@ -69,6 +69,8 @@ def test_run_logs_and_checkpoints(reference):
     assert {"critic_loss", "actor_loss", "q_mean", "updates_per_s"} <= set(records[-1])
     # Evaluated every 2nd chunk plus the final one.
     assert n_evals == 3 and records[1]["eval/success"] == 0.25 and "eval/success" not in records[0]
+    # Each evaluation's own seconds, so that the learner's time can be told from the run's.
+    assert records[1]["eval/seconds"] >= 0.02 and "eval/seconds" not in records[0]
     mngr = offline_train.checkpoint_manager(str(workdir))
     assert mngr.latest_step() == TOTAL and len(mngr.all_steps()) == 3
     mngr.close()
