@@ -4,7 +4,6 @@ import json
 import os
 import subprocess
 import sys
-import time
 
 import jax
 import numpy as np
@@ -99,11 +98,13 @@ def test_pipeline_killed_in_each_stage_finishes_with_the_same_table(finished, tm
     assert _without_seconds(got) == _without_seconds(want)
 
 
-def test_summing_seconds_adds_each_calls_time():
+def test_summing_seconds_adds_each_calls_time(monkeypatch):
+    clock = iter([10.0, 12.5, 20.0, 21.0])  # two calls: 2.5 s, then 1 s
+    monkeypatch.setattr(pipeline.time, "perf_counter", lambda: next(clock))
     total = [0.0]
-    timed = pipeline._summing_seconds(lambda x: time.sleep(0.02) or x / 2, total)
+    timed = pipeline._summing_seconds(lambda x: x / 2, total)
     assert timed(1) == 0.5 and timed(3) == 1.5
-    assert 0.04 <= total[0] < 1.0
+    assert total == [3.5]
 
 
 def test_pipeline_runs_and_resumes(finished):
