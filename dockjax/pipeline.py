@@ -199,7 +199,8 @@ def _timed(fn, *args) -> float:
 def _summing_seconds(fn, total: list):
     """`fn` that adds each call's seconds to total[0]; its result is read back as a float, so
     the seconds include the device work (progress evaluations are timed apart with this, so
-    that train_seconds less eval_seconds is the learner's own)."""
+    that train_seconds less eval_seconds is the learner's own). The rows' `eval/seconds` of
+    metrics.jsonl cannot give this sum: after a resume they hold the killed process's too."""
     def timed(*args):
         t0 = time.perf_counter()
         out = float(fn(*args))
