@@ -50,8 +50,7 @@
 #                                        #   the fine-tune's program compiled during the offline stage
 #   bash scripts/gpu_visit.sh full       # <= WAIT s a call: the whole paper pipeline in one background
 #                                        #   process, run over as many calls as it takes (see there);
-#                                        #   LEVERS=1 sets the speed options not yet default
-#                                        #   (LEVERS=2: and 3 Newton iterations)
+#                                        #   OLD=1 runs the speed options' former defaults
 # Sizes can be shrunk for a CPU smoke run, e.g.
 #   OUT=/tmp/o EPISODES=4 CHUNK=4 UPD=40 ROUNDS=2 EVAL=4 HEAT=2 BUDGET=3000 \
 #   SIMARGS="--batches 8 --steps 5 --reps 1 --skip-cpu" PPOARGS="--rounds 1 --reps 1 --num-envs 8 --steps-per-round 320" \
@@ -393,16 +392,14 @@ full)
   # survive is started again and resumes from its workdir. Then the call waits up to WAIT s and
   # copies back what there is. Call again at once (the machine goes back after 30 s idle).
   W=${FULLDIR:-/tmp/full}; mkdir -p $W
-  # LEVERS=1: the speed options not yet default, all at once (3 line-search trips, PPO's exact
-  # masked KL stop and unrolled minibatches, TD3BC's bfloat16 GEMM operands and GEMM bias sums), so that one run
-  # answers issues 4, 5 and 6 together.
-  [ -n "$LEVERS" ] && FULLARGS="$FULLARGS --config.env.solver_ls_iterations=3 \
-    --config.finetune.ppo.kl_stop_by=mask --config.finetune.ppo.minibatch_unroll=4 \
-    --config.baselines.ppo.kl_stop_by=mask --config.baselines.ppo.minibatch_unroll=4 \
-    --config.offline.td3bc.matmul_precision=BF16_BF16_F32 --config.offline.td3bc.bias_grad=gemm"
-  # LEVERS=2: those and 3 Newton iterations (physics tests pass; a fine-tune trained with both on
-  # an H100 docked in 98.3 %, 34 M steps in 101 s of steady rounds: BENCHMARKS, PPO section).
-  [ "$LEVERS" = 2 ] && FULLARGS="$FULLARGS --config.env.solver_iterations=3"
+  # The speed options measured by LEVERS=2 on an H100 (2026-12-15, 767.8 s for six stages) are
+  # the defaults now. OLD=1 runs the former defaults (4 Newton iterations, 6 line-search trips,
+  # PPO's KL stop as a branch, rolled minibatches, TD3BC in float32 with reduced bias sums).
+  [ -n "$OLD" ] && FULLARGS="$FULLARGS --config.env.solver_iterations=4 --config.env.solver_ls_iterations=6 \
+    --config.finetune.ppo.kl_stop_by=cond --config.finetune.ppo.minibatch_unroll=1 \
+    --config.baselines.ppo.kl_stop_by=cond --config.baselines.ppo.minibatch_unroll=1 \
+    --config.offline.td3bc.matmul_precision=bfloat16 --config.offline.td3bc.bias_grad=reduce"
+  # ("bfloat16" is JAX's name for its DEFAULT precision, which the former default None gave.)
   export JAX_COMPILATION_CACHE_DIR=$W/jaxcache  # a restarted process reuses compiled programs
   if [ ! -f $W/rc ] && ! { [ -f $W/pid ] && kill -0 $(cat $W/pid) 2>/dev/null; }; then
     echo "$(date +%s) start, commit ${C:-?}" >> $W/starts

@@ -79,8 +79,8 @@ def default_config() -> ml_collections.ConfigDict:
     # branches around it (no work); "mask" computes it and keeps the old parameters, which
     # spares a GPU the host read of each epoch's predicate when, as with Table 3's small
     # learning rate, the stop seldom fires.
-    c.kl_stop_by = "cond"
-    c.minibatch_unroll = 1  # [D] unroll of the scan over an epoch's minibatches (speed only)
+    c.kl_stop_by = "mask"
+    c.minibatch_unroll = 4  # [D] unroll of the scan over an epoch's minibatches (speed only)
     # [D] precision of the update's float32 matmuls on a GPU (offline_train.MATMUL_PRECISIONS);
     # the rollout (the physics) keeps JAX's default. The CPU computes in float32 whatever it says.
     c.matmul_precision = ml_collections.config_dict.placeholder(str)  # None until set

@@ -39,12 +39,14 @@ def default_config() -> ml_collections.ConfigDict:
     # fewer, larger kernels on a GPU; the same arithmetic (optimizer states differ in layout).
     c.flat_params = False
     # [D] precision of the learner's float32 matmuls on a GPU (offline_train.MATMUL_PRECISIONS);
-    # None: JAX's default. The CPU computes in float32 whatever this says.
-    c.matmul_precision = ml_collections.config_dict.placeholder(str)  # None until set
+    # None: JAX's default. The CPU computes in float32 whatever this says. bfloat16 operands with
+    # float32 accumulation: 1 M updates in 279-292 s on an H100 instead of about 330 s, and the
+    # actor docked as often as float32's (BENCHMARKS.md, Offline learners).
+    c.matmul_precision = ml_collections.FieldReference("BF16_BF16_F32", field_type=str)
     # [D] how the networks' backward passes sum bias gradients (networks.dense): "reduce" is
-    # XLA's column reduction, "gemm" a small GEMM. Speed only: the same gradients up to float
-    # summation order.
-    c.bias_grad = "reduce"
+    # XLA's column reduction, "gemm" a small GEMM (faster on a GPU). Speed only: the same
+    # gradients up to float summation order.
+    c.bias_grad = "gemm"
     return c
 
 

@@ -20,8 +20,11 @@ def default_config() -> ml_collections.ConfigDict:
     # [D] Two physics substeps per control step: contact time constant 0.01 s needs a
     # physics step <= 0.005 s, and halving it keeps the docked wrench steady (BENCHMARKS.md).
     c.substeps = 2
-    c.solver_iterations = 4  # [D] Newton converges in a few iterations for nv = 12
-    c.solver_ls_iterations = 6  # [D]
+    # [D] Newton converges in a few iterations for nv = 12. 3 and 3 (from 4 and 6) pass the
+    # physics tests, keep the expert's and the fine-tune's success, and take PPO's 34 M steps
+    # from 143 s to 98 s on an H100 (BENCHMARKS.md, PPO section, 2026-12-15).
+    c.solver_iterations = 3
+    c.solver_ls_iterations = 3  # [D] line-search trips of each Newton iteration
 
     # Quadrotors, identical, X layout [R].
     c.mass = 2.585

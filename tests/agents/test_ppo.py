@@ -159,7 +159,8 @@ def test_actor_gradient_zero_when_clipped(adv_sign, shift, zero):
 
 @pytest.fixture(scope="module")
 def huge_lr_update():
-    config = _config(actor_lr=1.0, critic_lr=1e-3)
+    # The plain program as the reference that the speed options are checked against.
+    config = _config(actor_lr=1.0, critic_lr=1e-3, kl_stop_by="cond", minibatch_unroll=1)
     state = ppo.init(CFG, ENV, jax.random.PRNGKey(0))
     batch = _synthetic_batch(state.actor_params, state.log_std, n=256)
     fn = jax.jit(lambda s, b, train_actor: ppo.update(config, s, b, jax.random.PRNGKey(1),
@@ -192,7 +193,8 @@ def test_speed_options_keep_the_update(huge_lr_update, field, value):
     config, state, batch, fn = huge_lr_update
     ref_state, ref_m = fn(state, batch, True)
     assert not np.all(np.asarray(ref_m["epoch_active"]))  # the stop fired, so masking matters
-    other = _config(actor_lr=1.0, critic_lr=1e-3, **{field: value})
+    other = _config(actor_lr=1.0, critic_lr=1e-3, kl_stop_by="cond", minibatch_unroll=1)
+    other[field] = value
     new, m = jax.jit(lambda s, b: ppo.update(other, s, b, jax.random.PRNGKey(1), True))(state, batch)
     np.testing.assert_array_equal(np.asarray(m["epoch_active"]), np.asarray(ref_m["epoch_active"]))
     for a, b in zip(_leaves((new.actor_params, new.log_std, new.critic_params, new.actor_opt_state,
@@ -362,7 +364,9 @@ def test_resume_refuses_a_different_config(reference):
         ppo.train(CFG, ENV, workdir, seed=1, chunk_rounds=CHUNK, print_fn=_quiet)
     assert _records(workdir) == before
     # The speed-only options change the program, not the run: the finished run is accepted.
-    state, _ = ppo.train(_config(kl_stop_by="mask", minibatch_unroll=2), ENV, workdir,
+    speed = dict(kl_stop_by="cond" if CFG.kl_stop_by == "mask" else "mask",
+                 minibatch_unroll=CFG.minibatch_unroll + 1)
+    state, _ = ppo.train(_config(**speed), ENV, workdir,
                          chunk_rounds=CHUNK, print_fn=_quiet)
     assert int(state.step) == CFG.rounds and _records(workdir) == before
 

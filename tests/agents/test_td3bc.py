@@ -170,10 +170,11 @@ def test_scan_unroll_changes_speed_only(linear_data):
         offline_train.train_chunk(td3bc.update, c, state, tr, 8, unroll=0)
 
 
-def _trained_with_and_without(linear_data, seed, **override):
-    """8 updates from one initial state with the default config and with `override`:
-    (default's state, override's state, the default's initial state)."""
-    c, c_other = _small_td3bc(batch_size=64), _small_td3bc(batch_size=64, **override)
+def _trained_with_and_without(linear_data, seed, base=None, **override):
+    """8 updates from one initial state with the default config (updated by `base`) and with
+    `override` as well: (base's state, override's state, base's initial state)."""
+    c = _small_td3bc(batch_size=64, **(base or {}))
+    c_other = _small_td3bc(batch_size=64, **{**(base or {}), **override})
     c, c_other = offline_train._freeze(c), offline_train._freeze(c_other)
     nz = normalization.from_data(linear_data.observations, linear_data.actions)
     tr = offline_data.normalize(linear_data.transitions(), nz)
@@ -203,7 +204,11 @@ def test_flat_params_changes_layout_only(linear_data):
 
 
 def test_matmul_precision_reaches_every_dot_of_a_chunk(linear_data):
-    c = _small_td3bc(batch_size=64)
+    # bias_grad "reduce": the default's GEMM bias sums keep HIGHEST whatever the scope says
+    # (networks._add_bias_bwd), so they are not the dots counted here.
+    c = _small_td3bc(batch_size=64, bias_grad="reduce")
+    assert c.matmul_precision == "BF16_BF16_F32"  # the default, checked at its row below
+    c.matmul_precision = None
     nz = normalization.from_data(linear_data.observations, linear_data.actions)
     tr = offline_data.normalize(linear_data.transitions(), nz)
     low, high = offline_train.action_range(tr.actions)
@@ -216,7 +221,7 @@ def test_matmul_precision_reaches_every_dot_of_a_chunk(linear_data):
         return text.count("dot_general["), text.count(mark)
 
     n, marked = dots(c)
-    assert n > 0 and marked == 0  # JAX's default: no precision on the dots
+    assert n > 0 and marked == 0  # None, JAX's default: no precision on the dots
     c.matmul_precision = "tensorfloat32"
     assert dots(c) == (n, n)  # every matmul of the chunk, forward and backward
     c.matmul_precision = "BF16_BF16_F32"  # bfloat16 operands: a dot algorithm, not a Precision
@@ -229,7 +234,7 @@ def test_matmul_precision_reaches_every_dot_of_a_chunk(linear_data):
 def test_gemm_bias_grad_changes_speed_only(linear_data):
     """bias_grad="gemm" sums the networks' bias gradients as a GEMM: the same trained networks
     as the default's reductions, up to float summation order."""
-    a, b, start = _trained_with_and_without(linear_data, 6, bias_grad="gemm")
+    a, b, start = _trained_with_and_without(linear_data, 6, dict(bias_grad="reduce"), bias_grad="gemm")
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
     moved = jax.tree_util.tree_leaves(a.critic_params)[0] - jax.tree_util.tree_leaves(start.critic_params)[0]
