@@ -40,7 +40,7 @@ def default_config() -> ml_collections.ConfigDict:
     c.flat_params = False
     # [D] precision of the learner's float32 matmuls on a GPU (offline_train.MATMUL_PRECISIONS);
     # None: JAX's default. The CPU computes in float32 whatever this says. bfloat16 operands with
-    # float32 accumulation: 1 M updates in 279-292 s on an H100 instead of about 330 s, and the
+    # float32 accumulation: 1 M updates in 279-292 s on an H100 (float32: 307-311 s of kernels), and the
     # actor docked as often as float32's (BENCHMARKS.md, Offline learners).
     c.matmul_precision = ml_collections.FieldReference("BF16_BF16_F32", field_type=str)
     # [D] how the networks' backward passes sum bias gradients (networks.dense): "reduce" is

@@ -233,7 +233,7 @@ def test_matmul_precision_reaches_every_dot_of_a_chunk(linear_data):
 
 def test_gemm_bias_grad_changes_speed_only(linear_data):
     """bias_grad="gemm" sums the networks' bias gradients as a GEMM: the same trained networks
-    as the default's reductions, up to float summation order."""
+    as XLA's column reductions ("reduce"), up to float summation order."""
     a, b, start = _trained_with_and_without(linear_data, 6, dict(bias_grad="reduce"), bias_grad="gemm")
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
