@@ -74,9 +74,10 @@ show() { grep -v warp "$1" | grep -v "^{" | grep -v "^\s*$" | tail -${2:-14}; }
 # A call brings back only a handful of files: everything under $OUT as one archive, all.tgz.
 pack_out() { (cd $OUT && tar czf /tmp/pack_out.tgz * && rm -rf $OUT/* && mv /tmp/pack_out.tgz $OUT/all.tgz); }
 td3bc_precision_rows() {
-  # TD3BC's update by default and with bfloat16 GEMM operands: files $OUT/$1_$i, $2 s a row
+  # TD3BC's update with JAX's default precision (named "bfloat16" by JAX; the default until
+  # 2026-12-15) and with bfloat16 GEMM operands (the default since): files $OUT/$1_$i, $2 s a row
   # (bumps the caller's row counter i).
-  for s in "" "matmul_precision=BF16_BF16_F32"; do
+  for s in "matmul_precision=bfloat16" "matmul_precision=BF16_BF16_F32"; do
     i=$((i+1))
     timeout $2 python bench/profile_offline.py --algo td3bc --updates 2000 ${s:+--set $s} \
       --top 8 --json $OUT/$1_$i.json > $OUT/$1_$i.log 2>&1
@@ -270,11 +271,11 @@ profile)
   ;;
 unroll)
   # PPO's real case (Table 3's split, from the TD3BC actor, KL stop on) with the line search cut
-  # from 6 to 3 trips (SPEC's [D] value; the physics tests pass with it), default first. A row is
+  # from 6 to 3 trips at 4 Newton iterations (the defaults until 2026-12-15), 6 first. A row is
   # "ENV_OVERRIDES|XLA_FLAGS". XLA's full while-loop unrolling
   # (--xla_gpu_enable_while_loop_unrolling=WHILE_LOOP_UNROLLING_FULL_UNROLL) was a third row: on
   # the H100 its compile ran past the row's 150 s, so it is dropped.
-  ROWS=("|" "solver_ls_iterations=3|")
+  ROWS=("solver_iterations=4,solver_ls_iterations=6|" "solver_iterations=4,solver_ls_iterations=3|")
   i=0
   for row in "${ROWS[@]}"; do
     i=$((i+1)); e=${row%%|*}; x=${row#*|}
@@ -287,9 +288,9 @@ unroll)
   # episodes each, on the same episodes with 6 and with 3 trips.
   [ -n "$NOEVAL" ] && exit 0
   for pol in expert policies/td3bc_a025_ppo_h100_842r.npz; do
-    for e in "" "solver_ls_iterations=3"; do
+    for e in "solver_iterations=4,solver_ls_iterations=6" "solver_iterations=4,solver_ls_iterations=3"; do
       a="--policy=expert"; [ "$pol" != expert ] && a="--checkpoint=$pol"
-      j=$OUT/ev_$(basename $pol .npz)_ls${e##*=}.json; [ -z "$e" ] && j=$OUT/ev_$(basename $pol .npz)_ls6.json
+      j=$OUT/ev_$(basename $pol .npz)_ls${e##*=}.json
       timeout 100 python -m dockjax.evaluate $a --episodes ${EVAL:-1000} --noise --seed 1000 \
         ${e:+--env $e} --json > $j 2>/dev/null
       echo "eval $pol [${e:-default}] rc $? at $(el) s: $(python3 -c "import json; r = json.load(open('$j'))
@@ -320,7 +321,7 @@ precision)
   # Rows of one part compare; a row is "PPO_OVERRIDES". All with 3 line-search trips (the lever
   # that brought 34 M steps to the bar's edge).
   # PREC=td3bc: TD3BC's rows first (then PPO's, as time allows).
-  ROWS=("" "kl_stop_by=mask,minibatch_unroll=4,matmul_precision=BF16_BF16_F32" ${PPOROWS})
+  ROWS=("kl_stop_by=cond,minibatch_unroll=1" "kl_stop_by=mask,minibatch_unroll=4,matmul_precision=BF16_BF16_F32" ${PPOROWS})
   i=0
   [ "$PREC" = td3bc ] && td3bc_precision_rows off_prec 90
   for row in "${ROWS[@]}"; do
@@ -418,7 +419,8 @@ iters)
   # ~3 min: the three physics variants in one run, PPO's exact speed options on in each row, so
   # that the third Newton iteration's gain is measured within one machine (the fine-tune trained
   # with 3 and 3 came from one call, the defaults' rows from others).
-  ROWS=("" "solver_ls_iterations=3" "solver_iterations=3,solver_ls_iterations=3")
+  ROWS=("solver_iterations=4,solver_ls_iterations=6" "solver_iterations=4,solver_ls_iterations=3"
+        "solver_iterations=3,solver_ls_iterations=3")
   i=0
   for e in "${ROWS[@]}"; do
     i=$((i+1))
@@ -430,12 +432,11 @@ iters)
   ;;
 ahead)
   # ~2.5 min: a small pipeline (300 expert episodes, 150 k TD3BC updates, two 150-round fine-tunes
-  # side by side, 3 trips): are the chunks' rates their own now (the last one's too), and does the
+  # side by side, the defaults' 3 iterations and 3 trips): are the chunks' rates their own now (the last one's too), and does the
   # fine-tune's first chunk find its program compiled during the offline stage?
   timeout ${BUDGET:-200} python train.py --config=configs/pipeline_alpha025.py --workdir=/tmp/ah \
     --config.stages=expert,offline,finetune --config.offline.algos=td3bc --config.expert.episodes=300 \
     --config.offline.updates=150000 --config.offline.eval_every=0 --config.finetune.ppo.rounds=150 \
-    --config.env.solver_ls_iterations=3 --config.offline.td3bc.matmul_precision=BF16_BF16_F32 \
     ${AHARGS} > $OUT/ah.log 2>&1
   echo "ahead rc $? at $(el) s"; mkdir -p $OUT/ah
   cp /tmp/ah/*.json /tmp/ah/policies/*.json $OUT/ah/ 2>/dev/null
