@@ -112,6 +112,7 @@ def provenance(path: str, meta: dict, normalizer) -> tuple[dict[str, str], dict]
         "training_commit": pick("commit") or "unknown",
         "env_config_sha256": config_hash(env),
         "env_config_source": env_source,
+        "env_config": json.dumps(env, sort_keys=True),
         "normalizer_source": source,
         "normalizer_sha256": hashlib.sha256(norm.tobytes()).hexdigest(),
         "normalizer_eps": repr(float(normalizer.eps)),

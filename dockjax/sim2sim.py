@@ -1,0 +1,171 @@
+"""Sim-to-sim: an exported ONNX policy flown in closed loop in the MuJoCo C engine, against
+the MJX evaluation of the same policy from the same starts.
+
+    python -m dockjax.sim2sim --onnx=FILE --episodes=N [--seed=S] [--no-noise] [--steps=T]
+                              [--no-mjx] [--json]
+
+The host side (`dockjax.sim.host`) runs the ONNX file in ONNX Runtime on the C engine, with
+the env's controller, motor lag, sensor noise and success rules mirrored in numpy. The MJX
+side evaluates the weights read back from the same file with `dockjax.evaluate`; both play
+the starts and the sensor-noise stream of `python -m dockjax.evaluate --episodes=N --seed=S
+--noise`, so the comparison is paired episode by episode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from dockjax import evaluate
+from dockjax.export import ExportError, read_onnx_policy
+from dockjax.sim import host
+
+
+def onnx_runner(path: str):
+    """obs (n, 42) float32 -> action (n, 8) through ONNX Runtime on one CPU thread."""
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        raise ExportError("running an ONNX policy needs onnxruntime: pip install 'dockjax[deploy]'") from None
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = opts.inter_op_num_threads = 1  # one episode batch, no pool
+    session = ort.InferenceSession(path, opts, providers=["CPUExecutionProvider"])
+    name = session.get_inputs()[0].name
+    return lambda obs: session.run(None, {name: np.asarray(obs, np.float32)})[0]
+
+
+def host_run(path: str, config, episodes: int, seed: int, noise: float, steps: int | None):
+    """Outcomes of the ONNX policy in the C engine from `evaluate.sweep`'s starts."""
+    b_pos, keys = host.mjx_starts(config, seed, episodes)
+    out, _ = host.run_episodes(config, onnx_runner(path), b_pos, keys, noise, steps)
+    return out.as_dict()
+
+
+def mjx_run(path: str, config, episodes: int, seed: int, noise: float, steps: int | None):
+    """Outcomes of the same weights in MJX: `evaluate.sweep`'s episodes, kept per episode."""
+    import jax
+    import jax.numpy as jnp
+    import ml_collections
+
+    from dockjax.sim import DockingEnv
+
+    params, norm, _, _ = read_onnx_policy(path)
+    env = DockingEnv(ml_collections.ConfigDict(config.to_dict()))
+    spec = evaluate.actor_spec(params, norm)  # the env clips the action as the file does
+    keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
+    cond = jax.tree.map(lambda x: jnp.repeat(x[None], episodes), evaluate.condition(noise))
+    out = evaluate.make_run(env, spec, steps)(spec.params, keys, cond)
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def paired(a: dict, b: dict) -> dict[str, Any]:
+    """Episode-by-episode agreement of two runs from the same starts."""
+    sa, sb = np.asarray(a["success"], bool), np.asarray(b["success"], bool)
+    both = sa & sb
+    diff = np.asarray(a["steps"])[both] - np.asarray(b["steps"])[both]
+    return {"same_outcome": int((sa == sb).sum()), "both_succeeded": int(both.sum()),
+            "only_first": int((sa & ~sb).sum()), "only_second": int((~sa & sb).sum()),
+            "mean_step_difference": float(diff.mean()) if both.any() else None}
+
+
+def compare(path: str, episodes: int, seed: int = 0, noise: bool = True, steps: int | None = None,
+            with_mjx: bool = True, config=None) -> dict[str, Any]:
+    """The host run, and with `with_mjx` the MJX run and their comparison, as one dict."""
+    config = config or host.make_config()
+    scale = 1.0 if noise else 0.0
+    t0 = time.perf_counter()
+    h = host_run(path, config, episodes, seed, scale, steps)
+    result: dict[str, Any] = {"onnx": path, "episodes": episodes, "seed": seed, "noise": noise,
+                              "host": evaluate.summarize(h),
+                              "host_seconds": round(time.perf_counter() - t0, 2)}
+    if with_mjx:
+        t0 = time.perf_counter()
+        m = mjx_run(path, config, episodes, seed, scale, steps)
+        mjx = evaluate.summarize(m)
+        result.update(mjx=mjx, mjx_seconds=round(time.perf_counter() - t0, 2),
+                      paired=paired(h, m),
+                      host_within_mjx_ci=bool(mjx["ci_low"] <= result["host"]["success_rate"]
+                                              <= mjx["ci_high"]))
+    return result
+
+
+def training_config(meta: dict):
+    """(the env config the policy was trained in, per the file's metadata, on top of today's
+    defaults; the recorded fields that today's config does not have)."""
+    recorded = json.loads(meta.get("env_config", "{}"))
+    known = host.make_config().to_dict()
+    dropped = sorted(k for k in recorded if k not in known)
+    try:
+        return host.make_config({k: v for k, v in recorded.items() if k in known}), dropped
+    except ValueError as e:
+        raise ExportError(f"the policy's recorded env config is not valid here ({e})") from None
+
+
+def format_result(r: dict[str, Any]) -> str:
+    rows = [("MuJoCo C engine, ONNX Runtime", r["host"])]
+    if "mjx" in r:
+        rows.append(("MJX, JAX actor", r["mjx"]))
+    lines = [evaluate.format_table(rows)]
+    if "mjx" in r:
+        p = r["paired"]
+        inside = "inside" if r["host_within_mjx_ci"] else "OUTSIDE"
+        msd = p["mean_step_difference"]
+        lines += [f"C-engine success {r['host']['success_rate']:.1%} is {inside} MJX's 95% interval.",
+                  f"Paired over {r['episodes']} starts: same outcome in {p['same_outcome']}, both "
+                  f"docked {p['both_succeeded']}, only the C engine {p['only_first']}, only MJX "
+                  f"{p['only_second']}; steps C - MJX where both docked: "
+                  + ("-" if msd is None else f"{msd:+.1f}") + " on average."]
+    return "\n".join(lines)
+
+
+def _parse(argv):
+    ap = argparse.ArgumentParser(prog="python -m dockjax.sim2sim", description=__doc__.split("\n")[0])
+    ap.add_argument("--onnx", required=True, help="policy exported by dockjax.export --format=onnx")
+    ap.add_argument("--episodes", type=int, default=500)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--noise", action=argparse.BooleanOptionalAction, default=True,
+                    help="sensor noise (SPEC §4), on by default")
+    ap.add_argument("--steps", type=int, default=None, help="episode horizon (default: max_steps)")
+    ap.add_argument("--mjx", action=argparse.BooleanOptionalAction, default=True,
+                    help="also evaluate the same weights in MJX and compare (default on)")
+    ap.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    args = ap.parse_args(argv)
+    if args.episodes < 1:
+        ap.error(f"--episodes={args.episodes}: must be >= 1")
+    if args.steps is not None and args.steps < 1:
+        ap.error(f"--steps={args.steps}: must be >= 1")
+    return args
+
+
+def main(argv=None) -> int:
+    args = _parse(sys.argv[1:] if argv is None else argv)
+    try:
+        if not os.path.isfile(args.onnx):
+            raise ExportError(f"--onnx={args.onnx}: no such file; export one with "
+                              f"python -m dockjax.export --format=onnx")
+        meta = read_onnx_policy(args.onnx)[3]  # refuses a file that is not a dockjax policy
+        config, dropped = training_config(meta)
+        result = compare(args.onnx, args.episodes, args.seed, args.noise, args.steps, args.mjx, config)
+    except ExportError as e:
+        print(f"dockjax.sim2sim: {e}", file=sys.stderr)
+        return 2
+    result["provenance"] = meta
+    result["env_fields_not_known_here"] = dropped
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(format_result(result))
+    if dropped:
+        print(f"Note: the policy's env config has fields this dockjax does not know, left out: "
+              f"{', '.join(dropped)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
