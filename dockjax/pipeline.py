@@ -9,7 +9,8 @@ that output is already there, so a killed run resumes where it stopped:
     evaluate  -> WORKDIR/eval.json          (every policy, noise off and on, one jitted sweep each)
     baselines -> WORKDIR/baselines/NAME/ (PPO runs; curricula in stage1/ and stage2/),
                  WORKDIR/policies/NAME.npz for NAME in ppo_scratch, ppo_curriculum, amp_curriculum
-    report    -> WORKDIR/table4.md, table4.csv
+    report    -> WORKDIR/table4.md, table4.csv; WORKDIR/deploy/ (the fine-tuned policy as C and
+                 ONNX, and sim2sim.json: it flown in the MuJoCo C engine against MJX)
 """
 
 from __future__ import annotations
@@ -696,6 +697,13 @@ def stage_report(config, env, workdir, results: dict, policies: dict[str, str], 
     elif config.report.figures:
         for path in _figures(config, env, workdir, policies, log):
             log(f"[report] wrote {path}")
+    ft = next(iter(finetune_runs(config)))  # the fine-tuned policy: the one a user takes out
+    if config.report.get("deploy", True) and ft in results and os.path.exists(policies.get(ft, "")):
+        from dockjax import sim2sim
+
+        # stage_evaluate's seed: the C engine replays the starts of MJX's noisy figure.
+        sim2sim.report_check(workdir, ft, policies[ft], env.config, results[ft]["noise_on"],
+                             config.seed + 1000, log)
     return md
 
 
