@@ -95,6 +95,47 @@ def compare(path: str, episodes: int, seed: int = 0, noise: bool = True, steps: 
     return result
 
 
+def report_check(workdir: str, name: str, policy_path: str, config, mjx_noisy: dict, seed: int,
+                 log=print) -> dict | None:
+    """The report's deployment check of one policy: its C and ONNX exports in WORKDIR/deploy/,
+    and the ONNX file flown in the C engine from the noisy starts that the evaluate stage gave
+    MJX (`sweep_actors`' second condition of two), its success against MJX's interval. Without
+    onnx or onnxruntime only the C export is made. Returns what deploy/sim2sim.json holds."""
+    from dockjax import export
+
+    folder = os.path.join(workdir, "deploy")
+    out = os.path.join(folder, "sim2sim.json")
+    if os.path.exists(out):
+        log(f"[report] {out} found: skipped")
+        with open(out) as f:
+            return json.load(f)
+    os.makedirs(folder, exist_ok=True)
+    written = export.export(policy_path, "c", os.path.join(folder, f"{name}.c"))
+    try:
+        written += export.export(policy_path, "onnx", os.path.join(folder, f"{name}.onnx"))
+        policy = onnx_runner(written[-1])
+    except ExportError as e:
+        log(f"[report] wrote {', '.join(written)}; no sim-to-sim check: {e}")
+        return None
+    n = int(mjx_noisy["episodes"])
+    b_pos, keys = host.mjx_starts(config, seed, n, block=1, blocks=2)
+    t0 = time.perf_counter()
+    outcomes, _ = host.run_episodes(config, policy, b_pos, keys, 1.0)
+    summary = evaluate.summarize(outcomes.as_dict())
+    result = {"policy": name, "onnx": written[-1], "seed": seed, "episodes": n, "host": summary,
+              "mjx": mjx_noisy, "host_seconds": round(time.perf_counter() - t0, 2),
+              "host_within_mjx_ci": bool(mjx_noisy["ci_low"] <= summary["success_rate"]
+                                         <= mjx_noisy["ci_high"])}
+    tmp = out + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(result, f, indent=2)
+    os.replace(tmp, out)
+    log(f"[report] wrote {', '.join(written)}; {name} in the MuJoCo C engine: "
+        f"{summary['success_rate']:.1%} of {n} noisy episodes, MJX {mjx_noisy['success_rate']:.1%} "
+        f"[{mjx_noisy['ci_low']:.1%}, {mjx_noisy['ci_high']:.1%}] from the same starts")
+    return result
+
+
 def training_config(meta: dict):
     """(the env config the policy was trained in, per the file's metadata, on top of today's
     defaults; the recorded fields that today's config does not have)."""

@@ -53,10 +53,11 @@ def make_config(overrides: dict | None = None) -> ml_collections.ConfigDict:
     return cfg
 
 
-def mjx_starts(config, seed: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+def mjx_starts(config, seed: int, n: int, block: int = 0, blocks: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """(B's start positions (n, 3), noise keys (n, 2)) of the episodes that
-    `dockjax.evaluate.sweep(..., episodes=n, seed=seed)` plays under one condition: the same
-    draws as `DockingEnv.reset_with` from `jax.random.split(PRNGKey(seed), n)`."""
+    `dockjax.evaluate.sweep(..., episodes=n, seed=seed)` plays under its condition number
+    `block` of `blocks`: the same draws as `DockingEnv.reset_with` from its share of
+    `jax.random.split(PRNGKey(seed), n * blocks)`."""
     low = jnp.asarray(config.b_start_low, jnp.float32)
     high = jnp.asarray(config.b_start_high, jnp.float32)
 
@@ -65,7 +66,10 @@ def mjx_starts(config, seed: int, n: int) -> tuple[np.ndarray, np.ndarray]:
         centre, half = 0.5 * (low + high), 0.5 * (high - low) * 1.0
         return jax.random.uniform(key, (3,), minval=centre - half, maxval=centre + half), rng
 
-    b_pos, keys = jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(seed), n))
+    if not 0 <= block < blocks:
+        raise ValueError(f"block {block} of {blocks}: need 0 <= block < blocks")
+    keys = jax.random.split(jax.random.PRNGKey(seed), n * blocks)[block * n:(block + 1) * n]
+    b_pos, keys = jax.jit(jax.vmap(one))(keys)
     return np.asarray(b_pos), np.asarray(keys)
 
 
