@@ -165,6 +165,32 @@ def contact_summary(d: mujoco.MjData, role: np.ndarray, on_a: np.ndarray, mouth_
     return wrench, bool(np.any(dock & active)), bool(np.any(frame & active))
 
 
+def rules(config, kin: dict, dock: np.ndarray, frame: np.ndarray, finite: np.ndarray,
+          step: np.ndarray, hold: np.ndarray, jam: np.ndarray) -> dict[str, np.ndarray]:
+    """`DockingEnv.step`'s success and failure rules for a batch, after one control step:
+    the counters carried in (`step`, `hold`, `jam`) and the step's kinematics and contacts
+    -> the counters carried out, `failed` with its `failure` code, `success`, `truncation`."""
+    c = config
+    steps = step + 1
+    upright = (kin["tilt_a"] <= c.success_tilt_deg) & (kin["tilt_b"] <= c.success_tilt_deg)
+    region = (kin["depth"] >= c.success_depth) & (kin["lateral"] <= c.success_lateral) & upright
+    hold = np.where(region, hold + 1, 0)
+    jam = np.where(dock & (kin["depth"] < 0.0), jam + 1, 0)
+    pos = np.stack([kin["pos_a"], kin["pos_b"]], 1)
+    out_of_box = (np.any(np.abs(pos[..., :2]) > c.bounds_xy, axis=(1, 2))
+                  | np.any(pos[..., 2] < c.bounds_z[0], 1) | np.any(pos[..., 2] > c.bounds_z[1], 1)
+                  | np.any(pos[..., 2] < c.fail_min_z, 1))
+    causes = np.stack([(kin["tilt_a"] > c.fail_tilt_deg) | (kin["tilt_b"] > c.fail_tilt_deg),
+                       out_of_box, frame, jam > c.jam_steps, ~finite], 1)
+    failed = causes.any(1)
+    # The most specific cause wins, as in the env: the highest code among those that hold.
+    failure = np.where(failed, np.max(np.where(causes, np.arange(1, 6), 0), 1), 0)
+    success = (hold >= c.success_hold_steps) & ~failed
+    truncation = (steps >= c.max_steps) & ~(failed | success)
+    return {"steps": steps, "hold": hold, "jam": jam, "failed": failed, "failure": failure,
+            "success": success, "truncation": truncation}
+
+
 class HostSim:
     """`n` docking episodes on the MuJoCo C engine. `reset` then `step` until `live` is all
     False; `outcomes()` then holds what `dockjax.evaluate.outcomes` reports for MJX."""
@@ -276,23 +302,10 @@ class HostSim:
         for i in np.nonzero(live & state_ok)[0]:
             wrench[i], dock[i], frame[i] = contact_summary(self.datas[i], self.role, self.on_a,
                                                            kin["mouth_world"][i])
-        steps = self.step_count + 1
-        upright = (kin["tilt_a"] <= c.success_tilt_deg) & (kin["tilt_b"] <= c.success_tilt_deg)
-        region = (kin["depth"] >= c.success_depth) & (kin["lateral"] <= c.success_lateral) & upright
-        hold = np.where(region, self.hold + 1, 0)
-        jam = np.where(dock & (kin["depth"] < 0.0), self.jam + 1, 0)
-        pos = np.stack([kin["pos_a"], kin["pos_b"]], 1)
-        out_of_box = (np.any(np.abs(pos[..., :2]) > c.bounds_xy, axis=(1, 2))
-                      | np.any(pos[..., 2] < c.bounds_z[0], 1) | np.any(pos[..., 2] > c.bounds_z[1], 1)
-                      | np.any(pos[..., 2] < c.fail_min_z, 1))
-        causes = np.stack([(kin["tilt_a"] > c.fail_tilt_deg) | (kin["tilt_b"] > c.fail_tilt_deg),
-                           out_of_box, frame, jam > c.jam_steps, ~(action_ok & state_ok)], 1)
-        failed = causes.any(1)
-        # The most specific cause wins, as in the env: the highest code among those that hold.
-        failure = np.where(failed, np.max(np.where(causes, np.arange(1, 6), 0), 1), 0)
-        success = (hold >= c.success_hold_steps) & ~failed
+        r = rules(c, kin, dock, frame, action_ok & state_ok, self.step_count, self.hold, self.jam)
+        steps, hold, jam, failed, failure, success, truncation = (
+            r[k] for k in ("steps", "hold", "jam", "failed", "failure", "success", "truncation"))
         terminated = failed | success
-        truncation = (steps >= c.max_steps) & ~terminated
         keys, noise = _noise(jnp.asarray(self.keys), self.noise_scale, self._std)
         clean = observation(c, kin, wrench)
         obs = clean + np.asarray(noise)
