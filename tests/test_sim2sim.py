@@ -3,6 +3,8 @@ the CLI's refusals. The MJX side evaluates a 16-16 actor on 6 episodes of 150 st
 program of test_evaluate's side-by-side test, so that it is a compilation-cache hit there."""
 
 import json
+import os
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -35,6 +37,11 @@ def spinner_onnx(tmp_path_factory):
     policy_io.save_policy(ckpt, params, normalization.identity(42, 8), {"algo": "bc"})
     export.export(ckpt, "onnx", out)
     return out
+
+
+@pytest.fixture(scope="module")
+def spinner_npz(spinner_onnx):
+    return spinner_onnx[:-5] + ".npz"
 
 
 def test_c_engine_and_mjx_end_each_episode_alike(spinner_onnx):
@@ -84,3 +91,33 @@ def test_cli_refuses_bad_files(case, tmp_path, capsys):
     assert len(err.splitlines()) == 1 and str(path) in err
     assert {"missing": "no such file", "not_onnx": "not an ONNX file",
             "foreign_onnx": "not a dockjax policy"}[case] in err
+
+
+def _mjx_figure(n):
+    from dockjax import evaluate
+
+    return evaluate.summarize({"success": np.zeros(n), "steps": np.full(n, 60),
+                               "failure": np.ones(n), "timeout": np.zeros(n)})
+
+
+def test_report_check_writes_the_exports_and_the_comparison(spinner_npz, tmp_path):
+    logs = []
+    config = host.make_config({"max_steps": 200})
+    r = sim2sim.report_check(str(tmp_path), "td3bc_ppo", spinner_npz, config, _mjx_figure(2), 7,
+                             logs.append)
+    assert sorted(os.listdir(tmp_path / "deploy")) == ["sim2sim.json", "td3bc_ppo.c", "td3bc_ppo.h",
+                                                       "td3bc_ppo.onnx"]
+    assert r["host"]["failures"]["tilt"] == 2 and r["host_within_mjx_ci"]
+    assert json.loads((tmp_path / "deploy" / "sim2sim.json").read_text()) == r
+    assert sim2sim.report_check(str(tmp_path), "td3bc_ppo", spinner_npz, config, _mjx_figure(2), 7,
+                                logs.append) == r  # found: not run again
+    assert "found: skipped" in logs[-1]
+
+
+def test_report_check_without_onnx_exports_c_only(spinner_npz, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "onnx", None)  # import onnx now raises ImportError
+    logs = []
+    assert sim2sim.report_check(str(tmp_path), "td3bc_ppo", spinner_npz, host.make_config(),
+                                _mjx_figure(2), 7, logs.append) is None
+    assert sorted(os.listdir(tmp_path / "deploy")) == ["td3bc_ppo.c", "td3bc_ppo.h"]
+    assert "dockjax[deploy]" in logs[-1]
