@@ -41,6 +41,7 @@ from flax import struct
 from dockjax import normalization
 from dockjax.agents import offline_data
 from dockjax.agents.offline_data import Transitions
+from dockjax.errors import InputError
 from dockjax.normalization import Normalizer
 from dockjax.rollout import REWARD_TERMS
 
@@ -98,7 +99,7 @@ _RESERVED_METADATA = frozenset(
 )
 
 
-class DatasetError(ValueError):
+class DatasetError(InputError):
     """A dataset on disk is missing, corrupt, or not what the caller expects."""
 
 
@@ -946,6 +947,7 @@ def load_transitions_to_device(
     path: str | os.PathLike,
     *,
     observation: str = "noisy",
+    critic_observation: str | None = None,
     device: jax.Device | None = None,
     block_steps: int = 1 << 18,
     obs_dim: int = OBS_DIM,
@@ -955,14 +957,20 @@ def load_transitions_to_device(
     """`load_transitions` straight onto the device, a block of `block_steps` rows at a time, so
     that host memory stays O(block) instead of O(dataset); the same checks, the same values.
     The info dict holds `seeds`, `episode_lengths`, `episode_starts`, `action_min`,
-    `action_max`, `metadata`, `path`."""
+    `action_max`, `metadata`, `path`. With `critic_observation` ("clean" or "noisy") the table
+    also holds that kind as `critic_observations` (what the critics see), and the info dict its
+    normaliser as `critic_normalizer`."""
     if not (isinstance(block_steps, int) and block_steps >= 1):
         raise ValueError(f"block_steps = {block_steps!r}: must be an integer >= 1")
     _keep(observation, None)
+    if critic_observation is not None:
+        _keep(critic_observation, None)
     root, main, meta, meta_file, stats = _open_checked(path, obs_dim, act_dim)
     lengths = stats["episode_lengths"]
     fields = {"observations": (obs_dim,), "actions": (act_dim,), "rewards": (),
               "next_observations": (obs_dim,), "terminated": (), "truncated": ()}
+    if critic_observation is not None:
+        fields.update(critic_observations=(obs_dim,), next_critic_observations=(obs_dim,))
     source = {"actions": "actions", "rewards": "rewards", "terminated": "terminations",
               "truncated": "truncations"}
     def new_block():
@@ -986,6 +994,9 @@ def load_transitions_to_device(
         o = arrays[f"observations/{observation}"]
         rows = {"observations": o[:-1], "next_observations": o[1:],
                 **{k: arrays[v] for k, v in source.items()}}
+        if critic_observation is not None:
+            c = arrays[f"observations/{critic_observation}"]
+            rows.update(critic_observations=c[:-1], next_critic_observations=c[1:])
         done, length = 0, int(lengths[i])
         while done < length:  # an episode may straddle two blocks
             take = min(length - done, block_steps - fill)
@@ -1006,6 +1017,9 @@ def load_transitions_to_device(
     info = {"seeds": seeds, "episode_lengths": lengths.astype(np.int64), "episode_starts": starts,
             "action_min": stats["act_min"].astype(np.float32),
             "action_max": stats["act_max"].astype(np.float32), "metadata": meta, "path": root}
+    if critic_observation is not None:
+        critic = _normalizer(stats, "" if critic_observation == "noisy" else "clean_")
+        info["critic_normalizer"] = jax.device_put(critic, device)
     return transitions, jax.device_put(normalizer, device), info
 
 

@@ -50,9 +50,11 @@ def _init_params(hidden_sizes, obs_dim, act_dim, key):
     return actor.init(key, jnp.zeros((1, obs_dim)))["params"]
 
 
-def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action_high=None):
-    """`normalizer` and the action range are unused by BC; accepted for a common signature."""
-    del normalizer, action_low, action_high
+def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action_high=None,
+         bounds=None):
+    """The normaliser, the action range and the return bounds are unused by BC; accepted for
+    a common signature."""
+    del normalizer, action_low, action_high, bounds
     key, k_actor = jax.random.split(key)
     actor_params = _init_params(tuple(config.hidden_sizes), int(obs_dim), int(act_dim), k_actor)
     return TrainState(

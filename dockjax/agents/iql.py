@@ -17,6 +17,13 @@ import ml_collections
 import optax
 from flax import struct
 
+from dockjax.agents.critics import (
+    bellman_targets,
+    critic_defaults,
+    critic_inputs,
+    value_bounds,
+    value_metrics,
+)
 from dockjax.agents.networks import Actor, EnsembleCritic, ValueMLP
 from dockjax.agents.offline_data import Transitions
 
@@ -33,6 +40,7 @@ def default_config() -> ml_collections.ConfigDict:
     c.tau = 0.005
     c.gamma = 0.99
     c.hidden_sizes = (512, 256)
+    c.critic = critic_defaults()  # how Q and V are kept right (agents/critics.py)
     # [D] precision of the learner's float32 matmuls on a GPU (offline_train.MATMUL_PRECISIONS);
     # None: JAX's default. The CPU computes in float32 whatever this says.
     c.matmul_precision = ml_collections.config_dict.placeholder(str)  # None until set
@@ -48,6 +56,9 @@ class TrainState:
     actor_opt_state: optax.OptState
     critic_opt_state: optax.OptState
     value_opt_state: optax.OptState
+    # Bounds of any return, in the critics' units (reward_scale included): the target clip.
+    value_low: jnp.ndarray
+    value_high: jnp.ndarray
     step: jnp.ndarray
     rng: jax.Array
 
@@ -57,11 +68,13 @@ def _actor(config, act_dim) -> Actor:
 
 
 def _critic(config) -> EnsembleCritic:
-    return EnsembleCritic(hidden_sizes=tuple(config.hidden_sizes), num_critics=2)
+    return EnsembleCritic(hidden_sizes=tuple(config.hidden_sizes), num_critics=2,
+                          layer_norm=bool(config.critic.layer_norm))
 
 
 def _value(config) -> ValueMLP:
-    return ValueMLP(hidden_sizes=tuple(config.hidden_sizes), activation="relu")
+    return ValueMLP(hidden_sizes=tuple(config.hidden_sizes), activation="relu",
+                    layer_norm=bool(config.critic.layer_norm))
 
 
 def expectile_loss(diff, expectile):
@@ -75,15 +88,15 @@ def awr_weights(advantage, beta, max_weight):
     return jnp.exp(jnp.minimum(beta * advantage, jnp.log(max_weight)))
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2))
-def _init_params(hidden_sizes, obs_dim, act_dim, key):
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _init_params(hidden_sizes, obs_dim, act_dim, layer_norm, key):
     # Jitted and keyed on the architecture only: eager Flax init compiles every random op
     # separately, and configs that differ in e.g. beta share one compiled init.
     k_a, k_q, k_v = jax.random.split(key, 3)
     obs0, act0 = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
     actor = Actor(action_dim=act_dim, hidden_sizes=hidden_sizes)
-    critic = EnsembleCritic(hidden_sizes=hidden_sizes, num_critics=2)
-    value = ValueMLP(hidden_sizes=hidden_sizes, activation="relu")
+    critic = EnsembleCritic(hidden_sizes=hidden_sizes, num_critics=2, layer_norm=layer_norm)
+    value = ValueMLP(hidden_sizes=hidden_sizes, activation="relu", layer_norm=layer_norm)
     return (
         actor.init(k_a, obs0)["params"],
         critic.init(k_q, obs0, act0)["params"],
@@ -91,13 +104,17 @@ def _init_params(hidden_sizes, obs_dim, act_dim, key):
     )
 
 
-def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action_high=None):
-    """`normalizer` and the action range are unused by IQL; accepted for a common signature."""
+def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action_high=None,
+         bounds=None):
+    """`bounds`: (low, high) of any discounted return in raw reward units, or None. The
+    normaliser and the action range are unused by IQL; accepted for a common signature."""
     del normalizer, action_low, action_high
     key, k_params = jax.random.split(key)
     actor_params, critic_params, value_params = _init_params(
-        tuple(config.hidden_sizes), int(obs_dim), int(act_dim), k_params
+        tuple(config.hidden_sizes), int(obs_dim), int(act_dim), bool(config.critic.layer_norm),
+        k_params
     )
+    value_low, value_high = value_bounds(config, bounds)
     return TrainState(
         actor_params=actor_params,
         critic_params=critic_params,
@@ -106,6 +123,8 @@ def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action
         actor_opt_state=optax.adam(config.actor_lr).init(actor_params),
         critic_opt_state=optax.adam(config.critic_lr).init(critic_params),
         value_opt_state=optax.adam(config.value_lr).init(value_params),
+        value_low=value_low,
+        value_high=value_high,
         step=jnp.zeros((), jnp.int32),
         rng=key,
     )
@@ -122,15 +141,16 @@ def update(config, state: TrainState, batch: Transitions):
     chex.assert_shape(batch.observations, (n, None))
     chex.assert_shape([batch.rewards, batch.terminated], (n,))
     actor, critic, value = _actor(config, act_dim), _critic(config), _value(config)
+    critic_obs, next_critic_obs = critic_inputs(config, batch)
 
     q_target = jnp.min(
-        critic.apply({"params": state.critic_target_params}, batch.observations, batch.actions),
+        critic.apply({"params": state.critic_target_params}, critic_obs, batch.actions),
         axis=0,
     )
     q_target = jax.lax.stop_gradient(q_target)
 
     def value_loss_fn(params):
-        v = value.apply({"params": params}, batch.observations)
+        v = value.apply({"params": params}, critic_obs)
         chex.assert_shape(v, (n,))
         return expectile_loss(q_target - v, config.expectile), v
 
@@ -139,7 +159,7 @@ def update(config, state: TrainState, batch: Transitions):
     )
 
     # The actor and the Q target both read the freshly updated V (same order as the reference).
-    v_new = value.apply({"params": value_params}, batch.observations)
+    v_new = value.apply({"params": value_params}, critic_obs)
     adv = q_target - v_new
     weights = jax.lax.stop_gradient(awr_weights(adv, config.beta, config.max_weight))
 
@@ -153,12 +173,13 @@ def update(config, state: TrainState, batch: Transitions):
         config.actor_lr, actor_loss_fn, state.actor_params, state.actor_opt_state
     )
 
-    next_v = value.apply({"params": value_params}, batch.next_observations)
-    td_target = batch.rewards + config.gamma * (1.0 - batch.terminated) * next_v
+    next_v = value.apply({"params": value_params}, next_critic_obs)
+    td_target = bellman_targets(config, batch.rewards, batch.terminated, next_v, state.value_low,
+                                state.value_high)
     td_target = jax.lax.stop_gradient(td_target)
 
     def critic_loss_fn(params):
-        q = critic.apply({"params": params}, batch.observations, batch.actions)
+        q = critic.apply({"params": params}, critic_obs, batch.actions)
         chex.assert_shape(q, (2, n))
         return jnp.sum(jnp.mean(jnp.square(q - td_target[None]), axis=1)), q
 
@@ -186,9 +207,11 @@ def update(config, state: TrainState, batch: Transitions):
         "critic_loss": critic_loss,
         "actor_loss": actor_loss,
         "bc_mse": bc_mse,
-        "q_mean": jnp.mean(q),
+        **value_metrics(q, batch, config.critic.reward_scale),
         "v_mean": jnp.mean(v),
         "adv_mean": jnp.mean(adv),
+        "adv_std": jnp.std(adv),
         "weight_mean": jnp.mean(weights),
+        "weight_std": jnp.std(weights),
     }
     return state, metrics

@@ -84,18 +84,26 @@ def get_activation(name: str):
 
 
 class MLP(nn.Module):
-    """Dense stack; layers are named so that parameter paths are stable and readable."""
+    """Dense stack; layers are named so that parameter paths are stable and readable.
+
+    `layer_norm` puts a LayerNorm between each hidden layer and its activation (as ReBRAC and
+    RLPD do in their critics): it bounds the features a critic extrapolates from, so Q cannot
+    grow without bound on actions or states outside the data."""
 
     hidden_sizes: Sequence[int]
     out_dim: int
     activation: str = "relu"
     bias_grad: str = "reduce"
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, x):
         act = get_activation(self.activation)
         for i, size in enumerate(self.hidden_sizes):
-            x = act(dense(size, self.bias_grad, f"hidden_{i}")(x))
+            x = dense(size, self.bias_grad, f"hidden_{i}")(x)
+            if self.layer_norm:
+                x = nn.LayerNorm(name=f"norm_{i}")(x)
+            x = act(x)
         return dense(self.out_dim, self.bias_grad, "out")(x)
 
 
@@ -136,11 +144,13 @@ class Critic(nn.Module):
 
     hidden_sizes: Sequence[int] = (512, 256)
     bias_grad: str = "reduce"
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, obs, action):
         x = jnp.concatenate([obs, action], axis=-1)
-        return MLP(self.hidden_sizes, 1, bias_grad=self.bias_grad, name="mlp")(x)[..., 0]
+        return MLP(self.hidden_sizes, 1, bias_grad=self.bias_grad, layer_norm=self.layer_norm,
+                   name="mlp")(x)[..., 0]
 
 
 class EnsembleCritic(nn.Module):
@@ -153,6 +163,7 @@ class EnsembleCritic(nn.Module):
     hidden_sizes: Sequence[int] = (512, 256)
     num_critics: int = 2
     bias_grad: str = "reduce"
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, obs, action):
@@ -164,14 +175,16 @@ class EnsembleCritic(nn.Module):
             out_axes=0,
             axis_size=self.num_critics,
         )
-        return ensemble(self.hidden_sizes, self.bias_grad, name="critics")(obs, action)
+        return ensemble(self.hidden_sizes, self.bias_grad, self.layer_norm,
+                        name="critics")(obs, action)
 
 
-def first_critic(hidden_sizes, ensemble_params, obs, action, bias_grad: str = "reduce"):
+def first_critic(hidden_sizes, ensemble_params, obs, action, bias_grad: str = "reduce",
+                 layer_norm: bool = False):
     """Q1 alone, from an `EnsembleCritic`'s parameters: TD3's actor loss needs only the first
     twin, and slicing the stacked parameters skips the second twin's forward pass."""
     params = jax.tree_util.tree_map(lambda x: x[0], ensemble_params["critics"])
-    critic = Critic(hidden_sizes=tuple(hidden_sizes), bias_grad=bias_grad)
+    critic = Critic(hidden_sizes=tuple(hidden_sizes), bias_grad=bias_grad, layer_norm=layer_norm)
     return critic.apply({"params": params}, obs, action)
 
 
@@ -180,10 +193,12 @@ class ValueMLP(nn.Module):
 
     hidden_sizes: Sequence[int] = (512, 256)
     activation: str = "relu"
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, obs):
-        return MLP(self.hidden_sizes, 1, self.activation, name="mlp")(obs)[..., 0]
+        return MLP(self.hidden_sizes, 1, self.activation, layer_norm=self.layer_norm,
+                   name="mlp")(obs)[..., 0]
 
 
 def ppo_value_net() -> ValueMLP:

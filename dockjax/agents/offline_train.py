@@ -99,7 +99,16 @@ def _chunk_scans(update_fn, config, state, transitions, num_updates, unroll, mes
     else:
         state, metrics = jax.lax.scan(body, state, None, length=num_updates, unroll=unroll)
     # nanmean: an update marks a metric it did not measure (e.g. TD3's delayed actor) with NaN.
-    return state, jax.tree_util.tree_map(lambda m: jnp.nanmean(m, axis=0), metrics)
+    # Extremes stay extremes: a chunk's `_max` is its largest, `_min` its smallest.
+    return state, {k: _reduce(k)(m, axis=0) for k, m in metrics.items()}
+
+
+def _reduce(name: str):
+    if name.endswith("_max"):
+        return jnp.nanmax
+    if name.endswith("_min"):
+        return jnp.nanmin
+    return jnp.nanmean
 
 
 _train_chunk = jax.jit(_chunk, static_argnums=(0, 1, 4, 5))
@@ -118,6 +127,31 @@ def place(tree, mesh):
     return sharding.replicate(tree, mesh)
 
 
+def _learner_fields(config) -> tuple[bool, bool]:
+    """Whether a learner's table holds the critics' own observations, and the data's returns:
+    only learners with critics (a `critic` config) use either."""
+    if "critic" not in config:
+        return False, False
+    return config.critic.observation == "clean", True
+
+
+def fit_to_learner(config, data: od.Transitions) -> od.Transitions:
+    """The (normalised) table as this learner trains on it: the clean critic observations kept
+    only where its critics see them, and the data's Monte-Carlo returns at its gamma added for
+    the critics' calibration (dropped for a learner without critics, so no memory is spent)."""
+    critic_obs, returns = _learner_fields(config)
+    if config.get("critic") is not None and config.critic.observation not in ("clean", "noisy"):
+        raise ValueError(f"critic.observation = {config.critic.observation!r}: 'clean' or 'noisy'")
+    if critic_obs and data.critic_observations is None:
+        raise ValueError("critic.observation = 'clean', but the table holds no clean observations: "
+                         "load them with critic_observation='clean', or set critic.observation='noisy'")
+    if not critic_obs:
+        data = data.replace(critic_observations=None, next_critic_observations=None)
+    mc = (od.discounted_returns(data.rewards, data.terminated, data.truncated, float(config.gamma))
+          if returns else None)
+    return data.replace(mc_returns=mc)
+
+
 def compile_chunk(algo, config, obs_dim: int, act_dim: int, num_transitions: int,
                   num_updates: int, unroll: int = 1) -> None:
     """Compile the program of a `num_updates` chunk that `run` will call (one device), from
@@ -131,8 +165,12 @@ def compile_chunk(algo, config, obs_dim: int, act_dim: int, num_transitions: int
         return jax.ShapeDtypeStruct(shape, jnp.float32)
 
     n = int(num_transitions)
+    critic_obs, returns = _learner_fields(config)
     data = od.Transitions(observations=f32(n, obs_dim), actions=f32(n, act_dim), rewards=f32(n),
-                          next_observations=f32(n, obs_dim), terminated=f32(n), truncated=f32(n))
+                          next_observations=f32(n, obs_dim), terminated=f32(n), truncated=f32(n),
+                          critic_observations=f32(n, obs_dim) if critic_obs else None,
+                          next_critic_observations=f32(n, obs_dim) if critic_obs else None,
+                          mc_returns=f32(n) if returns else None)
     state = jax.eval_shape(
         lambda low, high: module.init(config, jax.random.PRNGKey(0), obs_dim, act_dim, None,
                                       low, high),
@@ -433,6 +471,30 @@ def overlapped_chunks(run_chunk: Callable, state, step: int, total: int, chunk: 
         pool.shutdown(wait=True, cancel_futures=True)
 
 
+# The metrics a progress line shows; metrics.jsonl and TensorBoard keep them all.
+_SHOWN = ("critic_loss", "value_loss", "actor_loss", "bc_mse", "lambda", "q_mean", "mc_mean",
+          "q_calibration", "q_abs_max", "adv_std", "weight_std", "eval/success")
+
+
+def _bounds_in_units(state):
+    if not hasattr(state, "value_low"):
+        return None
+    return float(state.value_low), float(state.value_high)
+
+
+def value_diagnostics(record: dict, bounds) -> dict:
+    """From a chunk's metrics: the critic's calibration, (mean Q on the data - mean Monte-Carlo
+    return) / mean |return|; its largest |Q|; and whether Q left the bounds of any return."""
+    out = {}
+    if record.get("q_max") is not None and record.get("q_min") is not None:
+        out["q_abs_max"] = max(abs(record["q_max"]), abs(record["q_min"]))
+        if bounds is not None:
+            out["q_out_of_bounds"] = float(record["q_max"] > bounds[1] or record["q_min"] < bounds[0])
+    if record.get("mc_abs_mean") and record.get("q_mean") is not None:
+        out["q_calibration"] = (record["q_mean"] - record["mc_mean"]) / record["mc_abs_mean"]
+    return out
+
+
 def write_record(metrics_path: str, scalar, prefix: str, record: dict) -> None:
     """One JSON line, and each scalar to TensorBoard when a writer is open."""
     with open(metrics_path, "a") as f:
@@ -461,6 +523,8 @@ def run(
     print_fn: Callable = print,
     mesh=None,
     unroll: int = 1,
+    critic_normalizer: Normalizer | None = None,
+    bounds: tuple[float, float] | None = None,
 ):
     """Train `algo` ('bc' | 'td3bc' | 'iql' or a module with init/update) until the state has
     applied `total_updates` updates, resuming from the latest checkpoint in `workdir`.
@@ -471,14 +535,19 @@ def run(
     `eval_fn(actor_params, normalizer) -> float` (success rate) is logged as `eval/success`.
     With `mesh` (`dockjax.sharding.data_mesh()`), every chunk runs data-parallel over its
     devices (`train_chunk`); checkpoints hold plain arrays, so a run may resume on another
-    device count. `unroll` goes to `train_chunk`. Returns the final TrainState.
+    device count. `unroll` goes to `train_chunk`. The critics' own (clean) observations, when
+    `transitions` holds them, are normalised with `critic_normalizer`; `bounds` are the (low,
+    high) of any discounted return in raw reward units (the critics' target clip). Returns the
+    final TrainState.
     """
     name, module = _resolve(algo)
     config = _freeze(config)
     chunk_updates = int(chunk_updates)
     if chunk_updates <= 0:
         raise ValueError("chunk_updates must be positive")
-    data = transitions if data_normalized else od.normalize(transitions, normalizer)
+    data = (transitions if data_normalized
+            else od.normalize(transitions, normalizer, critic_normalizer))
+    data = fit_to_learner(config, data)
     data = jax.device_put(data) if mesh is None else place(data, mesh)
     od.check(data, obs_dim=normalizer.obs_dim, act_dim=normalizer.act_dim)
     low, high = action_range(data.actions)
@@ -492,7 +561,8 @@ def run(
         if resuming:  # fail fast, before building (and compiling) anything
             check_checkpoint(mngr, name, config, normalizer, seed)
         state = module.init(
-            config, jax.random.PRNGKey(seed), data.obs_dim, data.act_dim, normalizer, low, high
+            config, jax.random.PRNGKey(seed), data.obs_dim, data.act_dim, normalizer, low, high,
+            bounds
         )
         scalar, close_tb = _open_tensorboard(os.path.join(workdir, "tb"))
         if resuming:
@@ -503,6 +573,7 @@ def run(
             state = place(state, mesh)
         step = int(state.step)
         _truncate_metrics(metrics_path, step)
+        bounds_in_units = _bounds_in_units(state)
 
         rate, chunks_run = None, 0
         def run_chunk(state, n):
@@ -521,24 +592,27 @@ def run(
             rate = progress.update_rate(rate, chunk_rate, chunks_run)
 
             record = {"step": step, **{k: _json_value(v) for k, v in metrics.items()}}
+            record.update(value_diagnostics(record, bounds_in_units))
             record["updates_per_s"] = chunk_rate
             if evaluate:
                 t_eval = time.perf_counter()
                 record["eval/success"] = float(eval_fn(state.actor_params, normalizer))
-                # The learner's wall clock (issue 4's bar) is the run's less these seconds.
+                # The learner's own wall clock is the run's less these seconds.
                 record["eval/seconds"] = time.perf_counter() - t_eval
             write_record(metrics_path, scalar, name, record)
 
             if chunk_idx % log_every == 0 or last:
                 left = None if rate is None else (total_updates - step) / rate
-                shown = " ".join(
-                    f"{k}={v:.4g}" for k, v in record.items()
-                    if k not in ("step", "updates_per_s") and v is not None
-                )
+                shown = " ".join(f"{k}={v:.4g}" for k, v in record.items()
+                                 if k in _SHOWN and v is not None)
                 print_fn(
                     f"[{name}] {progress.bar(step, total_updates)} {step}/{total_updates} "
                     f"{chunk_rate:.0f} upd/s ETA {progress.eta(left)} {shown}"
                 )
+            if record.get("q_out_of_bounds"):
+                print_fn(f"[{name}] warning: the critic left its bounds at update {step}: Q in "
+                         f"[{record['q_min']:.4g}, {record['q_max']:.4g}], returns in "
+                         f"[{bounds_in_units[0]:.4g}, {bounds_in_units[1]:.4g}]")
             if chunk_idx % checkpoint_every == 0 or last:
                 save_checkpoint(mngr, name, config, state, normalizer, seed)
         if int(state.step) != step:  # the host counted chunks without reading the device

@@ -18,6 +18,13 @@ import ml_collections
 import optax
 from flax import struct
 
+from dockjax.agents.critics import (
+    bellman_targets,
+    critic_defaults,
+    critic_inputs,
+    value_bounds,
+    value_metrics,
+)
 from dockjax.agents.networks import Actor, EnsembleCritic, first_critic
 from dockjax.agents.offline_data import Transitions
 
@@ -33,8 +40,15 @@ def default_config() -> ml_collections.ConfigDict:
     c.actor_lr = 3e-4
     c.critic_lr = 3e-4
     c.alpha = 2.5
+    # [D] The scale alpha is divided by: "q" is TD3+BC's lambda = alpha / mean|Q(s, pi(s))| of
+    # each batch, which follows the critic's error while it learns (at alpha 2.5 an untrained
+    # critic's lambda of 11 drove the actor 1.2 normalised units off the data in 2 k updates);
+    # "returns" divides by the batch's mean |Monte-Carlo return| of the data instead, the
+    # number a calibrated critic's mean|Q| tends to, so lambda is right from the first update.
+    c.lambda_scale = "returns"
     c.gamma = 0.99
     c.hidden_sizes = (512, 256)
+    c.critic = critic_defaults()  # how the twins are kept right (agents/critics.py)
     # [D] Adam and the Polyak averages over one flat vector per network instead of per layer:
     # fewer, larger kernels on a GPU; the same arithmetic (optimizer states differ in layout).
     c.flat_params = False
@@ -66,6 +80,9 @@ class TrainState:
     # Dataset min/max of the normalised actions: the box the target actions are clipped to.
     action_low: jnp.ndarray
     action_high: jnp.ndarray
+    # Bounds of any return, in the critics' units (reward_scale included): the target clip.
+    value_low: jnp.ndarray
+    value_high: jnp.ndarray
     step: jnp.ndarray  # int32 scalar: number of critic updates applied
     rng: jax.Array
 
@@ -82,7 +99,7 @@ def _actor(config, act_dim) -> Actor:
 
 def _critic(config) -> EnsembleCritic:
     return EnsembleCritic(hidden_sizes=tuple(config.hidden_sizes), num_critics=2,
-                          bias_grad=_bias_grad(config))
+                          bias_grad=_bias_grad(config), layer_norm=bool(config.critic.layer_norm))
 
 
 def _polyak(target, online, tau, flat=False):
@@ -93,18 +110,21 @@ def _polyak(target, online, tau, flat=False):
     return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2))
-def _init_params(hidden_sizes, obs_dim, act_dim, key):
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _init_params(hidden_sizes, obs_dim, act_dim, layer_norm, key):
     # Jitted and keyed on the architecture only: eager Flax init compiles every random op
     # separately, and configs that differ in e.g. alpha share one compiled init.
     k_actor, k_critic = jax.random.split(key)
     obs0, act0 = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
     actor = Actor(action_dim=act_dim, hidden_sizes=hidden_sizes)
-    critic = EnsembleCritic(hidden_sizes=hidden_sizes, num_critics=2)
+    critic = EnsembleCritic(hidden_sizes=hidden_sizes, num_critics=2, layer_norm=layer_norm)
     return actor.init(k_actor, obs0)["params"], critic.init(k_critic, obs0, act0)["params"]
 
 
-def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action_high=None):
+def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action_high=None,
+         bounds=None):
+    """`bounds`: (low, high) of any discounted return in raw reward units (the env's
+    reward.return_bounds at this gamma), or None: unbounded."""
     del normalizer  # the learner works in normalised space only
     if action_low is None or action_high is None:
         raise ValueError("TD3BC needs action_low/action_high (normalised dataset action range)")
@@ -112,8 +132,10 @@ def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action
     action_high = jnp.broadcast_to(jnp.asarray(action_high, jnp.float32), (act_dim,))
     key, k_params = jax.random.split(key)
     actor_params, critic_params = _init_params(
-        tuple(config.hidden_sizes), int(obs_dim), int(act_dim), k_params
+        tuple(config.hidden_sizes), int(obs_dim), int(act_dim), bool(config.critic.layer_norm),
+        k_params
     )
+    value_low, value_high = value_bounds(config, bounds)
     return TrainState(
         actor_params=actor_params,
         actor_target_params=actor_params,
@@ -123,6 +145,8 @@ def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action
         critic_opt_state=_adam(config, config.critic_lr).init(critic_params),
         action_low=action_low,
         action_high=action_high,
+        value_low=value_low,
+        value_high=value_high,
         step=jnp.zeros((), jnp.int32),
         rng=key,
     )
@@ -157,11 +181,13 @@ def _targets(config, state: TrainState, batches: Transitions, keys):
     on a mesh each batch is split along its rows, and a stack keeps that split in place."""
     next_a = _target_actions(config, state.actor_target_params, batches.next_observations,
                              state.action_low, state.action_high, keys)
+    _, next_critic_obs = critic_inputs(config, batches)
     q_next = _critic(config).apply(
-        {"params": state.critic_target_params}, batches.next_observations, next_a
+        {"params": state.critic_target_params}, next_critic_obs, next_a
     )
     q_next = jnp.min(q_next, axis=0)
-    return batches.rewards + config.gamma * (1.0 - batches.terminated) * q_next
+    return bellman_targets(config, batches.rewards, batches.terminated, q_next, state.value_low,
+                           state.value_high)
 
 
 def critic_update(config, state: TrainState, batch: Transitions):
@@ -178,9 +204,10 @@ def critic_step(config, state: TrainState, batch: Transitions, target):
     chex.assert_shape([batch.rewards, batch.terminated, target], (n,))
     critic = _critic(config)
     target = jax.lax.stop_gradient(target)
+    critic_obs, _ = critic_inputs(config, batch)
 
     def critic_loss_fn(params):
-        q = critic.apply({"params": params}, batch.observations, batch.actions)
+        q = critic.apply({"params": params}, critic_obs, batch.actions)
         chex.assert_shape(q, (2, n))
         # Sum over the twins (as in TD3): each critic gets its own full-strength gradient.
         return jnp.sum(jnp.mean(jnp.square(q - target[None]), axis=1)), q
@@ -194,18 +221,34 @@ def critic_step(config, state: TrainState, batch: Transitions, target):
     critic_params = optax.apply_updates(state.critic_params, updates)
     state = state.replace(critic_params=critic_params, critic_opt_state=critic_opt_state,
                           step=state.step + 1)
-    return state, {"critic_loss": critic_loss, "q_mean": jnp.mean(q), "target_q_mean": jnp.mean(target)}
+    metrics = {"critic_loss": critic_loss, "target_q_mean": jnp.mean(target),
+               **value_metrics(q, batch, config.critic.reward_scale)}
+    return state, metrics
+
+
+LAMBDA_SCALES = ("q", "returns")
+
+
+def _lambda_scale(config, q1, batch: Transitions):
+    if config.lambda_scale == "q":
+        return jnp.mean(jnp.abs(q1))
+    if config.lambda_scale == "returns":
+        if batch.mc_returns is None:
+            raise ValueError("lambda_scale = 'returns' needs the data's returns (offline_train adds them)")
+        return config.critic.reward_scale * jnp.mean(jnp.abs(batch.mc_returns))
+    raise ValueError(f"lambda_scale = {config.lambda_scale!r}: one of {LAMBDA_SCALES}")
 
 
 def actor_update(config, state: TrainState, batch: Transitions):
     """The delayed step: actor (TD3+BC loss) and both target networks. Uses no randomness."""
     actor = _actor(config, batch.actions.shape[-1])
+    critic_obs, _ = critic_inputs(config, batch)
 
     def actor_loss_fn(params):
         pi = actor.apply({"params": params}, batch.observations)
-        q1 = first_critic(config.hidden_sizes, state.critic_params, batch.observations, pi,
-                          _bias_grad(config))
-        lmbda = jax.lax.stop_gradient(config.alpha / (jnp.mean(jnp.abs(q1)) + 1e-8))
+        q1 = first_critic(config.hidden_sizes, state.critic_params, critic_obs, pi,
+                          _bias_grad(config), bool(config.critic.layer_norm))
+        lmbda = jax.lax.stop_gradient(config.alpha / (_lambda_scale(config, q1, batch) + 1e-8))
         bc = jnp.mean(jnp.square(pi - batch.actions))
         return -lmbda * jnp.mean(q1) + bc, (bc, lmbda)
 
@@ -266,8 +309,14 @@ def update_block(config, state: TrainState, draw):
         state, m = critic_step(config, state, batch, targets[i])
         critic_metrics.append(m)
     state, actor_metrics = actor_update(config, state, batches[-1])
-    mean = jax.tree_util.tree_map(lambda *xs: sum(xs) / len(xs), *critic_metrics)
-    return state, {**mean, **actor_metrics}
+    stacked_metrics = {k: jnp.stack([m[k] for m in critic_metrics]) for k in critic_metrics[0]}
+    return state, {**_reduce_block(stacked_metrics), **actor_metrics}
+
+
+def _reduce_block(metrics):
+    # A block's `_max`/`_min` are its extremes, the rest its means (as over a chunk).
+    reduce = {"max": jnp.max, "min": jnp.min}
+    return {k: reduce.get(k.rsplit("_", 1)[-1], jnp.mean)(v, axis=0) for k, v in metrics.items()}
 
 
 # offline_train runs whole blocks when a chunk's length allows (see `_chunk`).

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 
 import ml_collections
+import numpy as np
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -98,8 +99,33 @@ def default_config() -> ml_collections.ConfigDict:
     c.guide_r_max = 2.0
     c.guide_r_min = 0.0
     c.force_target = 1.0  # f_yd [R]
-    c.fail_penalty = -10.0  # [D]
+    # [D] Failure penalty, weighed against the shaped reward: the best step earns
+    # alpha_guide * r_max * dt = 0.01, so at gamma = 0.99 no return exceeds about 1.0, and a
+    # body hovering 1.5 m off target earns about -0.8. -2 makes any failure worse than any
+    # flight that does not fail; the former -10 was worth 1000 best steps and dominated the
+    # critics' targets. -10.0 is the earlier value.
+    c.fail_penalty = -2.0
+    # [D] Cap on |f_y - f_yd| in r_F (N); None: uncapped, as eq. (15). One impact step of the
+    # expert's data reached 1183 N, -1.77 in one step, more than a whole docked episode earns.
+    c.force_error_cap = 10.0
+    # [D] Reward added at the step a docking succeeds. The episode ends there, so without it
+    # finishing the 1 s hold throws away the continuation value of staying docked (about
+    # 0.0078 a step, ~0.78 at gamma 0.99), and a return maximiser learns to hover docked and
+    # never finish. 1.0 = alpha_guide * r_max * dt / (1 - 0.99): at least what staying docked
+    # could earn. 0.0: the paper's reward.
+    c.success_bonus = 1.0
     return c
+
+
+def max_target_distance(c: ml_collections.ConfigDict, margin: float = 1.0) -> float:
+    """The farthest a body can be from its target while the episode runs: the far corner of the
+    flight box from either target, plus `margin` (m) for the step on which it leaves the box."""
+    a = np.asarray(c.a_target, np.float64)
+    b = a - np.array([0.0, float(c.docked_offset), 0.0])
+    corners = np.array([[x, y, z] for x in (-c.bounds_xy, c.bounds_xy)
+                        for y in (-c.bounds_xy, c.bounds_xy) for z in c.bounds_z], np.float64)
+    far = max(np.linalg.norm(corners - t, axis=1).max() for t in (a, b))
+    return float(far + margin)
 
 
 def _positive(c, name):
@@ -170,6 +196,11 @@ def validate(c: ml_collections.ConfigDict) -> None:
         raise ValueError("config.guide_r_min must be <= config.guide_r_max")
     if not (isinstance(c.fail_penalty, int | float) and c.fail_penalty <= 0):
         raise ValueError(f"config.fail_penalty = {c.fail_penalty!r}: must be <= 0")
+    if not (isinstance(c.success_bonus, int | float) and math.isfinite(c.success_bonus)
+            and c.success_bonus >= 0):
+        raise ValueError(f"config.success_bonus = {c.success_bonus!r}: must be a finite number >= 0")
+    if c.force_error_cap is not None:
+        _positive(c, "force_error_cap")
     if c.success_tilt_deg > c.fail_tilt_deg or c.fail_tilt_deg >= 90:
         raise ValueError(
             "config.fail_tilt_deg must be in [success_tilt_deg, 90); "

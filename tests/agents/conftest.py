@@ -30,9 +30,13 @@ class LinearPolicyData:
     def transitions(self):
         from dockjax.agents import offline_data
 
+        # The critics see the actor's observation here (no sensor noise in this data).
+        n = len(self.rewards)
+        returns = offline_data.discounted_returns(self.rewards, self.terminated, np.zeros(n), 0.99)
         return offline_data.make(
             self.observations, self.actions, self.rewards, self.next_observations,
-            self.terminated,
+            self.terminated, critic_observations=self.observations,
+            next_critic_observations=self.next_observations, mc_returns=returns,
         )
 
 

@@ -154,9 +154,13 @@ def test_mismatched_normalizer_or_shapes_are_refused(reference, linear_data, tmp
                                                 eps=1e-2))
     # One more observation dimension: same config, different parameter shapes.
     tr = linear_data.transitions()
+    def pad(x):
+        return np.pad(x, ((0, 0), (0, 1)))
+
     wider = offline_data.make(
-        np.pad(tr.observations, ((0, 0), (0, 1))), tr.actions, tr.rewards,
-        np.pad(tr.next_observations, ((0, 0), (0, 1))), tr.terminated,
+        pad(tr.observations), tr.actions, tr.rewards, pad(tr.next_observations), tr.terminated,
+        critic_observations=pad(tr.critic_observations),
+        next_critic_observations=pad(tr.next_critic_observations),
     )
     nz_wide = normalization.from_data(wider.observations, wider.actions)
     with pytest.raises(ValueError, match=r"state/actor_params/hidden_0/kernel.*shape"):

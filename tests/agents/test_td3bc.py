@@ -74,9 +74,16 @@ def _mdp_transitions(n_per_state=200, seed=0):
     return offline_data.make(obs, actions, rew, nxt, term, trunc)
 
 
+def _mdp_td3bc(**overrides):
+    # The MDP's table has one observation, and rewards of the size of the Q they imply.
+    c = _small_td3bc(**overrides)
+    c.critic.observation, c.critic.reward_scale = "noisy", 1.0
+    return c
+
+
 def test_terminated_transitions_do_not_bootstrap():
     tr = _mdp_transitions(n_per_state=4)
-    c = _small_td3bc(gamma=GAMMA)
+    c = _mdp_td3bc(gamma=GAMMA)
     state = td3bc.init(c, jax.random.PRNGKey(0), 2, 1, None, -1.0, 1.0)
     y = jax.jit(td3bc.critic_targets, static_argnums=0)(
         ml_collections.FrozenConfigDict(c), state, tr, jax.random.PRNGKey(1))
@@ -87,8 +94,8 @@ def test_terminated_transitions_do_not_bootstrap():
 
 
 def test_td3bc_critic_learns_closed_form_q():
-    tr = _mdp_transitions()
-    c = _small_td3bc(gamma=GAMMA, tau=0.05, critic_lr=3e-3, batch_size=128)
+    c = _mdp_td3bc(gamma=GAMMA, tau=0.05, critic_lr=3e-3, batch_size=128)
+    tr = offline_train.fit_to_learner(c, _mdp_transitions())
     state = td3bc.init(c, jax.random.PRNGKey(0), 2, 1, None, -1.0, 1.0)
     state, metrics = offline_train.train_chunk(td3bc.update, c, state, tr, 600)
     assert int(state.step) == 600

@@ -1,0 +1,79 @@
+"""What the offline critics share (TD3BC's twins, IQL's twins and value net): which
+observation they see, the reward scale they learn in, bounded Bellman targets, clipped inputs,
+and the value diagnostics of the progress lines.
+
+Each learner config holds these fields under `critic` (`critic_defaults`). They are the [D]
+engineering the paper leaves open; `paper_critic()` gives the plain variant of its text.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import ml_collections
+
+from dockjax.agents import offline_data
+from dockjax.agents.offline_data import Transitions
+
+
+def critic_defaults() -> ml_collections.ConfigDict:
+    """The defaults: each a [D] choice with its reason."""
+    c = ml_collections.ConfigDict()
+    c.observation = "clean"  # [P §3.2] what the critics see: "clean" or "noisy" (the actor's)
+    # [D] Rewards times this, for learning only: eq. (16) gives at most 0.01 a step, less than
+    # the critics' own errors; 1/dt makes the best step 2. lambda = alpha / mean|Q| is
+    # unchanged by it.
+    c.reward_scale = 200.0
+    c.layer_norm = True  # [D] LayerNorm before each hidden activation of the critics
+    # [D] normalised critic inputs clipped to +-this (None: off): impact rows of the data reach
+    # 108-199 sigma in the contact wrench, where an MLP extrapolates without limit.
+    c.input_clip = 10.0
+    # [D] Bellman targets clipped to the discounted-return bounds the rewards imply (the env's
+    # reward.return_bounds, times reward_scale): Q cannot run past what any episode could earn.
+    c.clip_targets = True
+    return c
+
+
+def paper_critic() -> ml_collections.ConfigDict:
+    """The critics as the paper's text gives them: noisy inputs as trained, raw rewards, no
+    LayerNorm, no clipping."""
+    c = critic_defaults()
+    c.observation, c.reward_scale, c.layer_norm, c.clip_targets = "noisy", 1.0, False, False
+    c.input_clip = None
+    return c
+
+
+def critic_inputs(config, batch: Transitions):
+    """The (next) observations the critics see, clipped to +-input_clip."""
+    obs, next_obs = offline_data.critic_inputs(batch)
+    clip = config.critic.get("input_clip")
+    if clip is None:
+        return obs, next_obs
+    return jnp.clip(obs, -clip, clip), jnp.clip(next_obs, -clip, clip)
+
+
+def bellman_targets(config, rewards, terminated, next_q, value_low, value_high):
+    """reward_scale * r + gamma * (1 - terminated) * next_q, clipped to the value bounds when
+    config.critic.clip_targets. Truncation is not termination: it bootstraps."""
+    y = config.critic.reward_scale * rewards + config.gamma * (1.0 - terminated) * next_q
+    if config.critic.clip_targets:
+        y = jnp.clip(y, value_low, value_high)
+    return y
+
+
+def value_bounds(config, bounds) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """The (low, high) of a return in raw reward units, scaled into the critics' units;
+    None: unbounded."""
+    low, high = (-jnp.inf, jnp.inf) if bounds is None else bounds
+    scale = config.critic.reward_scale
+    return jnp.float32(low * scale), jnp.float32(high * scale)
+
+
+def value_metrics(q, batch: Transitions, scale: float) -> dict:
+    """Q on the data's own actions against the data's Monte-Carlo return (both in the critics'
+    units): the calibration the progress lines show."""
+    # `_max`/`_min` names: offline_train keeps the extreme over a chunk, not the mean.
+    out = {"q_mean": jnp.mean(q), "q_max": jnp.max(q), "q_min": jnp.min(q)}
+    if batch.mc_returns is not None:
+        mc = scale * batch.mc_returns
+        out.update(mc_mean=jnp.mean(mc), mc_abs_mean=jnp.mean(jnp.abs(mc)))
+    return out
