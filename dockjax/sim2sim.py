@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -69,9 +70,20 @@ def paired(a: dict, b: dict) -> dict[str, Any]:
     sa, sb = np.asarray(a["success"], bool), np.asarray(b["success"], bool)
     both = sa & sb
     diff = np.asarray(a["steps"])[both] - np.asarray(b["steps"])[both]
+    only_a, only_b = int((sa & ~sb).sum()), int((~sa & sb).sum())
     return {"same_outcome": int((sa == sb).sum()), "both_succeeded": int(both.sum()),
-            "only_first": int((sa & ~sb).sum()), "only_second": int((~sa & sb).sum()),
+            "only_first": only_a, "only_second": only_b, "mcnemar_p": mcnemar_p(only_a, only_b),
             "mean_step_difference": float(diff.mean()) if both.any() else None}
+
+
+def mcnemar_p(b: int, c: int) -> float:
+    """Exact two-sided McNemar test: the chance of a split of the b + c discordant episodes at
+    least as uneven as this one, were either engine as likely to dock where the other fails."""
+    n = b + c
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, k) for k in range(min(b, c) + 1)) / 2.0**n
+    return min(1.0, 2.0 * tail)
 
 
 def compare(path: str, episodes: int, seed: int = 0, noise: bool = True, steps: int | None = None,
@@ -160,8 +172,8 @@ def format_result(r: dict[str, Any]) -> str:
         lines += [f"C-engine success {r['host']['success_rate']:.1%} is {inside} MJX's 95% interval.",
                   f"Paired over {r['episodes']} starts: same outcome in {p['same_outcome']}, both "
                   f"docked {p['both_succeeded']}, only the C engine {p['only_first']}, only MJX "
-                  f"{p['only_second']}; steps C - MJX where both docked: "
-                  + ("-" if msd is None else f"{msd:+.1f}") + " on average."]
+                  f"{p['only_second']} (exact McNemar p = {p['mcnemar_p']:.2f}); steps C - MJX "
+                  "where both docked: " + ("-" if msd is None else f"{msd:+.1f}") + " on average."]
     return "\n".join(lines)
 
 

@@ -63,6 +63,14 @@ def test_paired_counts():
     p = sim2sim.paired(a, b)
     assert (p["same_outcome"], p["both_succeeded"], p["only_first"], p["only_second"]) == (3, 2, 1, 1)
     assert p["mean_step_difference"] == 0.0  # (-10 + 10) / 2
+    assert p["mcnemar_p"] == 1.0  # one discordant episode each way
+
+
+def test_mcnemar_exact_values():
+    assert sim2sim.mcnemar_p(0, 0) == 1.0
+    assert sim2sim.mcnemar_p(0, 5) == pytest.approx(2 / 32)  # 5 of 5 one way: 2 * 0.5**5
+    assert sim2sim.mcnemar_p(3, 8) == pytest.approx(2 * (1 + 11 + 55 + 165) / 2048)
+    assert sim2sim.mcnemar_p(8, 3) == sim2sim.mcnemar_p(3, 8)
 
 
 def test_cli_host_only_json(spinner_onnx, capsys):
