@@ -1,51 +1,162 @@
 """dockjax's main job.
 
     python train.py [--config=configs/pipeline.py] [--workdir=runs/NAME] [--config.FIELD=VALUE]
+                    [--debug]
 
-Runs the stages of `dockjax.pipeline` (expert data -> offline learners -> evaluation ->
-report) into the workdir; each stage is skipped when its output is already there, so a
-killed run started again with the same --workdir resumes. Pick stages with
---config.stages=expert,offline,...
+Without --config it picks the config for the machine and says which in its first line:
+configs/pipeline.py (the paper's scale) where JAX sees a GPU, configs/quick.py (a few
+minutes; plumbing, not results) on a CPU, where the paper's scale takes days; give
+--config=configs/pipeline.py to run that anyway. Runs the stages of `dockjax.pipeline`
+(expert data -> offline learners -> fine-tune -> baselines -> evaluation -> report) into the
+workdir; each stage is skipped when its output is already there, so a killed run started
+again with the same --workdir resumes. Pick stages with --config.stages=expert,offline,...
+
+A mistake in the input (a field or value, a corrupt dataset or policy file) stops the job
+with a line naming it and what to do, exit code 2; --debug shows the traceback as well.
 """
 
 from __future__ import annotations
 
 import datetime
+import difflib
+import importlib.util
 import json
 import os
+import re
+import sys
 import time
 
-from absl import app, flags, logging
-from ml_collections import config_flags
+import dockjax  # noqa: F401  (first: it quiets the logs of what it imports, jax included)
+from dockjax import errors
+from dockjax.errors import InputError
 
-_CONFIG = config_flags.DEFINE_config_file(
-    "config", os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs", "pipeline.py"),
-    "Path to an ml_collections config file; fields can be overridden by --config.FIELD=VALUE.",
-    lock_config=True,
-)
-_WORKDIR = flags.DEFINE_string("workdir", None, "Run folder (default: runs/<date-time>).")
+ROOT = os.path.dirname(os.path.abspath(__file__))
+PAPER_CONFIG = os.path.join("configs", "pipeline.py")
+CPU_CONFIG = os.path.join("configs", "quick.py")
+PROG = "train.py"
 
 
-def main(argv) -> None:
-    del argv
-    logging.set_verbosity(logging.WARNING)  # orbax logs every checkpoint step at INFO
-    config = _CONFIG.value
+def _given_config(argv: list[str]) -> str | None:
+    for i, a in enumerate(argv):
+        if a.startswith("--config="):
+            return a.split("=", 1)[1]
+        if a == "--config" and i + 1 < len(argv):
+            return argv[i + 1]
+    return None
+
+
+def choose_config(argv: list[str]) -> tuple[list[str], str]:
+    """argv with --config set for this machine unless it has one, and the line that says
+    which config runs and why."""
+    given = _given_config(argv)
+    if given is not None:
+        return argv, f"dockjax: config {given} (given with --config)"
+    import jax
+
+    backend = jax.default_backend()
+    if backend == "cpu":
+        path = CPU_CONFIG
+        line = (f"dockjax: config {CPU_CONFIG}, as JAX sees no GPU: a few minutes on a CPU, "
+                f"plumbing not results (--config={PAPER_CONFIG} runs the paper's scale, days here)")
+    else:
+        path = PAPER_CONFIG
+        line = (f"dockjax: config {PAPER_CONFIG}, the paper's scale, as JAX sees a "
+                f"{backend.upper()} ({jax.devices()[0].device_kind})")
+    return [argv[0], f"--config={os.path.join(ROOT, path)}", *argv[1:]], line
+
+
+def load_config(path: str):
+    """The ConfigDict of the config file at `path` (its get_config())."""
+    if not os.path.isfile(path):
+        raise InputError(f"--config={path}: no such file; give a config file such as "
+                         f"{PAPER_CONFIG} or {CPU_CONFIG}")
+    if ROOT not in sys.path:  # the configs import each other as the package `configs`
+        sys.path.insert(0, ROOT)
+    spec = importlib.util.spec_from_file_location("dockjax_run_config", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    if not hasattr(module, "get_config"):
+        raise InputError(f"--config={path}: has no get_config(); give a config file such as {PAPER_CONFIG}")
+    return module.get_config()
+
+
+def check_override_names(config, argv: list[str]) -> None:
+    """Each --config.A.B=V names a field of the config, or an InputError says which part does
+    not and what it may have meant."""
+    import ml_collections
+
+    for arg in argv[1:]:
+        m = re.match(r"--(?:no)?config\.([^=]+)", arg)
+        if not m:
+            continue
+        node, path = config, "config"
+        for part in m.group(1).split("."):
+            if not isinstance(node, ml_collections.ConfigDict) or part not in node:
+                known = sorted(node.keys()) if isinstance(node, ml_collections.ConfigDict) else []
+                close = difflib.get_close_matches(part, known, n=1)
+                hint = (f"did you mean --{path}.{close[0]}?" if close else
+                        f"its fields: {', '.join(known)}" if known else f"{path} has no fields")
+                raise InputError(f"--config.{m.group(1)}: {path} has no field {part!r}; {hint}")
+            node, path = node[part], f"{path}.{part}"
+
+
+def parse(argv: list[str]):
+    """(config, workdir, debug) from the command line; InputError for what the user can fix."""
+    from absl import flags
+    from ml_collections import config_flags
+
+    config = load_config(_given_config(argv))
+    check_override_names(config, argv)
+    fv = flags.FlagValues()
+    flag = config_flags.DEFINE_config_file(
+        "config", None, "Path to an ml_collections config file; fields can be overridden by "
+        "--config.FIELD=VALUE.", flag_values=fv, lock_config=True, sys_argv=argv)
+    flags.DEFINE_string("workdir", None, "Run folder (default: runs/<date-time>).", flag_values=fv)
+    flags.DEFINE_bool("debug", False, "Show the traceback of an input error too.", flag_values=fv)
+    try:
+        fv(argv)
+    except flags.Error as e:
+        m = re.search(r"--(config\.[\w.]+)=", str(e))
+        hint = ""
+        if m:
+            node = config
+            for part in m.group(1).split(".")[1:]:
+                node = node[part]
+            hint = f"; config.{m.group(1)[7:]} takes a value of type {type(node).__name__} (now {node!r})"
+        raise InputError(f"{e}{hint}") from None
+    return flag.value, fv.workdir, fv.debug
+
+
+def validate(config) -> None:
     from dockjax import pipeline
 
     try:
         pipeline.validate(config)  # bad fields fail here, before anything compiles
-    except ValueError as e:  # a bad value is the user's to fix: the message, not a traceback
-        raise app.UsageError(str(e)) from None
-    import jax
+    except ValueError as e:
+        msg = str(e)
+        m = re.match(r"(config\.[\w.]+)", msg)
+        raise InputError(f"{msg} (set it with --{m.group(1)}=...)" if m else msg) from None
 
-    workdir = _WORKDIR.value or os.path.join(
-        "runs", datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    )
-    backend = jax.default_backend()
-    device = jax.devices()[0].device_kind
-    print(f"dockjax: backend {backend} ({device}), workdir {workdir}, stages {config.stages}")
-    if backend == "cpu":
-        print("  no GPU found: running on the CPU, which is slow; configs/quick.py is sized for it")
+
+def remedy(e: BaseException, config, workdir: str | None) -> str:
+    """The message of an input error that met a run, with what to delete to make it anew."""
+    from dockjax import data, pipeline
+    from dockjax.agents import policy_io
+
+    if isinstance(e, data.DatasetError) and config is not None and workdir:
+        where = pipeline.dataset_path(config, workdir)
+        return f"{e}\n  delete {where} and run again: the expert stage writes the dataset anew"
+    if isinstance(e, policy_io.PolicyFileError):
+        stage = pipeline.stage_exporting(os.path.basename(e.path)[:-4])
+        if stage:
+            return f"{e}\n  delete {e.path} and run again: the {stage} stage exports it anew"
+    return str(e)
+
+
+def run(config, workdir: str, device: str) -> None:
+    from dockjax import pipeline
+
+    print(f"dockjax: backend {device}, workdir {workdir}, stages {config.stages}", flush=True)
     t0 = time.time()
     out = pipeline.run(config, workdir, log=lambda m: print(m, flush=True))
     summary = {"workdir": workdir, "device": device, "seconds": round(time.time() - t0, 1),
@@ -59,5 +170,29 @@ def main(argv) -> None:
     print("summary:", json.dumps(summary, indent=2))
 
 
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv if argv is None else argv)
+    if any(a in ("-h", "--help", "--helpshort", "--helpfull") for a in argv[1:]):
+        print(__doc__)
+        return 0
+    config = workdir = None
+
+    def job(argv):
+        nonlocal config, workdir
+        argv, first_line = choose_config(argv)
+        print(first_line, flush=True)
+        config, workdir, _ = parse(argv)
+        validate(config)
+        import jax
+        from absl import logging
+
+        logging.set_verbosity(logging.WARNING)  # orbax logs every checkpoint step at INFO
+        workdir = workdir or os.path.join("runs", datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
+        run(config, workdir, f"{jax.default_backend()} ({jax.devices()[0].device_kind})")
+        return 0
+
+    return errors.run_main(PROG, job, argv, remedy=lambda e: remedy(e, config, workdir))
+
+
 if __name__ == "__main__":
-    app.run(main)
+    sys.exit(main())

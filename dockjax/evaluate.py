@@ -3,15 +3,18 @@ causes, for any policy; sweeps over conditions (noise, start-box scale, mass err
 the same jitted, vmapped call.
 
     python -m dockjax.evaluate --policy=expert --episodes=1000 [--noise] [--seed=S]
-                               [--checkpoint=FILE [--sample]] [--json]
+                               [--checkpoint=FILE [--sample]] [--env=FIELD=VALUE,...] [--json]
+
+A mistake in the input (a bad value, a missing or corrupt policy file) stops it with a line
+that names it, exit code 2; --debug shows the traceback too.
 """
 
 from __future__ import annotations
 
-import argparse
 import functools
 import json
 import math
+import os
 import sys
 import time
 from typing import Any
@@ -22,8 +25,10 @@ import ml_collections
 import numpy as np
 from flax import struct
 
-from dockjax import expert, rollout, sharding
+from dockjax import expert, progress, rollout, sharding
+from dockjax.errors import ArgumentParser, InputError, run_main
 from dockjax.sim import FAILURE_NAMES, DockingEnv, parse_overrides
+from dockjax.sim import config as env_config
 
 # Failure causes as reported (the env's codes, plus the time limit).
 CAUSES = ("tilt", "crash", "collision", "jam", "nonfinite", "timeout")
@@ -178,14 +183,24 @@ def sweep(
     seed: int = 0,
     num_steps: int | None = None,
     mesh=None,
+    log=None,
 ) -> list[dict[str, Any]]:
     """Every condition's episodes in one jitted call; one summary per condition. With a
-    `mesh`, the episodes are split over its devices (see `make_run`)."""
+    `mesh`, the episodes are split over its devices (see `make_run`). `log` (e.g. print)
+    gets a line before and after the program's compile."""
     keys, cond = _episodes(conditions, episodes, seed)
-    out = make_run(env, spec, num_steps, mesh)(spec.params, keys, cond)
+    run = progress.compiled(make_run(env, spec, num_steps, mesh), (spec.params, keys, cond),
+                            _what(len(conditions) * episodes, env, num_steps), log)
+    out = run(spec.params, keys, cond)
     if mesh is not None:
         out = sharding.to_host(out)
     return _summaries(out, len(conditions), episodes)
+
+
+def _what(episodes: int, env: DockingEnv, num_steps: int | None, actors: int = 1) -> str:
+    steps = int(num_steps or env.config.max_steps)
+    side = f", {actors} policies side by side" if actors > 1 else ""
+    return f"the evaluation program ({episodes} episodes of up to {steps} steps{side})"
 
 
 def _episodes(conditions: list[Condition], episodes: int, seed: int):
@@ -206,6 +221,7 @@ def sweep_actors(
     episodes: int,
     seed: int = 0,
     num_steps: int | None = None,
+    log=None,
 ) -> list[list[dict[str, Any]]]:
     """`sweep` for several deterministic actors of one architecture in one jitted call:
     [(actor_params, normalizer)] -> per actor, its list of summaries (one per condition).
@@ -213,7 +229,7 @@ def sweep_actors(
     Each actor meets the starts and noise that its own `sweep` with this seed would give it.
     One call keeps the GPU full where one actor's episodes would leave it mostly idle (MJX at
     a few thousand envs is bound by kernel latency). Actors of different shapes (or
-    normalisers of different sizes) cannot share a call: that is refused.
+    normalisers of different sizes) cannot share a call: that is refused. `log` as in `sweep`.
     """
     if not actors:
         return []
@@ -226,7 +242,9 @@ def sweep_actors(
     params = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]),
                           *[s.params for s in specs])
     keys, cond = _episodes(conditions, episodes, seed)
-    out = _actors_run(make_run(env, specs[0], num_steps))(params, keys, cond)
+    run = progress.compiled(_actors_run(make_run(env, specs[0], num_steps)), (params, keys, cond),
+                            _what(len(conditions) * episodes, env, num_steps, len(actors)), log)
+    out = run(params, keys, cond)
     return [_summaries(jax.tree.map(lambda x, i=i: x[i], out), len(conditions), episodes)
             for i in range(len(actors))]
 
@@ -250,11 +268,11 @@ def format_table(rows: list[tuple[str, dict[str, Any]]]) -> str:
 
 
 def _parse(argv):
-    ap = argparse.ArgumentParser(prog="python -m dockjax.evaluate", description=__doc__.split("\n")[0])
+    ap = ArgumentParser(prog="python -m dockjax.evaluate", description=__doc__)
     ap.add_argument("--policy", default="expert", choices=("expert", "actor"),
                     help="expert, or actor (a policy file given by --checkpoint)")
     ap.add_argument("--episodes", type=int, default=1000)
-    ap.add_argument("--noise", action="store_true", help="sensor noise on (SPEC §4)")
+    ap.add_argument("--noise", action="store_true", help="sensor noise on")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--checkpoint", default=None, help="policy file (.npz) of a trained actor")
     ap.add_argument("--steps", type=int, default=None, help="episode horizon (default: max_steps)")
@@ -264,11 +282,15 @@ def _parse(argv):
     ap.add_argument("--env", default="",
                     help="env config overrides, e.g. solver_ls_iterations=3 (a physics variant)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    ap.add_argument("--debug", action="store_true", help="show the traceback of an input error too")
     args = ap.parse_args(argv)
     try:
         args.env_overrides = parse_overrides(args.env)
+        cfg = env_config.default_config()
+        cfg.update(args.env_overrides)
+        env_config.validate(cfg)  # a bad value fails here, before the env is built
     except ValueError as e:
-        ap.error(f"--env: {e}")
+        ap.error(f"--env={args.env}: {e}; fix the value or leave the field out")
     if args.episodes < 1:
         ap.error(f"--episodes={args.episodes}: must be >= 1")
     if args.steps is not None and args.steps < 1:
@@ -282,29 +304,34 @@ def _parse(argv):
     return args
 
 
-def main(argv=None) -> int:
-    args = _parse(sys.argv[1:] if argv is None else argv)
+def _spec(args, env):
+    """(PolicySpec, label) of the policy the arguments name; a policy file's label is its
+    file name (the same algorithm can be in several files)."""
+    if args.policy == "expert":
+        return expert_spec(env), "expert"
+    from dockjax.agents.policy_io import load_policy
+
+    actor_params, normalizer, meta = load_policy(args.checkpoint, obs_dim=env.observation_size,
+                                                 act_dim=env.action_size)
+    label = os.path.basename(args.checkpoint)
+    if not args.sample:
+        return actor_spec(actor_params, normalizer), label
+    log_std = meta.get("log_std")
+    if log_std is None or len(log_std) != env.action_size:
+        raise InputError(f"--sample: {args.checkpoint} has no log_std of {env.action_size} values in "
+                         "its meta (only PPO's exports carry one); leave --sample out to take its mean")
+    return gaussian_spec(actor_params, normalizer, log_std), f"{label} (sampled)"
+
+
+def _main(argv) -> int:
+    args = _parse(argv)
     over = args.env_overrides
     env = DockingEnv(ml_collections.ConfigDict(over) if over else None)
-    if args.policy == "expert":
-        spec, label = expert_spec(env), "expert"
-    else:
-        from dockjax.agents.policy_io import load_policy
-
-        actor_params, normalizer, meta = load_policy(args.checkpoint, obs_dim=env.observation_size,
-                                                     act_dim=env.action_size)
-        label = meta.get("algo", "actor")
-        if args.sample:
-            log_std = meta.get("log_std")
-            if log_std is None or len(log_std) != env.action_size:
-                raise SystemExit(f"--sample: {args.checkpoint} has no log_std of {env.action_size} "
-                                 f"values in its meta (only PPO's exports carry one)")
-            spec, label = gaussian_spec(actor_params, normalizer, log_std), f"{label} (sampled)"
-        else:
-            spec = actor_spec(actor_params, normalizer)
+    spec, label = _spec(args, env)
     t0 = time.time()
+    log = lambda m: print(m, file=sys.stderr, flush=True)  # stdout holds the result alone
     (result,) = sweep(env, spec, [condition(noise=1.0 if args.noise else 0.0)], args.episodes,
-                      args.seed, args.steps)
+                      args.seed, args.steps, log=log)
     result["policy"] = label
     result["noise"] = bool(args.noise)
     result["seed"] = args.seed
@@ -315,8 +342,13 @@ def main(argv=None) -> int:
         print(json.dumps(result))
     else:
         print(format_table([(f"{label}, noise {'on' if args.noise else 'off'}", result)]))
-        print(f"({args.episodes} episodes in {result['seconds']} s on {jax.devices()[0].device_kind})")
+        print(f"({args.episodes} episodes in {result['seconds']} s on {jax.devices()[0].device_kind}, "
+              "compile included)")
     return 0
+
+
+def main(argv=None) -> int:
+    return run_main("python -m dockjax.evaluate", _main, sys.argv[1:] if argv is None else argv)
 
 
 if __name__ == "__main__":

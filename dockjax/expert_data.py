@@ -9,16 +9,19 @@ reproduces one episode exactly.
 
 from __future__ import annotations
 
-import argparse
 import concurrent.futures
 import functools
 import json
+import os
+import sys
 import time
 
 import jax
 import numpy as np
 
 from dockjax import data, expert, rollout, sharding
+from dockjax import progress as progress_lib
+from dockjax.errors import ArgumentParser, InputError, run_main
 from dockjax.progress import bar, eta
 from dockjax.sim import DockingEnv
 
@@ -36,22 +39,55 @@ def make_collect(env: DockingEnv, expert_config=None, noise_scale: float | None 
     (carry on its axis 0, the time-major trajectory on its axis 1); B must then be a multiple
     of the device count (`sharding.pad_to_multiple`), as `generate` already keeps one shape.
     """
-    params = expert.make_params(expert_config or expert.default_config(), env)
-    noise = (1.0 if env.config.noise else 0.0) if noise_scale is None else noise_scale
+    params, start = _start(env, expert_config, noise_scale)
     steps = int(env.config.max_steps)
     roll = functools.partial(rollout.rollout, env, expert.policy)
 
     def collect(seeds):
-        keys = jax.vmap(jax.random.PRNGKey)(seeds)
-        states = jax.vmap(lambda k: env.reset_with(k, 1.0, noise, 1.0))(keys)
-        carry = jax.vmap(expert.init_carry, in_axes=(None, 0))(params, states)
-        _, carry, traj = roll(params, carry, states, keys[0], steps, True)
+        states, carry, key = start(seeds)
+        _, carry, traj = roll(params, carry, states, key, steps, True)
         return carry, traj
 
     if mesh is None:
         return jax.jit(collect)
     out_shardings = (sharding.batch_sharding(mesh, 0), sharding.batch_sharding(mesh, 1))
     return sharding.sharded_jit(collect, mesh, batch_argnums=(0,), out_shardings=out_shardings)
+
+
+def _start(env: DockingEnv, expert_config, noise_scale):
+    """The expert's params and fn(seeds (B,)) -> (env states, expert carry, rollout key) of
+    fresh episodes, episode i from PRNGKey(seeds[i])."""
+    params = expert.make_params(expert_config or expert.default_config(), env)
+    noise = (1.0 if env.config.noise else 0.0) if noise_scale is None else noise_scale
+
+    def start(seeds):
+        keys = jax.vmap(jax.random.PRNGKey)(seeds)
+        states = jax.vmap(lambda k: env.reset_with(k, 1.0, noise, 1.0))(keys)
+        carry = jax.vmap(expert.init_carry, in_axes=(None, 0))(params, states)
+        return states, carry, keys[0]
+
+    return params, start
+
+
+def make_segments(env: DockingEnv, segments: int, expert_config=None, noise_scale=None):
+    """`make_collect`'s episodes in `segments` calls of one program each, for progress lines
+    within a chunk: jitted (start(seeds) -> (states, carry, key), advance(states, carry, key)
+    -> (states, carry, Trajectory of ceil(max_steps / segments) steps)). The segments chain
+    into `make_collect`'s trajectory (the expert draws no random numbers, and an ended
+    episode stays frozen), with up to segments - 1 rows past max_steps, all invalid."""
+    params, start = _start(env, expert_config, noise_scale)
+    length = -(-int(env.config.max_steps) // segments)
+
+    def advance(states, carry, key):
+        return rollout.rollout(env, expert.policy, params, carry, states, key, length, True)
+
+    return jax.jit(start), jax.jit(advance)
+
+
+def sub_chunks(chunks: int, target: int = 8) -> int:
+    """Segments of each chunk's rollout: 1 when the run has `target` chunks or more (a line
+    per chunk is progress enough), else enough for about `target` lines in all."""
+    return 1 if chunks >= target else -(-target // chunks)
 
 
 def generation_key(episodes, chunk, seed, expert_config=None, noise_scale=None) -> dict:
@@ -78,12 +114,11 @@ def generate(
     Killed part-way, a second call with the same arguments continues after the last chunk
     that was written (the episodes are the same: each one's seed fixes it). `collect` is
     `make_collect(env, expert_config, noise_scale)` already compiled, for a caller that timed
-    the compilation apart (bench/expert_data.py); it must be made with these same arguments."""
+    the compilation apart (bench/expert_data.py); it must be made with these same arguments.
+    A run of few chunks (a CPU's) rolls each one out in segments, with a line after each."""
     if episodes < 1 or chunk < 1:
         raise ValueError(f"episodes = {episodes}, chunk = {chunk}: both must be >= 1")
     seeds = episode_seeds(seed, episodes)
-    if collect is None:
-        collect = make_collect(env, expert_config, noise_scale)
     t0 = time.perf_counter()
     roll_s = write_s = 0.0
     # A partial dataset made under another key is started over, not continued.
@@ -100,13 +135,8 @@ def generate(
         starts = list(range(first, episodes, chunk))
         if not starts:
             return _finish(writer, episodes, t0, roll_s, write_s)
-
-        def roll(start):
-            batch = seeds[start : start + chunk]
-            if len(batch) < chunk:  # keep one compiled shape: pad, then drop the padding
-                batch = np.concatenate([batch, seeds[: chunk - len(batch)]])
-            return jax.block_until_ready(collect(np.asarray(batch, np.int32))[1])
-
+        roll = _chunk_roller(env, seeds, chunk, expert_config, noise_scale, collect, progress,
+                             chunks=-(-episodes // chunk))
         # The rollout is driven from its own thread: MJX's solver loops make the launching thread
         # wait for the device (XLA reads each while-loop's predicate back), so a call on this
         # thread would not overlap with the writing. XLA releases the GIL while it runs.
@@ -128,8 +158,7 @@ def generate(
                 write_s += time.perf_counter() - t1
                 del traj
                 done = start + keep
-                el = time.perf_counter() - t0
-                rate = (done - first) / el
+                rate = (done - first) / (time.perf_counter() - t0)
                 progress(f"  expert data {bar(done, episodes)} {done}/{episodes} episodes, "
                          f"{rate:.1f} episodes/s, ETA {eta((episodes - done) / rate)}, "
                          f"success so far {writer.successes / done:.1%}")
@@ -138,29 +167,79 @@ def generate(
         return _finish(writer, episodes, t0, roll_s, write_s)
 
 
+def _chunk_roller(env, seeds, chunk, expert_config, noise_scale, collect, progress, chunks):
+    """fn(start) -> the Trajectory of the `chunk` episodes from seeds[start], on the device,
+    its programs compiled here first (with a line before and after each compile). A run of
+    few chunks rolls each in `sub_chunks` segments, with a progress line after each."""
+    steps = int(env.config.max_steps)
+
+    def batch_of(start):
+        batch = seeds[start : start + chunk]
+        if len(batch) < chunk:  # keep one compiled shape: pad, then drop the padding
+            batch = np.concatenate([batch, seeds[: chunk - len(batch)]])
+        return np.asarray(batch, np.int32)
+
+    segments = 1 if collect is not None else sub_chunks(chunks)
+    example = batch_of(0)
+    what = f"the expert's rollout ({chunk} episodes of {steps} steps"
+    if segments == 1:
+        collect = collect or make_collect(env, expert_config, noise_scale)
+        run = progress_lib.compiled(collect, (example,), what + ")", progress)
+        return lambda start: jax.block_until_ready(run(batch_of(start))[1])
+    start_fn, advance = make_segments(env, segments, expert_config, noise_scale)
+    begin = progress_lib.compiled(start_fn, (example,), "the expert's episode starts", progress)
+    first = jax.eval_shape(start_fn, example)
+    step = progress_lib.compiled(advance, first, f"{what} in {segments} segments)", progress)
+
+    def roll(start):
+        states, carry, key = begin(batch_of(start))
+        parts = []
+        for j in range(segments):
+            states, carry, traj = step(states, carry, key)
+            parts.append(jax.device_get(traj))
+            live = int(np.sum(np.asarray(states.done) == 0))
+            progress(f"  expert rollout: chunk {start // chunk + 1}/{chunks}, "
+                     f"{min((j + 1) * len(traj.valid), steps)}/{steps} steps, {live} episodes "
+                     "still flying")
+        return jax.tree.map(lambda *xs: np.concatenate(xs)[:steps], *parts)
+
+    return roll
+
+
 def _finish(writer, episodes, t0, roll_s, write_s) -> dict:
     writer.close()
     return {"episodes": episodes, "successes": writer.successes, "seconds": time.perf_counter() - t0,
             "rollout_wait_seconds": roll_s, "write_seconds": write_s}
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m dockjax.expert_data")
-    ap.add_argument("--out", required=True)
+def _main(argv) -> int:
+    ap = ArgumentParser(prog="python -m dockjax.expert_data", description=__doc__)
+    ap.add_argument("--out", required=True, help="dataset folder (a partial one is continued)")
     ap.add_argument("--episodes", type=int, default=5000)
-    ap.add_argument("--chunk", type=int, default=1000)
+    ap.add_argument("--chunk", type=int, default=1000, help="episodes rolled out per jitted call")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--noise", action="store_true")
+    ap.add_argument("--noise", action="store_true", help="sensor noise on")
     ap.add_argument("--compression", default="parallel-gzip", choices=data.COMPRESSION_NAMES)
+    ap.add_argument("--debug", action="store_true", help="show the traceback of an input error too")
     a = ap.parse_args(argv)
     if a.episodes < 1 or a.chunk < 1:
         ap.error(f"--episodes={a.episodes} and --chunk={a.chunk} must be >= 1")
+    if os.path.exists(a.out) and not os.path.isdir(a.out):
+        ap.error(f"--out={a.out}: a file, not a folder; give a folder for the dataset")
     env = DockingEnv()
-    r = generate(env, a.out, a.episodes, min(a.chunk, a.episodes), a.seed,
-                 noise_scale=1.0 if a.noise else 0.0,
-                 compression=data.compression_from_name(a.compression))
+    try:
+        r = generate(env, a.out, a.episodes, min(a.chunk, a.episodes), a.seed,
+                     noise_scale=1.0 if a.noise else 0.0,
+                     compression=data.compression_from_name(a.compression))
+    except data.DatasetError as e:
+        raise InputError(f"{e}\n  the partial dataset in {a.out} cannot be continued: delete it and "
+                         "run again") from e
     print(r)
     return 0
+
+
+def main(argv=None) -> int:
+    return run_main("python -m dockjax.expert_data", _main, sys.argv[1:] if argv is None else argv)
 
 
 if __name__ == "__main__":

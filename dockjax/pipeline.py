@@ -132,6 +132,11 @@ def _commit() -> str:
         return "unknown"
 
 
+def _tagged(stage: str, log):
+    """`log` with each line tagged by its stage, as the stages' own lines are."""
+    return lambda m: log(f"[{stage}] {m}")
+
+
 def _write_json(path: str, obj: Any) -> None:
     tmp = path + ".tmp"
     with open(tmp, "w") as f:
@@ -139,9 +144,35 @@ def _write_json(path: str, obj: Any) -> None:
     os.replace(tmp, path)  # a kill never leaves a half-written marker
 
 
+def stage_exporting(name: str) -> str | None:
+    """The stage that exports policy NAME (WORKDIR/policies/NAME.npz), or None for a name no
+    stage writes. A curriculum's first stage (baselines/NAME/stage1.npz) is the baselines'."""
+    if name in OFFLINE_ALGOS:
+        return "offline"
+    if name in BASELINES or name == "stage1":
+        return "baselines"
+    src, _, rest = name.partition("_")
+    return "finetune" if src in OFFLINE_ALGOS and rest in ("ppo", "ppo_warmup") else None
+
+
 def dataset_path(config, workdir: str) -> str:
     """WORKDIR/dataset, unless config.expert.dataset_dir puts the (large) dataset elsewhere."""
     return config.expert.dataset_dir or os.path.join(workdir, "dataset")
+
+
+# The env fields that decide the rewards a dataset stores, which the learners train on.
+REWARD_FIELDS = ("alpha_rot", "alpha_pos", "alpha_guide", "alpha_force", "guide_r_max",
+                 "guide_r_min", "force_target", "fail_penalty", "force_error_cap", "success_bonus")
+
+
+def _check_dataset_rewards(out: str, meta: dict, env_config) -> None:
+    saved = meta.get("dockjax", {}).get("env_config") or {}
+    diff = [k for k in REWARD_FIELDS if saved.get(k) != env_config.get(k)]
+    if diff:
+        raise ValueError(
+            f"{out} holds rewards of another reward config ({', '.join(diff)}: "
+            f"{[saved.get(k) for k in diff]} there, {[env_config.get(k) for k in diff]} here); "
+            "remove it or set config.expert.dataset_dir to another folder")
 
 
 def stage_expert(config, env, workdir, log) -> str:
@@ -164,6 +195,7 @@ def stage_expert(config, env, workdir, log) -> str:
                 f"{out} holds a dataset generated with other settings ({', '.join(diff)}: "
                 f"{[have.get(k) for k in diff]} there, {[want[k] for k in diff]} in this config); "
                 "remove it or set config.expert.dataset_dir to another folder")
+        _check_dataset_rewards(out, meta, config.env)
         log(f"[expert] dataset found in {out}: skipped")
         return out
     log(f"[expert] {config.expert.episodes} episodes -> {out}")
@@ -210,6 +242,25 @@ def _summing_seconds(fn, total: list):
     return timed
 
 
+def _clean_critics(config, algos) -> bool:
+    """Whether any of `algos` has critics that see the clean observation."""
+    return any(config.offline[a].get("critic") is not None
+               and config.offline[a].critic.observation == "clean" for a in algos)
+
+
+def _return_bounds(config, learner) -> tuple[float, float] | None:
+    """The bounds of any discounted return of the env's rewards at the learner's gamma (its
+    critics' target clip); None for a learner without critics."""
+    from dockjax.sim import config as env_config
+    from dockjax.sim import reward
+
+    if "gamma" not in learner:
+        return None
+    params = reward.make_params(config.env)
+    return reward.return_bounds(params, env_config.max_target_distance(config.env),
+                                float(learner.gamma))
+
+
 def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
                   later=()) -> dict[str, str]:
     """`compiling` (a dict, filled here): name -> future of each program compiled in the
@@ -247,9 +298,11 @@ def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
             continue
         if loaded is None:
             t0 = time.perf_counter()
-            # Only the policy's (noisy) input, streamed to the device in blocks: host memory
-            # stays small however large the dataset (issue 3's bar: under 2x its size).
-            loaded = data.load_transitions_to_device(dataset_dir, observation="noisy")
+            # The actor's (noisy) input, and the clean one for critics that see it [P §3.2],
+            # streamed to the device in blocks: host memory stays small however large the dataset.
+            loaded = data.load_transitions_to_device(
+                dataset_dir, observation="noisy",
+                critic_observation="clean" if _clean_critics(config, todo) else None)
             log(f"[offline] dataset loaded: {loaded[0].observations.shape[0]:,} transitions in "
                 f"{time.perf_counter() - t0:.1f} s")
         transitions, normalizer, _ = loaded
@@ -267,6 +320,8 @@ def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
             config.offline.chunk_updates, eval_fn=eval_fn,
             eval_every=max(1, config.offline.eval_every), seed=config.seed, print_fn=log,
             unroll=config.offline.scan_unroll,
+            critic_normalizer=loaded[2].get("critic_normalizer"),
+            bounds=_return_bounds(config, config.offline[algo]),
         )
         meta = {"algo": algo, "config": config.offline[algo].to_dict(), "commit": _commit(),
                 "seed": int(config.seed), "updates": int(state.step),
@@ -553,10 +608,10 @@ def stage_evaluate(config, env, workdir, policies: dict[str, str], log) -> dict:
         t0 = time.perf_counter()
         if names == ["expert"]:
             runs = [evaluate.sweep(env, evaluate.expert_spec(env, config.expert.policy), conds,
-                                   config.eval.episodes, seed=seed)]
+                                   config.eval.episodes, seed=seed, log=_tagged("evaluate", log))]
         else:
             runs = evaluate.sweep_actors(env, [loaded[n] for n in names], conds,
-                                         config.eval.episodes, seed=seed)
+                                         config.eval.episodes, seed=seed, log=_tagged("evaluate", log))
         seconds = time.perf_counter() - t0
         for name, (off, on) in zip(names, runs, strict=True):
             results[name] = {"noise_off": off, "noise_on": on, "seconds": seconds}
@@ -585,7 +640,7 @@ DISPLAY = {"expert": "Expert", "bc": "BC", "td3bc": "TD3BC", "iql": "IQL", "td3b
 def _figures(config, env, workdir, policies: dict[str, str], log) -> list[str]:
     """Figs. 7-9 and a video from one noisy expert docking; Fig. 6 from the PPO log; the
     robustness heat-map from one sweep of the best policy over start-box scale x noise."""
-    from dockjax import evaluate, expert, render, report, rollout
+    from dockjax import evaluate, expert, progress, render, report, rollout
     from dockjax.agents import policy_io
 
     fig_dir = os.path.join(workdir, "figures")
@@ -596,8 +651,12 @@ def _figures(config, env, workdir, policies: dict[str, str], log) -> list[str]:
     s = env.reset_to(jax.random.PRNGKey(config.seed), jax.numpy.asarray(centre), 1.0)
     batch = jax.tree.map(lambda x: x[None], s)
     carry = jax.tree.map(lambda x: x[None], expert.init_carry(params, s))
-    roll = jax.jit(functools.partial(rollout.rollout, env, expert.policy), static_argnums=(4, 5))
-    _, _, traj = roll(params, carry, batch, jax.random.PRNGKey(0), int(env.config.max_steps), True)
+    steps = int(env.config.max_steps)
+    roll = jax.jit(lambda p, c, b, k: rollout.rollout(env, expert.policy, p, c, b, k, steps, True))
+    args = (params, carry, batch, jax.random.PRNGKey(0))
+    roll = progress.compiled(roll, args, f"the figures' expert flight ({steps} steps, recorded)",
+                             _tagged("report", log))
+    _, _, traj = roll(*args)
     traj = jax.device_get(traj)
     c = env.config
     written.append(report.fig7_noise(traj, 0, os.path.join(fig_dir, "fig7_noise.png"), dt=env.dt))
@@ -635,7 +694,8 @@ def _figures(config, env, workdir, policies: dict[str, str], log) -> list[str]:
         spec = evaluate.actor_spec(actor, norm)
     boxes, noises = list(config.report.box_scales), list(config.report.noise_scales)
     conds = [evaluate.condition(nz, bx) for nz in noises for bx in boxes]
-    res = evaluate.sweep(env, spec, conds, config.report.heatmap_episodes, seed=config.seed + 2000)
+    res = evaluate.sweep(env, spec, conds, config.report.heatmap_episodes, seed=config.seed + 2000,
+                         log=_tagged("report", log))
     grid = np.array([r["success_rate"] for r in res]).reshape(len(noises), len(boxes))
     written.append(report.robustness_heatmap(grid, [f"{b:g}" for b in boxes],
                                              [f"{n:g}" for n in noises],

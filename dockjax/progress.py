@@ -3,6 +3,14 @@ chunk of work (a log file stays readable; no terminal control codes)."""
 
 from __future__ import annotations
 
+import collections
+import contextlib
+import time
+from collections.abc import Callable
+
+import jax
+import numpy as np
+
 
 def bar(done: float, total: float, width: int = 20) -> str:
     """'[#######-------------]  35%' for done/total (clamped to [0, 1])."""
@@ -31,3 +39,47 @@ def update_rate(rate: float | None, chunk_rate: float, chunks_done: int) -> floa
     if rate is None or chunks_done <= 2:
         return chunk_rate
     return 0.5 * rate + 0.5 * chunk_rate
+
+
+@contextlib.contextmanager
+def compiling(what: str, log: Callable[[str], None] | None = print):
+    """'compiling WHAT ...' before the block and 'compiled WHAT in N s' after it, so that a
+    long compile (MJX programs take minutes on a CPU) is not a silent pause. `log` None: quiet."""
+    if log is None:
+        yield
+        return
+    log(f"compiling {what} ...")
+    t0 = time.perf_counter()
+    yield
+    log(f"compiled {what} in {time.perf_counter() - t0:.1f} s")
+
+
+def _signature(args) -> tuple:
+    """What a compiled program is keyed on: the tree and each leaf's shape, dtype, weak type
+    and placement (a compiled executable refuses any other)."""
+    leaves, tree = jax.tree.flatten(args)
+    return tree, tuple((np.shape(x), str(getattr(x, "dtype", type(x).__name__)),
+                        bool(getattr(x, "weak_type", False)), getattr(x, "sharding", None))
+                       for x in leaves)
+
+
+_COMPILED: collections.OrderedDict = collections.OrderedDict()
+
+
+def compiled(jitted, args: tuple, what: str, log: Callable[[str], None] | None = print):
+    """`jitted` compiled for `args` (all traced, no static ones), with `compiling`'s lines
+    around the compile; the executable is kept, so a second call with arguments of the same
+    types gets it back without a line. `log` None, or a function that cannot be lowered
+    (a sharded wrapper), gives `jitted` itself: its first call compiles, silently."""
+    if log is None or not hasattr(jitted, "lower"):
+        return jitted
+    key = (id(jitted), _signature(args))
+    hit = _COMPILED.get(key)
+    if hit is None or hit[0] is not jitted:  # an id can be reused once its function is gone
+        with compiling(what, log):
+            hit = (jitted, jitted.lower(*args).compile())
+        _COMPILED[key] = hit
+        while len(_COMPILED) > 32:  # a bound like jit's own caches
+            _COMPILED.popitem(last=False)
+    _COMPILED.move_to_end(key)
+    return hit[1]

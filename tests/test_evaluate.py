@@ -158,10 +158,11 @@ def test_sampled_policy_draws_around_the_mean(env, tmp_path):
     np.testing.assert_array_equal(np.asarray(again), np.asarray(acts[0]))
 
 
-def test_cli_sample_needs_a_log_std(env, tmp_path):
+def test_cli_sample_needs_a_log_std(env, tmp_path, capsys):
     path, *_ = _policy_file(env, tmp_path, {"algo": "td3bc"})
-    with pytest.raises(SystemExit, match="log_std"):
-        evaluate.main([f"--checkpoint={path}", "--sample", "--episodes=2"])
+    assert evaluate.main([f"--checkpoint={path}", "--sample", "--episodes=2"]) == 2
+    err = capsys.readouterr().err
+    assert "log_std" in err and path in err and "leave --sample out" in err
     with pytest.raises(SystemExit):
         evaluate.main(["--sample"])  # the expert has no log_std either
 

@@ -9,6 +9,8 @@ from __future__ import annotations
 import io
 import json
 import os
+import zipfile
+import zlib
 from collections import Counter
 
 import chex
@@ -16,10 +18,21 @@ import jax.numpy as jnp
 import numpy as np
 
 from dockjax.agents.networks import actor_from_params
+from dockjax.errors import InputError
 from dockjax.normalization import Normalizer
 
 FORMAT = "dockjax-policy-v1"
 _NORMALIZER_FIELDS = ("obs_mean", "obs_std", "act_mean", "act_std")
+_ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")  # an .npz is a zip archive (or an empty one)
+_EXPORTED = "give a policy file that dockjax exported (WORKDIR/policies/NAME.npz)"
+
+
+class PolicyFileError(InputError):
+    """A policy file that is missing, unreadable, or not one of dockjax's. `path` names it."""
+
+    def __init__(self, path: str, message: str):
+        super().__init__(f"{path}: {message}")
+        self.path = path
 
 
 def save_policy(path: str, actor_params, normalizer: Normalizer, meta: dict | None = None) -> None:
@@ -119,15 +132,46 @@ def _check(params: dict, arrays: dict, obs_dim: int | None = None, act_dim: int 
         _expect(arrays, f"normalizer/{field}", (act_dim,))
 
 
+def _read_arrays(path: str) -> dict:
+    """Every array of the .npz at `path`, or a PolicyFileError that says what is wrong with it.
+    The file is checked to be a zip archive first: numpy would read anything else as a
+    pickle, which a policy file never is."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except FileNotFoundError:
+        raise PolicyFileError(path, f"no such file; {_EXPORTED}") from None
+    except OSError as e:
+        raise PolicyFileError(path, f"cannot be read ({e.strerror or e}); {_EXPORTED}") from None
+    if head not in _ZIP_MAGIC:
+        raise PolicyFileError(path, f"not a policy file (not an .npz archive); {_EXPORTED}")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return {k: f[k] for k in f.files}
+    except (zipfile.BadZipFile, EOFError, OSError, zlib.error) as e:
+        raise PolicyFileError(path, f"truncated or corrupt .npz ({type(e).__name__}); copy or "
+                                    "export the policy again") from None
+    except ValueError as e:
+        if "allow_pickle" in str(e):  # object arrays, which save_policy never writes
+            raise PolicyFileError(path, f"holds arrays of Python objects, not a policy file; "
+                                        f"{_EXPORTED}") from None
+        raise PolicyFileError(path, "corrupt .npz (an array header does not parse); copy or "
+                                    "export the policy again") from None
+
+
 def load_policy(path: str, obs_dim: int | None = None, act_dim: int | None = None):
-    """-> (actor_params, normalizer, meta). `obs_dim`/`act_dim`, when given, are enforced."""
-    with np.load(path, allow_pickle=False) as f:
-        arrays = {k: f[k] for k in f.files}
-    params = _unflatten(arrays)
-    _check(params, arrays, obs_dim, act_dim)
-    meta = json.loads(str(arrays["meta"]))
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"policy file key 'meta' has format {meta.get('format')!r}, not {FORMAT}")
+    """-> (actor_params, normalizer, meta). `obs_dim`/`act_dim`, when given, are enforced.
+    A file that is missing, corrupt or not a policy file raises PolicyFileError naming it."""
+    arrays = _read_arrays(path)
+    try:
+        params = _unflatten(arrays)
+        _check(params, arrays, obs_dim, act_dim)
+        meta = json.loads(str(arrays["meta"]))
+    except ValueError as e:  # json's errors are ValueErrors too
+        raise PolicyFileError(path, f"not a dockjax policy file or not one for this env: {e}") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        found = meta.get("format") if isinstance(meta, dict) else None
+        raise PolicyFileError(path, f"key 'meta' has format {found!r}, not {FORMAT}; {_EXPORTED}")
     actor_params = {
         layer: {name: jnp.asarray(v) for name, v in leaves.items()}
         for layer, leaves in params.items()

@@ -68,7 +68,39 @@ class SimState:
 
 
 class DockingEnv:
-    """The docking world of SPEC.md §1-§5."""
+    """The docking world: quadrotor A hovers with a barrel, quadrotor B docks its tip in it.
+
+    Observation, 42 float32 (`OBS_SIZE`); positions in m, velocities in m/s, world frame
+    unless marked; A's block first, then B's:
+
+    ======  =====  =========================================================================
+    index   size   value
+    ======  =====  =========================================================================
+    0-2     3      A's position minus its target `a_target`
+    3-5     3      A's linear velocity
+    6-14    9      A's rotation matrix (body to world), row-major
+    15-17   3      A's body rates (rad/s, body frame)
+    18-23   6      contact wrench on A's barrel from B's tip: force (N), then torque (N m)
+                   about the barrel mouth
+    24-26   3      B's position minus its docked pose (`a_target` - (0, docked_offset, 0))
+    27-29   3      B's linear velocity
+    30-38   9      B's rotation matrix, row-major
+    39-41   3      B's body rates (rad/s, body frame)
+    ======  =====  =========================================================================
+
+    With noise on (`config.noise`, or `noise_scale` at reset), Gaussian noise is added to the
+    positions (`noise_pos_std`) and linear velocities (`noise_vel_std`) of both blocks;
+    `info["clean_obs"]` holds the observation without it.
+
+    Action, 8 float32 (`ACTION_SIZE`): A's [a_z, w_x, w_y, w_z], then B's. a_z is the
+    normalized collective acceleration (thrust gives g (a_z + 1); `az_min`..`az_max`, 0 is a
+    hover), w the desired body rates in rad/s (|w| <= `omega_max`). Values out of range are
+    clipped (`action_low`, `action_high`); a non-finite action ends the episode.
+
+    `metrics` holds the reward terms (r_rot, r_pos, r_guide, r_force, penalty); `info` the
+    clean observation, success, failure cause (`FAILURE_NAMES`), steps, truncation and the
+    docking geometry (depth, lateral, tilts, contact wrench, penetration).
+    """
 
     def __init__(self, config: ml_collections.ConfigDict | None = None):
         cfg = env_config.default_config()
@@ -225,6 +257,15 @@ class DockingEnv:
         return State(ps, obs, zero, zero, metrics, info)
 
     def step(self, state: State, action: jax.Array) -> State:
+        """One 5 ms control step: the controller, `substeps` MJX physics steps, then the
+        success and failure rules, the reward and the next observation.
+
+        `action` is one env's (8,) action (vmap for a batch). The returned State has the
+        same pytree structure and dtypes as `reset`'s, so a jitted loop over `step` compiles
+        once; `metrics` and `info` keys this method does not set (a wrapper's) are carried
+        over unchanged. `done` is 1.0 when the episode terminated or was truncated at
+        `max_steps`; `info["truncation"]` tells the two apart.
+        """
         chex.assert_shape(action, (ACTION_SIZE,))
         c = self.config
         ps: SimState = state.pipeline_state
@@ -314,15 +355,17 @@ class DockingEnv:
             # The pre-dock task has no barrel to guide into and no contact force to track.
             terms = {**terms, **{k: _task_select(predock, lambda v=terms[k]: jnp.zeros_like(v),
                                                  lambda v=terms[k]: v) for k in ("r_guide", "r_force")}}
-            rew = reward.total(self.reward_params, terms, failed)
+            rew = reward.total(self.reward_params, terms, failed, success)
 
         with jax.named_scope("observation"):
             clean = self._observation(kin, wrench)
             obs, key = self._noisy(clean, ps.key, ps.noise_scale)
         ps = ps.replace(data=data, ctrl=ctrl, step=steps, hold=hold, jam=jam, wrench=wrench, key=key)
-        f32 = lambda x: x.astype(jnp.float32)
-        metrics = dict(terms)
-        metrics["penalty"] = jnp.where(failed, self.reward_params.fail_penalty, 0.0)
+        f32 = lambda x: x.astype(jnp.float32)  # strongly typed, as reset's leaves are
+        # Keys a wrapper added (Brax's EvalWrapper adds metrics['reward']) are carried through:
+        # a scan over step needs its carry's structure unchanged.
+        metrics = {**state.metrics, **terms}
+        metrics["penalty"] = f32(jnp.where(failed, self.reward_params.fail_penalty, 0.0))
         info = dict(state.info)
         info.update(
             clean_obs=clean,

@@ -26,6 +26,17 @@ def env():
     return DockingEnv(ml_collections.ConfigDict(over) if over else None)
 
 
+# A cheaper world for tests of the env's contract, not of its physics: fewer staves, one
+# substep and one solver iteration compile in a fraction of the default world's time.
+CONTRACT_ENV = {"barrel_staves": 3, "substeps": 1, "solver_iterations": 1,
+                "solver_ls_iterations": 1}
+
+
+@pytest.fixture(scope="session")
+def contract_env():
+    return DockingEnv(ml_collections.ConfigDict(CONTRACT_ENV))
+
+
 @pytest.fixture(scope="session")
 def open_run(env):
     """Constant-action flights, one env each (the rows of `cases`), 1 s long."""

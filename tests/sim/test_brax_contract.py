@@ -1,87 +1,106 @@
-"""The env under wrappers that behave as Brax's training wrappers do (Brax is not a
-dependency, so the test carries its own): a vmap wrapper, an episode wrapper that writes
-info['steps'] and info['truncation'] itself, and an auto-reset wrapper that swaps in the
-first pipeline_state and obs where an episode ended."""
+"""The env on Brax's contract, checked with Brax itself: `reset` and `step` agree leaf for
+leaf (so a jitted loop compiles once and a scan's carry keeps its type), `step` carries the
+keys wrappers add, Brax's own training wrappers drive it, and Brax's PPO trainer trains and
+evaluates it."""
+
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
+from brax.envs.wrappers import training as brax_wrappers
+from brax.training.agents.ppo import networks as brax_ppo_networks
+from brax.training.agents.ppo import train as brax_ppo
 
-from dockjax.sim import State
-
-
-class EpisodeLike:
-    def __init__(self, env, episode_length):
-        self.env, self.episode_length = env, episode_length
-
-    def reset(self, rng):
-        s = self.env.reset(rng)
-        s.info["steps"] = jnp.zeros(rng.shape[:-1])
-        s.info["truncation"] = jnp.zeros(rng.shape[:-1])
-        return s
-
-    def step(self, s, action):
-        s = self.env.step(s, action)
-        steps = s.info["steps"] + 1
-        done = jnp.where(steps >= self.episode_length, 1.0, s.done)
-        s.info["truncation"] = jnp.where(steps >= self.episode_length, 1 - s.done, 0.0)
-        s.info["steps"] = steps
-        return s.replace(done=done)
+from dockjax.sim import ACTION_SIZE, State
 
 
-class VmapLike:
-    def __init__(self, env):
-        self.env = env
-
-    def reset(self, rng):
-        return jax.vmap(self.env.reset)(rng)
-
-    def step(self, s, a):
-        return jax.vmap(self.env.step)(s, a)
+def _avals(tree):
+    """path -> (shape, dtype, weak_type) of every leaf."""
+    leaves, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return {jax.tree_util.keystr(p): (tuple(x.shape), jnp.dtype(x.dtype),
+                                      bool(getattr(x, "weak_type", False))) for p, x in leaves}
 
 
-class AutoResetLike:
-    def __init__(self, env):
-        self.env = env
-
-    def reset(self, rng):
-        s = self.env.reset(rng)
-        s.info["first_pipeline_state"] = s.pipeline_state
-        s.info["first_obs"] = s.obs
-        return s
-
-    def step(self, s, a):
-        if "steps" in s.info:
-            s.info["steps"] = jnp.where(s.done, 0, s.info["steps"])
-        s = s.replace(done=jnp.zeros_like(s.done))
-        s = self.env.step(s, a)
-
-        def where_done(x, y):
-            d = s.done.reshape([x.shape[0]] + [1] * (x.ndim - 1)) if x.ndim else s.done
-            return jnp.where(d, x, y)
-
-        ps = jax.tree.map(where_done, s.info["first_pipeline_state"], s.pipeline_state)
-        return s.replace(pipeline_state=ps, obs=where_done(s.info["first_obs"], s.obs))
+def _action_aval():
+    return jax.ShapeDtypeStruct((ACTION_SIZE,), jnp.float32)
 
 
-def test_brax_style_wrappers_drive_the_env(env):
-    wrapped = AutoResetLike(EpisodeLike(VmapLike(env), episode_length=3))
+def test_reset_and_step_return_the_same_leaves(env):
+    """Every leaf of step's State has reset's shape, dtype and weak type, and the trees have
+    one structure: jit keys its cache on these, so a loop fed its own output hits it."""
+    reset = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    stepped = jax.eval_shape(env.step, reset, _action_aval())
+    assert jax.tree.structure(stepped) == jax.tree.structure(reset)
+    want, got = _avals(reset), _avals(stepped)
+    assert len(want) > 20  # the whole state, pipeline_state's mjx.Data included
+    diff = {k: (want[k], got[k]) for k in want if want[k] != got[k]}
+    assert not diff, diff
+
+
+def test_step_carries_the_keys_a_wrapper_added(env):
+    """Keys step does not set itself come out as they went in (the same traced value, not
+    a copy of their shape): Brax's EvalWrapper adds metrics['reward'], EpisodeWrapper
+    info['episode_metrics']."""
+    s = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    extra_metric = jax.ShapeDtypeStruct((), jnp.float32)
+    extra_info = {"count": jax.ShapeDtypeStruct((3,), jnp.int32)}
+    s = s.replace(metrics={**s.metrics, "reward": extra_metric},
+                  info={**s.info, "wrapper_own": extra_info})
+    closed = jax.make_jaxpr(env.step)(s, _action_aval())
+    in_paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path((s, None))[0]]
+    out = jax.eval_shape(env.step, s, _action_aval())
+    out_paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(out)[0]]
+    jaxpr = closed.jaxpr
+    for key in (".metrics['reward']", ".info['wrapper_own']['count']"):
+        i = in_paths.index(f"[0]{key}")
+        o = out_paths.index(key)
+        assert jaxpr.outvars[o] is jaxpr.invars[i], key
+    # ...while the keys step does set are new values.
+    o = out_paths.index(".metrics['penalty']")
+    assert jaxpr.outvars[o] is not jaxpr.invars[in_paths.index("[0].metrics['penalty']")]
+
+
+def test_a_users_jitted_vmapped_step_compiles_once(contract_env):
+    """`jit(vmap(env.step))` fed its own output: traced (and so compiled) once in 3 calls."""
+    env = contract_env
+    traces = []
+
+    def step(state, action):
+        traces.append(1)  # runs at trace time only: one entry per jit cache miss
+        return env.step(state, action)
+
+    f = jax.jit(jax.vmap(step))
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 2))
+    for _ in range(3):
+        s = f(s, jnp.zeros((2, ACTION_SIZE)))
+    jax.block_until_ready(s)
+    assert len(traces) == 1
+    assert int(s.pipeline_state.step[0]) == 3
+
+
+def test_brax_training_wrappers_drive_the_env(contract_env):
+    """Brax's own vmap, episode and auto-reset wrappers (`envs.training.wrap`)."""
+    wrapped = brax_wrappers.wrap(contract_env, episode_length=3)
     s = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
     assert isinstance(s, State)
     step = jax.jit(wrapped.step)
-    hover = jnp.zeros((2, 8))
+    hover = jnp.zeros((2, ACTION_SIZE))
     nan_first = hover.at[0, 0].set(jnp.nan)  # env 0 fails at once, env 1 flies on
     s1 = step(s, nan_first)
     assert np.asarray(s1.done).tolist() == [1.0, 0.0]
     # The failed env is back at its first state; the other one has moved on.
-    first = s.pipeline_state
     np.testing.assert_array_equal(s1.pipeline_state.step, [0, 1])
     np.testing.assert_allclose(s1.obs[0], s.obs[0])
-    np.testing.assert_allclose(s1.pipeline_state.data.qpos[0], first.data.qpos[0])
+    np.testing.assert_allclose(s1.pipeline_state.data.qpos[0], s.pipeline_state.data.qpos[0])
+    # The episode wrapper's sums of the env's own metrics: the failure's penalty is in them.
+    penalty = float(contract_env.config.fail_penalty)
+    np.testing.assert_allclose(s1.info["episode_metrics"]["penalty"], [penalty, 0.0])
     s2 = step(s1, hover)
-    # The env writes its own step count into info['steps'] (SPEC: the step an episode ends
-    # at); a Brax EpisodeWrapper adds its +1 on top, so its time-out comes one env step
-    # early: at env step 2 for episode_length 3. It is a time-out, never a failure.
+    # The env writes its own step count into info['steps'] (the step an episode ends at);
+    # Brax's EpisodeWrapper adds its +1 on top, so its time-out comes one env step early: at
+    # env step 2 for episode_length 3. It is a time-out, never a failure.
     assert float(s2.done[1]) == 1.0 and float(s2.info["truncation"][1]) == 1.0
     assert int(s2.info["failure"][1]) == 0
     s3 = step(s2, hover)
@@ -89,3 +108,54 @@ def test_brax_style_wrappers_drive_the_env(env):
     assert float(s3.done[0]) == 1.0 and float(s3.info["truncation"][0]) == 1.0
     np.testing.assert_array_equal(s3.pipeline_state.step, [0, 1])
     assert np.isfinite(np.asarray(s3.obs)).all()
+
+
+def _device_put_replicated(x, devices):
+    """`jax.device_put_replicated`, which Brax's PPO still calls and today's JAX removed: `x`
+    stacked once per device, each copy on its device (the layout pmap takes)."""
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("devices",))
+    spread = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("devices"))
+
+    def one(a):
+        a = jnp.asarray(a)
+        return jax.device_put(jnp.broadcast_to(a, (len(devices), *a.shape)), spread)
+    return jax.tree.map(one, x)
+
+
+@pytest.fixture
+def brax_jax(monkeypatch):
+    if not hasattr(jax, "device_put_replicated"):
+        monkeypatch.setattr(jax, "device_put_replicated", _device_put_replicated, raising=False)
+
+
+def test_brax_ppo_trains_and_evaluates_the_env(contract_env, brax_jax):
+    """Brax's PPO trainer, unchanged, on the env: one epoch of 3 training iterations, then its
+    evaluator's episodes (EvalWrapper over the training wrappers), at tiny sizes. One
+    evaluation, not one before training too: Brax's initial parameters hold a weakly typed
+    leaf that its trained ones do not, so a second evaluation would compile its program again."""
+    del brax_jax
+    progress = []
+    episode_length = 20
+    per_iteration = 4 * 5 * 2  # batch_size * unroll_length * num_minibatches env steps
+    make_policy, params, metrics = brax_ppo.train(
+        environment=contract_env, num_timesteps=3 * per_iteration, episode_length=episode_length,
+        num_envs=4, batch_size=4, num_minibatches=2, unroll_length=5, num_updates_per_batch=2,
+        num_evals=1, num_eval_envs=4, normalize_observations=True, seed=0,
+        network_factory=functools.partial(brax_ppo_networks.make_ppo_networks,
+                                          policy_hidden_layer_sizes=(16,),
+                                          value_hidden_layer_sizes=(16,)),
+        progress_fn=lambda step, m: progress.append((step, dict(m))),
+    )
+    assert [s for s, _ in progress] == [3 * per_iteration]
+    m = progress[0][1]
+    # The evaluator summed the env's own reward terms over each episode.
+    for k in ("eval/episode_reward", "eval/episode_r_pos", "eval/episode_penalty"):
+        assert np.isfinite(m[k]), (k, m)
+    assert m["eval/episode_r_pos"] < 0  # a distance penalty: negative while not docked
+    assert 1 <= m["eval/avg_episode_length"] <= episode_length
+    assert np.isfinite(m["training/policy_loss"]) and np.isfinite(m["training/v_loss"])
+    assert metrics["eval/episode_reward"] == m["eval/episode_reward"]
+    # The trained policy acts in the env's action space.
+    s = contract_env.reset(jax.random.PRNGKey(3))
+    action, _ = make_policy(params, deterministic=True)(s.obs[None], jax.random.PRNGKey(4))
+    assert action.shape == (1, ACTION_SIZE) and np.isfinite(np.asarray(action)).all()
