@@ -131,8 +131,8 @@ def load_checkpoint(path: str):
     try:
         params, normalizer, meta = policy_io.load_policy(path)
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
-        raise ExportError(f"--checkpoint={path}: not a dockjax policy file ({e}); give a .npz "
-                          f"written by dockjax (policy_io.save_policy)") from None
+        # The loader's message names the broken part (and, where it can, the remedy).
+        raise ExportError(f"--checkpoint={path}: not a dockjax policy file: {e}") from None
     if (normalizer.obs_dim, normalizer.act_dim) != (OBS_SIZE, ACTION_SIZE):
         raise ExportError(f"--checkpoint={path}: a policy of {normalizer.obs_dim}-d observations and "
                           f"{normalizer.act_dim}-d actions; the docking env's are {OBS_SIZE} and "
