@@ -132,6 +132,8 @@ def generate(
             raise RuntimeError(f"{out_dir}: the partial dataset's seeds differ from this run's")
         if first:
             progress(f"  expert data: resumed after {first}/{episodes} episodes already written")
+        else:
+            progress(f"  expert data: no partial dataset in {out_dir} yet, starting fresh")
         starts = list(range(first, episodes, chunk))
         if not starts:
             return _finish(writer, episodes, t0, roll_s, write_s)

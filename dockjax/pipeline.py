@@ -403,9 +403,16 @@ def stage_finetune(config, env, workdir, policies: dict[str, str], log,
     run_dir = lambda name, w: os.path.join(workdir, "ppo" if name == f"{src}_ppo" else f"ppo_warmup{w}")
     groups = _finetune_groups(config, list(todo))
     if compiled is not None and groups:
-        # Waited for, not raced: the same program compiled twice at once would cost both.
+        # Waited for, not raced: the same program compiled twice at once would cost both. A
+        # job still running here (the offline stage had little or nothing to train) is said so.
+        ready = compiled.done()
+        if not ready:
+            log("[finetune] compiling the chunk program (started in the offline stage) ...")
         try:
-            log(f"[finetune] chunk program compiled in {compiled.result():.1f} s during the offline stage")
+            seconds = compiled.result()
+            log(f"[finetune] chunk program compiled in {seconds:.1f} s during the offline stage" if ready
+                else f"[finetune] chunk program compiled in {seconds:.1f} s, started in the offline "
+                     "stage and finished here")
         except Exception as e:  # the run compiles its own, and raises then if it must
             log(f"[finetune] compiling ahead failed ({type(e).__name__}: {e}); the run compiles its own")
     for names in groups:

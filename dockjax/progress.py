@@ -55,25 +55,30 @@ def compiling(what: str, log: Callable[[str], None] | None = print):
 
 
 def _signature(args) -> tuple:
-    """What a compiled program is keyed on: the tree and each leaf's shape, dtype, weak type
-    and placement (a compiled executable refuses any other)."""
+    """What a compiled program is keyed on: the tree and each leaf's shape, dtype and weak type
+    (a compiled executable refuses any other). Placement is left out: these programs run on
+    the default device (a sharded caller passes its own jitted wrapper, which has no `lower`)."""
     leaves, tree = jax.tree.flatten(args)
     return tree, tuple((np.shape(x), str(getattr(x, "dtype", type(x).__name__)),
-                        bool(getattr(x, "weak_type", False)), getattr(x, "sharding", None))
-                       for x in leaves)
+                        bool(getattr(x, "weak_type", False))) for x in leaves)
 
 
 _COMPILED: collections.OrderedDict = collections.OrderedDict()
 
 
-def compiled(jitted, args: tuple, what: str, log: Callable[[str], None] | None = print):
-    """`jitted` compiled for `args` (all traced, no static ones), with `compiling`'s lines
-    around the compile; the executable is kept, so a second call with arguments of the same
-    types gets it back without a line. `log` None, or a function that cannot be lowered
-    (a sharded wrapper), gives `jitted` itself: its first call compiles, silently."""
+def compiled(jitted, args: tuple, what: str, log: Callable[[str], None] | None = print,
+             static_argnums: tuple[int, ...] = ()):
+    """`jitted`, its program for `args` compiled here, between `compiling`'s lines: a function
+    of the same arguments that runs that executable for arguments like `args` (the same static
+    ones, traced ones of the same types) and calls `jitted` itself for any other. The
+    executable is kept, so asking again for the same types gives it back without a line.
+    `log` None, or a function that cannot be lowered (a sharded wrapper), gives `jitted`
+    itself: its first call compiles, silently."""
     if log is None or not hasattr(jitted, "lower"):
         return jitted
-    key = (id(jitted), _signature(args))
+    static = tuple(sorted(static_argnums))
+    traced = lambda a: tuple(x for i, x in enumerate(a) if i not in static)
+    key = (id(jitted), tuple(args[i] for i in static), _signature(traced(args)))
     hit = _COMPILED.get(key)
     if hit is None or hit[0] is not jitted:  # an id can be reused once its function is gone
         with compiling(what, log):
@@ -82,4 +87,11 @@ def compiled(jitted, args: tuple, what: str, log: Callable[[str], None] | None =
         while len(_COMPILED) > 32:  # a bound like jit's own caches
             _COMPILED.popitem(last=False)
     _COMPILED.move_to_end(key)
-    return hit[1]
+    exe = hit[1]
+
+    def call(*a):
+        same = (len(a) == len(args) and all(a[i] == args[i] for i in static)
+                and _signature(traced(a)) == key[2])
+        return exe(*traced(a)) if same else jitted(*a)
+
+    return call

@@ -168,7 +168,7 @@ def ppo_check(devices, out: str) -> dict:
 
         def dies_second(line, lines=lines):
             lines.append(line)
-            if len(lines) == 2:
+            if sum("ETA" in m for m in lines) == 2:  # round 2's progress line: round 1 is saved
                 raise _Killed
 
         t0 = time.perf_counter()

@@ -90,7 +90,7 @@ def test_pipeline_killed_in_each_stage_finishes_with_the_same_table(finished, tm
             assert kills <= 4
     assert kills == 4 and not targets
     assert any("[td3bc] resumed from step 30" in m for m in logs)
-    assert sum("[ppo] resumed from round 1" in m for m in logs) == 2  # fine-tune, then baseline
+    assert sum("[ppo] resuming from round 1" in m for m in logs) == 2  # fine-tune, then baseline
     assert any("[evaluate] expert: found" in m for m in logs)
     assert (tmp_path / "table4.md").read_text() == (reference / "table4.md").read_text()
     got = json.loads((tmp_path / "eval.json").read_text())
@@ -415,7 +415,7 @@ def test_expert_stage_killed_between_chunks_resumes_to_the_same_dataset(tmp_path
     whole = pipeline.stage_expert(c, env, str(tmp_path / "whole"), log=lambda m: None)
 
     def die_after_first_chunk(msg):
-        if "expert data" in msg:
+        if "episodes/s" in msg:  # the line after a chunk is written
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):

@@ -693,7 +693,8 @@ def _progress_line(tag: str, record: dict, total: int, left: float | None) -> st
             f"{record['env_steps'] / 1e6:.2f}M steps {record['env_steps_per_s']:.0f} steps/s "
             f"ETA {progress.eta(left)} return {fmt('episode_return')} "
             f"success {fmt('success_rate')} entropy {fmt('entropy')} "
-            f"kl {fmt('approx_kl')} epochs {fmt('epochs_run')}"
+            f"kl {fmt('approx_kl')} epochs {fmt('epochs_run')} "
+            f"critic EV {fmt('explained_var')} V {fmt('value_mean')}"
             + (f" eval {record['eval/success']:.3f}" if "eval/success" in record else ""))
 
 
@@ -708,6 +709,12 @@ def _starting_actor(env, init_policy_file: str | None, normalizer: Normalizer | 
     if normalizer is None:
         normalizer = normalization.identity(env.observation_size, env.action_size)
     return None, normalizer
+
+
+def _chunk_what(config, capacity: int, runs: int = 1) -> str:
+    side = f", {runs} runs side by side" if runs > 1 else ""
+    return (f"the chunk program (up to {capacity} rounds of {config.num_envs} envs x "
+            f"{config.rollout_steps} steps{side})")
 
 
 def _checkpoint_config(config) -> ml_collections.ConfigDict:
@@ -778,16 +785,31 @@ def train(
             view = ot.restore_checkpoint(mngr, ALGO, ckpt_config, _checkpoint_view(state),
                                          normalizer, seed)
             state = _from_checkpoint_view(view, state)
-            print_fn(f"[{ALGO}] resumed from round {int(state.step)} in {workdir}")
+            print_fn(f"[{ALGO}] resuming from round {int(state.step)} of {total} ({workdir})")
+        else:
+            print_fn(f"[{ALGO}] no checkpoint yet in {workdir}, starting fresh")
         if mesh is not None:
             state = place_state(state, mesh)
         step = int(state.step)
         ot._truncate_metrics(metrics_path, step)
 
         rate, chunks_run, t_start = None, 0, time.perf_counter()
+        chunk_fn = None
+        if mesh is None and step < total:
+            chunk_fn = progress.compiled(
+                _train_chunk, (config, env, normalizer, state, chunk_rounds, reward_hook, hook_data,
+                               jnp.int32(1)),
+                _chunk_what(config, chunk_rounds), lambda m: print_fn(f"[{ALGO}] {m}"),
+                static_argnums=(0, 1, 4, 5))
+
         def run_chunk(state, n):
-            return train_chunk(config, env, normalizer, state, n, reward_hook, hook_data, mesh,
-                               capacity=chunk_rounds)
+            if chunk_fn is None:
+                return train_chunk(config, env, normalizer, state, n, reward_hook, hook_data, mesh,
+                                   capacity=chunk_rounds)
+            n, cap = _chunk_length(n, chunk_rounds)
+            state, metrics = chunk_fn(config, env, normalizer, state, cap, reward_hook, hook_data,
+                                      jnp.int32(n))
+            return state, _first_rows(metrics, n, cap)
 
         def evaluates(step):
             due = math.ceil(step / chunk_rounds) % eval_every == 0 or step >= total
@@ -1012,10 +1034,12 @@ def train_group(
             fresh = fresh_by_file[files[i]].replace(aux=hook_aux if hooked[i] else None)
             if m.latest_step() is None:
                 states.append(fresh)
+                print_fn(f"[{ALGO} {names[i]}] no checkpoint yet in {d}, starting fresh")
             else:
                 view = ot.restore_checkpoint(m, ALGO, c, _checkpoint_view(fresh), normalizer, seed)
                 states.append(_from_checkpoint_view(view, fresh))
-                print_fn(f"[{ALGO}] resumed from round {int(states[-1].step)} in {d}")
+                print_fn(f"[{ALGO} {names[i]}] resuming from round {int(states[-1].step)} of "
+                         f"{totals[i]} ({d})")
             if reward_hook is not None and not hooked[i]:  # one pytree for all: a stand-in, kept as is
                 states[-1] = states[-1].replace(aux=hook_aux)
         boards = [ot._open_tensorboard(os.path.join(d, "tb")) for d in workdirs]
@@ -1040,9 +1064,16 @@ def train_group(
 
             group_hook_on = None if hook_on is None else hook_on[sel]
 
-            def run_chunk(stacked, n, warm=group_warmups, pre=group_predock, on=group_hook_on):
-                return _train_group_chunk(config, env, normalizer, stacked, warm, chunk_rounds,
-                                          jnp.int32(n), pre, reward_hook, hook_data, on)
+            chunk_fn = progress.compiled(
+                _train_group_chunk, (config, env, normalizer, stacked, group_warmups, chunk_rounds,
+                                     jnp.int32(1), group_predock, reward_hook, hook_data, group_hook_on),
+                _chunk_what(config, chunk_rounds, len(active)), lambda m: print_fn(f"[{ALGO}] {m}"),
+                static_argnums=(0, 1, 5, 8))
+
+            def run_chunk(stacked, n, warm=group_warmups, pre=group_predock, on=group_hook_on,
+                          fn=chunk_fn):
+                return fn(config, env, normalizer, stacked, warm, chunk_rounds, jnp.int32(n), pre,
+                          reward_hook, hook_data, on)
 
             chunks = ot.overlapped_chunks(run_chunk, stacked, done, todo, chunk_rounds,
                                           lambda _: False)

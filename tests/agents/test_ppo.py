@@ -63,6 +63,11 @@ def _adam_counts(opt_state):
     return [int(s.count) for s in jax.tree_util.tree_leaves(opt_state, is_leaf=adam) if adam(s)]
 
 
+def _progress(lines):
+    """The progress lines among a run's lines (the others: resume, compile)."""
+    return [m for m in lines if "ETA" in m]
+
+
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """An uninterrupted run from scratch: the learning test and the resume baseline."""
@@ -318,7 +323,10 @@ def test_ppo_learns_the_toy_task(reference):
     # At this lr the KL stays under the paper's 0.05: the early stop must not fire.
     assert all(r["epochs_run"] == CFG.update_epochs for r in records)
     assert all(r["actor_trained"] == 1.0 for r in records)
-    assert len(lines) == len(records)
+    assert lines[0] == f"[ppo] no checkpoint yet in {workdir}, starting fresh"
+    assert lines[1].startswith("[ppo] compiling the chunk program")
+    assert lines[2].startswith("[ppo] compiled the chunk program")
+    assert len(_progress(lines)) == len(records)
     assert "steps/s" in lines[-1] and "ETA" in lines[-1] and "100%" in lines[-1]
     # The exported policy is the final mean actor with its normaliser.
     params, nz_file, meta = policy_io.load_policy(os.path.join(workdir, "policy.npz"))
@@ -335,7 +343,7 @@ def test_resume_after_kill_is_bitwise_identical(reference, tmp_path):
 
     def dies_on_third_progress_line(line):
         calls.append(line)
-        if len(calls) == 3:  # after the round-30 metrics line, before its checkpoint
+        if len(_progress(calls)) == 3:  # after the round-30 metrics line, before its checkpoint
             raise Killed
 
     with pytest.raises(Killed):
@@ -344,7 +352,7 @@ def test_resume_after_kill_is_bitwise_identical(reference, tmp_path):
 
     lines = []
     state, _ = ppo.train(CFG, ENV, workdir, chunk_rounds=CHUNK, print_fn=lines.append)
-    assert lines[0].startswith("[ppo] resumed from round 20")
+    assert lines[0] == f"[ppo] resuming from round 20 of {CFG.rounds} ({workdir})"
     assert int(state.step) == int(ref_state.step) == CFG.rounds
     assert [r["step"] for r in _records(workdir)] == [10, 20, 30, 40]
     for a, b in zip(_leaves(state), _leaves(ref_state), strict=True):
@@ -418,7 +426,7 @@ def test_resume_on_a_one_device_mesh_is_bitwise_the_plain_run(reference, tmp_pat
     lines = []
     state, _ = ppo.train(CFG, ENV, str(workdir), chunk_rounds=CHUNK, print_fn=lines.append,
                          mesh=mesh)
-    assert lines[0].startswith("[ppo] resumed from round 20")
+    assert lines[0].startswith("[ppo] resuming from round 20")
     assert [r["step"] for r in _records(str(workdir))] == [10, 20, 30, 40]
     assert state.ep_return.sharding == sharding.batch_sharding(mesh)
     assert all(x.sharding == sharding.batch_sharding(mesh)
@@ -456,6 +464,7 @@ def group_and_separate(tmp_path_factory):
 
 def test_group_runs_are_the_separate_runs(group_and_separate):
     group_dirs, grouped, separate, lines = group_and_separate
+    lines = _progress(lines)
     assert len(lines) == 4 and lines[0].startswith("[ppo group_w0]")
     assert lines[1].startswith("[ppo group_w4]")
     fresh = ppo.init(GROUP_CFG, ENV, jax.random.PRNGKey(3))
@@ -483,7 +492,7 @@ def test_group_killed_between_runs_resumes(group_and_separate, tmp_path):
 
     def dies_on_second_line(line):
         calls.append(line)
-        if len(calls) == 2:
+        if len(_progress(calls)) == 2:
             raise Killed
 
     with pytest.raises(Killed):
@@ -492,8 +501,9 @@ def test_group_killed_between_runs_resumes(group_and_separate, tmp_path):
     lines = []
     states = ppo.train_group(GROUP_CFG, ENV, dirs, GROUP_WARMUPS, seed=3,
                              chunk_rounds=GROUP_CHUNK, print_fn=lines.append)
-    assert lines[0].startswith("[ppo] resumed from round 2")
-    assert lines[1] == "[ppo] the runs stand at rounds [2, 0]: the ones behind go on in a smaller group"
+    assert lines[0].startswith("[ppo w0] resuming from round 2 of 4")
+    assert lines[1].startswith("[ppo w4] no checkpoint yet")
+    assert lines[2] == "[ppo] the runs stand at rounds [2, 0]: the ones behind go on in a smaller group"
     for s, g in zip(states, grouped, strict=True):
         assert int(s.step) == GROUP_CFG.rounds
         for a, b in zip(_leaves(s.actor_params), _leaves(g.actor_params), strict=True):
@@ -541,10 +551,13 @@ def test_group_checks_its_arguments():
 
 
 def test_last_shorter_chunk_reuses_the_compiled_program(tmp_path):
-    """4 rounds in chunks of 3: the last chunk of 1 round runs the same program."""
+    """4 rounds in chunks of 3: the last chunk of 1 round runs the same program, the one
+    compiled before the first chunk (a call of the jitted function would add to its cache)."""
     before = ppo._train_chunk._cache_size()
-    state, _ = ppo.train(GROUP_CFG, ENV, str(tmp_path), chunk_rounds=3, print_fn=_quiet)
-    assert ppo._train_chunk._cache_size() == before + 1
+    lines = []
+    state, _ = ppo.train(GROUP_CFG, ENV, str(tmp_path), chunk_rounds=3, print_fn=lines.append)
+    assert sum(m.startswith("[ppo] compiling the chunk program") for m in lines) == 1, lines
+    assert ppo._train_chunk._cache_size() == before
     assert int(state.step) == GROUP_CFG.rounds
     records = _records(str(tmp_path))
     assert [r["step"] for r in records] == [3, 4]
