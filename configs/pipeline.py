@@ -24,7 +24,7 @@ def get_config():
     c.expert.dataset_dir = ""  # empty: WORKDIR/dataset (5000 episodes: about 1.5 GB, BENCHMARKS.md)
 
     c.offline = ml_collections.ConfigDict()
-    c.offline.algos = ("td3bc", "iql")
+    c.offline.algos = ("td3bc", "iql", "bc")  # BC: the row the other two must beat
     c.offline.td3bc = td3bc.default_config()  # Table 2
     c.offline.iql = iql.default_config()
     c.offline.bc = bc.default_config()
