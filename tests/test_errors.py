@@ -39,6 +39,7 @@ def _assert_reported(name, proc, *needles):
     assert proc.returncode == 2, (name, proc.returncode, err[-3000:])
     assert 1 <= len(lines) <= 3, (name, lines)
     assert "Traceback" not in err, (name, err)
+    assert "warp" not in err.lower(), (name, err)  # MJX's import-time notice is filtered out
     assert "pickle" not in (err + proc.stdout).lower(), (name, err)
     for needle in needles:
         assert needle in err, (name, needle, err)
