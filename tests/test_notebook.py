@@ -1,7 +1,8 @@
 """notebooks/walkthrough.ipynb runs top to bottom: its code cells, in order, as one script.
 
 No Jupyter needed: the notebook is read with `json` and its code cells run in a fresh Python
-process (a cell that raises makes the process exit non-zero). Its temp files land in tmp_path.
+process (a cell that raises makes the process exit non-zero), in tmp_path: its outputs go to
+runs/walkthrough/ there, and nothing to the temp folder.
 """
 
 import json
@@ -34,7 +35,9 @@ def test_notebook_runs(tmp_path):
     assert not any(ln.lstrip().startswith(("!", "%")) for c in cells for ln in c.splitlines())
     script = tmp_path / "walkthrough.py"
     script.write_text("\n\n".join(f"# --- cell {i}\n{c}" for i, c in enumerate(cells)) + "\n")
-    env = {**os.environ, "MPLBACKEND": "Agg", "JAX_PLATFORMS": "cpu", "TMPDIR": str(tmp_path)}
+    temp = tmp_path / "tmp"
+    temp.mkdir()
+    env = {**os.environ, "MPLBACKEND": "Agg", "JAX_PLATFORMS": "cpu", "TMPDIR": str(temp)}
     proc = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env,
                           capture_output=True, text=True, timeout=600)
     out = proc.stdout
@@ -50,10 +53,13 @@ def test_notebook_runs(tmp_path):
     assert re.search(r"\[td3bc\] .*300/300", out) and "TD3BC trained: 300 updates" in out
     assert "| expert, noise off |" in out and "| TD3BC (300 updates), noise off |" in out
 
+    text = "".join("".join(c["source"]) for c in json.loads(NOTEBOOK.read_text())["cells"])
+    assert not re.findall(r"<[\w-]+>", text)  # no placeholder like <repo-url> left to fill in
+    assert list(temp.iterdir()) == []  # nothing left in the temp folder
     figures = re.findall(r"figure: (\S+\.png)", out)
     assert len(figures) == 2, out
     for f in figures:
         path = pathlib.Path(f)
-        assert path.is_relative_to(tmp_path), f  # written under the test's temp dir
+        assert path.is_relative_to(tmp_path / "runs" / "walkthrough"), f
         assert path.stat().st_size > 1000
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
