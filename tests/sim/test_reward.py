@@ -26,7 +26,39 @@ def test_terms_against_hand_computation():
     hand = (0.1 * -0.3 + 1.02 * -6.0 + 1.0 * 2 * 0.07 / 0.16 + 0.3 * -1.5) * 0.005
     assert math.isclose(float(total), hand, rel_tol=1e-5)
     failed = reward.total(p, t, jnp.bool_(True))
-    assert math.isclose(float(failed), hand - 10.0, rel_tol=1e-5)
+    assert math.isclose(float(failed), hand + p.fail_penalty, rel_tol=1e-5)
+    docked = reward.total(p, t, jnp.bool_(False), jnp.bool_(True))
+    assert math.isclose(float(docked), hand + p.success_bonus, rel_tol=1e-5)
+
+
+def test_force_error_is_capped_and_uncapped_on_request():
+    def r_force(cap):
+        c = default_config()
+        c.force_error_cap = cap
+        p = reward.make_params(c)
+        return float(reward.terms(p, 0.0, 0.0, jnp.zeros(3), jnp.zeros(3), jnp.float32(0.1),
+                                  jnp.float32(0.0), jnp.float32(1183.0), jnp.bool_(True))["r_force"])
+
+    assert r_force(10.0) == -10.0
+    assert r_force(None) == -1182.0  # eq. (15) as written
+
+
+def test_return_bounds_hold_every_return_and_are_reached():
+    p = _params()
+    d = 3.0
+    lo_r, hi_r = reward.step_bounds(p, d)
+    lo, hi = reward.return_bounds(p, d, 0.99)
+    rng = np.random.default_rng(0)
+    g = 0.99 ** np.arange(2000)
+    for _ in range(200):
+        n = int(rng.integers(1, 2000))
+        r = rng.uniform(lo_r, hi_r, n)
+        end = rng.choice([0.0, p.fail_penalty, p.success_bonus])
+        ret = float(np.sum(g[:n] * r) + g[n - 1] * end)
+        assert lo <= ret <= hi
+    # Extremes: docked at the best step forever, or failing at once at the worst one.
+    assert math.isclose(hi, max(hi_r / 0.01, hi_r + p.success_bonus), rel_tol=1e-9)
+    assert math.isclose(lo, min(lo_r / 0.01, lo_r + p.fail_penalty), rel_tol=1e-9)
 
 
 def test_guide_area_edges():
