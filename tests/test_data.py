@@ -419,6 +419,24 @@ def test_device_loader_equals_the_host_loader(written, observation, block_steps)
         np.testing.assert_array_equal(hinfo[k], dinfo[k])
 
 
+@pytest.mark.parametrize("block_steps", [4, 10_000])
+def test_device_loader_adds_the_critics_clean_observations(written, block_steps):
+    """The actor's noisy rows and the critics' clean ones side by side, each with its own
+    normaliser: what the offline learners train on."""
+    _, path = written
+    _, _, hinfo = data.load_transitions(path, observation="noisy")
+    dev, dnorm, dinfo = data.load_transitions_to_device(
+        path, observation="noisy", critic_observation="clean", block_steps=block_steps)
+    np.testing.assert_array_equal(np.asarray(dev.observations), hinfo["observations"]["noisy"])
+    np.testing.assert_array_equal(np.asarray(dev.critic_observations), hinfo["clean_observations"])
+    np.testing.assert_array_equal(np.asarray(dev.next_critic_observations),
+                                  hinfo["next_clean_observations"])
+    clean = hinfo["normalizers"]["clean"]
+    np.testing.assert_array_equal(np.asarray(dinfo["critic_normalizer"].obs_mean), clean.obs_mean)
+    assert not np.array_equal(np.asarray(dinfo["critic_normalizer"].obs_mean),
+                              np.asarray(dnorm.obs_mean))
+
+
 def test_device_loader_rejects_a_bad_block(written):
     with pytest.raises(ValueError, match="block_steps"):
         data.load_transitions_to_device(written[1], block_steps=0)
