@@ -172,7 +172,8 @@ def generate(
 def _chunk_roller(env, seeds, chunk, expert_config, noise_scale, collect, progress, chunks):
     """fn(start) -> the Trajectory of the `chunk` episodes from seeds[start], on the device,
     its programs compiled here first (with a line before and after each compile). A run of
-    few chunks rolls each in `sub_chunks` segments, with a progress line after each."""
+    few chunks rolls each in `sub_chunks` segments, with a progress line after each, and
+    stops once every episode has ended (the writer keeps each episode's valid prefix only)."""
     steps = int(env.config.max_steps)
 
     def batch_of(start):
@@ -201,8 +202,10 @@ def _chunk_roller(env, seeds, chunk, expert_config, noise_scale, collect, progre
             parts.append(jax.device_get(traj))
             live = int(np.sum(np.asarray(states.done) == 0))
             progress(f"  expert rollout: chunk {start // chunk + 1}/{chunks}, "
-                     f"{min((j + 1) * len(traj.valid), steps)}/{steps} steps, {live} episodes "
-                     "still flying")
+                     f"{min((j + 1) * len(traj.valid), steps)}/{steps} steps, {live} "
+                     f"episode{'' if live == 1 else 's'} still flying")
+            if not live:  # every episode has ended: the rest would be invalid rows only
+                break
         return jax.tree.map(lambda *xs: np.concatenate(xs)[:steps], *parts)
 
     return roll
