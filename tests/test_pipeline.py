@@ -89,7 +89,7 @@ def test_pipeline_killed_in_each_stage_finishes_with_the_same_table(finished, tm
             kills += 1
             assert kills <= 4
     assert kills == 4 and not targets
-    assert any("[td3bc] resumed from step 30" in m for m in logs)
+    assert any("[td3bc] resuming from update 30" in m for m in logs)
     assert sum("[ppo] resuming from round 1" in m for m in logs) == 2  # fine-tune, then baseline
     assert any("[evaluate] expert: found" in m for m in logs)
     assert (tmp_path / "table4.md").read_text() == (reference / "table4.md").read_text()

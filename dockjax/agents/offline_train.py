@@ -567,7 +567,10 @@ def run(
         scalar, close_tb = _open_tensorboard(os.path.join(workdir, "tb"))
         if resuming:
             state = restore_checkpoint(mngr, name, config, state, normalizer, seed)
-            print_fn(f"[{name}] resumed from step {int(state.step)} in {workdir}")
+            print_fn(f"[{name}] resuming from update {int(state.step)} of {total_updates} "
+                     f"({workdir})")
+        else:
+            print_fn(f"[{name}] no checkpoint yet in {workdir}, starting fresh")
         if mesh is not None:
             sharding.check_divisible(int(config.batch_size), mesh)
             state = place(state, mesh)

@@ -100,7 +100,7 @@ def test_resume_after_lost_checkpoint_matches_uninterrupted(reference, linear_da
     assert _steps(tmp_path) == [20, 40, 60]
     messages = []
     state = _run(tmp_path, linear_data, TOTAL, checkpoint_every=2, print_fn=messages.append)
-    assert any("resumed from step 40" in m for m in messages)
+    assert any("resuming from update 40" in m for m in messages)
     assert int(state.step) == TOTAL
     assert _steps(tmp_path) == [20, 40, 60, 80, 100]  # no restart from 0, no duplicate 60
     _assert_states_equal(state, reference[1])
@@ -178,7 +178,7 @@ def test_resume_on_a_one_device_mesh_matches_uninterrupted(reference, linear_dat
     _run(tmp_path, linear_data, 40)
     messages = []
     state = _run(tmp_path, linear_data, TOTAL, mesh=mesh, print_fn=messages.append)
-    assert any("resumed from step 40" in m for m in messages)
+    assert any("resuming from update 40" in m for m in messages)
     assert all(x.sharding == sharding.replicated(mesh) for x in jax.tree_util.tree_leaves(state))
     _assert_states_equal(state, reference[1])
 
