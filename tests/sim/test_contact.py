@@ -28,9 +28,10 @@ def test_tip_pushed_into_recess(closed_run, env):
     touching = np.abs(tr["wrench"][:n, :3]).sum(1) > 0
     paid = tr["r_force"][:n] != 0
     assert paid.any() and not np.any(paid & ~touching & (tr["penetration"][:n] == 0))
+    cap = env.config.force_error_cap
+    error = np.abs(tr["wrench"][:n, 1][paid] - env.config.force_target)
     np.testing.assert_allclose(tr["r_force"][:n][paid],
-                               -np.abs(tr["wrench"][:n, 1][paid] - env.config.force_target),
-                               rtol=1e-5)
+                               -np.minimum(error, np.inf if cap is None else cap), rtol=1e-5)
 
 
 def test_tip_on_rim_touches_outside(closed_run, env):
