@@ -25,7 +25,12 @@ def get_config():
 
     c.offline = ml_collections.ConfigDict()
     c.offline.algos = ("td3bc", "iql", "bc")  # BC: the row the other two must beat
-    c.offline.td3bc = td3bc.default_config()  # Table 2
+    c.offline.td3bc = td3bc.default_config()  # Table 2, but for alpha below
+    # [D] alpha 0.25, not Table 2's 2.5: with today's critics (calibrated, bounded) 20 k updates
+    # on 64 noisy expert episodes docked 35.9 % [25.3, 48.2] of 64 noisy episodes at 2.5 and
+    # 96.9 % [89.3, 99.1] at 0.25 (README, "The learners' critics and rewards"). Table 2's value
+    # is configs/paper.py's, or --config.offline.td3bc.alpha=2.5.
+    c.offline.td3bc.alpha = 0.25
     c.offline.iql = iql.default_config()
     c.offline.bc = bc.default_config()
     c.offline.updates = 1_000_000

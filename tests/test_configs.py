@@ -1,5 +1,5 @@
 """Every pipeline config file under configs/ loads and passes the pipeline's checks, and the
-alpha departure differs from the paper-scale default in that one field only."""
+paper's variant differs from the default only in the fields where the default departs."""
 
 import importlib
 import pathlib
@@ -18,11 +18,17 @@ def test_config_validates(name):
     pipeline.validate(c)
 
 
-def test_alpha_config_changes_only_alpha():
-    from configs import pipeline as paper
-    from configs import pipeline_alpha025 as low
+def test_paper_config_departs_only_where_our_defaults_do():
+    from configs import paper
+    from configs import pipeline as default
 
-    a, b = paper.get_config().to_dict(), low.get_config().to_dict()
-    assert a["offline"]["td3bc"]["alpha"] == 2.5 and b["offline"]["td3bc"]["alpha"] == 0.25
-    b["offline"]["td3bc"]["alpha"] = 2.5
+    a, b = default.get_config().to_dict(), paper.get_config().to_dict()
+    assert a["offline"]["td3bc"]["alpha"] == 0.25 and b["offline"]["td3bc"]["alpha"] == 2.5
+    assert b["offline"]["td3bc"]["critic"]["observation"] == "noisy"
+    assert b["env"]["success_bonus"] == 0.0 and b["env"]["force_error_cap"] is None
+    for k in ("alpha", "lambda_scale", "critic"):
+        b["offline"]["td3bc"][k] = a["offline"]["td3bc"][k]
+    b["offline"]["iql"]["critic"] = a["offline"]["iql"]["critic"]
+    for k in ("force_error_cap", "success_bonus", "fail_penalty"):
+        b["env"][k] = a["env"][k]
     assert a == b
