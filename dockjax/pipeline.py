@@ -659,12 +659,13 @@ def _figures(config, env, workdir, policies: dict[str, str], log) -> list[str]:
     batch = jax.tree.map(lambda x: x[None], s)
     carry = jax.tree.map(lambda x: x[None], expert.init_carry(params, s))
     steps = int(env.config.max_steps)
-    roll = jax.jit(lambda p, c, b, k: rollout.rollout(env, expert.policy, p, c, b, k, steps, True))
-    args = (params, carry, batch, jax.random.PRNGKey(0))
-    roll = progress.compiled(roll, args, f"the figures' expert flight ({steps} steps, recorded)",
-                             _tagged("report", log))
-    _, _, traj = roll(*args)
-    traj = jax.device_get(traj)
+    roll = jax.jit(functools.partial(rollout.rollout, env, expert.policy), static_argnums=(4, 5))
+    # Compiled by its first call, not ahead through lower().compile(): read back from the
+    # persistent compilation cache, that ahead-compiled executable aborted the CPU process.
+    with progress.compiling(f"and flying the figures' expert flight ({steps} steps, recorded)",
+                            _tagged("report", log)):
+        _, _, traj = roll(params, carry, batch, jax.random.PRNGKey(0), steps, True)
+        traj = jax.device_get(traj)
     c = env.config
     written.append(report.fig7_noise(traj, 0, os.path.join(fig_dir, "fig7_noise.png"), dt=env.dt))
     written.append(report.fig8_force(traj, 0, os.path.join(fig_dir, "fig8_force.png"),
