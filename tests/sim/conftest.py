@@ -71,25 +71,32 @@ def open_run(env):
             "actions": np.asarray(actions)}
 
 
-@pytest.fixture(scope="session")
-def closed_run(env):
-    """Flights under the position/attitude cascade, B's goal moving toward A."""
-    a = jnp.asarray(env.config.a_target)
-    dock = a - jnp.array([0.0, env.config.docked_offset, 0.0])
+def closed_scenarios(env, names=None):
+    """`closed_run`'s table by name: B's start, the end of its moving goal, the goal's speed
+    (m/s) and the feed-forward push on B (N), stacked in the order of `names` (default all)."""
+    dock = jnp.asarray(env.config.a_target) - jnp.array([0.0, env.config.docked_offset, 0.0])
     # Docked delta is barrel_depth; start B so that delta = -0.03 (outside the mouth).
     back = env.config.barrel_depth + 0.03
     scen = {
-        # name: (B start, B goal end, goal speed m/s, feed-forward push on B (N))
         "dock": (dock + jnp.array([0.01, -back, 0.01]), dock + jnp.array([0, 0.01, 0]), 0.05, 1.0),
         "rim": (dock + jnp.array([0.072, -back - 0.02, 0]), dock + jnp.array([0.072, 0, 0]), 0.05, 1.0),
         "push1": (dock - jnp.array([0, 0.002, 0]), dock, 0.05, 1.0),
         "push5": (dock - jnp.array([0, 0.002, 0]), dock, 0.05, 5.0),
     }
-    names = list(scen)
-    starts = jnp.stack([scen[n][0] for n in names])
-    ends = jnp.stack([scen[n][1] for n in names])
-    speeds = jnp.array([scen[n][2] for n in names])
-    push = jnp.array([[0.0, scen[n][3], 0.0] for n in names])
+    names = list(scen) if names is None else list(names)
+    return {"names": names,
+            "starts": jnp.stack([scen[n][0] for n in names]),
+            "ends": jnp.stack([scen[n][1] for n in names]),
+            "speeds": jnp.array([scen[n][2] for n in names]),
+            "push": jnp.array([[0.0, scen[n][3], 0.0] for n in names])}
+
+
+@pytest.fixture(scope="session")
+def closed_run(env):
+    """Flights under the position/attitude cascade, B's goal moving toward A."""
+    a = jnp.asarray(env.config.a_target)
+    sc = closed_scenarios(env)
+    names, starts, ends, speeds, push = (sc[k] for k in ("names", "starts", "ends", "speeds", "push"))
     keys = jax.random.split(jax.random.PRNGKey(1), len(names))
     states = jax.vmap(env.reset_to)(keys, starts)
     trace = closed_loop(env, CLOSED_STEPS)(states, jnp.tile(a, (len(names), 1)), ends, speeds, push)

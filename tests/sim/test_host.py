@@ -10,7 +10,7 @@ from dockjax import flight
 from dockjax.sim import host
 from dockjax.sim.env import FAIL_NONE
 
-from .conftest import CLOSED_STEPS, OPEN_STEPS, row
+from .conftest import CLOSED_STEPS, OPEN_STEPS, closed_scenarios, row
 
 
 def _first_done(done: np.ndarray) -> int:
@@ -76,29 +76,12 @@ def test_open_loop_flights_match_mjx(open_run, host_open, name):
         assert out.timeout[i] and out.failure[i] == FAIL_NONE
 
 
-def _closed_scenarios(env, names):
-    """`closed_run`'s table (conftest.py), which the fixture does not return: B's start, the
-    end of its moving goal, the goal's speed (m/s), the feed-forward push on B (N)."""
-    dock = jnp.asarray(env.config.a_target) - jnp.array([0.0, env.config.docked_offset, 0.0])
-    back = env.config.barrel_depth + 0.03
-    scen = {
-        "dock": (dock + jnp.array([0.01, -back, 0.01]), dock + jnp.array([0, 0.01, 0]), 0.05, 1.0),
-        "rim": (dock + jnp.array([0.072, -back - 0.02, 0]), dock + jnp.array([0.072, 0, 0]), 0.05, 1.0),
-        "push1": (dock - jnp.array([0, 0.002, 0]), dock, 0.05, 1.0),
-        "push5": (dock - jnp.array([0, 0.002, 0]), dock, 0.05, 5.0),
-    }
-    return {"starts": jnp.stack([scen[n][0] for n in names]),
-            "ends": jnp.stack([scen[n][1] for n in names]),
-            "speeds": jnp.array([scen[n][2] for n in names]),
-            "push": jnp.array([[0.0, scen[n][3], 0.0] for n in names])}
-
-
 @pytest.fixture(scope="module")
 def host_closed(env, closed_run):
     """`closed_run`'s scripted flights (the position/attitude cascade, B pushed into the
     barrel) on the host, the cascade fed the host's own state."""
     fp = flight.make_params(flight.default_config(), env.config)
-    sc = _closed_scenarios(env, closed_run["names"])
+    sc = closed_scenarios(env, closed_run["names"])
     dt = env.config.ctrl_dt
 
     @jax.jit
