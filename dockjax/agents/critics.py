@@ -77,3 +77,13 @@ def value_metrics(q, batch: Transitions, scale: float) -> dict:
         mc = scale * batch.mc_returns
         out.update(mc_mean=jnp.mean(mc), mc_abs_mean=jnp.mean(jnp.abs(mc)))
     return out
+
+
+def reduce_metric(name: str):
+    """How per-update metrics of one name combine over several updates: a `_max` name keeps the
+    largest, a `_min` the smallest, the rest their mean (NaN: not measured that update)."""
+    if name.endswith("_max"):
+        return jnp.nanmax
+    if name.endswith("_min"):
+        return jnp.nanmin
+    return jnp.nanmean

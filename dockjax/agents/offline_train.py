@@ -34,6 +34,7 @@ import orbax.checkpoint as ocp
 from dockjax import progress, sharding
 from dockjax.agents import bc, iql, td3bc
 from dockjax.agents import offline_data as od
+from dockjax.agents.critics import reduce_metric
 from dockjax.normalization import Normalizer
 
 ALGOS: dict[str, ModuleType] = {"bc": bc, "td3bc": td3bc, "iql": iql}
@@ -100,15 +101,7 @@ def _chunk_scans(update_fn, config, state, transitions, num_updates, unroll, mes
         state, metrics = jax.lax.scan(body, state, None, length=num_updates, unroll=unroll)
     # nanmean: an update marks a metric it did not measure (e.g. TD3's delayed actor) with NaN.
     # Extremes stay extremes: a chunk's `_max` is its largest, `_min` its smallest.
-    return state, {k: _reduce(k)(m, axis=0) for k, m in metrics.items()}
-
-
-def _reduce(name: str):
-    if name.endswith("_max"):
-        return jnp.nanmax
-    if name.endswith("_min"):
-        return jnp.nanmin
-    return jnp.nanmean
+    return state, {k: reduce_metric(k)(m, axis=0) for k, m in metrics.items()}
 
 
 _train_chunk = jax.jit(_chunk, static_argnums=(0, 1, 4, 5))

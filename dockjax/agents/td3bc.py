@@ -22,6 +22,7 @@ from dockjax.agents.critics import (
     bellman_targets,
     critic_defaults,
     critic_inputs,
+    reduce_metric,
     value_bounds,
     value_metrics,
 )
@@ -310,13 +311,8 @@ def update_block(config, state: TrainState, draw):
         critic_metrics.append(m)
     state, actor_metrics = actor_update(config, state, batches[-1])
     stacked_metrics = {k: jnp.stack([m[k] for m in critic_metrics]) for k in critic_metrics[0]}
-    return state, {**_reduce_block(stacked_metrics), **actor_metrics}
-
-
-def _reduce_block(metrics):
-    # A block's `_max`/`_min` are its extremes, the rest its means (as over a chunk).
-    reduce = {"max": jnp.max, "min": jnp.min}
-    return {k: reduce.get(k.rsplit("_", 1)[-1], jnp.mean)(v, axis=0) for k, v in metrics.items()}
+    block = {k: reduce_metric(k)(v, axis=0) for k, v in stacked_metrics.items()}
+    return state, {**block, **actor_metrics}
 
 
 # offline_train runs whole blocks when a chunk's length allows (see `_chunk`).
