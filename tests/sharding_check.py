@@ -19,8 +19,6 @@ import sys
 import time
 
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.expanduser("~/.cache/dockjax-jax"))
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "2")
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # tests.*
 
@@ -49,7 +47,8 @@ def tumbling_policy() -> evaluate.PolicySpec:
 
 
 def main() -> None:
-    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    if os.environ.get("DOCKJAX_TEST_CACHE_DIR"):  # as tests/conftest.py: off unless asked
+        jax.config.update("jax_compilation_cache_dir", os.environ["DOCKJAX_TEST_CACHE_DIR"])
     if len(sys.argv) > 1 and sys.argv[1] == "agents":
         print("RESULT " + json.dumps(agents_check(jax.devices(), sys.argv[2])))
         return
