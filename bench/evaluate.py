@@ -18,8 +18,7 @@ from dockjax import evaluate
 from dockjax.agents import policy_io
 from dockjax.sim import DockingEnv
 
-DEFAULT = ("policies/td3bc_a025_cpu_64ep.npz,policies/td3bc_a025_ppo_h100_842r.npz,"
-           "policies/ppo_scratch_h200_842r.npz,policies/ppo_curriculum_h200_842r.npz")
+DEFAULT = "policies/td3bc.npz,policies/td3bc_ppo.npz"
 
 
 def main() -> None:

@@ -10,7 +10,7 @@ while a docking actor's spend most of their steps there. (On one H100 the fine-t
 TD3BC actor ran 222,000 env-steps/s, against 412,583 in this bench from a fresh actor.)
 
     python bench/ppo.py [--rounds 10] [--reps 2] [--num-envs 1000,8000] [--steps-per-round 40000]
-                        [--init policies/td3bc_a025_cpu_64ep.npz] [--kl] [--phases] [--group K]
+                        [--init policies/td3bc.npz] [--kl] [--phases] [--group K]
 
 `--phases` also times a round's two halves apart, each as its own jitted scan of `--rounds`: the
 rollout (`ppo.collect`: actor, MJX steps, auto-reset) and the learning (`ppo.make_batch` and

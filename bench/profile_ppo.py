@@ -4,7 +4,7 @@ env step, auto-reset; inside the step the controller, physics, contact geometry,
 observation; then the advantages and the update). Prints the card, the wall and GPU-busy time
 per round, the time per region, and the costliest kernels.
 
-    python bench/profile_ppo.py [--init policies/td3bc_a025_h100_5000ep.npz] [--rounds 3]
+    python bench/profile_ppo.py [--init policies/td3bc.npz] [--rounds 3]
                                 [--num-envs 1000] [--trace-dir /tmp/ppo_trace] [--top 15]
                                 [--process CPU] [--json FILE]
 
@@ -32,7 +32,7 @@ SCOPES = ("rollout", "policy", "env_step", "auto_reset", "controller", "physics"
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--init", default="policies/td3bc_a025_h100_5000ep.npz",
+    ap.add_argument("--init", default="policies/td3bc.npz",
                     help="an exported policy to start from ('' for a fresh actor)")
     ap.add_argument("--rounds", type=int, default=3, help="rounds in the profiled chunk")
     ap.add_argument("--num-envs", type=int, default=None, help="default Table 3's 1000")

@@ -16,7 +16,7 @@ from dockjax import export
 from dockjax.sim import host
 
 ROOT = pathlib.Path(__file__).parents[1]
-POLICY = ROOT / "policies" / "td3bc_a025_h100_full_ppo_842r.npz"  # the shipped fine-tuned actor
+POLICY = ROOT / "policies" / "td3bc_ppo.npz"  # the shipped fine-tuned actor
 TOL = 1e-5  # action units
 EPISODES = 16
 

@@ -1,5 +1,6 @@
-"""Every policy shipped under policies/ loads without pickle, fits the env, and carries the
-provenance it claims: a JSON beside it whose digest matches the file."""
+"""Every policy shipped under policies/ loads without pickle, fits the env, carries the
+provenance it claims (a JSON beside it whose digest matches the file), is listed in
+policies/MANIFEST.json with the right digests, and was trained in today's physics."""
 
 import hashlib
 import json
@@ -9,10 +10,25 @@ import numpy as np
 import pytest
 
 from dockjax.agents import policy_io
+from dockjax.export import config_hash
+from dockjax.sim import config as env_config
 from dockjax.sim.env import ACTION_SIZE, OBS_SIZE
 
-POLICIES = sorted((pathlib.Path(__file__).parents[1] / "policies").glob("*.npz"))
-REQUIRED = ("algo", "command", "commit", "seed", "config", "dataset", "device", "sha256", "evaluation")
+FOLDER = pathlib.Path(__file__).parents[1] / "policies"
+POLICIES = sorted(FOLDER.glob("*.npz"))
+MANIFEST = FOLDER / "MANIFEST.json"
+REQUIRED = ("algo", "command", "commit", "seed", "config", "dataset", "device", "sha256",
+            "evaluation", "env", "env_config_sha256")
+# Fields read by the reward alone: a policy trained under other values flies the same dynamics.
+REWARD_ONLY = ("fail_penalty", "success_bonus", "force_error_cap")
+
+
+def _sha256(path: pathlib.Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _manifest() -> dict:
+    return json.loads(MANIFEST.read_text())["files"]
 
 
 def test_some_policy_is_shipped():
@@ -24,10 +40,39 @@ def test_policy_and_provenance(path):
     meta = json.loads(path.with_suffix(".json").read_text())
     missing = [k for k in REQUIRED if k not in meta]
     assert not missing, f"{path.name}: provenance lacks {missing}"
-    assert meta["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+    assert meta["sha256"] == _sha256(path)
+    assert meta["env_config_sha256"] == config_hash(meta["env"])
     params, norm, _ = policy_io.load_policy(str(path), obs_dim=OBS_SIZE, act_dim=ACTION_SIZE)
     assert np.all(np.isfinite(np.asarray(norm.obs_std))) and np.all(np.asarray(norm.obs_std) > 0)
     conditions = {k: v for k, v in meta["evaluation"].items() if isinstance(v, dict)}
     assert conditions, f"{path.name}: its evaluation holds no condition"  # beside e.g. "seconds"
     for res in conditions.values():
         assert 0.0 <= res["success_rate"] <= 1.0 and res["ci_low"] <= res["success_rate"] <= res["ci_high"]
+
+
+@pytest.mark.parametrize("path", POLICIES, ids=lambda p: p.name)
+def test_policy_was_trained_in_todays_physics(path):
+    trained = json.loads(path.with_suffix(".json").read_text())["env"]
+    today = json.loads(json.dumps(env_config.default_config().to_dict(), default=list))
+    differ = sorted(k for k in set(trained) | set(today)
+                    if k not in REWARD_ONLY and trained.get(k) != today.get(k))
+    assert not differ, f"{path.name} was trained in other physics: {differ}"
+
+
+def test_manifest_lists_every_file_with_its_digest():
+    listed = _manifest()
+    present = {p.name for p in FOLDER.iterdir() if p.is_file() and p != MANIFEST}
+    assert set(listed) == present, (
+        f"not in the manifest: {sorted(present - set(listed))}; "
+        f"listed but absent: {sorted(set(listed) - present)}")
+    wrong = [name for name, entry in listed.items() if entry["sha256"] != _sha256(FOLDER / name)]
+    assert not wrong, f"sha256 in policies/MANIFEST.json does not match {wrong}"
+
+
+@pytest.mark.parametrize("path", POLICIES, ids=lambda p: p.name)
+def test_manifest_entry_agrees_with_the_policy_json(path):
+    entry, meta = _manifest()[path.name], json.loads(path.with_suffix(".json").read_text())
+    assert entry["env_config_sha256"] == config_hash(meta["env"])
+    assert entry["command"] == meta["command"] and entry["commit"] == meta["commit"]
+    for cond in ("noise_off", "noise_on"):
+        assert entry["metrics"][cond]["success_rate"] == meta["evaluation"][cond]["success_rate"]
