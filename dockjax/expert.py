@@ -19,7 +19,6 @@ from dockjax import flight
 from dockjax.sim import geometry
 
 APPROACH, INSERT, BACK_OFF = 0, 1, 2
-PHASE_NAMES = ("approach", "insert", "back_off")
 
 
 def default_config() -> ml_collections.ConfigDict:

@@ -12,10 +12,7 @@ import ml_collections
 import numpy as np
 
 
-def default_config() -> ml_collections.ConfigDict:
-    c = ml_collections.ConfigDict()
-
-    # World and integration.
+def _world(c):
     c.gravity = 9.81  # [P]
     c.ctrl_dt = 0.005  # 200 Hz control [P]
     # [D] Two physics substeps per control step: contact time constant 0.01 s needs a
@@ -27,7 +24,9 @@ def default_config() -> ml_collections.ConfigDict:
     c.solver_iterations = 3
     c.solver_ls_iterations = 3  # [D] line-search trips of each Newton iteration
 
-    # Quadrotors, identical, X layout [R].
+
+def _quadrotors(c):
+    """Both quadrotors are identical, X layout [R]."""
     c.mass = 2.585
     c.inertia = (0.0685, 0.0834, 0.1501)
     c.arm_length = 0.225
@@ -37,7 +36,9 @@ def default_config() -> ml_collections.ConfigDict:
     c.motor_tau_down = 0.0375  # falling thrust [R]
     c.frame_radius = 0.02  # [D] radius of the two arm capsules that stand for the frame
 
-    # Docking device geometry, in each body frame [R] unless marked.
+
+def _docking_device(c):
+    """Docking device geometry, in each body frame [R] unless marked."""
     c.barrel_mouth = (0.0, -0.45, -0.03)  # on A, opening toward -y
     c.barrel_depth = 0.14  # d_b
     c.barrel_radius = 0.04  # inner radius [D]
@@ -50,13 +51,17 @@ def default_config() -> ml_collections.ConfigDict:
     c.tip_radius = 0.03  # [D] rounded (capsule) nose
     c.docked_offset = 0.70  # B's centre sits this far from A's on -y when docked [R]
 
-    # Contact [D]: see tests/sim/test_contact.py for the penetration and steadiness checks.
+
+def _contact(c):
+    """[D]: see tests/sim/test_contact.py for the penetration and steadiness checks."""
     c.contact_solref = (0.01, 1.0)
     c.contact_solimp = (0.95, 0.99, 0.001, 0.5, 2.0)
     c.contact_friction = 0.3
     c.frame_solref = (0.01, 1.0)
 
-    # Thrust-omega controller [P eqs. 5-7, R gains].
+
+def _controller(c):
+    """Thrust-omega controller [P eqs. 5-7, R gains]."""
     c.rate_kp = 10.0
     c.rate_ki = 2.0
     c.rate_integral_limit = 1.0  # [D] clamp of each integral of e_Omega (rad)
@@ -64,7 +69,9 @@ def default_config() -> ml_collections.ConfigDict:
     c.az_max = 0.939
     c.omega_max = 2.0 * math.pi
 
-    # Episode [P §4.3, eq. 17].
+
+def _episode(c):
+    """Episode [P §4.3, eq. 17]."""
     c.a_target = (0.0, 0.0, 5.0)
     c.b_start_low = (-0.15, -1.5, 4.85)
     c.b_start_high = (0.15, -1.3, 5.15)
@@ -78,20 +85,26 @@ def default_config() -> ml_collections.ConfigDict:
     c.bounds_xy = 5.0  # |x|, |y| limit [R]
     c.bounds_z = (0.2, 8.0)  # [R]
 
-    # Task [P §4.1]: "dock", or "predock", the first stage of the curriculum baselines: fly B
-    # without touching A to a hover `predock_standoff` behind its docked pose and hold it there.
+
+def _task(c):
+    """Task [P §4.1]: "dock", or "predock", the first stage of the curriculum baselines: fly B
+    without touching A to a hover `predock_standoff` behind its docked pose and hold it there."""
     c.task = "dock"
     c.predock_standoff = 0.2  # [D] m along -y; the tip stays ~0.2 m out of the funnel
     c.predock_tolerance = 0.03  # [D] m, distance of B's centre to the pre-dock pose
     c.predock_max_speed = 0.1  # [D] m/s, B's speed while holding
     c.jam_steps = 200  # tip in contact with depth < 0 for longer than this fails [D]
 
-    # Observation noise [P §4.3, R].
+
+def _noise(c):
+    """Observation noise [P §4.3, R]."""
     c.noise = False
     c.noise_pos_std = 0.005
     c.noise_vel_std = 0.01
 
-    # Reward [P eqs. 12-16, Table 1].
+
+def _reward(c):
+    """Reward [P eqs. 12-16, Table 1]."""
     c.alpha_rot = 0.1
     c.alpha_pos = 1.02
     c.alpha_guide = 1.0
@@ -114,6 +127,17 @@ def default_config() -> ml_collections.ConfigDict:
     # never finish. 1.0 = alpha_guide * r_max * dt / (1 - 0.99): at least what staying docked
     # could earn. 0.0: the paper's reward.
     c.success_bonus = 1.0
+
+
+SECTIONS = (_world, _quadrotors, _docking_device, _contact, _controller, _episode, _task,
+            _noise, _reward)
+"""The config's parts in their order; each sets its own fields and no other's."""
+
+
+def default_config() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    for section in SECTIONS:
+        section(c)
     return c
 
 
@@ -153,31 +177,48 @@ def _vector(c, name, n, positive=False):
     return vals
 
 
-def validate(c: ml_collections.ConfigDict) -> None:
-    """Raise ValueError naming the first field outside its allowed range."""
-    for name in (
-        "gravity", "ctrl_dt", "mass", "arm_length", "thrust_to_weight", "torque_to_thrust",
-        "motor_tau_up", "motor_tau_down", "frame_radius", "barrel_depth", "barrel_radius",
-        "guide_length", "stave_radius", "tip_length", "tip_radius", "docked_offset",
-        "contact_friction", "rate_kp", "rate_integral_limit", "omega_max", "success_depth",
-        "success_lateral", "success_tilt_deg", "fail_tilt_deg",
-    ):
+POSITIVE = (
+    "gravity", "ctrl_dt", "mass", "arm_length", "thrust_to_weight", "torque_to_thrust",
+    "motor_tau_up", "motor_tau_down", "frame_radius", "barrel_depth", "barrel_radius",
+    "guide_length", "stave_radius", "tip_length", "tip_radius", "docked_offset",
+    "contact_friction", "rate_kp", "rate_integral_limit", "omega_max", "success_depth",
+    "success_lateral", "success_tilt_deg", "fail_tilt_deg",
+    "predock_standoff", "predock_tolerance", "predock_max_speed",
+)
+NONNEGATIVE = ("rate_ki", "noise_pos_std", "noise_vel_std", "alpha_rot", "alpha_pos",
+               "alpha_guide", "alpha_force", "force_target")
+COUNTS = ("substeps", "solver_iterations", "solver_ls_iterations", "max_steps",
+          "success_hold_steps", "jam_steps")
+
+
+def _check_ranges(c):
+    for name in POSITIVE:
         _positive(c, name)
-    for name in ("rate_ki", "noise_pos_std", "noise_vel_std", "alpha_rot", "alpha_pos",
-                 "alpha_guide", "alpha_force", "force_target"):
+    for name in NONNEGATIVE:
         _nonneg(c, name)
-    for name in ("substeps", "solver_iterations", "solver_ls_iterations", "max_steps",
-                 "success_hold_steps", "jam_steps"):
+    for name in COUNTS:
         v = c[name]
         if not (isinstance(v, int) and v >= 1):
             raise ValueError(f"config.{name} = {v!r}: must be an integer >= 1")
-    if not (isinstance(c.barrel_staves, int) and 3 <= c.barrel_staves <= 64):
-        raise ValueError(f"config.barrel_staves = {c.barrel_staves!r}: must be an integer in [3, 64]")
+    for name in ("a_target", "barrel_mouth", "tip_end"):
+        _vector(c, name, 3)
+
+
+def _check_quadrotor(c):
     inertia = _vector(c, "inertia", 3, positive=True)
     if max(inertia) > sum(inertia) - max(inertia) + 1e-12:
         raise ValueError(f"config.inertia = {c.inertia!r}: violates the triangle inequality")
     if c.thrust_to_weight <= 1.0:
         raise ValueError(f"config.thrust_to_weight = {c.thrust_to_weight!r}: must be > 1 to hover")
+    if not c.az_min < c.az_max:
+        raise ValueError(f"config.az_min/az_max = {c.az_min}/{c.az_max}: need az_min < az_max")
+    if c.az_min < -1.0:
+        raise ValueError(f"config.az_min = {c.az_min!r}: must be >= -1 (no negative thrust)")
+
+
+def _check_device(c):
+    if not (isinstance(c.barrel_staves, int) and 3 <= c.barrel_staves <= 64):
+        raise ValueError(f"config.barrel_staves = {c.barrel_staves!r}: must be an integer in [3, 64]")
     if not 0.0 < c.funnel_angle_deg < 90.0:
         raise ValueError(f"config.funnel_angle_deg = {c.funnel_angle_deg!r}: must be in (0, 90)")
     if c.stave_radius >= c.barrel_radius:
@@ -188,28 +229,13 @@ def validate(c: ml_collections.ConfigDict) -> None:
         )
     if c.tip_length <= 2 * c.tip_radius:
         raise ValueError(f"config.tip_length = {c.tip_length!r}: must exceed 2 * tip_radius")
-    if not c.az_min < c.az_max:
-        raise ValueError(f"config.az_min/az_max = {c.az_min}/{c.az_max}: need az_min < az_max")
-    if c.az_min < -1.0:
-        raise ValueError(f"config.az_min = {c.az_min!r}: must be >= -1 (no negative thrust)")
-    if not c.guide_r_min <= c.guide_r_max:
-        raise ValueError("config.guide_r_min must be <= config.guide_r_max")
-    if not (isinstance(c.fail_penalty, int | float) and c.fail_penalty <= 0):
-        raise ValueError(f"config.fail_penalty = {c.fail_penalty!r}: must be <= 0")
-    if not (isinstance(c.success_bonus, int | float) and math.isfinite(c.success_bonus)
-            and c.success_bonus >= 0):
-        raise ValueError(f"config.success_bonus = {c.success_bonus!r}: must be a finite number >= 0")
-    if c.force_error_cap is not None:
-        _positive(c, "force_error_cap")
-    if c.success_tilt_deg > c.fail_tilt_deg or c.fail_tilt_deg >= 90:
-        raise ValueError(
-            "config.fail_tilt_deg must be in [success_tilt_deg, 90); "
-            f"got {c.fail_tilt_deg} with success_tilt_deg {c.success_tilt_deg}"
-        )
     if c.success_depth > c.barrel_depth:
         raise ValueError(
             f"config.success_depth = {c.success_depth!r}: must be <= barrel_depth ({c.barrel_depth})"
         )
+
+
+def _check_contact(c):
     # The physics step must resolve the contact time constant (MuJoCo: timeconst >= 2 dt).
     phys_dt = c.ctrl_dt / c.substeps
     for name in ("contact_solref", "frame_solref"):
@@ -223,11 +249,27 @@ def validate(c: ml_collections.ConfigDict) -> None:
         raise ValueError(
             f"config.contact_solimp = {c.contact_solimp!r}: need 0 < d0 <= dwidth < 1, width > 0"
         )
-    _vector(c, "a_target", 3)
-    _vector(c, "barrel_mouth", 3)
-    _vector(c, "tip_end", 3)
-    low = _vector(c, "b_start_low", 3)
-    high = _vector(c, "b_start_high", 3)
+
+
+def _check_reward(c):
+    if not c.guide_r_min <= c.guide_r_max:
+        raise ValueError("config.guide_r_min must be <= config.guide_r_max")
+    if not (isinstance(c.fail_penalty, int | float) and c.fail_penalty <= 0):
+        raise ValueError(f"config.fail_penalty = {c.fail_penalty!r}: must be <= 0")
+    if not (isinstance(c.success_bonus, int | float) and math.isfinite(c.success_bonus)
+            and c.success_bonus >= 0):
+        raise ValueError(f"config.success_bonus = {c.success_bonus!r}: must be a finite number >= 0")
+    if c.force_error_cap is not None:
+        _positive(c, "force_error_cap")
+
+
+def _check_episode(c):
+    if c.success_tilt_deg > c.fail_tilt_deg or c.fail_tilt_deg >= 90:
+        raise ValueError(
+            "config.fail_tilt_deg must be in [success_tilt_deg, 90); "
+            f"got {c.fail_tilt_deg} with success_tilt_deg {c.success_tilt_deg}"
+        )
+    low, high = _vector(c, "b_start_low", 3), _vector(c, "b_start_high", 3)
     for i, axis in enumerate("xyz"):
         if not low[i] <= high[i]:
             raise ValueError(
@@ -239,10 +281,16 @@ def validate(c: ml_collections.ConfigDict) -> None:
         raise ValueError(f"config.bounds_z = {c.bounds_z!r}: need lower < upper")
     if c.task not in ("dock", "predock"):
         raise ValueError(f"config.task = {c.task!r}: must be 'dock' or 'predock'")
-    for name in ("predock_standoff", "predock_tolerance", "predock_max_speed"):
-        _positive(c, name)
     if c.max_steps < c.success_hold_steps:
         raise ValueError("config.max_steps must be >= config.success_hold_steps")
+
+
+def validate(c: ml_collections.ConfigDict) -> None:
+    """Raise ValueError naming the first field outside its allowed range: single fields'
+    ranges first, then the relations between fields, part by part."""
+    for check in (_check_ranges, _check_quadrotor, _check_device, _check_contact, _check_reward,
+                  _check_episode):
+        check(c)
 
 
 def parse_overrides(spec: str, defaults=None, what: str = "env") -> dict:

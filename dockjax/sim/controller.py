@@ -74,13 +74,6 @@ def make_params(config) -> ControllerParams:
     )
 
 
-def init_state(batch_shape=()) -> ControllerState:
-    return ControllerState(
-        rate_integral=jnp.zeros((*batch_shape, 3), jnp.float32),
-        thrust=jnp.zeros((*batch_shape, 4), jnp.float32),
-    )
-
-
 def hover_state(params: ControllerParams, batch_shape=()) -> ControllerState:
     """Motors already at hover thrust, so a start at rest is in equilibrium."""
     # f_hat = M^-1 [g; 0] gives each rotor's share of m g.

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 from flax import struct
 
@@ -56,16 +57,12 @@ class ContactLayout:
     addr1: np.ndarray = struct.field(pytree_node=False)
 
 
-def contact_layout(mj_model, mjx_data) -> ContactLayout:
-    import mujoco
-
-    ngeom = mj_model.ngeom
-    role = np.zeros(ngeom, np.int32)
-    on_a = np.zeros(ngeom, bool)
+def geom_roles(mj_model) -> tuple[np.ndarray, np.ndarray]:
+    """(role of each geom, whether it is on A), by the names `model.build_mjcf` gives."""
     a_body = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "A")
-    for g in range(ngeom):
+    role = np.zeros(mj_model.ngeom, np.int32)
+    for g in range(mj_model.ngeom):
         name = mj_model.geom(g).name
-        on_a[g] = mj_model.geom_bodyid[g] == a_body
         if name == "B_tip":
             role[g] = ROLE_TIP
         elif name.startswith(("A_stave", "A_funnel")) or name == "A_cap":
@@ -74,6 +71,11 @@ def contact_layout(mj_model, mjx_data) -> ContactLayout:
             role[g] = ROLE_FRAME_A
         elif name.startswith("B_arm"):
             role[g] = ROLE_FRAME_B
+    return role, np.asarray(mj_model.geom_bodyid == a_body)
+
+
+def contact_layout(mj_model, mjx_data) -> ContactLayout:
+    role, on_a = geom_roles(mj_model)
     ct = mjx_data._impl.contact
     dim = np.asarray(ct.dim)
     addr = np.asarray(ct.efc_address)

@@ -85,23 +85,6 @@ def _noise(keys, scale, std_tuple):
     return jax.vmap(one)(keys)
 
 
-def geom_roles(mj_model) -> tuple[np.ndarray, np.ndarray]:
-    """(role of each geom, geom is on A): `geometry.contact_layout`'s bookkeeping, by name."""
-    a_body = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "A")
-    role = np.zeros(mj_model.ngeom, np.int32)
-    for g in range(mj_model.ngeom):
-        name = mj_model.geom(g).name
-        if name == "B_tip":
-            role[g] = geometry.ROLE_TIP
-        elif name.startswith(("A_stave", "A_funnel")) or name == "A_cap":
-            role[g] = geometry.ROLE_DOCK
-        elif name.startswith(("A_arm", "A_hull")):
-            role[g] = geometry.ROLE_FRAME_A
-        elif name.startswith("B_arm"):
-            role[g] = geometry.ROLE_FRAME_B
-    return role, mj_model.geom_bodyid == a_body
-
-
 def quat_to_mat(q: np.ndarray) -> np.ndarray:
     """(..., 4) unit quaternions (w, x, y, z) -> (..., 3, 3), normalised first as MJX's is."""
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
@@ -199,7 +182,7 @@ class HostSim:
         self.config, self.n = config, int(n)
         self.model = model.build_model(config)
         self.datas = [mujoco.MjData(self.model) for _ in range(self.n)]
-        self.role, self.on_a = geom_roles(self.model)
+        self.role, self.on_a = geometry.geom_roles(self.model)
         f_max = config.mass * config.gravity * config.thrust_to_weight / 4.0
         self._m_inv = np.linalg.inv(controller.efficiency_matrix(config))
         self._f_max = f_max

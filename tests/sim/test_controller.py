@@ -41,7 +41,7 @@ def test_rotor_layout_signs():
 
 def test_hover_command_and_clipping(env):
     p = env.ctrl_params
-    st = controller.init_state()
+    st = controller.ControllerState(jnp.zeros(3), jnp.zeros(4))
     f_hat, _ = controller.normalized_command(p, st, jnp.zeros(3), jnp.zeros(4))
     np.testing.assert_allclose(f_hat, 1.0 / env.config.thrust_to_weight, rtol=1e-5)
     # Out-of-range actions are clipped to SPEC §2's ranges before use.
