@@ -12,7 +12,7 @@ import jax
 import numpy as np
 import pytest
 
-from dockjax import export
+from dockjax import export, normalization, policy
 from dockjax.sim import host
 
 ROOT = pathlib.Path(__file__).parents[1]
@@ -125,21 +125,18 @@ def test_onnx_metadata_carries_the_provenance(tmp_path):
     meta = {p.key: p.value for p in model.metadata_props}
     side = json.loads(POLICY.with_suffix(".json").read_text())
     assert meta["training_commit"] == side["commit"]
-    assert meta["env_config_sha256"] == export.config_hash(side["env"])
+    assert meta["env_config_sha256"] == policy.env_config_hash(side["env"])
     assert json.loads(meta["env_config"]) == side["env"]
     assert meta["checkpoint_sha256"] == hashlib.sha256(POLICY.read_bytes()).hexdigest()
-    assert side["init_from"] in meta["normalizer_source"]
+    assert json.loads(str(np.load(POLICY)["meta"]))["init_policy_file"] in meta["normalizer_source"]
     assert meta["format"] == export.FORMAT and meta["normalizer_eps"] == "0.001"
 
 
 def _small_policy(path, obs_dim):
-    from dockjax import normalization
-    from dockjax.agents import policy_io
-
     rng = np.random.default_rng(0)
     params = {"hidden_0": {"kernel": rng.normal(size=(obs_dim, 4)), "bias": np.zeros(4)},
               "out": {"kernel": rng.normal(size=(4, 8)), "bias": np.zeros(8)}}
-    policy_io.save_policy(str(path), params, normalization.identity(obs_dim, 8), {"algo": "bc"})
+    policy.save_policy(str(path), params, normalization.identity(obs_dim, 8), {"algo": "bc"})
 
 
 @pytest.mark.parametrize("case", ["not_a_policy", "other_obs_size", "missing_folder", "bad_format",

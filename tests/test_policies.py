@@ -9,8 +9,7 @@ import pathlib
 import numpy as np
 import pytest
 
-from dockjax.agents import policy_io
-from dockjax.export import config_hash
+from dockjax import policy
 from dockjax.sim import config as env_config
 from dockjax.sim.env import ACTION_SIZE, OBS_SIZE
 
@@ -19,8 +18,6 @@ POLICIES = sorted(FOLDER.glob("*.npz"))
 MANIFEST = FOLDER / "MANIFEST.json"
 REQUIRED = ("algo", "command", "commit", "seed", "config", "dataset", "device", "sha256",
             "evaluation", "env", "env_config_sha256")
-# Fields read by the reward alone: a policy trained under other values flies the same dynamics.
-REWARD_ONLY = ("fail_penalty", "success_bonus", "force_error_cap")
 
 
 def _sha256(path: pathlib.Path) -> str:
@@ -41,8 +38,8 @@ def test_policy_and_provenance(path):
     missing = [k for k in REQUIRED if k not in meta]
     assert not missing, f"{path.name}: provenance lacks {missing}"
     assert meta["sha256"] == _sha256(path)
-    assert meta["env_config_sha256"] == config_hash(meta["env"])
-    params, norm, _ = policy_io.load_policy(str(path), obs_dim=OBS_SIZE, act_dim=ACTION_SIZE)
+    assert meta["env_config_sha256"] == policy.env_config_hash(meta["env"])
+    params, norm, _ = policy.load_policy(str(path), obs_dim=OBS_SIZE, act_dim=ACTION_SIZE)
     assert np.all(np.isfinite(np.asarray(norm.obs_std))) and np.all(np.asarray(norm.obs_std) > 0)
     conditions = {k: v for k, v in meta["evaluation"].items() if isinstance(v, dict)}
     assert conditions, f"{path.name}: its evaluation holds no condition"  # beside e.g. "seconds"
@@ -51,12 +48,12 @@ def test_policy_and_provenance(path):
 
 
 @pytest.mark.parametrize("path", POLICIES, ids=lambda p: p.name)
-def test_policy_was_trained_in_todays_physics(path):
+def test_policy_was_trained_in_todays_env(path):
+    """The env-config hash leaves out what does not change an episode's outcome (the reward's
+    weights, noise on or off), so a policy trained under the earlier reward still matches."""
     trained = json.loads(path.with_suffix(".json").read_text())["env"]
-    today = json.loads(json.dumps(env_config.default_config().to_dict(), default=list))
-    differ = sorted(k for k in set(trained) | set(today)
-                    if k not in REWARD_ONLY and trained.get(k) != today.get(k))
-    assert not differ, f"{path.name} was trained in other physics: {differ}"
+    assert policy.env_config_hash(trained) == policy.env_config_hash(env_config.default_config()), (
+        f"{path.name} was trained in another env: retrain it or take it out of policies/")
 
 
 def test_manifest_lists_every_file_with_its_digest():
@@ -72,7 +69,7 @@ def test_manifest_lists_every_file_with_its_digest():
 @pytest.mark.parametrize("path", POLICIES, ids=lambda p: p.name)
 def test_manifest_entry_agrees_with_the_policy_json(path):
     entry, meta = _manifest()[path.name], json.loads(path.with_suffix(".json").read_text())
-    assert entry["env_config_sha256"] == config_hash(meta["env"])
+    assert entry["env_config_sha256"] == policy.env_config_hash(meta["env"])
     assert entry["command"] == meta["command"] and entry["commit"] == meta["commit"]
     for cond in ("noise_off", "noise_on"):
         assert entry["metrics"][cond]["success_rate"] == meta["evaluation"][cond]["success_rate"]
