@@ -1,7 +1,7 @@
-"""Evaluation speed: several policies one after another (`evaluate.sweep` each) against side by
-side in one call (`evaluate.sweep_actors`, as the pipeline's evaluate stage runs them), with the
-pipeline's conditions (noise off and on) and episode count. Both orders see the same episodes, so
-the table also checks that they agree.
+"""Evaluation speed: policies evaluated as the pipeline's evaluate stage runs them
+(`evaluate.sweep_policies`: the actors of one architecture side by side in one call), with
+the pipeline's conditions (noise off and on) and episode count, timed with the compile and
+compiled.
 
     python bench/evaluate.py [--episodes 1000] [--policies a.npz,b.npz,...]
 """
@@ -10,15 +10,24 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import jax
 
-from dockjax import evaluate
-from dockjax.agents import policy_io
+from dockjax import evaluate, policy
 from dockjax.sim import DockingEnv
 
-DEFAULT = "policies/td3bc.npz,policies/td3bc_ppo.npz"
+DEFAULT = ("policies/td3bc_a025_cpu_64ep.npz,policies/td3bc_a025_ppo_h100_842r.npz,"
+           "policies/ppo_scratch_h200_842r.npz,policies/ppo_curriculum_h200_842r.npz")
+
+
+def _timed(env, actors, conds, **kw) -> tuple[float, dict]:
+    t0 = time.perf_counter()
+    results = {}
+    for done in evaluate.sweep_policies(env, actors, conds, **kw):
+        results.update(done)
+    return time.perf_counter() - t0, results
 
 
 def main() -> None:
@@ -31,46 +40,25 @@ def main() -> None:
     card = jax.devices()[0].device_kind
     print(f"device: {jax.default_backend()} {card}")
     env = DockingEnv()
-    paths = args.policies.split(",")
-    actors = [policy_io.load_policy(p, obs_dim=env.observation_size, act_dim=env.action_size)[:2]
-              for p in paths]
+    actors = {os.path.basename(p): policy.load_policy(p, obs_dim=env.observation_size,
+                                                      act_dim=env.action_size)[:2]
+              for p in args.policies.split(",")}
     conds = [evaluate.condition(0.0), evaluate.condition(1.0)]
-    # An untimed first policy warms what every call shares (the env's constants, the backend).
     kw = dict(episodes=args.episodes, seed=1000, num_steps=args.num_steps)
-    t0 = time.perf_counter()
-    evaluate.sweep(env, evaluate.actor_spec(*actors[0]), conds, **kw)
-    warm_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    alone = [evaluate.sweep(env, evaluate.actor_spec(*a), conds, **kw) for a in actors]
-    alone_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    together = evaluate.sweep_actors(env, actors, conds, **kw)
-    first_together = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    together = evaluate.sweep_actors(env, actors, conds, **kw)
-    together_s = time.perf_counter() - t0
-    agree = alone == together
+    first_s, _ = _timed(env, actors, conds, **kw)
+    compiled_s, results = _timed(env, actors, conds, **kw)
     row = {"card": card, "policies": len(actors), "episodes": args.episodes,
-           "alone_s": alone_s, "together_s": together_s, "warm_up_s": warm_s,
-           "first_together_s": first_together, "same_results": agree,
-           # Per policy and condition (off, on): (success rate, mean steps) each way. A GPU run
-           # is not bit-repeatable, so "alone" and "together" may differ by a few episodes.
-           "alone": [[(r["success_rate"], r["mean_steps"]) for r in a] for a in alone],
-           "together": [[(r["success_rate"], r["mean_steps"]) for r in a] for a in together]}
+           "seconds_with_compile": first_s, "seconds_compiled": compiled_s,
+           "success": {n: [r["success_rate"] for r in res] for n, res in results.items()}}
     print(row)
     print(f"\ncard: {card}; {len(actors)} policies x 2 conditions x {args.episodes} episodes\n")
-    # `sweep` builds its jitted program per call, so each policy alone pays a compile (or a
-    # persistent-cache hit), as in the pipeline; the side-by-side call is timed both ways.
-    print("| order | seconds, compile included | seconds, compiled |")
+    print("| seconds, compile included | seconds, compiled |")
+    print("|---:|---:|")
+    print(f"| {first_s:.1f} | {compiled_s:.1f} |\n")
+    print("| policy | noise off | noise on |")
     print("|---|---:|---:|")
-    print(f"| one after another | {alone_s:.1f} | |")
-    print(f"| side by side | {first_together:.1f} | {together_s:.1f} |")
-    print(f"\nsame results either way: {agree}\n")
-    print("| policy | noise on, alone | on, side by side | noise off, alone | off, side by side |")
-    print("|---|---:|---:|---:|---:|")
-    for p, a, t in zip(paths, alone, together, strict=True):
-        print(f"| {p} | {a[1]['success_rate']:.1%} | {t[1]['success_rate']:.1%} | "
-              f"{a[0]['success_rate']:.1%} | {t[0]['success_rate']:.1%} |")
+    for name, (off, on) in results.items():
+        print(f"| {name} | {off['success_rate']:.1%} | {on['success_rate']:.1%} |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(row, f, indent=2)

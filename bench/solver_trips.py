@@ -35,7 +35,7 @@ from jax.experimental import io_callback
 from mujoco.mjx._src import solver
 
 from dockjax import evaluate, rollout
-from dockjax.agents.policy_io import load_policy
+from dockjax.policy import load_policy
 from dockjax.sim import DockingEnv, parse_overrides
 
 

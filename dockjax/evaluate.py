@@ -17,6 +17,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import jax
@@ -25,7 +26,7 @@ import ml_collections
 import numpy as np
 from flax import struct
 
-from dockjax import expert, progress, rollout, sharding
+from dockjax import expert, policy, progress, rollout, sharding
 from dockjax.errors import ArgumentParser, InputError, run_main
 from dockjax.sim import FAILURE_NAMES, DockingEnv, parse_overrides
 from dockjax.sim import config as env_config
@@ -67,10 +68,12 @@ def _no_carry(params, env_state):
 
 
 def _actor_act(params, carry, env_state, key):
-    from dockjax.agents.policy_io import actor_apply
-
     del key
-    return actor_apply(params[0], params[1], env_state.obs), carry
+    return policy.act(params[0], params[1], env_state.obs), carry
+
+
+def _gaussian_act(params, carry, env_state, key):
+    return policy.sample(*params, env_state.obs, key), carry
 
 
 def actor_spec(actor_params, normalizer) -> PolicySpec:
@@ -82,12 +85,10 @@ def actor_spec(actor_params, normalizer) -> PolicySpec:
 
 def gaussian_spec(actor_params, normalizer, log_std) -> PolicySpec:
     """A PPO policy as it acts in training: actions drawn from N(actor(obs_n), exp(log_std))
-    in the normalised action space (`ppo.make_policy`), not its mean."""
-    from dockjax.agents import ppo
-
+    in the normalised action space (`policy.sample`), not its mean."""
     log_std = jnp.asarray(log_std, jnp.float32)
-    return PolicySpec(fn=ppo.make_policy(deterministic=False), init_carry=_no_carry,
-                      params=(actor_params, log_std, normalizer))
+    return PolicySpec(fn=_gaussian_act, init_carry=_no_carry,
+                      params=(actor_params, normalizer, log_std))
 
 
 def outcomes(final_state) -> dict[str, jax.Array]:
@@ -234,9 +235,7 @@ def sweep_actors(
     if not actors:
         return []
     specs = [actor_spec(p, n) for p, n in actors]
-    signature = lambda spec: (jax.tree.structure(spec.params),
-                              [np.shape(x) for x in jax.tree.leaves(spec.params)])
-    if any(signature(s) != signature(specs[0]) for s in specs[1:]):
+    if any(_architecture(s.params) != _architecture(specs[0].params) for s in specs[1:]):
         raise ValueError("sweep_actors: the actors differ in their parameter trees or shapes; "
                          "evaluate each group of one architecture on its own")
     params = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]),
@@ -247,6 +246,32 @@ def sweep_actors(
     out = run(params, keys, cond)
     return [_summaries(jax.tree.map(lambda x, i=i: x[i], out), len(conditions), episodes)
             for i in range(len(actors))]
+
+
+def sweep_policies(
+    env: DockingEnv,
+    actors: dict[str, tuple[Any, Any]],
+    conditions: list[Condition],
+    episodes: int,
+    seed: int = 0,
+    num_steps: int | None = None,
+    log=None,
+) -> Iterator[dict[str, list[dict[str, Any]]]]:
+    """`sweep_actors` over named actors {name: (actor_params, normalizer)} of any shapes, one
+    call for each architecture: yields {name: its summaries} as each call ends, so that a
+    caller can save what is done before the next call runs."""
+    groups: dict[Any, list[str]] = {}
+    for name, tree in actors.items():
+        groups.setdefault(_architecture(tree), []).append(name)
+    for names in groups.values():
+        runs = sweep_actors(env, [actors[n] for n in names], conditions, episodes, seed,
+                            num_steps, log)
+        yield dict(zip(names, runs, strict=True))
+
+
+def _architecture(tree):
+    """What actors must share to run in one call: their pytree and every array's shape."""
+    return jax.tree.structure(tree), tuple(np.shape(x) for x in jax.tree.leaves(tree))
 
 
 @functools.lru_cache(maxsize=8)
@@ -304,15 +329,27 @@ def _parse(argv):
     return args
 
 
+def env_mismatch(path: str, meta: dict, env: DockingEnv) -> str | None:
+    """A one-line warning when the policy file at `path` records an env config (its hash, see
+    `policy.env_config_hash`) other than `env`'s; None when they agree or none is recorded."""
+    recorded = policy.recorded_env_hash(path, meta)
+    here = policy.env_config_hash(env.config)
+    if recorded is None or recorded == here:
+        return None
+    return (f"warning: {path} was trained in another env config (hash {recorded[:12]}, this "
+            f"env's {here[:12]}): its results here may not be those it was trained for")
+
+
 def _spec(args, env):
     """(PolicySpec, label) of the policy the arguments name; a policy file's label is its
     file name (the same algorithm can be in several files)."""
     if args.policy == "expert":
         return expert_spec(env), "expert"
-    from dockjax.agents.policy_io import load_policy
-
-    actor_params, normalizer, meta = load_policy(args.checkpoint, obs_dim=env.observation_size,
-                                                 act_dim=env.action_size)
+    actor_params, normalizer, meta = policy.load_policy(args.checkpoint, obs_dim=env.observation_size,
+                                                        act_dim=env.action_size)
+    warning = env_mismatch(args.checkpoint, meta, env)
+    if warning:
+        print(warning, file=sys.stderr, flush=True)
     label = os.path.basename(args.checkpoint)
     if not args.sample:
         return actor_spec(actor_params, normalizer), label

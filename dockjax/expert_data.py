@@ -105,7 +105,6 @@ def generate(
     seed: int = 0,
     expert_config=None,
     noise_scale: float | None = None,
-    compression: str | None = "parallel-gzip",
     progress=print,
     collect=None,
 ) -> dict:
@@ -124,7 +123,7 @@ def generate(
     # A partial dataset made under another key is started over, not continued.
     key = generation_key(episodes, chunk, seed, expert_config, noise_scale)
     with data.DatasetWriter(out_dir, env_config=env.config.to_dict(), overwrite=True,
-                            resume_key=key, compression=compression,
+                            resume_key=key,
                             action_low=np.asarray(env.action_low),
                             action_high=np.asarray(env.action_high)) as writer:
         first = writer.episodes_written
@@ -135,38 +134,47 @@ def generate(
         else:
             progress(f"  expert data: no partial dataset in {out_dir} yet, starting fresh")
         starts = list(range(first, episodes, chunk))
-        if not starts:
-            return _finish(writer, episodes, t0, roll_s, write_s)
-        roll = _chunk_roller(env, seeds, chunk, expert_config, noise_scale, collect, progress,
-                             chunks=-(-episodes // chunk))
-        # The rollout is driven from its own thread: MJX's solver loops make the launching thread
-        # wait for the device (XLA reads each while-loop's predicate back), so a call on this
-        # thread would not overlap with the writing. XLA releases the GIL while it runs.
-        pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="expert-rollout")
-        try:
-            pending = pool.submit(roll, starts[0])
-            for i, start in enumerate(starts):
-                t1 = time.perf_counter()
-                on_device = pending.result()
-                roll_s += time.perf_counter() - t1
-                if i + 1 < len(starts):  # the device rolls the next chunk while the host writes
-                    pending = pool.submit(roll, starts[i + 1])
-                keep = min(chunk, episodes - start)
-                t1 = time.perf_counter()
-                # Only this chunk comes to the host; the next one waits on the device.
-                traj = jax.tree.map(lambda x, k=keep: np.asarray(x)[:, :k], on_device)
-                del on_device
-                writer.append(traj, seeds[start : start + keep])
-                write_s += time.perf_counter() - t1
-                del traj
-                done = start + keep
-                rate = (done - first) / (time.perf_counter() - t0)
-                progress(f"  expert data {bar(done, episodes)} {done}/{episodes} episodes, "
-                         f"{rate:.1f} episodes/s, ETA {eta((episodes - done) / rate)}, "
-                         f"success so far {writer.successes / done:.1%}")
-        finally:
-            pool.shutdown(wait=True, cancel_futures=True)
+        if starts:
+            roll = _chunk_roller(env, seeds, chunk, expert_config, noise_scale, collect, progress,
+                                 chunks=-(-episodes // chunk))
+            roll_s, write_s = _write_chunks(writer, roll, seeds, starts, chunk, t0, progress)
         return _finish(writer, episodes, t0, roll_s, write_s)
+
+
+def _write_chunks(writer, roll, seeds, starts, chunk, t0, progress) -> tuple[float, float]:
+    """Roll out the chunks from `starts` (`roll(start)`) and append each to `writer`, the next
+    chunk rolling on the device while the host writes this one; (seconds waited for the
+    device, seconds writing)."""
+    episodes, first = len(seeds), starts[0]
+    roll_s = write_s = 0.0
+    # The rollout is driven from its own thread: MJX's solver loops make the launching thread
+    # wait for the device (XLA reads each while-loop's predicate back), so a call on this
+    # thread would not overlap with the writing. XLA releases the GIL while it runs.
+    pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="expert-rollout")
+    try:
+        pending = pool.submit(roll, starts[0])
+        for i, start in enumerate(starts):
+            t1 = time.perf_counter()
+            on_device = pending.result()
+            roll_s += time.perf_counter() - t1
+            if i + 1 < len(starts):
+                pending = pool.submit(roll, starts[i + 1])
+            keep = min(chunk, episodes - start)
+            t1 = time.perf_counter()
+            # Only this chunk comes to the host; the next one waits on the device.
+            traj = jax.tree.map(lambda x, k=keep: np.asarray(x)[:, :k], on_device)
+            del on_device
+            writer.append(traj, seeds[start : start + keep])
+            write_s += time.perf_counter() - t1
+            del traj
+            done = start + keep
+            rate = (done - first) / (time.perf_counter() - t0)
+            progress(f"  expert data {bar(done, episodes)} {done}/{episodes} episodes, "
+                     f"{rate:.1f} episodes/s, ETA {eta((episodes - done) / rate)}, "
+                     f"success so far {writer.successes / done:.1%}")
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+    return roll_s, write_s
 
 
 def _chunk_roller(env, seeds, chunk, expert_config, noise_scale, collect, progress, chunks):
@@ -224,7 +232,6 @@ def _main(argv) -> int:
     ap.add_argument("--chunk", type=int, default=1000, help="episodes rolled out per jitted call")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--noise", action="store_true", help="sensor noise on")
-    ap.add_argument("--compression", default="parallel-gzip", choices=data.COMPRESSION_NAMES)
     ap.add_argument("--debug", action="store_true", help="show the traceback of an input error too")
     a = ap.parse_args(argv)
     if a.episodes < 1 or a.chunk < 1:
@@ -234,8 +241,7 @@ def _main(argv) -> int:
     env = DockingEnv()
     try:
         r = generate(env, a.out, a.episodes, min(a.chunk, a.episodes), a.seed,
-                     noise_scale=1.0 if a.noise else 0.0,
-                     compression=data.compression_from_name(a.compression))
+                     noise_scale=1.0 if a.noise else 0.0)
     except data.DatasetError as e:
         raise InputError(f"{e}\n  the partial dataset in {a.out} cannot be continued: delete it and "
                          "run again") from e

@@ -25,8 +25,11 @@ from dataclasses import dataclass, field
 
 import chex
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 
+from dockjax import policy as policy_file
+from dockjax.normalization import Normalizer
 from dockjax.sim import config as env_config
 from dockjax.sim.env import ACTION_SIZE, OBS_SIZE
 
@@ -67,33 +70,16 @@ def action_box(config) -> tuple[np.ndarray, np.ndarray]:
 
 def reference_actions(actor_params, normalizer, low, high, obs):
     """The JAX actor as the env sees it, (..., 42) -> (..., 8): what every artifact matches."""
-    from dockjax.agents.policy_io import actor_apply
-
     obs = jnp.asarray(obs, jnp.float32)
     chex.assert_axis_dimension(obs, -1, OBS_SIZE)
-    return jnp.clip(actor_apply(actor_params, normalizer, obs), jnp.asarray(low), jnp.asarray(high))
-
-
-def config_hash(config_dict: dict) -> str:
-    """sha256 of the env config as canonical JSON (sorted keys, tuples as lists)."""
-    text = json.dumps(config_dict, sort_keys=True, separators=(",", ":"), default=list)
-    return hashlib.sha256(text.encode()).hexdigest()
-
-
-def _sidecar(path: str) -> dict:
-    """The JSON the pipeline and the shipped policies keep beside a policy file, if any."""
-    side = os.path.splitext(path)[0] + ".json"
-    try:
-        with open(side) as f:
-            return json.load(f)
-    except (OSError, ValueError):
-        return {}
+    return jnp.clip(policy_file.act(actor_params, normalizer, obs), jnp.asarray(low),
+                    jnp.asarray(high))
 
 
 def provenance(path: str, meta: dict, normalizer) -> tuple[dict[str, str], dict]:
     """(provenance strings, env config dict) of a policy file: its own meta first, the JSON
     beside it second; the env is the one it was trained in where recorded, else the default."""
-    side = _sidecar(path)
+    side = policy_file.sidecar(path)
     pick = lambda *keys: next((str(d[k]) for k in keys for d in (meta, side) if d.get(k)), None)
     env = side.get("env") if isinstance(side.get("env"), dict) else None
     env_source = "the policy's JSON" if env else "dockjax's default (the policy records none)"
@@ -110,7 +96,7 @@ def provenance(path: str, meta: dict, normalizer) -> tuple[dict[str, str], dict]
         "format": FORMAT,
         "algo": pick("algo") or "unknown",
         "training_commit": pick("commit") or "unknown",
-        "env_config_sha256": config_hash(env),
+        "env_config_sha256": policy_file.env_config_hash(env),
         "env_config_source": env_source,
         "env_config": json.dumps(env, sort_keys=True),
         "normalizer_source": source,
@@ -124,12 +110,10 @@ def provenance(path: str, meta: dict, normalizer) -> tuple[dict[str, str], dict]
 def load_checkpoint(path: str):
     """(actor_params, normalizer, meta) of a dockjax policy file fit for the docking env, or
     an ExportError naming what is wrong with it."""
-    from dockjax.agents import policy_io
-
     if not os.path.isfile(path):
         raise ExportError(f"--checkpoint={path}: no such file; give a policy .npz (e.g. policies/*.npz)")
     try:
-        params, normalizer, meta = policy_io.load_policy(path)
+        params, normalizer, meta = policy_file.load_policy(path)
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
         # The loader's message names the broken part (and, where it can, the remedy).
         raise ExportError(f"--checkpoint={path}: not a dockjax policy file: {e}") from None
@@ -147,8 +131,7 @@ def deployed_policy(path: str) -> tuple[DeployedPolicy, tuple]:
     low, high = action_box(_as_config(env))
     f32 = lambda x: np.asarray(x, np.float32)
     eps = np.float32(normalizer.eps)  # added in float32, as the JAX actor adds it
-    n_hidden = len(params) - 1
-    names = [f"hidden_{i}" for i in range(n_hidden)] + ["out"]
+    names = policy_file.layer_names(params)
     layers = tuple((f32(params[n]["kernel"]), f32(params[n]["bias"])) for n in names)
     for name, (k, b) in zip(names, layers, strict=True):
         if not (np.isfinite(k).all() and np.isfinite(b).all()):
@@ -162,23 +145,9 @@ def deployed_policy(path: str) -> tuple[DeployedPolicy, tuple]:
 
 
 def _as_config(env: dict):
-    import ml_collections
-
     c = env_config.default_config()
     c.update({k: v for k, v in env.items() if k in c})
     return ml_collections.ConfigDict(c)
-
-
-def numpy_actions(policy: DeployedPolicy, obs: np.ndarray) -> np.ndarray:
-    """The artifact's map in numpy float32, (N, 42) -> (N, 8): the same operations in the
-    same order as the ONNX graph."""
-    x = (np.asarray(obs, np.float32) - policy.obs_mean) / policy.obs_scale
-    for i, (k, b) in enumerate(policy.layers):
-        x = x @ k + b
-        if i < len(policy.layers) - 1:
-            x = np.maximum(x, np.float32(0.0))
-    return np.minimum(np.maximum(x * policy.act_scale + policy.act_mean, policy.act_low),
-                      policy.act_high)
 
 
 def _onnx():
@@ -253,8 +222,6 @@ def read_onnx_policy(path: str):
     weights a JAX evaluation of the same policy needs, read from its initializers."""
     onnx = _onnx()
     from onnx import numpy_helper
-
-    from dockjax.normalization import Normalizer
 
     try:
         model = onnx.load(path)

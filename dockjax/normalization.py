@@ -37,9 +37,6 @@ class Normalizer:
     def normalize_obs(self, obs):
         return (obs - self.obs_mean) / (self.obs_std + self.eps)
 
-    def denormalize_obs(self, obs_n):
-        return obs_n * (self.obs_std + self.eps) + self.obs_mean
-
     def normalize_action(self, action):
         return (action - self.act_mean) / (self.act_std + self.eps)
 

@@ -21,11 +21,14 @@ import sys
 import time
 from typing import Any
 
+import jax
+import jax.numpy as jnp
+import ml_collections
 import numpy as np
 
-from dockjax import evaluate
+from dockjax import evaluate, export
 from dockjax.export import ExportError, read_onnx_policy
-from dockjax.sim import host
+from dockjax.sim import DockingEnv, host
 
 
 def onnx_runner(path: str):
@@ -50,12 +53,6 @@ def host_run(path: str, config, episodes: int, seed: int, noise: float, steps: i
 
 def mjx_run(path: str, config, episodes: int, seed: int, noise: float, steps: int | None):
     """Outcomes of the same weights in MJX: `evaluate.sweep`'s episodes, kept per episode."""
-    import jax
-    import jax.numpy as jnp
-    import ml_collections
-
-    from dockjax.sim import DockingEnv
-
     params, norm, _, _ = read_onnx_policy(path)
     env = DockingEnv(ml_collections.ConfigDict(config.to_dict()))
     spec = evaluate.actor_spec(params, norm)  # the env clips the action as the file does
@@ -113,8 +110,6 @@ def report_check(workdir: str, name: str, policy_path: str, config, mjx_noisy: d
     and the ONNX file flown in the C engine from the noisy starts that the evaluate stage gave
     MJX (`sweep_actors`' second condition of two), its success against MJX's interval. Without
     onnx or onnxruntime only the C export is made. Returns what deploy/sim2sim.json holds."""
-    from dockjax import export
-
     folder = os.path.join(workdir, "deploy")
     out = os.path.join(folder, "sim2sim.json")
     if os.path.exists(out):

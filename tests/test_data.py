@@ -70,14 +70,12 @@ def traj():
     return make_traj(np.random.default_rng(0))
 
 
-@pytest.fixture(scope="module", params=data.COMPRESSIONS, ids=str)
-def written(traj, tmp_path_factory, request):
-    """The test dataset in each storage layout: contiguous raw arrays, or chunked and compressed
-    (the infos only, or every array)."""
+@pytest.fixture(scope="module")
+def written(traj, tmp_path_factory):
+    """The test dataset where minari.load_dataset(DATASET_ID) looks under MINARI_DATASETS_PATH."""
     root = tmp_path_factory.mktemp("minari")
-    path = data.minari_dataset_path(DATASET_ID, root)
-    data.write_minari(path, traj, SEEDS, dataset_id=DATASET_ID, env_config={"noise": True, "dt": 0.01},
-                      compression=request.param)
+    path = root / DATASET_ID
+    data.write_minari(path, traj, SEEDS, dataset_id=DATASET_ID, env_config={"noise": True, "dt": 0.01})
     return root, path
 
 
@@ -155,10 +153,6 @@ def test_load_transitions_flat(traj, written):
     tr_c, norm_c, _ = data.load_transitions(path, observation="clean", verify=False)
     np.testing.assert_array_equal(tr_c.observations, take(traj.clean_obs))
     assert norm.eps == norm_c.eps == normalization.DEFAULT_EPS
-    # On the device.
-    ds = data.to_device(data.load_offline_dataset(path))
-    assert isinstance(ds.transitions.observations, jax.Array)
-    np.testing.assert_array_equal(np.asarray(ds.next_clean_observations), take(traj.next_clean_obs))
 
 
 def test_normalization_stats_match_numpy(traj, written):
@@ -178,9 +172,8 @@ def test_normalization_stats_match_numpy(traj, written):
     np.testing.assert_array_equal(info["action_min"], traj.action[v].min(0))
     np.testing.assert_array_equal(info["action_max"], traj.action[v].max(0))
     ref = normalization.from_data(traj.obs[v], traj.action[v])
-    got = data.compute_normalizer(traj.obs, traj.action, traj.valid)
-    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_allclose(np.asarray(norm.obs_mean), np.asarray(ref.obs_mean), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(norm.act_std), np.asarray(ref.act_std), rtol=1e-6)
 
 
 def test_read_normalizer_matches_the_loaded_one(written):
@@ -213,7 +206,7 @@ def test_writer_streams_several_batches(tmp_path):
     rng = np.random.default_rng(1)
     first, second = make_traj(rng), make_traj(rng, [(3, 1, 0), (7, 0, 1)], num_t=7)
     path = tmp_path / "two"
-    with data.DatasetWriter(path, compression=None) as w:
+    with data.DatasetWriter(path) as w:
         w.append(first, SEEDS)
         w.append(second, np.array([5, 6]))
     tr, norm, info = data.load_transitions(path)
@@ -251,7 +244,7 @@ def test_writer_resumes_a_killed_dataset_exactly(tmp_path):
     batches = [make_traj(rng), make_traj(rng, [(3, 1, 0), (7, 0, 1)], num_t=7), make_traj(rng)]
     seeds = [SEEDS, np.array([5, 6]), SEEDS + 10]
     whole = tmp_path / "whole"
-    with data.DatasetWriter(whole, compression=None, resume_key="k") as w:
+    with data.DatasetWriter(whole, resume_key="k") as w:
         for b, sd in zip(batches, seeds, strict=True):
             w.append(b, sd)
 
@@ -268,7 +261,7 @@ def test_writer_resumes_a_killed_dataset_exactly(tmp_path):
     data.DatasetWriter._save_state = save_then_maybe_die
     try:
         with pytest.raises(_Kill):
-            with data.DatasetWriter(cut, compression=None, resume_key="k") as w:
+            with data.DatasetWriter(cut, resume_key="k") as w:
                 for b, sd in zip(batches, seeds, strict=True):
                     w.append(b, sd)
     finally:
@@ -277,7 +270,7 @@ def test_writer_resumes_a_killed_dataset_exactly(tmp_path):
     with pytest.raises((data.DatasetError, FileNotFoundError, OSError)):
         data.read_metadata(cut)
 
-    w = data.DatasetWriter(cut, compression=None, resume_key="k")
+    w = data.DatasetWriter(cut, resume_key="k")
     done = w.episodes_written
     assert done == len(SEEDS) + 2
     np.testing.assert_array_equal(w.seeds, np.concatenate(seeds[:2]))
@@ -291,16 +284,16 @@ def test_writer_starts_over_under_another_key(tmp_path):
     rng = np.random.default_rng(4)
     first, second = make_traj(rng), make_traj(rng)
     path = tmp_path / "d"
-    w = data.DatasetWriter(path, compression=None, resume_key={"seed": 0})
+    w = data.DatasetWriter(path, resume_key={"seed": 0})
     w.append(first, SEEDS)
     w._file.close()  # a kill: no close(), the partial state stays
     for other in ({"seed": 1}, None):
-        w2 = data.DatasetWriter(path, compression=None, resume_key=other, overwrite=True)
+        w2 = data.DatasetWriter(path, resume_key=other, overwrite=True)
         assert w2.episodes_written == 0
         w2._file.close()
     with pytest.raises(ValueError, match="overwrite"):  # no key and no overwrite: refused
-        data.DatasetWriter(path, compression=None)
-    w3 = data.DatasetWriter(path, compression=None, resume_key={"seed": 0})
+        data.DatasetWriter(path)
+    w3 = data.DatasetWriter(path, resume_key={"seed": 0})
     assert w3.episodes_written == 0  # the partial file of {"seed": 0} was replaced above
     w3.append(second, SEEDS)
     w3.close()
@@ -442,17 +435,10 @@ def test_device_loader_rejects_a_bad_block(written):
         data.load_transitions_to_device(written[1], block_steps=0)
 
 
-def test_storage_layout_follows_the_compression(written, request):
-    """Raw arrays are contiguous; compressed ones chunked, with the codec asked for and (where
-    HDF5 runs the filters) a checksum."""
-    asked = request.node.callspec.params["written"]
-    want_obs = {"lzf": "lzf", "gzip": "gzip", "parallel-gzip": "gzip"}.get(asked)
-    want_info = "lzf" if asked == "infos-lzf" else want_obs
+def test_every_array_is_one_deflated_chunk(written):
+    """Ordinary shuffle + deflate datasets (any HDF5 reader undoes them), each one chunk."""
     with h5py.File(written[1] / "data" / "main_data.hdf5", "r") as f:
         ep = f["episode_0"]
-        for d, want in ((ep["observations/noisy"], want_obs), (ep["actions"], want_obs),
-                        (ep["infos/contact_wrench"], want_info), (ep["infos/success"], want_info)):
-            assert d.compression == want, (d.name, d.compression, want)
-            assert (d.chunks is None) == (want is None)
-            assert d.fletcher32 == (want is not None and asked != "parallel-gzip")
-            assert d.shuffle == (want is not None)
+        for d in (ep["observations/noisy"], ep["actions"], ep["infos/contact_wrench"], ep["infos/success"]):
+            assert d.compression == "gzip" and d.shuffle and not d.fletcher32, d.name
+            assert d.chunks == d.shape, d.name

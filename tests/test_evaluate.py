@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dockjax import evaluate, rollout
+from dockjax import evaluate, normalization, policy, rollout
+from dockjax.agents.networks import Actor
 from dockjax.sim import FAILURE_NAMES, DockingEnv
 
 STEPS = 150
@@ -124,32 +125,27 @@ def test_summary_json_keys():
     json.dumps(r)
 
 
-def _policy_file(env, tmp_path, meta):
-    from dockjax import normalization
-    from dockjax.agents import networks, policy_io
-
+def _policy_file(env, tmp_path, meta, env_config=None):
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(256, env.observation_size)).astype(np.float32)
     act = rng.normal(size=(256, env.action_size)).astype(np.float32) * 3.0 + 1.0
     nz = normalization.from_data(obs, act)
-    actor = networks.Actor(action_dim=env.action_size, hidden_sizes=(16, 16))
+    actor = Actor(action_dim=env.action_size, hidden_sizes=(16, 16))
     params = actor.init(jax.random.PRNGKey(0), jnp.zeros((1, env.observation_size)))["params"]
     path = str(tmp_path / "p.npz")
-    policy_io.save_policy(path, params, nz, meta)
+    policy.save_policy(path, params, nz, meta, env_config=env_config)
     return path, params, nz, obs
 
 
 def test_sampled_policy_draws_around_the_mean(env, tmp_path):
     """--sample acts as PPO does in training: N(mean, exp(log_std)) in the normalised space."""
-    from dockjax.agents import policy_io
-
     _, params, nz, obs = _policy_file(env, tmp_path, {})
     log_std = np.full(env.action_size, -0.5, np.float32)
     spec = evaluate.gaussian_spec(params, nz, log_std)
     state = type("S", (), {"obs": jnp.asarray(obs[0])})()
     keys = jax.random.split(jax.random.PRNGKey(1), 4000)
     acts = jax.vmap(lambda k: spec.fn(spec.params, jnp.zeros(()), state, k)[0])(keys)
-    mean = np.asarray(policy_io.actor_apply(params, nz, obs[0]))
+    mean = np.asarray(policy.act(params, nz, obs[0]))
     a_n = (np.asarray(acts) - np.asarray(nz.act_mean)) / np.asarray(nz.act_std)
     m_n = (mean - np.asarray(nz.act_mean)) / np.asarray(nz.act_std)
     np.testing.assert_allclose(a_n.mean(0), m_n, atol=0.05)
@@ -159,10 +155,11 @@ def test_sampled_policy_draws_around_the_mean(env, tmp_path):
 
 
 def test_cli_sample_needs_a_log_std(env, tmp_path, capsys):
-    path, *_ = _policy_file(env, tmp_path, {"algo": "td3bc"})
+    path, *_ = _policy_file(env, tmp_path, {"algo": "td3bc"}, env_config=env.config)
     assert evaluate.main([f"--checkpoint={path}", "--sample", "--episodes=2"]) == 2
     err = capsys.readouterr().err
     assert "log_std" in err and path in err and "leave --sample out" in err
+    assert "warning" not in err  # trained in this very env
     with pytest.raises(SystemExit):
         evaluate.main(["--sample"])  # the expert has no log_std either
 
@@ -170,9 +167,6 @@ def test_cli_sample_needs_a_log_std(env, tmp_path, capsys):
 def test_actors_in_one_call_are_their_own_sweeps(env):
     """Two actors evaluated side by side get what each gets alone: one tips B over with a
     steady body-rate command, the other hovers to the horizon."""
-    from dockjax import normalization
-    from dockjax.agents.networks import Actor
-
     nz = normalization.identity(env.observation_size, env.action_size)
     actor = Actor(action_dim=env.action_size, hidden_sizes=(16, 16))
     init = lambda k: actor.init(jax.random.PRNGKey(k), jnp.zeros((1, env.observation_size)))["params"]
@@ -194,3 +188,35 @@ def test_actors_in_one_call_are_their_own_sweeps(env):
         evaluate.sweep_actors(env, actors[:1] + [(small.init(
             jax.random.PRNGKey(0), jnp.zeros((1, env.observation_size)))["params"], nz)],
             conds, episodes=1)
+
+
+def test_a_policy_of_another_env_is_run_with_a_warning(env, tmp_path, capsys):
+    other = env.config.copy_and_resolve_references()
+    other.mass = 3.0
+    path, *_ = _policy_file(env, tmp_path, {"algo": "td3bc"}, env_config=other)
+    assert evaluate.main([f"--checkpoint={path}", "--sample", "--episodes=2"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    warning = [line for line in err if line.startswith("warning:")]
+    assert len(warning) == 1 and path in warning[0] and "another env config" in warning[0]
+    reward_only = env.config.copy_and_resolve_references()
+    reward_only.alpha_force = 0.25  # the reward does not decide what the policy meets
+    _, _, meta = policy.load_policy(_policy_file(env, tmp_path, {}, env_config=reward_only)[0])
+    assert evaluate.env_mismatch(path, meta, env) is None
+
+
+def test_policies_are_grouped_by_architecture(env, monkeypatch):
+    """One sweep_actors call per architecture, each actor's summaries under its name."""
+    nz = normalization.identity(env.observation_size, env.action_size)
+    init = lambda hidden: Actor(action_dim=env.action_size, hidden_sizes=hidden).init(
+        jax.random.PRNGKey(0), jnp.zeros((1, env.observation_size)))["params"]
+    actors = {"a": (init((16, 16)), nz), "small": (init((8,)), nz), "b": (init((16, 16)), nz)}
+    calls = []
+
+    def fake(env_, group, conditions, episodes, seed, num_steps, log):
+        calls.append([np.shape(p["hidden_0"]["kernel"]) for p, _ in group])
+        return [[{"n": len(calls), "i": i}] for i in range(len(group))]
+
+    monkeypatch.setattr(evaluate, "sweep_actors", fake)
+    done = list(evaluate.sweep_policies(env, actors, [evaluate.condition()], episodes=4))
+    assert calls == [[(42, 16), (42, 16)], [(42, 8)]]
+    assert done == [{"a": [{"n": 1, "i": 0}], "b": [{"n": 1, "i": 1}]}, {"small": [{"n": 2, "i": 0}]}]

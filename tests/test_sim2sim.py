@@ -11,8 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dockjax import export, normalization, sim2sim
-from dockjax.agents import networks, policy_io
+from dockjax import export, normalization, policy, sim2sim
+from dockjax.agents import networks
 from dockjax.sim import host
 
 pytest.importorskip("onnxruntime")
@@ -34,7 +34,7 @@ def spinner_onnx(tmp_path_factory):
     params["out"]["kernel"] = params["out"]["kernel"].at[0, 5].set(1.6)
     folder = tmp_path_factory.mktemp("spinner")
     ckpt, out = str(folder / "spinner.npz"), str(folder / "spinner.onnx")
-    policy_io.save_policy(ckpt, params, normalization.identity(42, 8), {"algo": "bc"})
+    policy.save_policy(ckpt, params, normalization.identity(42, 8), {"algo": "bc"})
     export.export(ckpt, "onnx", out)
     return out
 

@@ -1,0 +1,22 @@
+"""The offline dataset: its layout on disk (`layout`), the writer the expert stage streams
+episodes into (`writer`), the readers that load it flat onto the host or the device
+(`reader`), and the transition table the offline learners train on (`transitions`)."""
+
+from dockjax.data.layout import DATA_DIR, METADATA_FILE, PARTIAL_FILE, STATS_FILE, DatasetError
+from dockjax.data.reader import (
+    load_transitions,
+    load_transitions_to_device,
+    read_metadata,
+    read_normalizer,
+    read_stats,
+)
+from dockjax.data.transitions import Transitions
+from dockjax.data.writer import DEFAULT_DATASET_ID, DatasetWriter, write_minari
+from dockjax.sim.env import ACTION_SIZE as ACT_DIM
+from dockjax.sim.env import OBS_SIZE as OBS_DIM
+
+__all__ = [
+    "ACT_DIM", "DATA_DIR", "DEFAULT_DATASET_ID", "METADATA_FILE", "OBS_DIM", "PARTIAL_FILE",
+    "STATS_FILE", "DatasetError", "DatasetWriter", "Transitions", "load_transitions",
+    "load_transitions_to_device", "read_metadata", "read_normalizer", "read_stats", "write_minari",
+]
