@@ -6,7 +6,8 @@ the same jitted, vmapped call.
                                [--checkpoint=FILE [--sample]] [--env=FIELD=VALUE,...] [--json]
 
 A mistake in the input (a bad value, a missing or corrupt policy file) stops it with a line
-that names it, exit code 2; --debug shows the traceback too.
+that names it, exit code 2; --debug shows the traceback too. A policy file trained in another
+env config (`policy.env_config_hash`: the physics, not the reward) runs with a warning line.
 """
 
 from __future__ import annotations

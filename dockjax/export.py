@@ -20,7 +20,6 @@ import hashlib
 import json
 import os
 import sys
-import zipfile
 from dataclasses import dataclass, field
 
 import chex
@@ -114,7 +113,7 @@ def load_checkpoint(path: str):
         raise ExportError(f"--checkpoint={path}: no such file; give a policy .npz (e.g. policies/*.npz)")
     try:
         params, normalizer, meta = policy_file.load_policy(path)
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+    except policy_file.PolicyFileError as e:
         # The loader's message names the broken part (and, where it can, the remedy).
         raise ExportError(f"--checkpoint={path}: not a dockjax policy file: {e}") from None
     if (normalizer.obs_dim, normalizer.act_dim) != (OBS_SIZE, ACTION_SIZE):

@@ -1,7 +1,9 @@
 """The policy: its actor acts as the learners' Actor does, its file round-trips and refuses
 what is not one, and its env-config hash counts the physics and leaves the reward out."""
 
+import ast
 import io
+import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -150,3 +152,15 @@ def test_policy_file_refuses_pickled_objects(actor, tmp_path):
     _rewrite(path, bad, meta=np.array([{"evil": 1}], dtype=object))
     with pytest.raises(ValueError):
         policy.load_policy(bad)
+
+
+def test_the_policy_and_data_layers_import_no_learner():
+    """policy, data, evaluate, export and the expert data stand below the learners."""
+    root = pathlib.Path(__file__).parents[1] / "dockjax"
+    files = [root / "policy.py", root / "evaluate.py", root / "export.py", root / "expert_data.py",
+             *sorted((root / "data").glob("*.py"))]
+    for f in files:
+        for node in ast.walk(ast.parse(f.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            assert not any(n.startswith("dockjax.agents") for n in names), (f.name, names)
