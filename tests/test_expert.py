@@ -1,4 +1,5 @@
-"""The rule-based expert: docks from a centred start; backs off from the rim and retries."""
+"""The rule-based expert: docks from a centred start; backs off from the rim and retries; its
+episodes streamed to the dataset chunk by chunk."""
 
 import functools
 
@@ -7,8 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dockjax import expert, rollout
+from dockjax import data, expert, expert_data, rollout
 from dockjax.sim import DockingEnv
+from tests.test_data import make_traj
 
 STEPS = 1500
 
@@ -75,3 +77,22 @@ def test_expert_emits_actions_in_range(expert_run):
     lo, hi = np.asarray(env.action_low), np.asarray(env.action_high)
     assert np.all(a >= lo - 1e-6) and np.all(a <= hi + 1e-6)
     assert np.isfinite(a).all()
+
+
+def test_expert_data_writes_chunks_in_order_and_drops_the_padding(tmp_path):
+    """The last chunk's padding episodes (rolled to keep one compiled shape) never reach the
+    file; each chunk's episodes are written under their own seeds, in order."""
+    seeds = expert_data.episode_seeds(3, 7)
+    rolled = []
+
+    def roll(start):
+        rolled.append(start)
+        return make_traj(np.random.default_rng(start), [(12, 0, 0), (5, 1, 0), (8, 0, 1)])
+
+    lines = []
+    with data.DatasetWriter(tmp_path / "d") as writer:
+        expert_data._write_chunks(writer, roll, seeds, [0, 3, 6], 3, 0.0, lines.append)
+    assert rolled == [0, 3, 6] and len(lines) == 3 and "7/7 episodes" in lines[-1]
+    _, _, info = data.load_transitions(tmp_path / "d")
+    np.testing.assert_array_equal(info["seeds"], seeds)
+    np.testing.assert_array_equal(info["episode_lengths"], [12, 5, 8] * 2 + [12])
