@@ -107,11 +107,6 @@ def validate(config: ml_collections.ConfigDict) -> None:
     bad = [a for a in algos if a not in OFFLINE_ALGOS]
     if bad or not algos:
         raise ValueError(f"config.offline.algos = {algos!r}: each must be one of {OFFLINE_ALGOS}")
-    from dockjax import data
-
-    if config.expert.compression not in data.COMPRESSION_NAMES:
-        raise ValueError(f"config.expert.compression = {config.expert.compression!r}: "
-                         f"one of {', '.join(data.COMPRESSION_NAMES)}")
     from dockjax.agents import networks, offline_train
 
     for a in algos:
@@ -202,7 +197,6 @@ def stage_expert(config, env, workdir, log) -> str:
     res = expert_data.generate(
         env, out, config.expert.episodes, chunk,
         seed=config.seed, expert_config=config.expert.policy, noise_scale=noise,
-        compression=data.compression_from_name(config.expert.compression),
         progress=log,
     )
     log(f"[expert] {res['successes']}/{res['episodes']} docked; {res['seconds']:.1f} s")
