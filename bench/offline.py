@@ -4,8 +4,8 @@ seed). The data are synthetic, of the dataset's shapes, made on the device: upda
 does not depend on their values.
 
     python bench/offline.py [--algos td3bc,iql] [--size 10000000] [--chunk 10000] [--seeds 1,4]
-                            [--paths block,per-update] [--unroll 1,4] [--batch 1024,4096]
-                            [--set flat_params=true]
+                            [--paths block,per-update] [--batch 1024,4096]
+                            [--set matmul_precision=tensorfloat32]
 
 `--batch` beside the paper's 4096 tells whether an update is bound by its arithmetic (the rate
 falls with the batch) or by the per-kernel cost (it does not). `--set` overrides config fields
@@ -24,6 +24,7 @@ import jax.numpy as jnp
 from dockjax.agents import iql, td3bc
 from dockjax.agents import offline_data as od
 from dockjax.agents import offline_train as ot
+from dockjax.training.config import freeze
 
 MODULES = {"td3bc": td3bc, "iql": iql}
 
@@ -72,18 +73,18 @@ def make_config(name: str, batch: int | None = None, overrides: dict | None = No
         if key not in cfg:
             raise SystemExit(f"--set {key}: {name}'s config has no such field ({', '.join(sorted(cfg))})")
         cfg[key] = value
-    return ot._freeze(cfg)
+    return freeze(cfg)
 
 
 def time_algo(name: str, tr: od.Transitions, chunk: int, reps: int, seeds: int, path: str,
-              unroll: int = 1, batch: int | None = None, overrides: dict | None = None) -> dict:
+              batch: int | None = None, overrides: dict | None = None) -> dict:
     mod = MODULES[name]
     update = _per_update(mod.update) if path == "per-update" else mod.update
     cfg = make_config(name, batch, overrides)
     keys = jax.random.split(jax.random.PRNGKey(1), seeds)
     low, high = jnp.min(tr.actions, 0), jnp.max(tr.actions, 0)
     init = lambda k: mod.init(cfg, k, tr.obs_dim, tr.act_dim, action_low=low, action_high=high)  # noqa: E731
-    chunk_fn = lambda s, t: ot.train_chunk(update, cfg, s, t, chunk, unroll=unroll)  # noqa: E731
+    chunk_fn = lambda s, t: ot.train_chunk(update, cfg, s, t, chunk)  # noqa: E731
     # Every seed samples its own minibatches from the same on-device table. The table is an
     # argument: closed over, jit would bake gigabytes into the program as constants. One seed
     # runs the pipeline's own program, not a vmap over one seed: on an H100 that vmap ran 2,867
@@ -101,7 +102,7 @@ def time_algo(name: str, tr: od.Transitions, chunk: int, reps: int, seeds: int, 
         state, m = run(state, tr)
     jax.block_until_ready(state)
     dt = (time.perf_counter() - t0) / reps
-    return {"algo": name, "path": path, "unroll": unroll, "seeds": seeds, "batch": cfg.batch_size,
+    return {"algo": name, "path": path, "seeds": seeds, "batch": cfg.batch_size,
             "set": ",".join(f"{k}={v}" for k, v in (overrides or {}).items()) or "-",
             "updates_per_s": chunk / dt,
             "seed_updates_per_s": seeds * chunk / dt, "full_run_s": 1_000_000 * dt / chunk,
@@ -118,9 +119,8 @@ def main() -> None:
     ap.add_argument("--paths", default="block",
                     help="block (TD3BC: policy_delay updates per scan step, no lax.cond) and/or "
                          "per-update (one update per scan step); IQL has one path")
-    ap.add_argument("--unroll", default="1", help="comma-separated lax.scan unroll factors")
     ap.add_argument("--batch", default="", help="comma-separated batch sizes (default: the config's)")
-    ap.add_argument("--set", default="", help="config overrides, e.g. flat_params=true")
+    ap.add_argument("--set", default="", help="config overrides, e.g. matmul_precision=float32")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     overrides = parse_overrides(args.set)
@@ -134,24 +134,23 @@ def main() -> None:
         raise SystemExit(f"--paths = {args.paths!r}: block and/or per-update")
     for name in args.algos.split(","):
         for path in paths if hasattr(MODULES[name].update, "block") else paths[:1]:
-            for u in (int(x) for x in args.unroll.split(",")):
-                for b in batches:
-                    for s in (int(x) for x in args.seeds.split(",")):
-                        rows.append(time_algo(name, tr, args.chunk, args.reps, s, path, u, b, overrides))
-                        print(rows[-1], flush=True)
-    base = {(r["algo"], r["path"], r["unroll"], r["batch"]): r["updates_per_s"]
+            for b in batches:
+                for s in (int(x) for x in args.seeds.split(",")):
+                    rows.append(time_algo(name, tr, args.chunk, args.reps, s, path, b, overrides))
+                    print(rows[-1], flush=True)
+    base = {(r["algo"], r["path"], r["batch"]): r["updates_per_s"]
             for r in rows if r["seeds"] == 1}
     print(f"\ncard: {card}; dataset {args.size:,} transitions; {args.chunk:,} updates per scan\n")
     print(f"JAX_DEFAULT_PRNG_IMPL={jax.config.jax_default_prng_impl}, "
           f"matmul precision={jax.config.jax_default_matmul_precision}\n")
-    print("| algo | path | set | unroll | seeds | batch | updates/s (each seed) | 1 M updates "
+    print("| algo | path | set | seeds | batch | updates/s (each seed) | 1 M updates "
           "| per seed vs 1 | compile |")
-    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        b = base.get((r["algo"], r["path"], r["unroll"], r["batch"]))
+        b = base.get((r["algo"], r["path"], r["batch"]))
         rel = f"{b / r['updates_per_s'] / r['seeds']:.2f}x" if b else "-"
         path = r["path"] if hasattr(MODULES[r["algo"]].update, "block") else "-"
-        print(f"| {r['algo']} | {path} | {r['set']} | {r['unroll']} | {r['seeds']} | {r['batch']} | "
+        print(f"| {r['algo']} | {path} | {r['set']} | {r['seeds']} | {r['batch']} | "
               f"{r['updates_per_s']:,.0f} | "
               f"{r['full_run_s']:.0f} s | {rel} | {r['compile_s']:.0f} s |")
     if args.json:

@@ -19,7 +19,7 @@ freeze, as in evaluation), which prices the reset. Their sum against the whole r
 fusing them costs or saves; the rollout's share says whether the simulator or the updates bound
 the 34 M budget.
 `--group K` times K copies of the run side by side in one vmapped program, as the pipeline trains
-the fine-tune and its warm-up ablation (`ppo.train_group`).
+the fine-tune and its warm-up ablation (`ppo.train` with two runs).
 """
 
 from __future__ import annotations
@@ -33,9 +33,10 @@ import jax.numpy as jnp
 import ml_collections
 
 from dockjax import normalization, rollout
-from dockjax.agents import offline_train as ot
 from dockjax.agents import ppo
+from dockjax.agents import ppo_update as pu
 from dockjax.sim import DockingEnv, parse_overrides
+from dockjax.training.config import freeze
 
 
 def _timed(fn, carry, reps: int) -> float:
@@ -50,7 +51,7 @@ def _timed(fn, carry, reps: int) -> float:
 
 def time_phases(cfg, env, norm, state, rounds: int, reps: int) -> dict:
     """Seconds per round of the rollout alone and of the learning alone (see the docstring)."""
-    cfg = ot._freeze(cfg)
+    cfg = freeze(cfg)
 
     @jax.jit
     def collect_scan(s):
@@ -77,7 +78,7 @@ def time_phases(cfg, env, norm, state, rounds: int, reps: int) -> dict:
         def body(s, _):
             batch, _ = ppo.make_batch(cfg, norm, s, traj)
             rng, k = jax.random.split(s.rng)
-            s, _ = ppo.update(cfg, s.replace(rng=rng), batch, k, jnp.asarray(True))
+            s, _ = pu.update(cfg, s.replace(rng=rng), batch, k, jnp.asarray(True))
             return s, None
         return jax.lax.scan(body, s, None, length=rounds)[0]
 
@@ -87,12 +88,38 @@ def time_phases(cfg, env, norm, state, rounds: int, reps: int) -> dict:
 
 
 def time_group(cfg, env, norm, state, k: int, rounds: int, reps: int) -> dict:
-    """Seconds per round of `k` copies of the run in lockstep (`ppo.train_group`'s chunk)."""
-    cfg = ot._freeze(cfg)
-    stacked = jax.tree.map(lambda x: jnp.stack([x] * k), state)
-    warmups = jnp.zeros((k,), jnp.int32)
-    chunk = lambda s: ppo._train_group_chunk(cfg, env, norm, s, warmups, rounds, jnp.int32(rounds))[0]
+    """Seconds per round of `k` copies of the run side by side (`ppo.train`'s chunk)."""
+    chunk = lambda s: ppo.train_chunk(cfg, env, norm, s, rounds)[0]  # noqa: E731
+    stacked = ppo.stack([state] * k)
     return {"group": k, "group_round_s": _timed(chunk, stacked, reps) / rounds}
+
+
+def _print_tables(args, rows: list[dict], card: str, overrides: dict, ppo_overrides: dict) -> None:
+    start = f"actor from {args.init}" if args.init else "a fresh actor"
+    epochs = "Table 3's KL early stop" if args.kl else "all 16 epochs every round"
+    env_note = (f", env {args.env}" if overrides else "") + (f", ppo {args.set}" if ppo_overrides else "")
+    print(f"\ncard: {card}; {args.rounds} rounds per scan, {epochs}, {start}{env_note}\n")
+    print("| envs x steps | env-steps/s (rollout + updates) | s per round | 34 M steps | first chunk |")
+    print("|---|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['num_envs']} x {r['rollout_steps']} | {r['env_steps_per_s']:,.0f} | "
+              f"{r['round_s']:.3f} | {r['budget_34m_s']:.0f} s | {r['first_chunk_s']:.0f} s |")
+    if args.phases:
+        print("\n| envs x steps | round | rollout | rollout, no auto-reset | updates | rollout share |")
+        print("|---|---:|---:|---:|---:|---:|")
+        for r in rows:
+            print(f"| {r['num_envs']} x {r['rollout_steps']} | {1e3 * r['round_s']:.1f} ms | "
+                  f"{1e3 * r['collect_s']:.1f} ms | {1e3 * r['frozen_rollout_s']:.1f} ms | "
+                  f"{1e3 * r['update_s']:.1f} ms | "
+                  f"{r['collect_s'] / (r['collect_s'] + r['update_s']):.0%} |")
+    if args.group > 1:
+        print(f"\n| envs x steps | {args.group} runs side by side: s per round | vs one run | "
+              f"{args.group} x 34 M steps |")
+        print("|---|---:|---:|---:|")
+        for r in rows:
+            print(f"| {r['num_envs']} x {r['rollout_steps']} | {r['group_round_s']:.3f} | "
+                  f"{r['group_round_s'] / r['round_s']:.2f}x | "
+                  f"{34e6 / r['steps_per_round'] * r['group_round_s']:.0f} s |")
 
 
 def main() -> None:
@@ -106,11 +133,11 @@ def main() -> None:
     ap.add_argument("--kl", action="store_true", help="keep Table 3's KL early stop")
     ap.add_argument("--phases", action="store_true", help="also time rollout and updates apart")
     ap.add_argument("--group", type=int, default=1,
-                    help="also time this many runs side by side (ppo.train_group's program)")
+                    help="also time this many runs side by side (ppo.train's program)")
     ap.add_argument("--env", default="",
                     help="env config overrides, e.g. solver_ls_iterations=3 (physics levers)")
     ap.add_argument("--set", default="",
-                    help="PPO config overrides, e.g. kl_stop_by=mask,matmul_precision=BF16_BF16_F32")
+                    help="PPO config overrides, e.g. matmul_precision=BF16_BF16_F32")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     overrides = parse_overrides(args.env)  # a bad name or value fails before any compile
@@ -138,15 +165,17 @@ def main() -> None:
             state, norm = ppo.init_from_policy(args.init, cfg, env, jax.random.PRNGKey(0))
         else:
             state = ppo.init(cfg, env, jax.random.PRNGKey(0))
+        runs = ppo.stack([state])  # one run: K = 1, as `ppo.train` runs it
         t0 = time.perf_counter()
-        state, _ = ppo.train_chunk(cfg, env, norm, state, args.rounds)
-        jax.block_until_ready(state.actor_params)
+        runs, _ = ppo.train_chunk(cfg, env, norm, runs, args.rounds)
+        jax.block_until_ready(runs.actor_params)
         compile_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         for _ in range(args.reps):
-            state, _ = ppo.train_chunk(cfg, env, norm, state, args.rounds)
-        jax.block_until_ready(state.actor_params)
+            runs, _ = ppo.train_chunk(cfg, env, norm, runs, args.rounds)
+        jax.block_until_ready(runs.actor_params)
         per_round = (time.perf_counter() - t0) / (args.reps * args.rounds)
+        state = jax.tree.map(lambda x: x[0], runs)
         phases = time_phases(cfg, env, norm, state, args.rounds, args.reps) if args.phases else {}
         if args.group > 1:
             phases.update(time_group(cfg, env, norm, state, args.group, args.rounds, args.reps))
@@ -159,31 +188,7 @@ def main() -> None:
                      "budget_34m_s": 34e6 / (cfg.steps_per_round / per_round),
                      "first_chunk_s": compile_s})
         print(rows[-1], flush=True)
-    start = f"actor from {args.init}" if args.init else "a fresh actor"
-    epochs = "Table 3's KL early stop" if args.kl else "all 16 epochs every round"
-    env_note = (f", env {args.env}" if overrides else "") + (f", ppo {args.set}" if ppo_overrides else "")
-    print(f"\ncard: {card}; {args.rounds} rounds per scan, {epochs}, {start}{env_note}\n")
-    print("| envs x steps | env-steps/s (rollout + updates) | s per round | 34 M steps | first chunk |")
-    print("|---|---:|---:|---:|---:|")
-    for r in rows:
-        print(f"| {r['num_envs']} x {r['rollout_steps']} | {r['env_steps_per_s']:,.0f} | "
-              f"{r['round_s']:.3f} | {r['budget_34m_s']:.0f} s | {r['first_chunk_s']:.0f} s |")
-    if args.phases:
-        print("\n| envs x steps | round | rollout | rollout, no auto-reset | updates | rollout share |")
-        print("|---|---:|---:|---:|---:|---:|")
-        for r in rows:
-            print(f"| {r['num_envs']} x {r['rollout_steps']} | {1e3 * r['round_s']:.1f} ms | "
-                  f"{1e3 * r['collect_s']:.1f} ms | {1e3 * r['frozen_rollout_s']:.1f} ms | "
-                  f"{1e3 * r['update_s']:.1f} ms | "
-                  f"{r['collect_s'] / (r['collect_s'] + r['update_s']):.0%} |")
-    if args.group > 1:
-        print(f"\n| envs x steps | {args.group} runs side by side: s per round | vs one run | "
-              f"{args.group} x 34 M steps |")
-        print("|---|---:|---:|---:|")
-        for r in rows:
-            print(f"| {r['num_envs']} x {r['rollout_steps']} | {r['group_round_s']:.3f} | "
-                  f"{r['group_round_s'] / r['round_s']:.2f}x | "
-                  f"{34e6 / r['steps_per_round'] * r['group_round_s']:.0f} s |")
+    _print_tables(args, rows, card, overrides, ppo_overrides)
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"card": card, "rows": rows}, f, indent=2)

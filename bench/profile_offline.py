@@ -31,7 +31,7 @@ def main():
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--process", default=r"/device:GPU",
                     help="regex of the trace's process whose events are summed (CPU: /host:CPU)")
-    ap.add_argument("--set", default="", help="config overrides, e.g. flat_params=true")
+    ap.add_argument("--set", default="", help="config overrides, e.g. matmul_precision=float32")
     ap.add_argument("--json")
     args = ap.parse_args()
     if args.updates < 2 or args.updates % 2:

@@ -21,9 +21,9 @@ import jax
 import trace_summary as ts  # beside this file
 
 from dockjax import normalization
-from dockjax.agents import offline_train as ot
 from dockjax.agents import ppo
 from dockjax.sim import DockingEnv
+from dockjax.training.config import freeze
 
 # Innermost wins: a kernel of the physics inside the env step counts as physics.
 SCOPES = ("rollout", "policy", "env_step", "auto_reset", "controller", "physics",
@@ -58,6 +58,7 @@ def main():
     else:
         norm = normalization.identity(env.observation_size, env.action_size)
         state = ppo.init(cfg, env, jax.random.PRNGKey(0))
+    state = ppo.stack([state])  # one run: K = 1, as `ppo.train` runs it
     run = lambda s: ppo.train_chunk(cfg, env, norm, s, args.rounds)[0]  # noqa: E731
     state = jax.block_until_ready(run(state))  # compile, and warm up
     t0 = time.perf_counter()
@@ -66,10 +67,9 @@ def main():
     with jax.profiler.trace(args.trace_dir, create_perfetto_trace=True):
         state = jax.block_until_ready(run(state))
 
-    frozen = ot._freeze(cfg)
-    n, cap = ppo._chunk_length(args.rounds, None)
-    hlo = ppo._train_chunk.lower(frozen, env, norm, state, cap, None, None,
-                                 jax.numpy.int32(n)).compile().as_text()
+    n = int(args.rounds)
+    hlo = ppo._train_chunk.lower(freeze(cfg), env, norm, state, jax.numpy.zeros((1,), jax.numpy.int32),
+                                 n, jax.numpy.int32(n), None, None, None, None).compile().as_text()
     found, _ = ts.kernels(*ts.trace_events(args.trace_dir), args.process)
     summary = ts.summarise(found, args.rounds, args.top)
     scopes = ts.by_scope(found, ts.op_names(hlo), SCOPES)

@@ -70,7 +70,8 @@ def ppo_rate(env: DockingEnv, mesh, per_device: int, rollout_steps: int, epochs:
     k = sharding.num_shards(mesh)
     cfg = ppo_config(per_device, k, rollout_steps, epochs, minibatches)
     norm = normalization.identity(env.observation_size, env.action_size)
-    state = ppo.place_state(ppo.init(cfg, env, jax.random.PRNGKey(0)), mesh)
+    # One run (K = 1, as `ppo.train` runs it), its envs split over the mesh.
+    state = ppo.place_state(ppo.stack([ppo.init(cfg, env, jax.random.PRNGKey(0))]), mesh)
     t0 = time.perf_counter()
     state = jax.block_until_ready(ppo.train_chunk(cfg, env, norm, state, rounds, mesh=mesh)[0])
     compile_s = time.perf_counter() - t0

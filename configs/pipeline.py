@@ -35,7 +35,6 @@ def get_config():
     c.offline.bc = bc.default_config()
     c.offline.updates = 1_000_000
     c.offline.chunk_updates = 10_000
-    c.offline.scan_unroll = 1  # [D] lax.scan unroll of a chunk: speed only, the same numbers
     # Chunks between evaluations during training (0: none). [D] 25: every 250 k updates, four
     # success rates per learner; at 10 the ten evaluations took 130 s of the H100's offline stage.
     c.offline.eval_every = 25
@@ -50,12 +49,6 @@ def get_config():
     c.finetune.noise = True  # [P §4.3] fine-tune with sensor noise on
     # [SPEC §8] the ablation: the same run again with this many critic-only rounds first (0: off)
     c.finetune.warmup_ablation_rounds = 20
-    # [D] Train the fine-tune and its ablation side by side in one vmapped program: at 1000 envs
-    # one run leaves most of a GPU idle. The same runs either way (ppo.train_group).
-    c.finetune.group_runs = True
-    # [D] Compile the fine-tune's chunk program in a thread during the offline stage, whose host
-    # idles while the device trains (about 30 s off the fine-tune's wall clock on a GPU).
-    c.finetune.compile_ahead = True
 
     # Online baselines of Table 4 [P §4.1], each with the fine-tune run's step budget.
     c.baselines = ml_collections.ConfigDict()
@@ -69,18 +62,12 @@ def get_config():
     c.baselines.ppo.init_log_std = -0.5
     c.baselines.ppo.rounds = c.finetune.ppo.get_ref("rounds")  # the same budget, one flag to set
     c.baselines.predock_fraction = 0.5  # [D] share of the rounds spent in stage 1 (pre-dock)
-    # [D] PPO from scratch and PPO with the curriculum side by side in one vmapped program, the
-    # curriculum's task a per-run flag: the same runs either way (ppo.train_group).
-    c.baselines.group_runs = True
     c.baselines.amp = amp.default_config()
     c.baselines.amp_max_transitions = 2_000_000  # [D] expert pairs kept for the discriminator
 
     c.eval = ml_collections.ConfigDict()
     c.eval.episodes = 1000  # [P: 200; SPEC §9: >= 1000]
     c.eval.noise_during_training = True
-    # [D] Evaluate the actors of one architecture side by side in one call (the same episodes
-    # each would get alone): one policy's 2000 episodes leave most of a GPU idle.
-    c.eval.group_policies = True
 
     c.report = ml_collections.ConfigDict()
     c.report.figures = True  # Figs. 6-9, the robustness heat-map

@@ -16,6 +16,7 @@ that output is already there, so a killed run resumes where it stopped:
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import functools
 import json
 import os
@@ -25,12 +26,30 @@ from typing import Any
 
 import jax
 import ml_collections
+import mujoco
 import numpy as np
+
+from dockjax import data, evaluate, expert, expert_data, progress, render, report, rollout, sim2sim
+from dockjax.agents import amp, offline_train, policy_io, ppo
+from dockjax.sim import DockingEnv, reward
+from dockjax.sim import config as env_config
+from dockjax.training.config import check_matmul_precision
 
 STAGES = ("expert", "offline", "finetune", "baselines", "evaluate", "report")
 OFFLINE_ALGOS = ("bc", "td3bc", "iql")
 
 BASELINES = ("ppo_scratch", "ppo_curriculum", "amp_curriculum")
+
+
+@dataclasses.dataclass(frozen=True)
+class Baseline:
+    curriculum: bool  # pre-dock flight first, then docking from that stage's policy
+    amp: bool  # AMP's style reward (the discriminator hook) on
+
+
+BASELINE_SPECS = {"ppo_scratch": Baseline(curriculum=False, amp=False),
+                  "ppo_curriculum": Baseline(curriculum=True, amp=False),
+                  "amp_curriculum": Baseline(curriculum=True, amp=True)}
 
 ALGO_TYPE = {"expert": "rule-based", "bc": "offline", "td3bc": "offline", "iql": "offline",
              "td3bc_ppo": "offline-to-online", "iql_ppo": "offline-to-online",
@@ -60,22 +79,16 @@ def _within(path: str, check, node, own: str = "config.") -> None:
 
 def validate(config: ml_collections.ConfigDict) -> None:
     """Check the pipeline's own fields before anything compiles (the env checks its own)."""
-    from dockjax import expert
-    from dockjax.sim import config as env_config
-
     parse_stages(config.stages)
     _within("config.env", env_config.validate, config.env)
     _within("config.expert.policy", expert.validate, config.expert.policy, own="expert.")
     for path, v in (("expert.episodes", config.expert.episodes), ("expert.chunk", config.expert.chunk),
                     ("offline.updates", config.offline.updates),
                     ("offline.chunk_updates", config.offline.chunk_updates),
-                    ("offline.scan_unroll", config.offline.scan_unroll),
                     ("eval.episodes", config.eval.episodes),
                  ("report.heatmap_episodes", config.report.heatmap_episodes)):
         if not (isinstance(v, int) and v >= 1):
             raise ValueError(f"config.{path} = {v!r}: must be an integer >= 1")
-    from dockjax.agents import ppo
-
     _within("config.finetune.ppo", ppo.validate, config.finetune.ppo)
     if config.finetune.init_from not in OFFLINE_ALGOS:
         raise ValueError(f"config.finetune.init_from = {config.finetune.init_from!r}: one of {OFFLINE_ALGOS}")
@@ -83,8 +96,6 @@ def validate(config: ml_collections.ConfigDict) -> None:
     if not (isinstance(w, int) and 0 <= w < config.finetune.ppo.rounds):
         raise ValueError(f"config.finetune.warmup_ablation_rounds = {w!r}: an integer in "
                          f"[0, finetune.ppo.rounds = {config.finetune.ppo.rounds})")
-    if not isinstance(config.finetune.get("compile_ahead", True), bool):
-        raise ValueError(f"config.finetune.compile_ahead = {config.finetune.compile_ahead!r}: True or False")
     if not (isinstance(config.finetune.chunk_rounds, int) and config.finetune.chunk_rounds >= 1):
         raise ValueError(f"config.finetune.chunk_rounds = {config.finetune.chunk_rounds!r}: an integer >= 1")
     b = config.baselines
@@ -98,7 +109,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
     if not 0.0 < b.predock_fraction < 1.0:
         raise ValueError(f"config.baselines.predock_fraction = {b.predock_fraction!r}: must be in (0, 1)")
     stage1 = predock_rounds(b)
-    if any("curriculum" in r for r in b.runs) and not 1 <= stage1 < b.ppo.rounds:
+    if any(BASELINE_SPECS[r].curriculum for r in b.runs) and not 1 <= stage1 < b.ppo.rounds:
         raise ValueError(f"config.baselines.predock_fraction = {b.predock_fraction!r} of "
                          f"{b.ppo.rounds} rounds leaves a curriculum stage empty; each needs >= 1 round")
     if not (isinstance(b.amp_max_transitions, int) and b.amp_max_transitions >= 1):
@@ -107,16 +118,11 @@ def validate(config: ml_collections.ConfigDict) -> None:
     bad = [a for a in algos if a not in OFFLINE_ALGOS]
     if bad or not algos:
         raise ValueError(f"config.offline.algos = {algos!r}: each must be one of {OFFLINE_ALGOS}")
-    from dockjax.agents import networks, offline_train
-
     for a in algos:
         b = config.offline[a].batch_size
         if not (isinstance(b, int) and b >= 1):
             raise ValueError(f"config.offline.{a}.batch_size = {b!r}: must be an integer >= 1")
-        offline_train.check_matmul_precision(config.offline[a], f"config.offline.{a}")
-        g = config.offline[a].get("bias_grad", "reduce")
-        if g not in networks.BIAS_GRADS:
-            raise ValueError(f"config.offline.{a}.bias_grad = {g!r}: one of {networks.BIAS_GRADS}")
+        check_matmul_precision(config.offline[a], f"config.offline.{a}")
 
 
 def _commit() -> str:
@@ -171,8 +177,6 @@ def _check_dataset_rewards(out: str, meta: dict, env_config) -> None:
 
 
 def stage_expert(config, env, workdir, log) -> str:
-    from dockjax import data, expert_data
-
     out = dataset_path(config, workdir)
     chunk = min(config.expert.chunk, config.expert.episodes)
     noise = 1.0 if config.expert.noise else 0.0
@@ -204,8 +208,6 @@ def stage_expert(config, env, workdir, log) -> str:
 
 
 def _actor_eval_fn(env, episodes: int, seed: int, noise: float):
-    from dockjax import evaluate
-
     spec = evaluate.actor_spec(None, None)
     run = evaluate.make_run(env, spec)
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
@@ -245,9 +247,6 @@ def _clean_critics(config, algos) -> bool:
 def _return_bounds(config, learner) -> tuple[float, float] | None:
     """The bounds of any discounted return of the env's rewards at the learner's gamma (its
     critics' target clip); None for a learner without critics."""
-    from dockjax.sim import config as env_config
-    from dockjax.sim import reward
-
     if "gamma" not in learner:
         return None
     params = reward.make_params(config.env)
@@ -260,9 +259,6 @@ def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
     """`compiling` (a dict, filled here): name -> future of each program compiled in the
     background; `later`: (name, fn) compile jobs of later stages, queued after the learners'
     own, so that they run while the device trains and the host would idle."""
-    from dockjax import data
-    from dockjax.agents import offline_train, policy_io
-
     t_stage = time.perf_counter()
     os.makedirs(os.path.join(workdir, "policies"), exist_ok=True)
     paths = {}
@@ -280,7 +276,7 @@ def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
             compiling[algo] = pool.submit(
                 _timed, offline_train.compile_chunk, algo, config.offline[algo], data.OBS_DIM,
                 data.ACT_DIM, n, min(int(config.offline.chunk_updates), int(config.offline.updates)),
-                int(config.offline.scan_unroll))
+)
     for name, job in later:
         compiling[name] = pool.submit(_timed, job)
     pool.shutdown(wait=False)
@@ -313,7 +309,6 @@ def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
             os.path.join(workdir, "offline", algo), config.offline.updates,
             config.offline.chunk_updates, eval_fn=eval_fn,
             eval_every=max(1, config.offline.eval_every), seed=config.seed, print_fn=log,
-            unroll=config.offline.scan_unroll,
             critic_normalizer=loaded[2].get("critic_normalizer"),
             bounds=_return_bounds(config, config.offline[algo]),
         )
@@ -341,101 +336,82 @@ def finetune_runs(config) -> dict[str, int]:
     return runs
 
 
-def _finetune_todo(config, workdir) -> list[str]:
-    return [n for n in finetune_runs(config)
-            if not os.path.exists(os.path.join(workdir, "policies", f"{n}.npz"))]
-
-
-def _finetune_groups(config, todo: list[str]) -> list[list[str]]:
-    """The runs in `todo` as the groups that train side by side in one vmapped program
-    (ppo.train_group), or one run a group, one after another."""
-    return [list(todo)] if config.finetune.group_runs and len(todo) > 1 else [[n] for n in todo]
-
-
-def _finetune_group_config(config, warmups: list[int]):
-    """The PPO config a group of fine-tune runs trains with: `train_group` takes the warm-ups
-    as its own argument; `train`, for one run, finds its warm-up in the config. The compile
-    job builds its program from this too, so both key the same one."""
-    cfg = config.finetune.ppo.copy_and_resolve_references()
-    if len(warmups) == 1:
-        cfg.critic_warmup_rounds = warmups[0]
-    return cfg
+def _finetune_todo(config, workdir) -> dict[str, int]:
+    return {n: w for n, w in finetune_runs(config).items()
+            if not os.path.exists(os.path.join(workdir, "policies", f"{n}.npz"))}
 
 
 def finetune_compile_job(config, env, workdir):
-    """A job that compiles the fine-tune's first chunk program from shapes alone (None when
-    nothing is left to fine-tune), for the pipeline to run during the offline stage."""
-    from dockjax.agents import ppo
-
-    groups = _finetune_groups(config, _finetune_todo(config, workdir))
-    if not groups:
+    """A job that compiles the fine-tune's chunk program from shapes alone (None when nothing
+    is left to fine-tune), for the pipeline to run during the offline stage."""
+    todo = _finetune_todo(config, workdir)
+    if not todo:
         return None
-    runs = finetune_runs(config)
-    warmups = [runs[n] for n in groups[0]]
     env = env.variant(noise=bool(config.finetune.noise))
-    return functools.partial(ppo.compile_chunk, _finetune_group_config(config, warmups), env,
-                             int(config.finetune.chunk_rounds), warmups if len(warmups) > 1 else None)
+    return functools.partial(ppo.compile_chunk, config.finetune.ppo, env,
+                             int(config.finetune.chunk_rounds), list(todo.values()))
+
+
+def _finetune_run_specs(config, workdir, todo: dict[str, int], init_policy: str) -> list[ppo.Run]:
+    src = config.finetune.init_from
+    folder = lambda name, w: os.path.join(workdir, "ppo" if name == f"{src}_ppo" else f"ppo_warmup{w}")  # noqa: E731
+    return [ppo.Run(folder(n, w), name=n, warmup_rounds=w, init_policy=init_policy,
+                    export=os.path.join(workdir, "policies", f"{n}.npz")) for n, w in todo.items()]
+
+
+def _wait_for_compile(compiled, log) -> None:
+    # Waited for, not raced: the same program compiled twice at once would cost both. A job
+    # still running here (the offline stage had little or nothing to train) is said so.
+    ready = compiled.done()
+    if not ready:
+        log("[finetune] compiling the chunk program (started in the offline stage) ...")
+    try:
+        seconds = compiled.result()
+        log(f"[finetune] chunk program compiled in {seconds:.1f} s during the offline stage" if ready
+            else f"[finetune] chunk program compiled in {seconds:.1f} s, started in the offline "
+                 "stage and finished here")
+    except Exception as e:  # the run compiles its own, and raises then if it must
+        log(f"[finetune] compiling ahead failed ({type(e).__name__}: {e}); the run compiles its own")
 
 
 def stage_finetune(config, env, workdir, policies: dict[str, str], log,
                    compiled=None) -> dict[str, str]:
-    """PPO from the exported offline actor and its normalization [P §3.2]. `compiled`: the
-    future of `finetune_compile_job`'s job, waited for before the first chunk runs."""
-    from dockjax.agents import ppo
-
+    """PPO from the exported offline actor and its normalization [P §3.2]: the fine-tune and
+    its ablation side by side in one program. `compiled`: the future of
+    `finetune_compile_job`'s job, waited for before the first chunk runs."""
     src = config.finetune.init_from
     if src not in policies or not os.path.exists(policies[src]):
         raise ValueError(f"config.finetune.init_from = {src!r}: no exported policy at "
                          f"{policies.get(src)}; run the offline stage with it first")
     # PPO's actor learns on noisy observations, its critic on clean ones [P §3.2].
     env = env.variant(noise=bool(config.finetune.noise))
-    runs = finetune_runs(config)
-    paths = {name: os.path.join(workdir, "policies", f"{name}.npz") for name in runs}
-    todo = {name: runs[name] for name in _finetune_todo(config, workdir)}
-    for name in (n for n in runs if n not in todo):
+    paths = {name: os.path.join(workdir, "policies", f"{name}.npz") for name in finetune_runs(config)}
+    todo = _finetune_todo(config, workdir)
+    for name in (n for n in paths if n not in todo):
         log(f"[finetune] policy found at {paths[name]}: skipped")
-    run_dir = lambda name, w: os.path.join(workdir, "ppo" if name == f"{src}_ppo" else f"ppo_warmup{w}")
-    groups = _finetune_groups(config, list(todo))
-    if compiled is not None and groups:
-        # Waited for, not raced: the same program compiled twice at once would cost both. A
-        # job still running here (the offline stage had little or nothing to train) is said so.
-        ready = compiled.done()
-        if not ready:
-            log("[finetune] compiling the chunk program (started in the offline stage) ...")
-        try:
-            seconds = compiled.result()
-            log(f"[finetune] chunk program compiled in {seconds:.1f} s during the offline stage" if ready
-                else f"[finetune] chunk program compiled in {seconds:.1f} s, started in the offline "
-                     "stage and finished here")
-        except Exception as e:  # the run compiles its own, and raises then if it must
-            log(f"[finetune] compiling ahead failed ({type(e).__name__}: {e}); the run compiles its own")
-    for names in groups:
-        warmups = [todo[n] for n in names]
-        cfg = _finetune_group_config(config, warmups)
-        for n, w in zip(names, warmups, strict=True):
-            log(f"[finetune] {n}: {cfg.rounds} rounds, {w} of them critic warm-up")
-        t0 = time.perf_counter()
-        if len(names) > 1:
-            log(f"[finetune] {' and '.join(names)} side by side in one program")
-            ppo.train_group(cfg, env, [run_dir(n, w) for n, w in zip(names, warmups, strict=True)],
-                            warmups, init_policy_file=policies[src], seed=config.seed,
-                            chunk_rounds=config.finetune.chunk_rounds,
-                            export_paths=[paths[n] for n in names], print_fn=log, names=names)
-        else:
-            ppo.train(cfg, env, run_dir(names[0], warmups[0]), init_policy_file=policies[src],
-                      seed=config.seed, chunk_rounds=config.finetune.chunk_rounds,
-                      export_path=paths[names[0]], print_fn=log)
-        seconds = time.perf_counter() - t0
-        for n, w in zip(names, warmups, strict=True):
-            run_cfg = config.finetune.ppo.copy_and_resolve_references()
-            run_cfg.critic_warmup_rounds = w
-            meta = {"algo": n, "config": run_cfg.to_dict(), "commit": _commit(),
-                    "seed": int(config.seed), "init_from": os.path.abspath(policies[src]),
-                    "train_seconds": seconds}
-            if len(names) > 1:
-                meta["trained_with"] = names  # one program: train_seconds is the group's
-            _write_json(paths[n][:-4] + ".json", meta)
-            log(f"[finetune] exported {paths[n]}")
+    if not todo:
+        return paths
+    if compiled is not None:
+        _wait_for_compile(compiled, log)
+    cfg = config.finetune.ppo
+    for n, w in todo.items():
+        log(f"[finetune] {n}: {cfg.rounds} rounds, {w} of them critic warm-up")
+    if len(todo) > 1:
+        log(f"[finetune] {' and '.join(todo)} side by side in one program")
+    t0 = time.perf_counter()
+    ppo.train(cfg, env, _finetune_run_specs(config, workdir, todo, policies[src]), seed=config.seed,
+              chunk_rounds=config.finetune.chunk_rounds, print_fn=log)
+    seconds = time.perf_counter() - t0
+    for n, w in todo.items():
+        run_cfg = cfg.copy_and_resolve_references()
+        run_cfg.critic_warmup_rounds = w
+        meta = {"algo": n, "config": run_cfg.to_dict(), "commit": _commit(),
+                "seed": int(config.seed), "init_from": os.path.abspath(policies[src]),
+                "train_seconds": seconds}
+        if len(todo) > 1:
+            meta["trained_with"] = list(todo)  # one program: train_seconds is the group's
+        _write_json(paths[n][:-4] + ".json", meta)
+        log(f"[finetune] exported {paths[n]}")
     return paths
 
 
@@ -447,9 +423,6 @@ def predock_rounds(baselines) -> int:
 def _amp_hook(config, env, dataset_dir) -> dict:
     """`train`'s hook arguments for AMP: the discriminator's hook, its fresh state and the
     expert's clean transitions (subsampled to `baselines.amp_max_transitions`)."""
-    from dockjax import data
-    from dockjax.agents import amp
-
     b = config.baselines
     _, _, info = data.load_transitions(dataset_dir, observation="clean", keep=("clean",))
     obs, nxt = info["clean_observations"], info["next_clean_observations"]
@@ -464,121 +437,84 @@ def _amp_hook(config, env, dataset_dir) -> dict:
                 hook_data=amp.make_expert(obs, nxt))
 
 
+def _baseline_run_specs(config, workdir, todo: list[str], outs: dict[str, str],
+                        half: int) -> list[ppo.Run]:
+    """The PPO runs of one half of the baselines' schedule (`stage_baselines`): half 1 is PPO
+    from scratch up to the pre-dock stage's end beside each curriculum's pre-dock stage, half
+    2 the rest of scratch beside each docking stage, from its pre-dock stage's policy. Every
+    run carries its task flag, so both halves share one program."""
+    b = config.baselines
+    total, stage1 = int(b.ppo.rounds), predock_rounds(b)
+    runs = []
+    for name in todo:
+        spec, folder = BASELINE_SPECS[name], os.path.join(workdir, "baselines", name)
+        first = os.path.join(folder, "stage1.npz")
+        if not spec.curriculum:
+            runs.append(ppo.Run(folder, name=name, rounds=total, until=stage1 if half == 1 else None,
+                                task="dock", hooked=spec.amp, export=outs[name]))
+        elif half == 1:
+            runs.append(ppo.Run(os.path.join(folder, "stage1"), name=f"{name} stage 1",
+                                rounds=stage1, task="predock", hooked=spec.amp, export=first))
+        else:
+            runs.append(ppo.Run(os.path.join(folder, "stage2"), name=f"{name} stage 2",
+                                rounds=total - stage1, task="dock", init_policy=first,
+                                hooked=spec.amp, export=outs[name]))
+    return runs
+
+
 def stage_baselines(config, env, workdir, dataset_dir, log) -> dict[str, str]:
     """The online baselines of Table 4, each with the fine-tune run's step budget: PPO from
     scratch; PPO with the two-stage curriculum (contact-free flight to the pre-dock pose,
-    then docking from that stage's policy); AMP with the same curriculum. With
-    `baselines.group_runs`, the ones not yet trained train side by side
-    (`_baselines_side_by_side`), else one after another."""
-    from dockjax import data
-    from dockjax.agents import ppo
-
+    then docking from that stage's policy); AMP with the same curriculum. The ones not yet
+    trained train side by side in one program, in two halves (`_baseline_run_specs`); AMP's
+    hook is on in its runs only. A curriculum whose pre-dock stage is done (its export
+    exists) sits half 1 out; so does the half when only scratch is left."""
     b = config.baselines
-    paths = {}
-    if not b.runs:
-        return paths
-    normalizer = data.read_normalizer(dataset_dir)  # the dataset's eq. (9) statistics
-    dock_env = env.variant(noise=bool(b.noise))
-    predock_env = env.variant(noise=bool(b.noise), task="predock")
-    stage1 = predock_rounds(b)
     outs = {name: os.path.join(workdir, "policies", f"{name}.npz") for name in b.runs}
     for name in b.runs:
-        paths[name] = outs[name]
         if os.path.exists(outs[name]):
             log(f"[{name}] policy found at {outs[name]}: skipped")
     todo = [n for n in b.runs if not os.path.exists(outs[n])]
-    hook = _amp_hook(config, env, dataset_dir) if any(n.startswith("amp") for n in todo) else {}
-    if b.group_runs and len(todo) > 1:
-        _baselines_side_by_side(config, dock_env, workdir, normalizer, stage1, todo, outs, hook, log)
-        return paths
-    for name in todo:
-        out = outs[name]
-        run_dir = os.path.join(workdir, "baselines", name)
-        t0 = time.perf_counter()
-        common = dict(seed=config.seed, chunk_rounds=config.finetune.chunk_rounds, print_fn=log,
-                      **(hook if name.startswith("amp") else {}))
-        if name == "ppo_scratch":
-            ppo.train(b.ppo, dock_env, run_dir, normalizer=normalizer, export_path=out, **common)
-        else:
-            first = os.path.join(run_dir, "stage1.npz")
-            cfg1 = b.ppo.copy_and_resolve_references()
-            cfg1.rounds = stage1
-            cfg2 = b.ppo.copy_and_resolve_references()
-            cfg2.rounds = b.ppo.rounds - stage1
-            if not os.path.exists(first):
-                log(f"[{name}] stage 1: pre-dock flight, {stage1} rounds")
-                ppo.train(cfg1, predock_env, os.path.join(run_dir, "stage1"), normalizer=normalizer,
-                          export_path=first, **common)
-            log(f"[{name}] stage 2: docking, {cfg2.rounds} rounds")
-            ppo.train(cfg2, dock_env, os.path.join(run_dir, "stage2"), init_policy_file=first,
-                      export_path=out, **common)
-        _baseline_meta(config, name, out, time.perf_counter() - t0, log)
-    return paths
-
-
-def _baseline_meta(config, name, out, seconds, log, trained_with=None) -> None:
-    meta = {"algo": name, "config": config.baselines.to_dict(), "commit": _commit(),
-            "seed": int(config.seed), "train_seconds": seconds}
-    if trained_with:
-        meta["trained_with"] = trained_with  # one program: train_seconds is the group's
-    _write_json(out[:-4] + ".json", meta)
-    log(f"[{name}] exported {out}")
-
-
-def _baselines_side_by_side(config, dock_env, workdir, normalizer, stage1, todo, outs, hook, log):
-    """The baselines in `todo` in one vmapped program (ppo.train_group), in two halves: first
-    PPO from scratch's first `stage1` rounds beside the curricula's pre-dock stages (the task
-    a per-run flag), then the rest of scratch beside the docking stages, which start from
-    their pre-dock stage's policy. AMP's hook is on in its runs only. Each run gets what it
-    would get alone, up to float summation order, and its folders hold what the one-by-one
-    path writes, so either path resumes the other's runs."""
-    from dockjax.agents import ppo
-
-    b = config.baselines
-    total = int(b.ppo.rounds)
-    run_dir = lambda n: os.path.join(workdir, "baselines", n)
-    first = {n: os.path.join(run_dir(n), "stage1.npz") for n in todo if n != "ppo_scratch"}
-    common = dict(seed=config.seed, chunk_rounds=config.finetune.chunk_rounds, print_fn=log, **hook,
-                  warmup_rounds=[int(b.ppo.critic_warmup_rounds)] * len(todo))
+    if not todo:
+        return outs
+    common = dict(seed=config.seed, chunk_rounds=config.finetune.chunk_rounds, print_fn=log,
+                  normalizer=data.read_normalizer(dataset_dir))  # the dataset's eq. (9) statistics
+    if any(BASELINE_SPECS[n].amp for n in todo):
+        common.update(_amp_hook(config, env, dataset_dir))
+    env = env.variant(noise=bool(b.noise))
     t0 = time.perf_counter()
-    # Half 1: scratch (if it is in `todo`) up to stage 1's end, beside every pre-dock stage.
-    # A curriculum whose stage 1 is done (its export exists) is left out; so is the half when
-    # none is left (scratch then does all its rounds in half 2).
-    half1 = [n for n in todo if n == "ppo_scratch" or not os.path.exists(first[n])]
-    if any(n != "ppo_scratch" for n in half1):
-        log(f"[baselines] side by side, half 1: {', '.join(half1)} (the curricula's pre-dock stages, "
-            f"{stage1} rounds)")
-        common1 = {**common, "warmup_rounds": common["warmup_rounds"][:len(half1)]}
-        ppo.train_group(b.ppo, dock_env,
-                        [run_dir(n) if n == "ppo_scratch" else os.path.join(run_dir(n), "stage1")
-                         for n in half1],
-                        normalizer=normalizer,
-                        export_paths=[outs[n] if n == "ppo_scratch" else first[n] for n in half1],
-                        names=[n if n == "ppo_scratch" else f"{n} stage 1" for n in half1],
-                        tasks=["dock" if n == "ppo_scratch" else "predock" for n in half1],
-                        rounds=[total if n == "ppo_scratch" else stage1 for n in half1],
-                        until=[stage1] * len(half1),
-                        hooked=[n.startswith("amp") for n in half1], **common1)
+    curricula = {n for n in todo if BASELINE_SPECS[n].curriculum}
+    half1 = [n for n in todo if n not in curricula
+             or not os.path.exists(os.path.join(workdir, "baselines", n, "stage1.npz"))]
+    if curricula & set(half1):
+        log(f"[baselines] side by side, half 1: {', '.join(half1)} (the curricula's pre-dock "
+            f"stages, {predock_rounds(b)} rounds)")
+        ppo.train(b.ppo, env, _baseline_run_specs(config, workdir, half1, outs, 1), **common)
     log(f"[baselines] side by side, half 2: {', '.join(todo)} (the curricula's docking stages, "
-        f"{total - stage1} rounds)")
-    # The same tasks argument as above, so that this half reuses the first half's program.
-    ppo.train_group(b.ppo, dock_env,
-                    [run_dir(n) if n == "ppo_scratch" else os.path.join(run_dir(n), "stage2") for n in todo],
-                    normalizer=normalizer,
-                    init_policy_files=[None if n == "ppo_scratch" else first[n] for n in todo],
-                    export_paths=[outs[n] for n in todo],
-                    names=[n if n == "ppo_scratch" else f"{n} stage 2" for n in todo],
-                    tasks=["dock"] * len(todo),
-                    rounds=[total if n == "ppo_scratch" else total - stage1 for n in todo],
-                    hooked=[n.startswith("amp") for n in todo], **common)
+        f"{int(b.ppo.rounds) - predock_rounds(b)} rounds)")
+    ppo.train(b.ppo, env, _baseline_run_specs(config, workdir, todo, outs, 2), **common)
     for name in todo:
-        _baseline_meta(config, name, outs[name], time.perf_counter() - t0, log, trained_with=todo)
+        meta = {"algo": name, "config": b.to_dict(), "commit": _commit(),
+                "seed": int(config.seed), "train_seconds": time.perf_counter() - t0}
+        if len(todo) > 1:
+            meta["trained_with"] = todo  # one program: train_seconds is the group's
+        _write_json(outs[name][:-4] + ".json", meta)
+        log(f"[{name}] exported {outs[name]}")
+    return outs
+
+
+def _by_architecture(loaded: dict) -> list[list[str]]:
+    """Actors of one architecture share one call (evaluate.sweep_actors), each on the episodes
+    it would get alone: one policy's 2000 episodes leave most of a GPU idle."""
+    by_shape = {}
+    for n, (params, norm) in loaded.items():
+        key = (jax.tree.structure((params, norm)),
+               tuple(np.shape(x) for x in jax.tree.leaves((params, norm))))
+        by_shape.setdefault(key, []).append(n)
+    return list(by_shape.values())
 
 
 def stage_evaluate(config, env, workdir, policies: dict[str, str], log) -> dict:
-    from dockjax import evaluate
-    from dockjax.agents import policy_io
-
     out = os.path.join(workdir, "eval.json")
     results = {}
     if os.path.exists(out):
@@ -594,17 +530,7 @@ def stage_evaluate(config, env, workdir, policies: dict[str, str], log) -> dict:
             todo[name] = None if name == "expert" else policies[name]
     loaded = {n: policy_io.load_policy(p, obs_dim=env.observation_size, act_dim=env.action_size)[:2]
               for n, p in todo.items() if p is not None}
-    # Actors of one architecture share one call (evaluate.sweep_actors); the expert goes alone.
-    groups = [["expert"]] if "expert" in todo else []
-    if config.eval.group_policies:
-        by_shape = {}
-        for n, (params, norm) in loaded.items():
-            key = (jax.tree.structure((params, norm)),
-                   tuple(np.shape(x) for x in jax.tree.leaves((params, norm))))
-            by_shape.setdefault(key, []).append(n)
-        groups += list(by_shape.values())
-    else:
-        groups += [[n] for n in loaded]
+    groups = ([["expert"]] if "expert" in todo else []) + _by_architecture(loaded)
     for names in groups:
         t0 = time.perf_counter()
         if names == ["expert"]:
@@ -641,9 +567,6 @@ DISPLAY = {"expert": "Expert", "bc": "BC", "td3bc": "TD3BC", "iql": "IQL", "td3b
 def _figures(config, env, workdir, policies: dict[str, str], log) -> list[str]:
     """Figs. 7-9 and a video from one noisy expert docking; Fig. 6 from the PPO log; the
     robustness heat-map from one sweep of the best policy over start-box scale x noise."""
-    from dockjax import evaluate, expert, progress, render, report, rollout
-    from dockjax.agents import policy_io
-
     fig_dir = os.path.join(workdir, "figures")
     os.makedirs(fig_dir, exist_ok=True)
     written = []
@@ -729,8 +652,6 @@ def baseline_curves(workdir: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 
 def _qpos_from_obs(env, clean_obs: np.ndarray) -> np.ndarray:
     """qpos (T, 14) of both free joints, rebuilt from clean observations for rendering."""
-    import mujoco
-
     c = env.config
     a_t = np.asarray(c.a_target)
     b_t = a_t - np.array([0.0, c.docked_offset, 0.0])
@@ -745,8 +666,6 @@ def _qpos_from_obs(env, clean_obs: np.ndarray) -> np.ndarray:
 
 
 def stage_report(config, env, workdir, results: dict, policies: dict[str, str], log) -> str:
-    from dockjax import report
-
     rows = [report.table4_row(ALGO_TYPE.get(name, "?"), DISPLAY.get(name, name), res[key], noise)
             for name, res in results.items()
             for key, noise in (("noise_off", False), ("noise_on", True))]
@@ -761,8 +680,6 @@ def stage_report(config, env, workdir, results: dict, policies: dict[str, str], 
             log(f"[report] wrote {path}")
     ft = next(iter(finetune_runs(config)))  # the fine-tuned policy: the one a user takes out
     if config.report.get("deploy", True) and ft in results and os.path.exists(policies.get(ft, "")):
-        from dockjax import sim2sim
-
         # stage_evaluate's seed: the C engine replays the starts of MJX's noisy figure.
         sim2sim.report_check(workdir, ft, policies[ft], env.config, results[ft]["noise_on"],
                              config.seed + 1000, log)
@@ -774,8 +691,6 @@ def _docking_env(env_json: str):
     # Jitted programs take the env as a static argument, hashed by identity: a run started
     # again in the same process (a notebook, a test killing and resuming one) gets the same
     # env object back for the same env config, so it reuses what the first run compiled.
-    from dockjax.sim import DockingEnv
-
     return DockingEnv(ml_collections.ConfigDict(json.loads(env_json)))
 
 
@@ -801,8 +716,7 @@ def run(config: ml_collections.ConfigDict, workdir: str, log=print) -> dict:
         if stage == "expert":
             dataset_dir = stage_expert(config, env, workdir, log)
         elif stage == "offline":
-            ahead = "finetune" in stages and config.finetune.get("compile_ahead", True)
-            job = finetune_compile_job(config, env, workdir) if ahead else None
+            job = finetune_compile_job(config, env, workdir) if "finetune" in stages else None
             policies = {**policies, **stage_offline(config, env, workdir, dataset_dir, log, compiling,
                                                     later=[("finetune", job)] if job else [])}
         elif stage == "finetune":

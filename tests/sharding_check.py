@@ -28,6 +28,7 @@ import numpy as np  # noqa: E402
 
 from dockjax import evaluate, sharding  # noqa: E402
 from dockjax.sim import DockingEnv  # noqa: E402
+from dockjax.training.config import freeze  # noqa: E402
 
 COLLECTIVES = r"\b(all-gather|all-reduce|all-to-all|collective-permute|reduce-scatter)\b"
 
@@ -141,20 +142,22 @@ def ppo_check(devices, out: str) -> dict:
     # cache that the runs below then load from.
     t0 = time.perf_counter()
     mesh = meshes[2]
-    state = ppo.place_state(ppo.init(c, env, jax.random.PRNGKey(0)), mesh)
+    state = ppo.init(c, env, jax.random.PRNGKey(0))
     _save(os.path.join(out, "ppo_init.npz"), state)
+    stacked = ppo.place_state(ppo.stack([state]), mesh)
     text = ppo._sharded_train_chunk(mesh).lower(
-        ppo.ot._freeze(c), env, sharding.replicate(nz, mesh), state, 1, None, None, jnp.int32(1)
-    ).compile().as_text()
+        freeze(c), env, sharding.replicate(nz, mesh), stacked, jnp.zeros((1,), jnp.int32), 1,
+        jnp.int32(1), None, None, None, None).compile().as_text()
     res["ppo_collectives"] = sorted(set(re.findall(COLLECTIVES, text)))
     times["ppo_lower_mesh2"] = time.perf_counter() - t0
 
     # Uninterrupted: what `train(seed=0)` does, chunk by chunk.
     for k, mesh in meshes.items():
         t0 = time.perf_counter()
-        state = ppo.init(c, env, jax.random.PRNGKey(0))
+        state = ppo.stack([ppo.init(c, env, jax.random.PRNGKey(0))])
         for _ in range(c.rounds):
             state, _ = ppo.train_chunk(c, env, nz, state, 1, mesh=mesh)
+        state = jax.tree.map(lambda x: x[0], state)
         times[f"ppo_mesh{k}"] = time.perf_counter() - t0
         _save(os.path.join(out, f"ppo_mesh{k}.npz"), state)
         res[f"ppo_mesh{k}_per_env"] = _placement((state.env_state, state.ep_return))
@@ -173,12 +176,13 @@ def ppo_check(devices, out: str) -> dict:
         t0 = time.perf_counter()
         workdir = os.path.join(out, f"ppo_{tag}")
         try:
-            ppo.train(c, env, workdir, chunk_rounds=1, mesh=meshes[first], print_fn=dies_second)
+            ppo.train(c, env, [ppo.Run(workdir)], chunk_rounds=1, mesh=meshes[first],
+                      print_fn=dies_second)
         except _Killed:
             pass
         lines.clear()
-        state, _ = ppo.train(c, env, workdir, chunk_rounds=1, mesh=meshes[then],
-                             print_fn=lines.append)
+        (state,), _ = ppo.train(c, env, [ppo.Run(workdir)], chunk_rounds=1, mesh=meshes[then],
+                                print_fn=lines.append)
         times[f"ppo_{tag}"] = time.perf_counter() - t0
         res[f"ppo_{tag}_first_line"] = lines[0]
         res[f"ppo_{tag}_per_env"] = _placement(state.ep_return)
@@ -206,7 +210,7 @@ def offline_check(devices, out: str) -> dict:
                                            nz, low, high), mesh)
     _save(os.path.join(out, "td3bc_init.npz"), state)
     text = offline_train._sharded_train_chunk(mesh).lower(
-        td3bc.update, offline_train._freeze(c), state, tr, 10).compile().as_text()
+        td3bc.update, freeze(c), state, tr, 10).compile().as_text()
     res["td3bc_collectives"] = sorted(set(re.findall(COLLECTIVES, text)))
     times["td3bc_lower_mesh2"] = time.perf_counter() - t0
 

@@ -153,9 +153,9 @@ def _fake_metrics_and_export(workdir, rounds, steps_per_round, export_path, firs
             f.write(b"policy")
 
 
-def _baselines_case(tmp_path, monkeypatch, group_runs):
-    """The baselines stage's config and dataset, with ppo.train (and ppo.train_group)
-    replaced by recorders that write what the pipeline reads back."""
+def _baselines_case(tmp_path, monkeypatch):
+    """The baselines stage's config and dataset, with ppo.train replaced by a recorder that
+    writes what the pipeline reads back."""
     import numpy as np
 
     from dockjax import data
@@ -164,110 +164,61 @@ def _baselines_case(tmp_path, monkeypatch, group_runs):
 
     ds = tmp_path / "dataset"
     data.write_minari(ds, make_traj(np.random.default_rng(0)), SEEDS)
-    calls, group_calls = [], []
+    calls = []
 
-    def fake_train(config, env, workdir, init_policy_file=None, normalizer=None, export_path=None,
-                   reward_hook=None, hook_aux=None, hook_data=None, **_):
-        calls.append({"rounds": config.rounds, "lr": config.actor_lr, "task": env.config.task,
-                      "noise": env.config.noise, "init": init_policy_file, "hook": reward_hook,
+    def fake_train(config, env, runs, normalizer=None, reward_hook=None, hook_data=None, **_):
+        rounds = [r.rounds for r in runs]
+        until = [r.rounds if r.until is None else r.until for r in runs]
+        calls.append({"dirs": [os.path.relpath(r.workdir, tmp_path) for r in runs],
+                      "tasks": [r.task for r in runs], "rounds": rounds, "until": until,
+                      "init": [r.init_policy for r in runs], "hooked": [r.hooked for r in runs],
+                      "hook": reward_hook,
                       "pairs": None if hook_data is None else hook_data.obs.shape[0],
-                      "mean": None if normalizer is None else np.asarray(normalizer.obs_mean)})
-        _fake_metrics_and_export(workdir, config.rounds, config.steps_per_round, export_path)
-        return None, normalizer
-
-    def fake_train_group(config, env, workdirs, warmup_rounds, normalizer=None, export_paths=None,
-                         tasks=None, init_policy_files=None, rounds=None, until=None, hooked=None,
-                         reward_hook=None, hook_data=None, **_):
-        until = until or rounds
-        group_calls.append({"dirs": [os.path.relpath(d, tmp_path) for d in workdirs], "tasks": tasks,
-                            "rounds": rounds, "until": until, "init": init_policy_files,
-                            "hooked": hooked, "hook": reward_hook,
-                            "pairs": None if hook_data is None else hook_data.obs.shape[0],
-                            "noise": env.config.noise, "env_task": env.config.task,
-                            "mean": np.asarray(normalizer.obs_mean), "lr": config.actor_lr})
-        for i, d in enumerate(workdirs):
-            done = len(open(os.path.join(d, "metrics.jsonl")).readlines()) \
-                if os.path.exists(os.path.join(d, "metrics.jsonl")) else 0
-            _fake_metrics_and_export(d, until[i], config.steps_per_round,
-                                     export_paths[i] if until[i] == rounds[i] else None, done + 1)
+                      "noise": env.config.noise, "env_task": env.config.task,
+                      "mean": np.asarray(normalizer.obs_mean), "lr": config.actor_lr})
+        for i, r in enumerate(runs):
+            path = os.path.join(r.workdir, "metrics.jsonl")
+            done = len(open(path).readlines()) if os.path.exists(path) else 0
+            _fake_metrics_and_export(r.workdir, until[i], config.steps_per_round,
+                                     r.export if until[i] == rounds[i] else None, done + 1)
+        return [None] * len(runs), normalizer
 
     monkeypatch.setattr(ppo, "train", fake_train)
-    monkeypatch.setattr(ppo, "train_group", fake_train_group)
     c = _tiny()
     c.baselines.runs = pipeline.BASELINES
     c.baselines.ppo.rounds = c.finetune.ppo.rounds = 10
     c.baselines.predock_fraction = 0.3
     c.baselines.amp_max_transitions = 20
-    c.baselines.group_runs = group_runs
     os.makedirs(tmp_path / "policies")
     pipeline.validate(c)
-    return c, ds, calls, group_calls
-
-
-def test_baselines_wiring(tmp_path, monkeypatch):
-    """What the baselines stage hands to PPO, one run after another, with PPO itself
-    replaced by a recorder."""
-    import numpy as np
-
-    from dockjax import data
-    from dockjax.agents import amp
-    from dockjax.sim import DockingEnv
-
-    c, ds, calls, group_calls = _baselines_case(tmp_path, monkeypatch, group_runs=False)
-    paths = pipeline.stage_baselines(c, DockingEnv(c.env), str(tmp_path), str(ds), lambda _: None)
-    assert sorted(paths) == sorted(pipeline.BASELINES) and all(os.path.exists(p) for p in paths.values())
-    assert group_calls == []
-    stats = data.read_stats(ds)
-    assert [(k["rounds"], k["task"], k["hook"] is not None) for k in calls] == [
-        (10, "dock", False),  # scratch: the whole budget on docking
-        (3, "predock", False), (7, "dock", False),  # curriculum: 30 % pre-dock, then docking
-        (3, "predock", True), (7, "dock", True)]  # AMP: the same curriculum, style reward on
-    assert all(k["noise"] and k["lr"] == c.baselines.ppo.actor_lr for k in calls)
-    assert calls[0]["init"] is None and calls[1]["init"] is None
-    assert calls[2]["init"].endswith("ppo_curriculum/stage1.npz")  # stage 2 starts from stage 1
-    assert isinstance(calls[3]["hook"], amp.RewardHook) and calls[3]["pairs"] == 20
-    for k in calls:  # the dataset's statistics, or (stage 2) those stage 1 exported with its policy
-        if k["init"] is None:
-            np.testing.assert_allclose(k["mean"], stats["obs_mean"], rtol=1e-6)
-        else:
-            assert k["mean"] is None
-    curves = pipeline.baseline_curves(str(tmp_path))
-    steps, returns = curves["PPO CL"]
-    spr = c.baselines.ppo.steps_per_round
-    np.testing.assert_array_equal(steps, spr * np.arange(1, 11))  # stage 2 continues stage 1's axis
-    np.testing.assert_array_equal(returns, [1, 2, 3, 1, 2, 3, 4, 5, 6, 7])
-    # A second call finds every policy and trains nothing.
-    calls.clear()
-    pipeline.stage_baselines(c, DockingEnv(c.env), str(tmp_path), str(ds), lambda _: None)
-    assert calls == []
+    return c, ds, calls
 
 
 def test_baselines_side_by_side_wiring(tmp_path, monkeypatch):
-    """The default: the three baselines in one program, in two halves (scratch's first 30 %
-    beside the two pre-dock stages, then the rest beside the two docking stages, each from its
-    pre-dock stage's policy), with AMP's hook on in its own runs only."""
+    """The three baselines in one program, in two halves (scratch's first 30 % beside the two
+    pre-dock stages, then the rest beside the two docking stages, each from its pre-dock
+    stage's policy), with AMP's hook on in its own runs only."""
     import numpy as np
 
     from dockjax import data
     from dockjax.agents import amp
     from dockjax.sim import DockingEnv
 
-    c, ds, calls, group_calls = _baselines_case(tmp_path, monkeypatch, group_runs=True)
+    c, ds, calls = _baselines_case(tmp_path, monkeypatch)
     paths = pipeline.stage_baselines(c, DockingEnv(c.env), str(tmp_path), str(ds), lambda _: None)
-    assert all(os.path.exists(p) for p in paths.values())
-    assert calls == []  # nothing one by one
+    assert sorted(paths) == sorted(pipeline.BASELINES) and all(os.path.exists(p) for p in paths.values())
     scratch, cl, am = "baselines/ppo_scratch", "baselines/ppo_curriculum", "baselines/amp_curriculum"
-    assert [(g["dirs"], g["tasks"], g["rounds"], g["until"], g["hooked"]) for g in group_calls] == [
+    assert [(g["dirs"], g["tasks"], g["rounds"], g["until"], g["hooked"]) for g in calls] == [
         ([scratch, cl + "/stage1", am + "/stage1"], ["dock", "predock", "predock"], [10, 3, 3], [3, 3, 3],
          [False, False, True]),
         ([scratch, cl + "/stage2", am + "/stage2"], ["dock"] * 3, [10, 7, 7], [10, 7, 7],
          [False, False, True])]
-    assert group_calls[0]["init"] is None
-    init2 = group_calls[1]["init"]
+    assert calls[0]["init"] == [None] * 3
+    init2 = calls[1]["init"]
     assert init2[0] is None and init2[1].endswith(cl + "/stage1.npz")
     assert init2[2].endswith(am + "/stage1.npz")
     stats = data.read_stats(ds)
-    for g in group_calls:
+    for g in calls:
         assert g["noise"] and g["env_task"] == "dock" and g["lr"] == c.baselines.ppo.actor_lr
         assert isinstance(g["hook"], amp.RewardHook) and g["pairs"] == 20
         np.testing.assert_allclose(g["mean"], stats["obs_mean"], rtol=1e-6)
@@ -277,41 +228,44 @@ def test_baselines_side_by_side_wiring(tmp_path, monkeypatch):
     curves = pipeline.baseline_curves(str(tmp_path))
     for label in ("PPO", "PPO CL", "AMP CL"):  # scratch over both halves; the curricula's two stages
         np.testing.assert_array_equal(curves[label][0], spr * np.arange(1, 11))
+    np.testing.assert_array_equal(curves["PPO CL"][1], [1, 2, 3, 1, 2, 3, 4, 5, 6, 7])
     # A second call finds every policy and trains nothing.
     calls.clear()
-    group_calls.clear()
     pipeline.stage_baselines(c, DockingEnv(c.env), str(tmp_path), str(ds), lambda _: None)
-    assert calls == [] and group_calls == []
+    assert calls == []
 
 
-@pytest.mark.parametrize("group_runs", [False, True])
-def test_finetune_warmup_ablation(tmp_path, monkeypatch, group_runs):
-    """With the ablation on, the fine-tune runs twice from the same policy, differing only in
-    the critic warm-up (one after another, or side by side in one program), and both rows
-    reach the table."""
+def test_baselines_without_amp_leave_the_hook_out(tmp_path, monkeypatch):
+    """Scratch alone: one half, no pre-dock stage beside it, no hook."""
+    from dockjax.sim import DockingEnv
+
+    c, ds, calls = _baselines_case(tmp_path, monkeypatch)
+    c.baselines.runs = ("ppo_scratch",)
+    pipeline.stage_baselines(c, DockingEnv(c.env), str(tmp_path), str(ds), lambda _: None)
+    assert [(g["dirs"], g["rounds"], g["until"], g["hook"]) for g in calls] == [
+        (["baselines/ppo_scratch"], [10], [10], None)]
+
+
+def test_finetune_warmup_ablation(tmp_path, monkeypatch):
+    """With the ablation on, the fine-tune runs twice from the same policy, side by side in
+    one program, differing only in the critic warm-up, and both rows reach the table."""
     from dockjax.agents import ppo
     from dockjax.sim import DockingEnv
 
     calls = []
 
-    def fake_train(config, env, workdir, init_policy_file=None, export_path=None, **_):
-        calls.append((config.critic_warmup_rounds, config.rounds, init_policy_file, workdir))
-        with open(export_path, "wb") as f:
-            f.write(b"policy")
-
-    def fake_group(config, env, workdirs, warmups, init_policy_file=None, export_paths=None, **_):
-        assert not calls, "one group for both runs"
-        for w, d, e in zip(warmups, workdirs, export_paths, strict=True):
-            calls.append((w, config.rounds, init_policy_file, d))
-            with open(e, "wb") as f:
+    def fake_train(config, env, runs, **_):
+        assert not calls, "one call for both runs"
+        for r in runs:
+            calls.append((r.warmup_rounds, config.rounds, r.init_policy, r.workdir))
+            with open(r.export, "wb") as f:
                 f.write(b"policy")
+        return [None] * len(runs), None
 
     monkeypatch.setattr(ppo, "train", fake_train)
-    monkeypatch.setattr(ppo, "train_group", fake_group)
     c = _tiny()
     c.finetune.ppo.rounds = c.baselines.ppo.rounds = 10
     c.finetune.warmup_ablation_rounds = 3
-    c.finetune.group_runs = group_runs
     pipeline.validate(c)
     os.makedirs(tmp_path / "policies")
     src = tmp_path / "policies" / "td3bc.npz"
@@ -323,17 +277,16 @@ def test_finetune_warmup_ablation(tmp_path, monkeypatch, group_runs):
     assert calls[0][3] != calls[1][3]  # separate run folders, so neither resumes the other
     meta = json.loads((tmp_path / "policies" / "td3bc_ppo_warmup.json").read_text())
     assert meta["config"]["critic_warmup_rounds"] == 3
-    assert meta.get("trained_with") == (["td3bc_ppo", "td3bc_ppo_warmup"] if group_runs else None)
+    assert meta["trained_with"] == ["td3bc_ppo", "td3bc_ppo_warmup"]
     assert pipeline.DISPLAY["td3bc_ppo_warmup"] == "TD3BC+PPO, critic warm-up"
     c.finetune.warmup_ablation_rounds = 10
     with pytest.raises(ValueError, match="warmup_ablation_rounds"):
         pipeline.validate(c)
 
 
-@pytest.mark.parametrize("group_runs", [False, True])
-def test_finetune_compile_job_compiles_the_program_the_stage_calls(tmp_path, monkeypatch, group_runs):
-    """The job compiles the first group's chunk (`train`'s for one run, with its warm-up in
-    the config; `train_group`'s with one warm-up per run), and none when all runs are done."""
+def test_finetune_compile_job_compiles_the_program_the_stage_calls(tmp_path, monkeypatch):
+    """The job compiles the chunk program of the runs left, one warm-up per run, and none
+    when all runs are done."""
     from dockjax.agents import ppo
 
     calls = []
@@ -341,37 +294,18 @@ def test_finetune_compile_job_compiles_the_program_the_stage_calls(tmp_path, mon
     c = _tiny()
     c.finetune.ppo.rounds = c.baselines.ppo.rounds = 10
     c.finetune.warmup_ablation_rounds = 3
-    c.finetune.group_runs = group_runs
     env = DockingEnv(c.env)
     pipeline.finetune_compile_job(c, env, str(tmp_path))()
     cfg, ft_env, chunk, warmups = calls[0]
     assert chunk == c.finetune.chunk_rounds and ft_env == env.variant(noise=bool(c.finetune.noise))
-    if group_runs:
-        assert warmups == [0, 3] and cfg.critic_warmup_rounds == c.finetune.ppo.critic_warmup_rounds
-    else:
-        assert warmups is None and cfg.critic_warmup_rounds == 0  # the first run, td3bc_ppo
-    # With the main run done, the ablation alone is left: one run, its warm-up in the config.
+    assert warmups == [0, 3] and cfg.critic_warmup_rounds == c.finetune.ppo.critic_warmup_rounds
+    # With the main run done, the ablation alone is left.
     os.makedirs(tmp_path / "policies")
     (tmp_path / "policies" / "td3bc_ppo.npz").write_bytes(b"policy")
     pipeline.finetune_compile_job(c, env, str(tmp_path))()
-    assert calls[1][3] is None and calls[1][0].critic_warmup_rounds == 3
+    assert calls[1][3] == [3]
     (tmp_path / "policies" / "td3bc_ppo_warmup.npz").write_bytes(b"policy")
     assert pipeline.finetune_compile_job(c, env, str(tmp_path)) is None
-
-
-def test_finetune_compile_ahead_can_be_turned_off(tmp_path, monkeypatch):
-    seen = []
-    monkeypatch.setattr(pipeline, "finetune_compile_job", lambda *a: seen.append(a))
-    monkeypatch.setattr(pipeline, "stage_offline", lambda *a, **kw: {})
-    c = _tiny()
-    c.stages = "offline,finetune"
-    c.finetune.compile_ahead = False
-    monkeypatch.setattr(pipeline, "stage_finetune", lambda *a, **kw: {})
-    pipeline.run(c, str(tmp_path), log=lambda _: None)
-    assert not seen
-    c.finetune.compile_ahead = True
-    pipeline.run(c, str(tmp_path), log=lambda _: None)
-    assert len(seen) == 1
 
 
 def test_finetune_program_is_compiled_during_the_offline_stage(finished):
@@ -394,7 +328,6 @@ def test_finetune_program_is_compiled_during_the_offline_stage(finished):
     ("baselines.runs", ("ppo_scratch", "sac"), "config.baselines.runs"),
     ("baselines.predock_fraction", 1.5, "config.baselines.predock_fraction"),
     ("offline.td3bc.matmul_precision", "tf32", "config.offline.td3bc.matmul_precision"),
-    ("offline.td3bc.bias_grad", "sum", "config.offline.td3bc.bias_grad"),
 ])
 def test_bad_config_names_the_field(field, value, needle):
     c = _tiny()

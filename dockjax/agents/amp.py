@@ -23,7 +23,6 @@ import chex
 import jax
 import jax.numpy as jnp
 import ml_collections
-import numpy as np
 import optax
 from flax import struct
 
@@ -89,10 +88,6 @@ def make_expert(obs, next_obs) -> ExpertData:
     chex.assert_rank(obs, 2)
     chex.assert_equal_shape([obs, next_obs])
     return ExpertData(obs=obs, next_obs=next_obs)
-
-
-def expert_from_info(info: dict) -> ExpertData:
-    return make_expert(np.asarray(info["clean_observations"]), np.asarray(info["next_clean_observations"]))
 
 
 def _inputs(state: DiscState, s, s_next):
@@ -181,8 +176,8 @@ class RewardHook:
     `config` is frozen, which `__post_init__` ensures."""
 
     config: Any
-    # The metrics this hook adds to a round's (ppo.train_group leaves them out of the records
-    # of runs side by side that have no hook).
+    # The metrics this hook adds to a round's (ppo.train leaves them out of the records of
+    # runs side by side that have no hook).
     metric_prefix: ClassVar[str] = "amp/"
 
     def __post_init__(self):

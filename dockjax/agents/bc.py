@@ -20,7 +20,7 @@ def default_config() -> ml_collections.ConfigDict:
     c.batch_size = 4096
     c.lr = 3e-4
     c.hidden_sizes = (512, 256)
-    # [D] precision of the learner's float32 matmuls on a GPU (offline_train.MATMUL_PRECISIONS);
+    # [D] precision of the learner's float32 matmuls on a GPU (training.config.MATMUL_PRECISIONS);
     # None: JAX's default. The CPU computes in float32 whatever this says.
     c.matmul_precision = ml_collections.config_dict.placeholder(str)  # None until set
     return c

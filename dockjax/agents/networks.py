@@ -200,7 +200,3 @@ class ValueMLP(nn.Module):
         return MLP(self.hidden_sizes, 1, self.activation, layer_norm=self.layer_norm,
                    name="mlp")(obs)[..., 0]
 
-
-def ppo_value_net() -> ValueMLP:
-    """The paper's PPO critic."""
-    return ValueMLP(hidden_sizes=(128, 128, 128), activation="leaky_relu")

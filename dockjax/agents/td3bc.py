@@ -12,7 +12,6 @@ import functools
 
 import chex
 import jax
-import jax.flatten_util
 import jax.numpy as jnp
 import ml_collections
 import optax
@@ -50,24 +49,12 @@ def default_config() -> ml_collections.ConfigDict:
     c.gamma = 0.99
     c.hidden_sizes = (512, 256)
     c.critic = critic_defaults()  # how the twins are kept right (agents/critics.py)
-    # [D] Adam and the Polyak averages over one flat vector per network instead of per layer:
-    # fewer, larger kernels on a GPU; the same arithmetic (optimizer states differ in layout).
-    c.flat_params = False
-    # [D] precision of the learner's float32 matmuls on a GPU (offline_train.MATMUL_PRECISIONS);
+    # [D] precision of the learner's float32 matmuls on a GPU (training.config.MATMUL_PRECISIONS);
     # None: JAX's default. The CPU computes in float32 whatever this says. bfloat16 operands with
     # float32 accumulation: 1 M updates in 279-292 s on an H100 (float32: 307-311 s of kernels), and the
     # actor docked as often as float32's (BENCHMARKS.md, Offline learners).
     c.matmul_precision = ml_collections.FieldReference("BF16_BF16_F32", field_type=str)
-    # [D] how the networks' backward passes sum bias gradients (networks.dense): "reduce" is
-    # XLA's column reduction, "gemm" a small GEMM (faster on a GPU). Speed only: the same
-    # gradients up to float summation order.
-    c.bias_grad = "gemm"
     return c
-
-
-def _adam(config, lr):
-    adam = optax.adam(lr)
-    return optax.flatten(adam) if config.get("flat_params", False) else adam
 
 
 @struct.dataclass
@@ -88,26 +75,23 @@ class TrainState:
     rng: jax.Array
 
 
-def _bias_grad(config) -> str:
-    # A config written before the field existed (a saved run's) keeps XLA's reduction.
-    return config.get("bias_grad", "reduce")
+# How the networks' backward passes sum bias gradients (networks.dense): as a small GEMM,
+# faster on a GPU than XLA's column reduction; the same gradients up to float summation order
+# (BENCHMARKS.md, Offline learners).
+BIAS_GRAD = "gemm"
 
 
 def _actor(config, act_dim) -> Actor:
     return Actor(action_dim=act_dim, hidden_sizes=tuple(config.hidden_sizes),
-                 bias_grad=_bias_grad(config))
+                 bias_grad=BIAS_GRAD)
 
 
 def _critic(config) -> EnsembleCritic:
     return EnsembleCritic(hidden_sizes=tuple(config.hidden_sizes), num_critics=2,
-                          bias_grad=_bias_grad(config), layer_norm=bool(config.critic.layer_norm))
+                          bias_grad=BIAS_GRAD, layer_norm=bool(config.critic.layer_norm))
 
 
-def _polyak(target, online, tau, flat=False):
-    if flat:
-        t, unravel = jax.flatten_util.ravel_pytree(target)
-        o, _ = jax.flatten_util.ravel_pytree(online)
-        return unravel((1.0 - tau) * t + tau * o)
+def _polyak(target, online, tau):
     return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
 
 
@@ -142,8 +126,8 @@ def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action
         actor_target_params=actor_params,
         critic_params=critic_params,
         critic_target_params=critic_params,
-        actor_opt_state=_adam(config, config.actor_lr).init(actor_params),
-        critic_opt_state=_adam(config, config.critic_lr).init(critic_params),
+        actor_opt_state=optax.adam(config.actor_lr).init(actor_params),
+        critic_opt_state=optax.adam(config.critic_lr).init(critic_params),
         action_low=action_low,
         action_high=action_high,
         value_low=value_low,
@@ -216,7 +200,7 @@ def critic_step(config, state: TrainState, batch: Transitions, target):
     (critic_loss, q), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(
         state.critic_params
     )
-    updates, critic_opt_state = _adam(config, config.critic_lr).update(
+    updates, critic_opt_state = optax.adam(config.critic_lr).update(
         grads, state.critic_opt_state, state.critic_params
     )
     critic_params = optax.apply_updates(state.critic_params, updates)
@@ -248,21 +232,19 @@ def actor_update(config, state: TrainState, batch: Transitions):
     def actor_loss_fn(params):
         pi = actor.apply({"params": params}, batch.observations)
         q1 = first_critic(config.hidden_sizes, state.critic_params, critic_obs, pi,
-                          _bias_grad(config), bool(config.critic.layer_norm))
+                          BIAS_GRAD, bool(config.critic.layer_norm))
         lmbda = jax.lax.stop_gradient(config.alpha / (_lambda_scale(config, q1, batch) + 1e-8))
         bc = jnp.mean(jnp.square(pi - batch.actions))
         return -lmbda * jnp.mean(q1) + bc, (bc, lmbda)
 
     (loss, (bc, lmbda)), g = jax.value_and_grad(actor_loss_fn, has_aux=True)(state.actor_params)
-    flat = bool(config.get("flat_params", False))
-    upd, opt = _adam(config, config.actor_lr).update(g, state.actor_opt_state, state.actor_params)
+    upd, opt = optax.adam(config.actor_lr).update(g, state.actor_opt_state, state.actor_params)
     actor_params = optax.apply_updates(state.actor_params, upd)
     state = state.replace(
         actor_params=actor_params,
         actor_opt_state=opt,
-        actor_target_params=_polyak(state.actor_target_params, actor_params, config.tau, flat),
-        critic_target_params=_polyak(state.critic_target_params, state.critic_params, config.tau,
-                                     flat),
+        actor_target_params=_polyak(state.actor_target_params, actor_params, config.tau),
+        critic_target_params=_polyak(state.critic_target_params, state.critic_params, config.tau),
     )
     return state, {"actor_loss": loss, "bc_mse": bc, "lambda": lmbda}
 

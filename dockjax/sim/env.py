@@ -152,7 +152,7 @@ class DockingEnv:
 
     def with_task_flag(self, predock: jax.Array) -> DockingEnv:
         """This env with its task chosen by `predock`, a bool that may be traced: runs side
-        by side in one vmapped program can then fly different tasks (ppo.train_group). Only
+        by side in one vmapped program can then fly different tasks (ppo.train). Only
         `task` differs from the config's; for use inside a traced function, as the copy is
         not a static argument to jit (it would not hash like its original)."""
         env = copy.copy(self)

@@ -160,7 +160,7 @@ def test_ppo_with_amp_runs_logs_and_checkpoints(tmp_path):
     c, hook_kw = _ppo_amp_case()
     workdir = str(tmp_path / "ppo_amp")
     kw = dict(chunk_rounds=2, print_fn=lambda *_: None, **hook_kw)
-    state, _ = ppo.train(c, ENV, workdir, **kw)
+    (state,), _ = ppo.train(c, ENV, [ppo.Run(workdir)], **kw)
     assert int(state.step) == 4 and int(state.aux.step) == 4 * 3
     with open(os.path.join(workdir, "metrics.jsonl")) as f:
         records = [json.loads(line) for line in f]
@@ -171,22 +171,23 @@ def test_ppo_with_amp_runs_logs_and_checkpoints(tmp_path):
             assert np.isfinite(r[k]), (k, r)
         assert 0.0 <= r["amp/style_reward"] <= 1.0
     # The discriminator state is checkpointed: a second call resumes at the end, unchanged.
-    again, _ = ppo.train(c, ENV, workdir, **kw)
+    (again,), _ = ppo.train(c, ENV, [ppo.Run(workdir)], **kw)
     for a, b in zip(jax.tree_util.tree_leaves(again.aux), jax.tree_util.tree_leaves(state.aux),
                     strict=True):
         np.testing.assert_array_equal(a, b)
 
 
 def test_runs_with_and_without_the_hook_side_by_side(tmp_path):
-    """ppo.train_group with the AMP hook on in one run only: each run is `train` alone, the
+    """ppo.train with the AMP hook on in one run of two: each run is the one it is alone, the
     one without the hook exactly as if no hook existed (rewards, RNG, no hook state, no
-    amp/ metrics), and its checkpoint resumes under `train` without a hook."""
+    amp/ metrics), and its checkpoint resumes without a hook."""
     c, hook_kw = _ppo_amp_case()
     quiet = dict(chunk_rounds=2, print_fn=lambda *_: None)
     dirs = [str(tmp_path / "plain"), str(tmp_path / "amp")]
-    grouped = ppo.train_group(c, ENV, dirs, [0, 0], hooked=[False, True], **hook_kw, **quiet)
-    plain, _ = ppo.train(c, ENV, str(tmp_path / "alone_plain"), **quiet)
-    with_amp, _ = ppo.train(c, ENV, str(tmp_path / "alone_amp"), **hook_kw, **quiet)
+    grouped, _ = ppo.train(c, ENV, [ppo.Run(dirs[0], hooked=False), ppo.Run(dirs[1])], **hook_kw,
+                           **quiet)
+    (plain,), _ = ppo.train(c, ENV, [ppo.Run(str(tmp_path / "alone_plain"))], **quiet)
+    (with_amp,), _ = ppo.train(c, ENV, [ppo.Run(str(tmp_path / "alone_amp"))], **hook_kw, **quiet)
     assert grouped[0].aux is None and int(grouped[1].aux.step) == 4 * 3
     for got, want in ((grouped[0], plain), (grouped[1], with_amp)):
         for a, b in zip(jax.tree_util.tree_leaves((got.actor_params, got.critic_params, got.aux)),
@@ -200,5 +201,5 @@ def test_runs_with_and_without_the_hook_side_by_side(tmp_path):
     assert records and not any(k.startswith("amp/") for r in records for k in r)
     first_amp = json.loads(open(os.path.join(dirs[1], "metrics.jsonl")).readline())
     assert any(k.startswith("amp/") for k in first_amp)
-    again, _ = ppo.train(c, ENV, dirs[0], **quiet)  # a plain checkpoint: resumes at its end
+    (again,), _ = ppo.train(c, ENV, [ppo.Run(dirs[0])], **quiet)  # a plain checkpoint: resumes at its end
     assert int(again.step) == 4 and again.aux is None

@@ -53,9 +53,6 @@ def test_value_nets():
     v = networks.ValueMLP(hidden_sizes=(16, 16))
     p = jax.jit(v.init)(jax.random.PRNGKey(0), jnp.zeros((1, 5)))["params"]
     assert v.apply({"params": p}, jnp.zeros((7, 5))).shape == (7,)
-    ppo = networks.ppo_value_net()
-    p = jax.jit(ppo.init)(jax.random.PRNGKey(0), jnp.zeros((1, 5)))["params"]
-    assert [p["mlp"][f"hidden_{i}"]["kernel"].shape[1] for i in range(3)] == [128, 128, 128]
 
 
 def test_first_critic_is_the_ensembles_first_twin():

@@ -11,6 +11,7 @@ import pytest
 
 from dockjax import normalization, sharding
 from dockjax.agents import offline_data, offline_train, td3bc
+from dockjax.training import checkpoint, loop
 
 CHUNK, TOTAL = 20, 100
 
@@ -71,7 +72,7 @@ def test_run_logs_and_checkpoints(reference):
     assert n_evals == 3 and records[1]["eval/success"] == 0.25 and "eval/success" not in records[0]
     # Each evaluation's own seconds, so that the learner's time can be told from the run's.
     assert records[1]["eval/seconds"] >= 0.02 and "eval/seconds" not in records[0]
-    mngr = offline_train.checkpoint_manager(str(workdir))
+    mngr = checkpoint.checkpoint_manager(str(workdir))
     assert mngr.latest_step() == TOTAL and len(mngr.all_steps()) == 3
     mngr.close()
 
@@ -82,8 +83,8 @@ def test_checkpoint_roundtrip_restores_identical_actions(reference, linear_data)
     tr = offline_data.normalize(linear_data.transitions(), nz)
     low, high = offline_train.action_range(tr.actions)
     template = td3bc.init(_config(), jax.random.PRNGKey(123), 6, 3, nz, low, high)
-    mngr = offline_train.checkpoint_manager(str(workdir))
-    restored = offline_train.restore_checkpoint(mngr, "td3bc", _config(), template, nz, seed=0)
+    mngr = checkpoint.checkpoint_manager(str(workdir))
+    restored = checkpoint.restore_checkpoint(mngr, "td3bc", _config(), template, nz, seed=0)
     mngr.close()
     _assert_states_equal(restored, state)
     actor = td3bc._actor(_config(), 3)
@@ -117,7 +118,7 @@ def test_resume_after_crash_matches_uninterrupted(reference, linear_data, tmp_pa
 
     with pytest.raises(RuntimeError, match="simulated kill"):
         _run(tmp_path, linear_data, TOTAL, eval_fn=crashing_eval, eval_every=1)
-    assert offline_train.checkpoint_manager(str(tmp_path)).latest_step() == 40
+    assert checkpoint.checkpoint_manager(str(tmp_path)).latest_step() == 40
     state = _run(tmp_path, linear_data, TOTAL)
     assert int(state.step) == TOTAL
     _assert_states_equal(state, reference[1])
@@ -219,7 +220,7 @@ def test_overlapped_chunks_queues_ahead_except_after_an_evaluation():
             time.sleep(0.005)
         return what in events
 
-    for state, metrics, n, step, seconds, evaluate in offline_train.overlapped_chunks(
+    for state, metrics, n, step, seconds, evaluate in loop.overlapped_chunks(
             run_chunk, 0, 0, 4, 1, lambda s: s == 2):
         assert state == step and n == 1 and float(metrics["m"]) == step - 1 and seconds >= 0
         if step < 4:

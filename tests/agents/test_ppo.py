@@ -17,7 +17,9 @@ import pytest
 
 from dockjax import normalization, sharding
 from dockjax.agents import policy_io, ppo
+from dockjax.agents import ppo_update as pu
 from dockjax.agents.networks import Actor
+from dockjax.training.config import freeze
 
 from .toy_env import PointMassEnv
 
@@ -73,7 +75,8 @@ def reference(tmp_path_factory):
     """An uninterrupted run from scratch: the learning test and the resume baseline."""
     workdir = str(tmp_path_factory.mktemp("ppo_ref"))
     lines = []
-    state, nz = ppo.train(CFG, ENV, workdir, chunk_rounds=CHUNK, print_fn=lines.append)
+    (state,), nz = ppo.train(CFG, ENV, [ppo.Run(workdir)], chunk_rounds=CHUNK,
+                             print_fn=lines.append)
     return workdir, state, nz, lines
 
 
@@ -106,7 +109,7 @@ def test_gae_matches_reference_loop(lam):
     u = rng.uniform(size=shape)
     term = (u < 0.15).astype(np.float32)
     trunc = ((u >= 0.15) & (u < 0.3)).astype(np.float32)
-    adv, ret = ppo.gae(r, v, nv, term, trunc, 0.95, lam)
+    adv, ret = pu.gae(r, v, nv, term, trunc, 0.95, lam)
     ref_adv, ref_ret = _gae_reference(r, v, nv, term, trunc, 0.95, lam)
     np.testing.assert_allclose(adv, ref_adv, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(ret, ref_ret, rtol=1e-5, atol=1e-5)
@@ -114,17 +117,17 @@ def test_gae_matches_reference_loop(lam):
     t, i = np.argwhere(trunc > 0)[0]
     nv2 = nv.copy()
     nv2[t, i] += 1.0
-    adv2, _ = ppo.gae(r, v, nv2, term, trunc, 0.95, lam)
+    adv2, _ = pu.gae(r, v, nv2, term, trunc, 0.95, lam)
     assert adv2[t, i] - adv[t, i] == pytest.approx(0.95, abs=1e-5)
     t, i = np.argwhere(term > 0)[0]
     nv2 = nv.copy()
     nv2[t, i] += 1.0
-    np.testing.assert_array_equal(ppo.gae(r, v, nv2, term, trunc, 0.95, lam)[0], adv)
+    np.testing.assert_array_equal(pu.gae(r, v, nv2, term, trunc, 0.95, lam)[0], adv)
 
 
 def test_clipped_surrogate_gradient_vanishes_outside_clip():
     eps = 0.05
-    grad = jax.vmap(jax.grad(lambda r, a: ppo.clipped_surrogate(r, a, eps)))
+    grad = jax.vmap(jax.grad(lambda r, a: pu.clipped_surrogate(r, a, eps)))
     ratios = jnp.array([0.5, 0.94, 1.0, 1.04, 1.06, 2.0])
     g_pos = np.asarray(grad(ratios, jnp.ones_like(ratios)))
     g_neg = np.asarray(grad(ratios, -jnp.ones_like(ratios)))
@@ -139,9 +142,9 @@ def _synthetic_batch(actor_params, log_std, n=128, seed=0, logp_shift=0.0, adv_s
     obs = jnp.asarray(rng.normal(size=(n, ENV.observation_size)), jnp.float32)
     action = jnp.asarray(rng.normal(size=(n, ENV.action_size)), jnp.float32)
     mean = Actor(ENV.action_size, (64, 64)).apply({"params": actor_params}, obs)
-    logp = ppo.gaussian_logp(mean, log_std, action)
+    logp = pu.gaussian_logp(mean, log_std, action)
     adv = rng.normal(size=n) if adv_sign is None else np.full(n, adv_sign)
-    return ppo.Batch(obs=obs, clean_obs=obs, action=action, old_logp=logp - logp_shift,
+    return pu.Batch(obs=obs, clean_obs=obs, action=action, old_logp=logp - logp_shift,
                      advantages=jnp.asarray(adv, jnp.float32),
                      returns=jnp.asarray(rng.normal(size=n), jnp.float32))
 
@@ -155,7 +158,7 @@ def test_actor_gradient_zero_when_clipped(adv_sign, shift, zero):
     state = ppo.init(CFG, ENV, jax.random.PRNGKey(0))
     batch = _synthetic_batch(state.actor_params, state.log_std, logp_shift=shift, adv_sign=adv_sign)
     pp = {"actor": state.actor_params, "log_std": state.log_std}
-    g_pp, g_cp = jax.grad(ppo.loss, argnums=(1, 2), has_aux=True)(
+    g_pp, g_cp = jax.grad(pu.loss, argnums=(1, 2), has_aux=True)(
         config, pp, state.critic_params, batch)[0]
     norm = sum(float(jnp.sum(jnp.abs(x))) for x in jax.tree_util.tree_leaves(g_pp))
     assert (norm == 0.0) == zero
@@ -164,11 +167,10 @@ def test_actor_gradient_zero_when_clipped(adv_sign, shift, zero):
 
 @pytest.fixture(scope="module")
 def huge_lr_update():
-    # The plain program as the reference that the speed options are checked against.
-    config = _config(actor_lr=1.0, critic_lr=1e-3, kl_stop_by="cond", minibatch_unroll=1)
+    config = _config(actor_lr=1.0, critic_lr=1e-3)
     state = ppo.init(CFG, ENV, jax.random.PRNGKey(0))
     batch = _synthetic_batch(state.actor_params, state.log_std, n=256)
-    fn = jax.jit(lambda s, b, train_actor: ppo.update(config, s, b, jax.random.PRNGKey(1),
+    fn = jax.jit(lambda s, b, train_actor: pu.update(config, s, b, jax.random.PRNGKey(1),
                                                       train_actor))
     return config, state, batch, fn
 
@@ -190,26 +192,6 @@ def test_kl_early_stop_skips_later_epochs(huge_lr_update):
     assert float(m["epochs_run"]) == first + 1
 
 
-@pytest.mark.parametrize("field,value", [("kl_stop_by", "mask"), ("minibatch_unroll", 2)])
-def test_speed_options_keep_the_update(huge_lr_update, field, value):
-    """Masking a stopped epoch instead of branching around it, and unrolling the minibatch
-    scan, change the program, not its result: the same KL stop (it fires here), parameters,
-    optimiser counts and metrics."""
-    config, state, batch, fn = huge_lr_update
-    ref_state, ref_m = fn(state, batch, True)
-    assert not np.all(np.asarray(ref_m["epoch_active"]))  # the stop fired, so masking matters
-    other = _config(actor_lr=1.0, critic_lr=1e-3, kl_stop_by="cond", minibatch_unroll=1)
-    other[field] = value
-    new, m = jax.jit(lambda s, b: ppo.update(other, s, b, jax.random.PRNGKey(1), True))(state, batch)
-    np.testing.assert_array_equal(np.asarray(m["epoch_active"]), np.asarray(ref_m["epoch_active"]))
-    for a, b in zip(_leaves((new.actor_params, new.log_std, new.critic_params, new.actor_opt_state,
-                             new.critic_opt_state)),
-                    _leaves((ref_state.actor_params, ref_state.log_std, ref_state.critic_params,
-                             ref_state.actor_opt_state, ref_state.critic_opt_state)), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(np.asarray(m["epoch_kl"]), np.asarray(ref_m["epoch_kl"]), rtol=1e-5)
-
-
 def test_update_matmul_precision_reaches_its_dots_only():
     """The update's matmuls take the configured precision; the rollout's keep JAX's default."""
     state = ppo.init(CFG, ENV, jax.random.PRNGKey(0))
@@ -222,10 +204,6 @@ def test_update_matmul_precision_reaches_its_dots_only():
     assert default.count("dot_general[") == total and "BF16" not in default
     with pytest.raises(ValueError, match="matmul_precision"):
         ppo.validate(_config(matmul_precision="bf16"))
-    with pytest.raises(ValueError, match="kl_stop_by"):
-        ppo.validate(_config(kl_stop_by="skip"))
-    with pytest.raises(ValueError, match="minibatch_unroll"):
-        ppo.validate(_config(minibatch_unroll=0))
 
 
 def test_critic_warmup_freezes_actor_and_never_stops(huge_lr_update):
@@ -274,7 +252,7 @@ def test_init_from_policy_first_mean_action_is_the_offline_actor(offline_policy)
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(state.log_std, np.full(ENV.action_size, CFG.init_log_std))
 
-    collect = jax.jit(lambda s: ppo.collect(ppo.ot._freeze(CFG), ENV, nz, s, deterministic=True))
+    collect = jax.jit(lambda s: ppo.collect(freeze(CFG), ENV, nz, s, deterministic=True))
     _, traj = collect(state)
     expected = policy_io.actor_apply(params, nz_file, traj.obs)
     np.testing.assert_allclose(traj.action, expected, rtol=1e-5, atol=1e-5)
@@ -347,11 +325,12 @@ def test_resume_after_kill_is_bitwise_identical(reference, tmp_path):
             raise Killed
 
     with pytest.raises(Killed):
-        ppo.train(CFG, ENV, workdir, chunk_rounds=CHUNK, print_fn=dies_on_third_progress_line)
+        ppo.train(CFG, ENV, [ppo.Run(workdir)], chunk_rounds=CHUNK,
+                  print_fn=dies_on_third_progress_line)
     assert [r["step"] for r in _records(workdir)] == [10, 20, 30]
 
     lines = []
-    state, _ = ppo.train(CFG, ENV, workdir, chunk_rounds=CHUNK, print_fn=lines.append)
+    (state,), _ = ppo.train(CFG, ENV, [ppo.Run(workdir)], chunk_rounds=CHUNK, print_fn=lines.append)
     assert lines[0] == f"[ppo] resuming from round 20 of {CFG.rounds} ({workdir})"
     assert int(state.step) == int(ref_state.step) == CFG.rounds
     assert [r["step"] for r in _records(workdir)] == [10, 20, 30, 40]
@@ -367,16 +346,11 @@ def test_resume_refuses_a_different_config(reference):
     before = _records(workdir)
     # Refused from the checkpoint's metadata alone, before anything is built or compiled.
     with pytest.raises(ValueError, match="clip_eps"):
-        ppo.train(_config(clip_eps=0.2), ENV, workdir, chunk_rounds=CHUNK, print_fn=_quiet)
+        ppo.train(_config(clip_eps=0.2), ENV, [ppo.Run(workdir)], chunk_rounds=CHUNK,
+                  print_fn=_quiet)
     with pytest.raises(ValueError, match="seed"):
-        ppo.train(CFG, ENV, workdir, seed=1, chunk_rounds=CHUNK, print_fn=_quiet)
+        ppo.train(CFG, ENV, [ppo.Run(workdir)], seed=1, chunk_rounds=CHUNK, print_fn=_quiet)
     assert _records(workdir) == before
-    # The speed-only options change the program, not the run: the finished run is accepted.
-    speed = dict(kl_stop_by="cond" if CFG.kl_stop_by == "mask" else "mask",
-                 minibatch_unroll=CFG.minibatch_unroll + 1)
-    state, _ = ppo.train(_config(**speed), ENV, workdir,
-                         chunk_rounds=CHUNK, print_fn=_quiet)
-    assert int(state.step) == CFG.rounds and _records(workdir) == before
 
 
 def test_config_product_is_checked():
@@ -399,7 +373,7 @@ def test_state_shardings_and_mesh_checks():
     mesh = sharding.data_mesh(jax.devices()[:1])
     spec = ppo.state_shardings(mesh)
     for f in ppo.PER_ENV_FIELDS:
-        assert getattr(spec, f).spec == jax.sharding.PartitionSpec("data")
+        assert getattr(spec, f).spec == jax.sharding.PartitionSpec(None, "data")  # (K, num_envs)
     assert spec.actor_params.is_fully_replicated and spec.rng.is_fully_replicated
     ppo.check_mesh(CFG, mesh)
     three = jax.sharding.AbstractMesh((3,), ("data",))
@@ -415,8 +389,8 @@ def test_state_shardings_and_mesh_checks():
 
 def test_resume_on_a_one_device_mesh_is_bitwise_the_plain_run(reference, tmp_path):
     """The reference run cut back to its round-20 checkpoint, resumed with `mesh=` a 1-device
-    mesh: the restored state is re-placed (per-env leaves split on 'data', params
-    replicated) and the run is bit for bit the uninterrupted one without a mesh."""
+    mesh: the restored state is placed on the mesh and the run is bit for bit the
+    uninterrupted one without a mesh."""
     ref_workdir, ref_state, _, _ = reference
     workdir = tmp_path / "cut"
     shutil.copytree(ref_workdir, workdir)
@@ -424,20 +398,19 @@ def test_resume_on_a_one_device_mesh_is_bitwise_the_plain_run(reference, tmp_pat
         shutil.rmtree(workdir / "checkpoints" / str(step))
     mesh = sharding.data_mesh(jax.devices()[:1])
     lines = []
-    state, _ = ppo.train(CFG, ENV, str(workdir), chunk_rounds=CHUNK, print_fn=lines.append,
-                         mesh=mesh)
+    (state,), _ = ppo.train(CFG, ENV, [ppo.Run(str(workdir))], chunk_rounds=CHUNK,
+                            print_fn=lines.append, mesh=mesh)
     assert lines[0].startswith("[ppo] resuming from round 20")
     assert [r["step"] for r in _records(str(workdir))] == [10, 20, 30, 40]
-    assert state.ep_return.sharding == sharding.batch_sharding(mesh)
-    assert all(x.sharding == sharding.batch_sharding(mesh)
-               for x in jax.tree_util.tree_leaves(state.env_state))
-    assert state.actor_params["out"]["kernel"].sharding == sharding.replicated(mesh)
+    # The run's state comes back from the mesh's program (the per-env split itself is
+    # checked on 2 devices: tests/test_sharding.py).
+    assert all(getattr(x.sharding, "mesh", None) == mesh for x in jax.tree_util.tree_leaves(state))
     for a, b in zip(_leaves(state), _leaves(ref_state), strict=True):
         np.testing.assert_array_equal(a, b)
 
 
 # --------------------------------------------------------------------------------------------
-# Runs in lockstep (train_group)
+# Runs side by side
 
 # Few rounds: the toy task's large learning rate amplifies float-order differences (vmap
 # batches the matmuls) until, after about eight rounds, an episode ends a step apart.
@@ -446,19 +419,24 @@ GROUP_WARMUPS = (0, 4)  # the second run's actor stays frozen for all of its rou
 GROUP_CHUNK = 2
 
 
+def _group_runs(dirs):
+    return [ppo.Run(d, name=os.path.basename(d), warmup_rounds=w)
+            for d, w in zip(dirs, GROUP_WARMUPS, strict=True)]
+
+
 @pytest.fixture(scope="module")
 def group_and_separate(tmp_path_factory):
-    """The same two runs, in lockstep and one after another with `train`."""
+    """The same two runs, side by side and one after another (K = 1 each)."""
     root = tmp_path_factory.mktemp("ppo_group")
     group_dirs = [str(root / f"group_w{w}") for w in GROUP_WARMUPS]
     lines = []
-    grouped = ppo.train_group(GROUP_CFG, ENV, group_dirs, GROUP_WARMUPS, seed=3,
-                              chunk_rounds=GROUP_CHUNK, print_fn=lines.append)
+    grouped, _ = ppo.train(GROUP_CFG, ENV, _group_runs(group_dirs), seed=3,
+                           chunk_rounds=GROUP_CHUNK, print_fn=lines.append)
     separate = []
     for w in GROUP_WARMUPS:
         cfg = _config(rounds=4, critic_warmup_rounds=w)
-        separate.append(ppo.train(cfg, ENV, str(root / f"alone_w{w}"), seed=3,
-                                  chunk_rounds=GROUP_CHUNK, print_fn=_quiet)[0])
+        separate += ppo.train(cfg, ENV, [ppo.Run(str(root / f"alone_w{w}"))], seed=3,
+                              chunk_rounds=GROUP_CHUNK, print_fn=_quiet)[0]
     return group_dirs, grouped, separate, lines
 
 
@@ -496,11 +474,11 @@ def test_group_killed_between_runs_resumes(group_and_separate, tmp_path):
             raise Killed
 
     with pytest.raises(Killed):
-        ppo.train_group(GROUP_CFG, ENV, dirs, GROUP_WARMUPS, seed=3, chunk_rounds=GROUP_CHUNK,
-                        print_fn=dies_on_second_line)
+        ppo.train(GROUP_CFG, ENV, _group_runs(dirs), seed=3, chunk_rounds=GROUP_CHUNK,
+                  print_fn=dies_on_second_line)
     lines = []
-    states = ppo.train_group(GROUP_CFG, ENV, dirs, GROUP_WARMUPS, seed=3,
-                             chunk_rounds=GROUP_CHUNK, print_fn=lines.append)
+    states, _ = ppo.train(GROUP_CFG, ENV, _group_runs(dirs), seed=3, chunk_rounds=GROUP_CHUNK,
+                          print_fn=lines.append)
     assert lines[0].startswith("[ppo w0] resuming from round 2 of 4")
     assert lines[1].startswith("[ppo w4] no checkpoint yet")
     assert lines[2] == "[ppo] the runs stand at rounds [2, 0]: the ones behind go on in a smaller group"
@@ -515,21 +493,22 @@ def test_group_killed_between_runs_resumes(group_and_separate, tmp_path):
 def test_group_in_halves_with_a_run_from_another_file(group_and_separate, tmp_path):
     """The baselines' schedule: run A (4 rounds) beside run B1 (2 rounds), stopped at round 2
     (`until`); then A's last 2 rounds beside B2, which starts from B1's export
-    (`init_policy_files`). A ends where it does alone, and so does B2."""
+    (`init_policy`). A ends where it does alone, and so does B2."""
     _, _, separate, _ = group_and_separate
     a, b1, b2 = (str(tmp_path / n) for n in ("a", "b1", "b2"))
     common = dict(seed=3, chunk_rounds=GROUP_CHUNK, print_fn=_quiet)
-    ppo.train_group(GROUP_CFG, ENV, [a, b1], [0, 0], rounds=[4, 2], until=[2, 2], **common)
+    ppo.train(GROUP_CFG, ENV, [ppo.Run(a, until=2), ppo.Run(b1, rounds=2)], **common)
     assert not os.path.exists(os.path.join(a, "policy.npz"))  # stopped short: continued later
     assert os.path.exists(os.path.join(b1, "policy.npz"))
-    states = ppo.train_group(GROUP_CFG, ENV, [a, b2], [0, 0], rounds=[4, 2],
-                             init_policy_files=[None, os.path.join(b1, "policy.npz")], **common)
+    b1_policy = os.path.join(b1, "policy.npz")
+    states, _ = ppo.train(GROUP_CFG, ENV, [ppo.Run(a), ppo.Run(b2, rounds=2, init_policy=b1_policy)],
+                          **common)
     assert [int(st.step) for st in states] == [4, 2]
     assert [r["step"] for r in _records(a)] == [2, 4] and [r["step"] for r in _records(b2)] == [2]
     alone_b1 = str(tmp_path / "alone_b1")
-    fresh_b1, _ = ppo.train(_config(rounds=2), ENV, alone_b1, **common)
-    alone_b2, _ = ppo.train(_config(rounds=2), ENV, str(tmp_path / "alone_b2"),
-                            init_policy_file=os.path.join(alone_b1, "policy.npz"), **common)
+    (fresh_b1,), _ = ppo.train(_config(rounds=2), ENV, [ppo.Run(alone_b1)], **common)
+    (alone_b2,), _ = ppo.train(_config(rounds=2), ENV, [ppo.Run(
+        str(tmp_path / "alone_b2"), init_policy=os.path.join(alone_b1, "policy.npz"))], **common)
     for got, want in ((states[0], separate[0]), (states[1], alone_b2)):
         for x, y in zip(_leaves((got.actor_params, got.critic_params, got.log_std)),
                         _leaves((want.actor_params, want.critic_params, want.log_std)), strict=True):
@@ -539,15 +518,15 @@ def test_group_in_halves_with_a_run_from_another_file(group_and_separate, tmp_pa
                            rtol=1e-4, atol=1e-5)
 
 
-def test_group_checks_its_arguments():
-    with pytest.raises(ValueError, match="1 warmup_rounds for 2 workdirs"):
-        ppo.train_group(GROUP_CFG, ENV, ["a", "b"], [0], print_fn=_quiet)
+def test_runs_are_checked():
+    with pytest.raises(ValueError, match="no runs"):
+        ppo.train(GROUP_CFG, ENV, [], print_fn=_quiet)
     with pytest.raises(ValueError, match="critic_warmup_rounds"):
-        ppo.train_group(GROUP_CFG, ENV, ["a"], [5], print_fn=_quiet)
-    with pytest.raises(ValueError, match=r"until\[0\] = 5 must be in \[0, rounds\[0\] = 4\]"):
-        ppo.train_group(GROUP_CFG, ENV, ["a"], [0], until=[5], print_fn=_quiet)
-    with pytest.raises(ValueError, match="tasks \\['hover'\\]"):
-        ppo.train_group(GROUP_CFG, ENV, ["a"], [0], tasks=["hover"], print_fn=_quiet)
+        ppo.train(GROUP_CFG, ENV, [ppo.Run("a", warmup_rounds=5)], print_fn=_quiet)
+    with pytest.raises(ValueError, match=r"until = 5 must be in \[0, rounds = 4\]"):
+        ppo.train(GROUP_CFG, ENV, [ppo.Run("a", until=5)], print_fn=_quiet)
+    with pytest.raises(ValueError, match="task 'hover'"):
+        ppo.train(GROUP_CFG, ENV, [ppo.Run("a", task="hover")], print_fn=_quiet)
 
 
 def test_last_shorter_chunk_reuses_the_compiled_program(tmp_path):
@@ -555,39 +534,36 @@ def test_last_shorter_chunk_reuses_the_compiled_program(tmp_path):
     compiled before the first chunk (a call of the jitted function would add to its cache)."""
     before = ppo._train_chunk._cache_size()
     lines = []
-    state, _ = ppo.train(GROUP_CFG, ENV, str(tmp_path), chunk_rounds=3, print_fn=lines.append)
+    (state,), _ = ppo.train(GROUP_CFG, ENV, [ppo.Run(str(tmp_path))], chunk_rounds=3,
+                            print_fn=lines.append)
     assert sum(m.startswith("[ppo] compiling the chunk program") for m in lines) == 1, lines
     assert ppo._train_chunk._cache_size() == before
     assert int(state.step) == GROUP_CFG.rounds
     records = _records(str(tmp_path))
     assert [r["step"] for r in records] == [3, 4]
     nz = normalization.identity(ENV.observation_size, ENV.action_size)
-    one, metrics = ppo.train_chunk(GROUP_CFG, ENV, nz, state, 1, capacity=3)
-    assert int(one.step) == int(state.step) + 1
-    assert all(np.shape(v)[0] == 1 for v in jax.tree_util.tree_leaves(metrics))
+    one, metrics = ppo.train_chunk(GROUP_CFG, ENV, nz, ppo.stack([state]), 1, capacity=3)
+    assert int(one.step[0]) == int(state.step) + 1
+    assert all(np.shape(v)[:2] == (1, 1) for v in jax.tree_util.tree_leaves(metrics))
     with pytest.raises(ValueError, match="capacity"):
-        ppo.train_chunk(GROUP_CFG, ENV, nz, state, 4, capacity=3)
+        ppo.train_chunk(GROUP_CFG, ENV, nz, ppo.stack([state]), 4, capacity=3)
 
 
-@pytest.mark.parametrize("warmups", [None, [0, 1]], ids=["train", "train_group"])
+@pytest.mark.parametrize("warmups", [[0], [0, 1]], ids=["one run", "two runs"])
 def test_compile_chunk_builds_the_program_a_run_from_a_policy_calls(offline_policy, tmp_path,
                                                                     caplog, warmups):
     # A config no other test compiles (its clip), so the only compilation a run could find
     # is compile_chunk's.
-    cfg = _config(rounds=2, clip_eps=0.0625 if warmups is None else 0.0675)
-    name = "_train_chunk" if warmups is None else "_train_group_chunk"
+    cfg = _config(rounds=2, clip_eps=0.0625 if len(warmups) == 1 else 0.0675)
 
     def run(config, workdir):
-        if warmups is None:
-            ppo.train(config, ENV, str(workdir), init_policy_file=offline_policy, chunk_rounds=2,
-                      print_fn=_quiet)
-        else:
-            ppo.train_group(config, ENV, [str(workdir / f"w{w}") for w in warmups], warmups,
-                            init_policy_file=offline_policy, chunk_rounds=2, print_fn=_quiet)
+        ppo.train(config, ENV, [ppo.Run(str(workdir / f"w{w}"), warmup_rounds=w,
+                                        init_policy=offline_policy) for w in warmups],
+                  chunk_rounds=2, print_fn=_quiet)
 
     def chunk_compiles():
         return [r.getMessage() for r in caplog.records
-                if f"XLA compilation of jit({name})" in r.getMessage()]
+                if "XLA compilation of jit(_chunk_body)" in r.getMessage()]
 
     ppo.compile_chunk(cfg, ENV, 2, warmups)
     with caplog.at_level(logging.WARNING), jax.log_compiles():
@@ -596,5 +572,5 @@ def test_compile_chunk_builds_the_program_a_run_from_a_policy_calls(offline_poli
     # and a run of another config compiles its chunk (so the log check can fail)
     caplog.clear()
     with caplog.at_level(logging.WARNING), jax.log_compiles():
-        run(_config(rounds=2, clip_eps=0.0725 if warmups is None else 0.0775), tmp_path / "b")
+        run(_config(rounds=2, clip_eps=0.0725 if len(warmups) == 1 else 0.0775), tmp_path / "b")
     assert chunk_compiles()

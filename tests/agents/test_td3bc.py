@@ -6,6 +6,7 @@ import pytest
 
 from dockjax import normalization
 from dockjax.agents import bc, offline_data, offline_train, policy_io, td3bc
+from dockjax.training.config import freeze
 
 
 def _small_td3bc(**overrides):
@@ -134,7 +135,7 @@ def test_target_actions_stay_in_dataset_range():
 def test_block_path_equals_per_update_path_without_a_conditional(linear_data):
     """Training chunks run TD3BC as blocks of `policy_delay` updates (no lax.cond); the block
     must give the state that as many `update` calls give, and carry no conditional."""
-    c = offline_train._freeze(_small_td3bc(policy_delay=2, batch_size=64))
+    c = freeze(_small_td3bc(policy_delay=2, batch_size=64))
     nz = normalization.from_data(linear_data.observations, linear_data.actions)
     tr = offline_data.normalize(linear_data.transitions(), nz)
     low, high = offline_train.action_range(tr.actions)
@@ -163,69 +164,24 @@ def test_block_path_equals_per_update_path_without_a_conditional(linear_data):
                                np.asarray(jax.tree_util.tree_leaves(odd_single.actor_params)[0]))
 
 
-def test_scan_unroll_changes_speed_only(linear_data):
-    c = offline_train._freeze(_small_td3bc(batch_size=64))
-    nz = normalization.from_data(linear_data.observations, linear_data.actions)
-    tr = offline_data.normalize(linear_data.transitions(), nz)
-    low, high = offline_train.action_range(tr.actions)
-    state = td3bc.init(c, jax.random.PRNGKey(4), linear_data.obs_dim, linear_data.act_dim, nz, low, high)
-    a, _ = offline_train.train_chunk(td3bc.update, c, state, tr, 8)
-    b, _ = offline_train.train_chunk(td3bc.update, c, state, tr, 8, unroll=2)
-    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
-    with pytest.raises(ValueError, match="unroll"):
-        offline_train.train_chunk(td3bc.update, c, state, tr, 8, unroll=0)
-
-
-def _trained_with_and_without(linear_data, seed, base=None, **override):
-    """8 updates from one initial state with the default config (updated by `base`) and with
-    `override` as well: (base's state, override's state, base's initial state)."""
-    c = _small_td3bc(batch_size=64, **(base or {}))
-    c_other = _small_td3bc(batch_size=64, **{**(base or {}), **override})
-    c, c_other = offline_train._freeze(c), offline_train._freeze(c_other)
-    nz = normalization.from_data(linear_data.observations, linear_data.actions)
-    tr = offline_data.normalize(linear_data.transitions(), nz)
-    low, high = offline_train.action_range(tr.actions)
-    init = dict(obs_dim=linear_data.obs_dim, act_dim=linear_data.act_dim, normalizer=nz,
-                action_low=low, action_high=high)
-    start = td3bc.init(c, jax.random.PRNGKey(seed), **init)
-    a, _ = offline_train.train_chunk(td3bc.update, c, start, tr, 8)
-    b, _ = offline_train.train_chunk(td3bc.update, c_other,
-                                     td3bc.init(c_other, jax.random.PRNGKey(seed), **init), tr, 8)
-    return a, b, start
-
-
-def test_flat_params_changes_layout_only(linear_data):
-    """flat_params runs Adam and the Polyak averages over one vector per network: the
-    parameters must come out as the per-layer path gives them (up to float rounding)."""
-    a, b, start = _trained_with_and_without(linear_data, 5, flat_params=True)
-    # The optimizer states differ in layout (one vector against a tree); the networks do not.
-    for name in ("actor_params", "actor_target_params", "critic_params", "critic_target_params"):
-        x, y = getattr(a, name), getattr(b, name)
-        assert jax.tree_util.tree_structure(x) == jax.tree_util.tree_structure(y)
-        for u, v in zip(jax.tree_util.tree_leaves(x), jax.tree_util.tree_leaves(y), strict=True):
-            np.testing.assert_allclose(np.asarray(u), np.asarray(v), rtol=1e-4, atol=1e-6)
-    assert jax.tree_util.tree_leaves(b.critic_opt_state)[1].ndim == 1  # Adam's moments, flat
-    moved = jax.tree_util.tree_leaves(a.actor_params)[0] - jax.tree_util.tree_leaves(start.actor_params)[0]
-    assert float(jnp.max(jnp.abs(moved))) > 0  # the comparison is of trained networks
-
-
 def test_matmul_precision_reaches_every_dot_of_a_chunk(linear_data):
-    # bias_grad "reduce": the default's GEMM bias sums keep HIGHEST whatever the scope says
-    # (networks._add_bias_bwd), so they are not the dots counted here.
-    c = _small_td3bc(batch_size=64, bias_grad="reduce")
+    # The GEMM bias sums keep HIGHEST whatever the scope says (networks._add_bias_bwd): they are
+    # counted apart.
+    c = _small_td3bc(batch_size=64)
     assert c.matmul_precision == "BF16_BF16_F32"  # the default, checked at its row below
     c.matmul_precision = None
     nz = normalization.from_data(linear_data.observations, linear_data.actions)
     tr = offline_data.normalize(linear_data.transitions(), nz)
     low, high = offline_train.action_range(tr.actions)
-    state = td3bc.init(offline_train._freeze(c), jax.random.PRNGKey(6), linear_data.obs_dim,
+    state = td3bc.init(freeze(c), jax.random.PRNGKey(6), linear_data.obs_dim,
                        linear_data.act_dim, nz, low, high)
 
     def dots(config, mark="precision=(Precision.HIGH, Precision.HIGH)"):
         text = str(jax.make_jaxpr(lambda s: offline_train._chunk(
-            td3bc.update, offline_train._freeze(config), s, tr, 4))(state))
-        return text.count("dot_general["), text.count(mark)
+            td3bc.update, freeze(config), s, tr, 4))(state))
+        bias_sums = text.count("precision=(Precision.HIGHEST, Precision.HIGHEST)")
+        assert bias_sums > 0
+        return text.count("dot_general[") - bias_sums, text.count(mark)
 
     n, marked = dots(c)
     assert n > 0 and marked == 0  # None, JAX's default: no precision on the dots
@@ -236,13 +192,3 @@ def test_matmul_precision_reaches_every_dot_of_a_chunk(linear_data):
     c.matmul_precision = "tf32"
     with pytest.raises(ValueError, match="matmul_precision"):
         offline_train.train_chunk(td3bc.update, c, state, tr, 4)
-
-
-def test_gemm_bias_grad_changes_speed_only(linear_data):
-    """bias_grad="gemm" sums the networks' bias gradients as a GEMM: the same trained networks
-    as XLA's column reductions ("reduce"), up to float summation order."""
-    a, b, start = _trained_with_and_without(linear_data, 6, dict(bias_grad="reduce"), bias_grad="gemm")
-    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
-    moved = jax.tree_util.tree_leaves(a.critic_params)[0] - jax.tree_util.tree_leaves(start.critic_params)[0]
-    assert float(jnp.max(jnp.abs(moved))) > 0  # a critic bias: its gradient was summed

@@ -9,6 +9,7 @@ import pytest
 from dockjax.sim import DockingEnv
 from dockjax.sim.env import FAIL_COLLISION
 
+from .conftest import CONTRACT_ENV
 from .scenarios import closed_loop
 
 STEPS = 250
@@ -82,11 +83,12 @@ def test_variant_is_one_object_per_setting():
 
 
 def test_a_traced_task_flag_flies_either_task():
-    """`with_task_flag` (runs of both tasks side by side, ppo.train_group): under a traced
+    """`with_task_flag` (runs of both tasks side by side, ppo.train): under a traced
     flag, a step is the docking env's step where the flag is off and the pre-dock env's where
-    it is on, from the same states (B near the docked pose and at the pre-dock pose). One
-    physics substep: the task logic does not depend on it, and the program compiles faster."""
-    pre = DockingEnv({"task": "predock", "substeps": 1})
+    it is on, from the same states (B near the docked pose and at the pre-dock pose). In the
+    contract tests' cheap world: the task logic does not depend on the physics settings, and
+    the three steps compile in a fraction of the default world's time."""
+    pre = DockingEnv({"task": "predock", **CONTRACT_ENV})
     dock = pre.variant(task="dock")
     c = pre.config
     docked = jnp.asarray(c.a_target) - jnp.array([0.0, c.docked_offset + 0.002, 0.0])

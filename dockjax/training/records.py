@@ -1,0 +1,55 @@
+"""A run's records: one JSON line per chunk in metrics.jsonl, and each scalar to TensorBoard
+when a writer imports."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+
+def open_tensorboard(logdir: str):
+    """TensorBoard is optional: use whichever writer imports, else log JSON lines only."""
+    try:
+        from tensorboardX import SummaryWriter
+
+        w = SummaryWriter(logdir)
+        return lambda tag, v, step: w.add_scalar(tag, v, step), w.close
+    except Exception:
+        pass
+    try:
+        from flax.metrics import tensorboard
+
+        w = tensorboard.SummaryWriter(logdir)
+        return lambda tag, v, step: w.scalar(tag, v, step), w.close
+    except Exception:
+        return None, None
+
+
+def json_value(v):
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def truncate_metrics(path: str, step: int) -> None:
+    """Drop records a killed run wrote after its last checkpoint; they will be recomputed."""
+    if not os.path.exists(path):
+        return
+    with open(path) as f:
+        lines = [ln for ln in f if ln.strip()]
+    kept = [ln for ln in lines if json.loads(ln).get("step", 0) <= step]
+    if len(kept) != len(lines):
+        tmp = path + ".tmp"
+        with open(tmp, "w") as f:
+            f.writelines(kept)
+        os.replace(tmp, path)
+
+
+def write_record(metrics_path: str, scalar, prefix: str, record: dict) -> None:
+    """One JSON line, and each scalar to TensorBoard when a writer is open."""
+    with open(metrics_path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+    if scalar is not None:
+        for k, v in record.items():
+            if k != "step" and v is not None:
+                scalar(f"{prefix}/{k}", v, record["step"])
