@@ -51,6 +51,7 @@ def open_run(env):
         "truncate": (hover, "near_limit"),
         "nan_action": (hover.at[2].set(jnp.nan), None),
         "mixed": (jnp.array([0.02, 0.3, -0.2, 0.5, -0.01, -0.4, 0.25, -0.6]), None),
+        "blown_up": (hover, "wild_qvel"),
     }
     names = list(cases)
     b_start = jnp.array([0.0, -1.4, 5.0])
@@ -59,7 +60,10 @@ def open_run(env):
     ps = states.pipeline_state
     off = jnp.array([cases[n][1] == "motors_off" for n in names])
     near = jnp.array([cases[n][1] == "near_limit" for n in names])
+    wild = jnp.array([cases[n][1] == "wild_qvel" for n in names])[:, None]
+    qvel = jnp.where(wild, ps.data.qvel.at[:, 0].set(3e38).at[:, 4].set(-3e38), ps.data.qvel)
     ps = ps.replace(
+        data=ps.data.replace(qvel=qvel),
         ctrl=ps.ctrl.replace(thrust=jnp.where(off[:, None, None], 0.0, ps.ctrl.thrust)),
         step=jnp.where(near, c.max_steps - 10, ps.step),
     )

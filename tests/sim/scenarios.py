@@ -63,6 +63,8 @@ def open_loop(env, steps: int):
             out = {
                 "qpos": ps.data.qpos,
                 "qvel": ps.data.qvel,
+                "qacc_warmstart": ps.data.qacc_warmstart,
+                "time": ps.data.time,
                 "thrust": ps.ctrl.thrust,
                 "obs": s.obs,
                 "done": s.done,

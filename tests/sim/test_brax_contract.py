@@ -62,30 +62,19 @@ def test_step_carries_the_keys_a_wrapper_added(env):
     assert jaxpr.outvars[o] is not jaxpr.invars[in_paths.index("[0].metrics['penalty']")]
 
 
-def test_a_users_jitted_vmapped_step_compiles_once(contract_env):
-    """`jit(vmap(env.step))` fed its own output: traced (and so compiled) once in 3 calls."""
-    env = contract_env
-    traces = []
-
-    def step(state, action):
-        traces.append(1)  # runs at trace time only: one entry per jit cache miss
-        return env.step(state, action)
-
-    f = jax.jit(jax.vmap(step))
-    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 2))
-    for _ in range(3):
-        s = f(s, jnp.zeros((2, ACTION_SIZE)))
-    jax.block_until_ready(s)
-    assert len(traces) == 1
-    assert int(s.pipeline_state.step[0]) == 3
-
-
 def test_brax_training_wrappers_drive_the_env(contract_env):
-    """Brax's own vmap, episode and auto-reset wrappers (`envs.training.wrap`)."""
+    """Brax's own vmap, episode and auto-reset wrappers (`envs.training.wrap`); their jitted
+    step, fed its own output, is traced (and so compiled) once in three calls."""
     wrapped = brax_wrappers.wrap(contract_env, episode_length=3)
     s = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
     assert isinstance(s, State)
-    step = jax.jit(wrapped.step)
+    traces = []
+
+    def traced_step(state, action):
+        traces.append(1)  # runs at trace time only: one entry per jit cache miss
+        return wrapped.step(state, action)
+
+    step = jax.jit(traced_step)
     hover = jnp.zeros((2, ACTION_SIZE))
     nan_first = hover.at[0, 0].set(jnp.nan)  # env 0 fails at once, env 1 flies on
     s1 = step(s, nan_first)
@@ -108,6 +97,7 @@ def test_brax_training_wrappers_drive_the_env(contract_env):
     assert float(s3.done[0]) == 1.0 and float(s3.info["truncation"][0]) == 1.0
     np.testing.assert_array_equal(s3.pipeline_state.step, [0, 1])
     assert np.isfinite(np.asarray(s3.obs)).all()
+    assert len(traces) == 1
 
 
 def _device_put_replicated(x, devices):

@@ -1,30 +1,32 @@
 import math
 
-import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
-from mujoco import mjx
 
 from dockjax.sim import controller, model
 
 from .conftest import OPEN_STEPS, row
 
 
-def test_efficiency_matrix_matches_mjx_applied_wrench(env):
-    """Eq. (6): M f_hat equals [collective accel; angular accel] that MJX produces from the
-    same rotor thrusts through the rotor sites and actuator gears (body at rest, level)."""
+def test_efficiency_matrix_matches_the_applied_wrench(env):
+    """Eq. (6): M f_hat equals [collective accel; angular accel] that the model produces from
+    the same rotor thrusts through the rotor sites and actuator gears (bodies at rest, level).
+    MuJoCo's C engine reads the env's own model here; that MJX steps that model as the C
+    engine does is test_env's test_mjx_matches_mujoco_c_engine."""
     c = env.config
     m_eq6 = controller.efficiency_matrix(c)
-    f_hat = jax.random.uniform(jax.random.PRNGKey(3), (6, 4))
+    f_hat = np.random.default_rng(3).uniform(size=(6, 4))
     f_max = env.ctrl_params.f_max
-    data0 = env.reset_to(jax.random.PRNGKey(0), jnp.array([0.0, -1.4, 5.0])).pipeline_state.data
-
-    def accel(fh):
-        d = data0.replace(ctrl=jnp.concatenate([fh * f_max, fh * f_max]))
-        return mjx.forward(env.mjx_model, d).qacc
-
-    qacc = np.asarray(jax.jit(jax.vmap(accel))(f_hat))
-    expected = np.asarray(f_hat, np.float64) @ m_eq6.T
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    qacc = []
+    for fh in f_hat:
+        d.ctrl[:] = np.concatenate([fh, fh]) * f_max
+        mujoco.mj_forward(m, d)
+        qacc.append(d.qacc.copy())
+    qacc = np.array(qacc)
+    expected = f_hat @ m_eq6.T
     for q in (0, 6):  # A's and B's free joints
         np.testing.assert_allclose(qacc[:, q + 2] + c.gravity, expected[:, 0], rtol=1e-4, atol=1e-4)
         np.testing.assert_allclose(qacc[:, q + 3 : q + 6], expected[:, 1:], rtol=1e-4, atol=1e-3)

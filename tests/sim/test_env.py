@@ -15,7 +15,10 @@ def test_contract(env):
     assert env.observation_size == OBS_SIZE == 42
     assert env.action_size == ACTION_SIZE == 8
     assert env.backend == "mjx"
-    s = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    # One batched reset serves every check (a second, unbatched one would compile again).
+    keys = jax.random.split(jax.random.PRNGKey(1), 64)
+    states = jax.jit(jax.vmap(env.reset))(keys)
+    s = jax.tree.map(lambda x: x[0], states)
     assert isinstance(s, State) and isinstance(s.pipeline_state, SimState)
     for key in ("clean_obs", "truncation", "success", "steps", "depth", "lateral",
                 "contact_wrench", "tilt_a", "tilt_b"):
@@ -23,8 +26,7 @@ def test_contract(env):
     assert s.info["clean_obs"].shape == (42,) and s.info["contact_wrench"].shape == (6,)
     assert set(s.metrics) >= {"r_rot", "r_pos", "r_guide", "r_force"}
     # B's start is drawn inside SPEC §3's box.
-    keys = jax.random.split(jax.random.PRNGKey(1), 64)
-    b = np.asarray(jax.jit(jax.vmap(env.reset))(keys).pipeline_state.data.qpos[:, 7:10])
+    b = np.asarray(states.pipeline_state.data.qpos[:, 7:10])
     lo, hi = np.asarray(env.config.b_start_low), np.asarray(env.config.b_start_high)
     assert np.all(b >= lo) and np.all(b <= hi) and b.std(0).min() > 0.01
 
@@ -163,17 +165,14 @@ def test_parse_overrides_rejects_bad_items(spec, needle):
         parse_overrides(spec)
 
 
-def test_blown_up_physics_keeps_the_last_good_state(env):
+def test_blown_up_physics_keeps_the_last_good_state(open_run):
     """A step whose physics turns non-finite ends the episode as non-finite, restores the
     state fields from before the step and gives finite observations."""
-    s = jax.jit(env.reset)(jax.random.PRNGKey(3))
-    data = s.pipeline_state.data
-    wild = data.replace(qvel=data.qvel.at[0].set(3e38).at[4].set(-3e38))
-    s = s.replace(pipeline_state=s.pipeline_state.replace(data=wild))
-    out = jax.jit(env.step)(s, jnp.zeros(ACTION_SIZE))
-    assert int(out.done) == 1 and int(out.info["failure"]) == FAIL_NONFINITE
-    for f in ("qpos", "qvel", "act", "qacc_warmstart", "time"):
-        np.testing.assert_array_equal(np.asarray(getattr(out.pipeline_state.data, f)),
-                                      np.asarray(getattr(wild, f)), err_msg=f)
-    assert np.isfinite(np.asarray(out.obs)).all() and np.isfinite(np.asarray(out.info["clean_obs"])).all()
-    assert np.isfinite(float(out.reward))
+    i = open_run["names"].index("blown_up")
+    before = jax.tree.map(lambda x: x[i], open_run["initial"].pipeline_state.data)
+    tr = row(open_run, "blown_up")
+    assert np.abs(before.qvel).max() > 1e38
+    assert int(tr["done"][0]) == 1 and int(tr["failure"][0]) == FAIL_NONFINITE
+    for f in ("qpos", "qvel", "qacc_warmstart", "time"):
+        np.testing.assert_array_equal(tr[f][0], np.asarray(getattr(before, f)), err_msg=f)
+    assert np.isfinite(tr["obs"][0]).all() and np.isfinite(tr["reward"][0])
