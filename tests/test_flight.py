@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from dockjax import flight
-from dockjax.sim import default_config
+from dockjax.sim import default_config, host
 
 ENV = default_config()
 CFG = flight.default_config()
@@ -77,14 +77,7 @@ def test_a_push_is_a_position_error_of_equal_acceleration():
 
 def test_actions_stay_in_the_env_range():
     rng = np.random.default_rng(0)
-    q = rng.normal(size=(BATCH, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q.T
-    rots = np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], 1)
+    rots = host.quat_to_mat(rng.normal(size=(BATCH, 4)))
     got = _act([{"pos": rng.normal(size=3) * 5, "vel": rng.normal(size=3) * 5, "rot": r,
                  "rates": rng.normal(size=3) * 5} for r in rots])
     assert np.isfinite(got).all()
