@@ -18,9 +18,9 @@ def _world(c):
     # [D] Two physics substeps per control step: contact time constant 0.01 s needs a
     # physics step <= 0.005 s, and halving it keeps the docked wrench steady (BENCHMARKS.md).
     c.substeps = 2
-    # [D] Newton converges in a few iterations for nv = 12. 3 and 3 (from 4 and 6) pass the
-    # physics tests, keep the expert's and the fine-tune's success, and take PPO's 34 M steps
-    # from 143 s to 98 s on an H100 (BENCHMARKS.md, PPO section, 2026-12-15).
+    # [D] Newton converges in a few iterations for nv = 12. 3 and 3 pass the physics tests,
+    # keep the expert's and the fine-tune's success, and run PPO's 34 M steps in 98 s on an
+    # H100 where 4 and 6 take 143 s (BENCHMARKS.md, PPO).
     c.solver_iterations = 3
     c.solver_ls_iterations = 3  # [D] line-search trips of each Newton iteration
 
@@ -115,8 +115,8 @@ def _reward(c):
     # [D] Failure penalty, weighed against the shaped reward: the best step earns
     # alpha_guide * r_max * dt = 0.01, so at gamma = 0.99 no return exceeds about 1.0, and a
     # body hovering 1.5 m off target earns about -0.8. -2 makes any failure worse than any
-    # flight that does not fail; the former -10 was worth 1000 best steps and dominated the
-    # critics' targets. -10.0 is the earlier value.
+    # flight that does not fail; -10 would be worth 1000 best steps and dominate the
+    # critics' targets.
     c.fail_penalty = -2.0
     # [D] Cap on |f_y - f_yd| in r_F (N); None: uncapped, as eq. (15). One impact step of the
     # expert's data reached 1183 N, -1.77 in one step, more than a whole docked episode earns.

@@ -54,11 +54,9 @@ def test_wrench_is_steady_under_constant_push(closed_run, env):
     """Pushed with the docking force f_yd and held, the contact does not chatter open and the
     force along the docking axis stays within a narrow band; off-axis force stays small.
 
-    Held at 1 N the tip rests about 0.1 um deep, so a rounding-sized difference can read the
-    contact open for a single step: one development machine did so once, at step 199 of the
-    427 after first contact, where the machines of earlier runs did not inside this window.
-    Chatter is the contact opening again and again or staying open, and that is what fails
-    here."""
+    Held at 1 N the tip rests about 0.1 um deep, so a rounding-sized difference between CPUs
+    can read the contact open for a single step. Chatter is the contact opening again and
+    again or staying open, and that is what fails here."""
     tr = row(closed_run, "push1")
     tail = slice(100, 200)  # after the first contact transient, before the success ends it
     fy = tr["wrench"][tail, 1]
