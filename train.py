@@ -140,13 +140,12 @@ def validate(config) -> None:
 
 def remedy(e: BaseException, config, workdir: str | None) -> str:
     """The message of an input error that met a run, with what to delete to make it anew."""
-    from dockjax import data, pipeline
-    from dockjax.agents import policy_io
+    from dockjax import data, pipeline, policy
 
     if isinstance(e, data.DatasetError) and config is not None and workdir:
         where = pipeline.dataset_path(config, workdir)
         return f"{e}\n  delete {where} and run again: the expert stage writes the dataset anew"
-    if isinstance(e, policy_io.PolicyFileError):
+    if isinstance(e, policy.PolicyFileError):
         stage = pipeline.stage_exporting(os.path.basename(e.path)[:-4])
         if stage:
             return f"{e}\n  delete {e.path} and run again: the {stage} stage exports it anew"

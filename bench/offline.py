@@ -22,16 +22,16 @@ import jax
 import jax.numpy as jnp
 
 from dockjax.agents import iql, td3bc
-from dockjax.agents import offline_data as od
 from dockjax.agents import offline_train as ot
+from dockjax.data import transitions as table
 from dockjax.training.config import freeze
 
 MODULES = {"td3bc": td3bc, "iql": iql}
 
 
-def synthetic(size: int, obs_dim: int = 42, act_dim: int = 8) -> od.Transitions:
+def synthetic(size: int, obs_dim: int = 42, act_dim: int = 8) -> table.Transitions:
     k = jax.random.split(jax.random.PRNGKey(0), 4)
-    return od.Transitions(
+    return table.Transitions(
         observations=jax.random.normal(k[0], (size, obs_dim)),
         actions=jnp.clip(jax.random.normal(k[1], (size, act_dim)), -3, 3),
         rewards=jax.random.normal(k[2], (size,)),
@@ -76,7 +76,7 @@ def make_config(name: str, batch: int | None = None, overrides: dict | None = No
     return freeze(cfg)
 
 
-def time_algo(name: str, tr: od.Transitions, chunk: int, reps: int, seeds: int, path: str,
+def time_algo(name: str, tr: table.Transitions, chunk: int, reps: int, seeds: int, path: str,
               batch: int | None = None, overrides: dict | None = None) -> dict:
     mod = MODULES[name]
     update = _per_update(mod.update) if path == "per-update" else mod.update

@@ -30,7 +30,8 @@ import mujoco
 import numpy as np
 
 from dockjax import data, evaluate, expert, expert_data, progress, render, report, rollout, sim2sim
-from dockjax.agents import amp, offline_train, policy_io, ppo
+from dockjax.agents import amp, offline_train, ppo
+from dockjax.policy import load_policy, save_policy
 from dockjax.sim import DockingEnv, reward
 from dockjax.sim import config as env_config
 from dockjax.training.config import check_matmul_precision
@@ -319,7 +320,7 @@ def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
                 "dataset_transitions": int(loaded[0].observations.shape[0]),
                 "train_seconds": time.perf_counter() - t0, "eval_seconds": eval_seconds[0],
                 "device": jax.devices()[0].device_kind}
-        policy_io.save_policy(policy_path, state.actor_params, normalizer, meta)
+        save_policy(policy_path, state.actor_params, normalizer, meta)
         _write_json(policy_path[:-4] + ".json", meta)
         log(f"[{algo}] exported {policy_path}")
     return paths
@@ -441,23 +442,26 @@ def _baseline_run_specs(config, workdir, todo: list[str], outs: dict[str, str],
                         half: int) -> list[ppo.Run]:
     """The PPO runs of one half of the baselines' schedule (`stage_baselines`): half 1 is PPO
     from scratch up to the pre-dock stage's end beside each curriculum's pre-dock stage, half
-    2 the rest of scratch beside each docking stage, from its pre-dock stage's policy. Every
-    run carries its task flag, so both halves share one program."""
+    2 the rest of scratch beside each docking stage, from its pre-dock stage's policy. Beside
+    a curriculum every run carries its task flag, so that both halves share one program;
+    scratch alone flies the env's own task, in the fine-tune's program."""
     b = config.baselines
     total, stage1 = int(b.ppo.rounds), predock_rounds(b)
+    flagged = any(BASELINE_SPECS[n].curriculum for n in todo)
+    dock, predock = ("dock", "predock") if flagged else (None, None)
     runs = []
     for name in todo:
         spec, folder = BASELINE_SPECS[name], os.path.join(workdir, "baselines", name)
         first = os.path.join(folder, "stage1.npz")
         if not spec.curriculum:
             runs.append(ppo.Run(folder, name=name, rounds=total, until=stage1 if half == 1 else None,
-                                task="dock", hooked=spec.amp, export=outs[name]))
+                                task=dock, hooked=spec.amp, export=outs[name]))
         elif half == 1:
             runs.append(ppo.Run(os.path.join(folder, "stage1"), name=f"{name} stage 1",
-                                rounds=stage1, task="predock", hooked=spec.amp, export=first))
+                                rounds=stage1, task=predock, hooked=spec.amp, export=first))
         else:
             runs.append(ppo.Run(os.path.join(folder, "stage2"), name=f"{name} stage 2",
-                                rounds=total - stage1, task="dock", init_policy=first,
+                                rounds=total - stage1, task=dock, init_policy=first,
                                 hooked=spec.amp, export=outs[name]))
     return runs
 
@@ -528,7 +532,7 @@ def stage_evaluate(config, env, workdir, policies: dict[str, str], log) -> dict:
             log(f"[evaluate] {name}: found in {out}: skipped")
         else:
             todo[name] = None if name == "expert" else policies[name]
-    loaded = {n: policy_io.load_policy(p, obs_dim=env.observation_size, act_dim=env.action_size)[:2]
+    loaded = {n: load_policy(p, obs_dim=env.observation_size, act_dim=env.action_size)[:2]
               for n, p in todo.items() if p is not None}
     groups = ([["expert"]] if "expert" in todo else []) + _by_architecture(loaded)
     for names in groups:
@@ -615,7 +619,7 @@ def _figures(config, env, workdir, policies: dict[str, str], log) -> list[str]:
     if best is None:
         spec, best = evaluate.expert_spec(env, config.expert.policy), "expert"
     else:
-        actor, norm, _ = policy_io.load_policy(policies[best])
+        actor, norm, _ = load_policy(policies[best])
         spec = evaluate.actor_spec(actor, norm)
     boxes, noises = list(config.report.box_scales), list(config.report.noise_scales)
     conds = [evaluate.condition(nz, bx) for nz in noises for bx in boxes]

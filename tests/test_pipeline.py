@@ -30,7 +30,8 @@ def _tiny():
     p.actor_hidden_sizes = tuple(c.offline.td3bc.hidden_sizes)
     c.finetune.warmup_ablation_rounds = 0  # test_finetune_warmup_ablation covers it
     # PPO from scratch with the fine-tune's exact config and env: the same jitted program, so
-    # the stage is covered without another compile (test_baselines_wiring covers the rest).
+    # the stage is covered without another compile (test_baselines_side_by_side_wiring covers the
+    # rest).
     c.baselines.ppo = p.copy_and_resolve_references()
     c.baselines.runs = ("ppo_scratch",)
     c.eval.episodes = 3
@@ -57,8 +58,9 @@ def test_pipeline_killed_in_each_stage_finishes_with_the_same_table(finished, tm
     evaluation in turn (each time after a checkpoint, so each restart resumes inside the
     stage), the run ends with the uninterrupted run's Table 4 and evaluations."""
     reference, _, _ = finished
-    targets = [("offline", "[td3bc] ", "60/60", 1), ("finetune", "[ppo] ", "round 2/2", 1),
-               ("baselines", "[ppo] ", "round 2/2", 1), ("evaluate", "[evaluate] ", "noise off", 2)]
+    targets = [("offline", "[td3bc] ", "60/60", 1), ("finetune", "[ppo td3bc_ppo] ", "round 2/2", 1),
+               ("baselines", "[ppo ppo_scratch] ", "round 2/2", 1),
+               ("evaluate", "[evaluate] ", "noise off", 2)]
     current = {"stage": None, "seen": 0}
     for stage in ("expert", "offline", "finetune", "baselines", "evaluate", "report"):
         real = getattr(pipeline, f"stage_{stage}")
@@ -90,7 +92,8 @@ def test_pipeline_killed_in_each_stage_finishes_with_the_same_table(finished, tm
             assert kills <= 4
     assert kills == 4 and not targets
     assert any("[td3bc] resuming from update 30" in m for m in logs)
-    assert sum("[ppo] resuming from round 1" in m for m in logs) == 2  # fine-tune, then baseline
+    assert any("[ppo td3bc_ppo] resuming from round 1" in m for m in logs)
+    assert any("[ppo ppo_scratch] resuming from round 1" in m for m in logs)
     assert any("[evaluate] expert: found" in m for m in logs)
     assert (tmp_path / "table4.md").read_text() == (reference / "table4.md").read_text()
     got = json.loads((tmp_path / "eval.json").read_text())

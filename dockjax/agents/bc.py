@@ -12,7 +12,7 @@ import optax
 from flax import struct
 
 from dockjax.agents.networks import Actor
-from dockjax.agents.offline_data import Transitions
+from dockjax.data.transitions import Transitions
 
 
 def default_config() -> ml_collections.ConfigDict:

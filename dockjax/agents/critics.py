@@ -11,8 +11,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import ml_collections
 
-from dockjax.agents import offline_data
-from dockjax.agents.offline_data import Transitions
+from dockjax.data import transitions as table
+from dockjax.data.transitions import Transitions
 
 
 def critic_defaults() -> ml_collections.ConfigDict:
@@ -44,7 +44,7 @@ def paper_critic() -> ml_collections.ConfigDict:
 
 def critic_inputs(config, batch: Transitions):
     """The (next) observations the critics see, clipped to +-input_clip."""
-    obs, next_obs = offline_data.critic_inputs(batch)
+    obs, next_obs = table.critic_inputs(batch)
     clip = config.critic.get("input_clip")
     if clip is None:
         return obs, next_obs

@@ -25,7 +25,7 @@ from dockjax.agents.critics import (
     value_metrics,
 )
 from dockjax.agents.networks import Actor, EnsembleCritic, ValueMLP
-from dockjax.agents.offline_data import Transitions
+from dockjax.data.transitions import Transitions
 
 
 def default_config() -> ml_collections.ConfigDict:

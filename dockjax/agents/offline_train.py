@@ -27,8 +27,8 @@ import jax.numpy as jnp
 
 from dockjax import progress, sharding
 from dockjax.agents import bc, iql, td3bc
-from dockjax.agents import offline_data as od
 from dockjax.agents.critics import reduce_metric
+from dockjax.data import transitions as table
 from dockjax.normalization import Normalizer
 from dockjax.training import loop, records
 from dockjax.training.config import check_matmul_precision, freeze, matmul_precision_scope
@@ -44,7 +44,7 @@ def _chunk(update_fn, config, state, transitions, num_updates, mesh=None):
 def _chunk_scans(update_fn, config, state, transitions, num_updates, mesh):
     def draw(s):
         rng, k_batch = jax.random.split(s.rng)
-        batch = od.sample(transitions, k_batch, config.batch_size)
+        batch = table.sample(transitions, k_batch, config.batch_size)
         if mesh is not None:
             batch = jax.lax.with_sharding_constraint(batch, sharding.batch_sharding(mesh))
         return s.replace(rng=rng), batch
@@ -95,7 +95,7 @@ def _learner_fields(config) -> tuple[bool, bool]:
     return config.critic.observation == "clean", True
 
 
-def fit_to_learner(config, data: od.Transitions) -> od.Transitions:
+def fit_to_learner(config, data: table.Transitions) -> table.Transitions:
     """The (normalised) table as this learner trains on it: the clean critic observations kept
     only where its critics see them, and the data's Monte-Carlo returns at its gamma added for
     the critics' calibration (dropped for a learner without critics, so no memory is spent)."""
@@ -107,7 +107,7 @@ def fit_to_learner(config, data: od.Transitions) -> od.Transitions:
                          "load them with critic_observation='clean', or set critic.observation='noisy'")
     if not critic_obs:
         data = data.replace(critic_observations=None, next_critic_observations=None)
-    mc = (od.discounted_returns(data.rewards, data.terminated, data.truncated, float(config.gamma))
+    mc = (table.discounted_returns(data.rewards, data.terminated, data.truncated, float(config.gamma))
           if returns else None)
     return data.replace(mc_returns=mc)
 
@@ -126,7 +126,7 @@ def compile_chunk(algo, config, obs_dim: int, act_dim: int, num_transitions: int
 
     n = int(num_transitions)
     critic_obs, returns = _learner_fields(config)
-    data = od.Transitions(observations=f32(n, obs_dim), actions=f32(n, act_dim), rewards=f32(n),
+    data = table.Transitions(observations=f32(n, obs_dim), actions=f32(n, act_dim), rewards=f32(n),
                           next_observations=f32(n, obs_dim), terminated=f32(n), truncated=f32(n),
                           critic_observations=f32(n, obs_dim) if critic_obs else None,
                           next_critic_observations=f32(n, obs_dim) if critic_obs else None,
@@ -138,7 +138,7 @@ def compile_chunk(algo, config, obs_dim: int, act_dim: int, num_transitions: int
     _train_chunk.lower(module.update, config, state, data, int(num_updates)).compile()
 
 
-def train_chunk(update_fn, config, state, transitions: od.Transitions, num_updates: int,
+def train_chunk(update_fn, config, state, transitions: table.Transitions, num_updates: int,
                 mesh=None):
     """`num_updates` calls of `update_fn(config, state, batch)` with batches drawn from
     `transitions` (already normalised) using the key in `state.rng`.
@@ -231,17 +231,17 @@ def _record_fn(name: str, normalizer: Normalizer, bounds, eval_fn, print_fn):
 
 def _table(config, transitions, normalizer, critic_normalizer, data_normalized, mesh):
     data = (transitions if data_normalized
-            else od.normalize(transitions, normalizer, critic_normalizer))
+            else table.normalize(transitions, normalizer, critic_normalizer))
     data = fit_to_learner(config, data)
     data = jax.device_put(data) if mesh is None else place(data, mesh)
-    od.check(data, obs_dim=normalizer.obs_dim, act_dim=normalizer.act_dim)
+    table.check(data, obs_dim=normalizer.obs_dim, act_dim=normalizer.act_dim)
     return data
 
 
 def run(
     algo,
     config,
-    transitions: od.Transitions,
+    transitions: table.Transitions,
     normalizer: Normalizer,
     workdir: str,
     total_updates: int,

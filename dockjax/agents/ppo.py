@@ -41,10 +41,10 @@ import optax
 from flax import struct
 
 from dockjax import normalization, progress, rollout, sharding
-from dockjax.agents import policy_io
 from dockjax.agents import ppo_update as pu
 from dockjax.agents.networks import Actor
 from dockjax.normalization import Normalizer
+from dockjax.policy import load_policy, save_policy
 from dockjax.training import loop, records
 from dockjax.training.config import check_matmul_precision, freeze, matmul_precision_scope
 
@@ -191,7 +191,7 @@ def init(config, env, key, actor_params=None, aux=None) -> TrainState:
 
 def load_init_policy(path: str, env):
     """(actor_params, normalizer, meta) of a TD3BC/IQL/BC policy file, checked against env."""
-    return policy_io.load_policy(path, obs_dim=env.observation_size, act_dim=env.action_size)
+    return load_policy(path, obs_dim=env.observation_size, act_dim=env.action_size)
 
 
 def init_from_policy(path: str, config, env, key) -> tuple[TrainState, Normalizer]:
@@ -355,7 +355,7 @@ def export_policy(path: str, state: TrainState, normalizer: Normalizer, meta: di
     """The fine-tuned mean actor as a policy file (log sigma kept in the meta only)."""
     meta = {"algo": ALGO, "rounds": int(state.step),
             "log_std": [float(x) for x in np.asarray(state.log_std)], **(meta or {})}
-    policy_io.save_policy(path, state.actor_params, normalizer, meta)
+    save_policy(path, state.actor_params, normalizer, meta)
 
 
 def _checkpoint_view(state: TrainState) -> TrainState:
@@ -800,8 +800,8 @@ def train(
     ctx = dict(config=config, env=env, chunk_rounds=int(chunk_rounds), print_fn=print_fn,
                mesh=mesh, reward_hook=reward_hook, hook_data=hook_data, eval_fn=eval_fn,
                eval_every=eval_every, log_every=log_every, checkpoint_every=checkpoint_every)
-    make = lambda: [loop.RunFiles(r.workdir, ALGO, c, plan.normalizer, seed, r.tag, max_to_keep)  # noqa: E731
-                    for r, c in zip(runs, plan.configs, strict=True)]
+    make = lambda: (loop.RunFiles(r.workdir, ALGO, c, plan.normalizer, seed, r.tag, max_to_keep)  # noqa: E731
+                    for r, c in zip(runs, plan.configs, strict=True))
     with loop.opened(make) as files:
         for f in files:  # fail fast, before resetting (and compiling) the envs
             f.check()

@@ -12,7 +12,7 @@ import contextlib
 import math
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 
 import jax
 
@@ -134,8 +134,9 @@ class RunFiles:
 
 
 @contextlib.contextmanager
-def opened(make: Callable[[], Sequence[RunFiles]]):
-    """The runs' files, closed (checkpoints flushed) however the block ends."""
+def opened(make: Callable[[], Iterable[RunFiles]]):
+    """The runs' files, closed (checkpoints flushed) however the block ends; those opened
+    before one fails to open, too, when `make` yields them one by one."""
     files: list[RunFiles] = []
     try:
         for f in make():

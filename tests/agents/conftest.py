@@ -28,12 +28,12 @@ class LinearPolicyData:
         return obs @ self.W.T + self.b
 
     def transitions(self):
-        from dockjax.agents import offline_data
+        from dockjax.data import transitions as table
 
         # The critics see the actor's observation here (no sensor noise in this data).
         n = len(self.rewards)
-        returns = offline_data.discounted_returns(self.rewards, self.terminated, np.zeros(n), 0.99)
-        return offline_data.make(
+        returns = table.discounted_returns(self.rewards, self.terminated, np.zeros(n), 0.99)
+        return table.make(
             self.observations, self.actions, self.rewards, self.next_observations,
             self.terminated, critic_observations=self.observations,
             next_critic_observations=self.next_observations, mc_returns=returns,

@@ -8,7 +8,7 @@ import pytest
 
 from dockjax import normalization
 from dockjax.agents import critics, iql, offline_train, td3bc
-from dockjax.agents import offline_data as od
+from dockjax.data import transitions as od
 
 GAMMA = 0.99
 BOUNDS = (-3.0, 2.0)  # of a return, in raw reward units

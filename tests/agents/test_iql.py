@@ -2,8 +2,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dockjax import normalization
-from dockjax.agents import iql, offline_data, offline_train, policy_io
+from dockjax import normalization, policy
+from dockjax.agents import iql, offline_train
+from dockjax.data import transitions as table
 
 
 def test_default_config():
@@ -32,12 +33,12 @@ def test_iql_learns_policy_and_value(linear_data):
     c.hidden_sizes, c.batch_size = (32, 32), 256
     c.actor_lr = c.critic_lr = c.value_lr = 1e-3
     nz = normalization.from_data(linear_data.observations, linear_data.actions)
-    tr = offline_data.normalize(linear_data.transitions(), nz)
+    tr = table.normalize(linear_data.transitions(), nz)
     state = iql.init(c, jax.random.PRNGKey(0), linear_data.obs_dim, linear_data.act_dim, nz)
     state, m = offline_train.train_chunk(iql.update, c, state, tr, 500)
     assert set(m) >= {"value_loss", "critic_loss", "actor_loss", "q_mean"}
     assert all(np.isfinite(float(v)) for v in m.values())
     # Deterministic data: every action is the behaviour action, so AWR still clones it.
-    pred = policy_io.actor_apply(state.actor_params, nz, linear_data.held_out)
+    pred = policy.act(state.actor_params, nz, linear_data.held_out)
     rel = np.mean((np.asarray(pred) - linear_data.policy(linear_data.held_out)) ** 2)
     assert rel / np.var(linear_data.actions) < 0.02

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from dockjax import normalization, sharding
-from dockjax.agents import offline_data, offline_train, td3bc
+from dockjax.agents import offline_train, td3bc
+from dockjax.data import transitions as table
 from dockjax.training import checkpoint, loop
 
 CHUNK, TOTAL = 20, 100
@@ -80,7 +81,7 @@ def test_run_logs_and_checkpoints(reference):
 def test_checkpoint_roundtrip_restores_identical_actions(reference, linear_data):
     workdir, state, _ = reference
     nz = normalization.from_data(linear_data.observations, linear_data.actions)
-    tr = offline_data.normalize(linear_data.transitions(), nz)
+    tr = table.normalize(linear_data.transitions(), nz)
     low, high = offline_train.action_range(tr.actions)
     template = td3bc.init(_config(), jax.random.PRNGKey(123), 6, 3, nz, low, high)
     mngr = checkpoint.checkpoint_manager(str(workdir))
@@ -158,7 +159,7 @@ def test_mismatched_normalizer_or_shapes_are_refused(reference, linear_data, tmp
     def pad(x):
         return np.pad(x, ((0, 0), (0, 1)))
 
-    wider = offline_data.make(
+    wider = table.make(
         pad(tr.observations), tr.actions, tr.rewards, pad(tr.next_observations), tr.terminated,
         critic_observations=pad(tr.critic_observations),
         next_critic_observations=pad(tr.next_critic_observations),

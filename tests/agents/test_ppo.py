@@ -15,8 +15,8 @@ import numpy as np
 import optax
 import pytest
 
-from dockjax import normalization, sharding
-from dockjax.agents import policy_io, ppo
+from dockjax import normalization, policy, sharding
+from dockjax.agents import ppo
 from dockjax.agents import ppo_update as pu
 from dockjax.agents.networks import Actor
 from dockjax.training.config import freeze
@@ -239,12 +239,12 @@ def offline_policy(tmp_path_factory):
         act_std=jnp.asarray(rng.uniform(0.5, 1.5, size=act_dim), jnp.float32),
     )
     path = str(tmp_path_factory.mktemp("offline") / "td3bc.npz")
-    policy_io.save_policy(path, actor_params["params"], nz, {"algo": "td3bc"})
+    policy.save_policy(path, actor_params["params"], nz, {"algo": "td3bc"})
     return path
 
 
 def test_init_from_policy_first_mean_action_is_the_offline_actor(offline_policy):
-    params, nz_file, _ = policy_io.load_policy(offline_policy)
+    params, nz_file, _ = policy.load_policy(offline_policy)
     state, nz = ppo.init_from_policy(offline_policy, CFG, ENV, jax.random.PRNGKey(0))
     for a, b in zip(_leaves((nz.obs_mean, nz.obs_std, nz.act_mean, nz.act_std)),
                     _leaves((nz_file.obs_mean, nz_file.obs_std, nz_file.act_mean,
@@ -254,16 +254,16 @@ def test_init_from_policy_first_mean_action_is_the_offline_actor(offline_policy)
 
     collect = jax.jit(lambda s: ppo.collect(freeze(CFG), ENV, nz, s, deterministic=True))
     _, traj = collect(state)
-    expected = policy_io.actor_apply(params, nz_file, traj.obs)
+    expected = policy.act(params, nz_file, traj.obs)
     np.testing.assert_allclose(traj.action, expected, rtol=1e-5, atol=1e-5)
 
     # The sampling policy is that mean plus sigma * N(0, 1) in the normalised action space.
-    policy = ppo.make_policy()
+    sampling = ppo.make_policy()
     env_state = state.env_state
     keys = jax.random.split(jax.random.PRNGKey(5), 200)
-    actions = jax.vmap(lambda k: policy((state.actor_params, state.log_std, nz), None,
+    actions = jax.vmap(lambda k: sampling((state.actor_params, state.log_std, nz), None,
                                         env_state, k)[0])(keys)
-    mean_n = nz.normalize_action(policy_io.actor_apply(params, nz_file, env_state.obs))
+    mean_n = nz.normalize_action(policy.act(params, nz_file, env_state.obs))
     z = (nz.normalize_action(actions) - mean_n) / np.exp(CFG.init_log_std)
     assert abs(float(z.mean())) < 0.05
     assert float(z.std()) == pytest.approx(1.0, abs=0.05)
@@ -307,7 +307,7 @@ def test_ppo_learns_the_toy_task(reference):
     assert len(_progress(lines)) == len(records)
     assert "steps/s" in lines[-1] and "ETA" in lines[-1] and "100%" in lines[-1]
     # The exported policy is the final mean actor with its normaliser.
-    params, nz_file, meta = policy_io.load_policy(os.path.join(workdir, "policy.npz"))
+    params, nz_file, meta = policy.load_policy(os.path.join(workdir, "policy.npz"))
     assert meta["algo"] == "ppo" and meta["rounds"] == CFG.rounds
     for a, b in zip(_leaves(params), _leaves(state.actor_params), strict=True):
         np.testing.assert_array_equal(a, b)

@@ -4,8 +4,9 @@ import ml_collections
 import numpy as np
 import pytest
 
-from dockjax import normalization
-from dockjax.agents import bc, offline_data, offline_train, policy_io, td3bc
+from dockjax import normalization, policy
+from dockjax.agents import bc, offline_train, td3bc
+from dockjax.data import transitions as table
 from dockjax.training.config import freeze
 
 
@@ -29,11 +30,11 @@ def test_default_config_matches_table2():
 
 def _fit_and_eval(module, config, data, num_updates):
     nz = normalization.from_data(data.observations, data.actions)
-    tr = offline_data.normalize(data.transitions(), nz)
+    tr = table.normalize(data.transitions(), nz)
     low, high = offline_train.action_range(tr.actions)
     state = module.init(config, jax.random.PRNGKey(0), data.obs_dim, data.act_dim, nz, low, high)
     state, metrics = offline_train.train_chunk(module.update, config, state, tr, num_updates)
-    pred = policy_io.actor_apply(state.actor_params, nz, data.held_out)
+    pred = policy.act(state.actor_params, nz, data.held_out)
     err = np.mean((np.asarray(pred) - data.policy(data.held_out)) ** 2)
     return err / np.var(data.actions), metrics
 
@@ -72,7 +73,7 @@ def _mdp_transitions(n_per_state=200, seed=0):
         term += [te] * n_per_state
         trunc += [tr] * n_per_state
     actions = rng.uniform(-1, 1, size=(len(obs), 1))
-    return offline_data.make(obs, actions, rew, nxt, term, trunc)
+    return table.make(obs, actions, rew, nxt, term, trunc)
 
 
 def _mdp_td3bc(**overrides):
@@ -137,7 +138,7 @@ def test_block_path_equals_per_update_path_without_a_conditional(linear_data):
     must give the state that as many `update` calls give, and carry no conditional."""
     c = freeze(_small_td3bc(policy_delay=2, batch_size=64))
     nz = normalization.from_data(linear_data.observations, linear_data.actions)
-    tr = offline_data.normalize(linear_data.transitions(), nz)
+    tr = table.normalize(linear_data.transitions(), nz)
     low, high = offline_train.action_range(tr.actions)
     state = td3bc.init(c, jax.random.PRNGKey(3), linear_data.obs_dim, linear_data.act_dim, nz, low, high)
 
@@ -171,7 +172,7 @@ def test_matmul_precision_reaches_every_dot_of_a_chunk(linear_data):
     assert c.matmul_precision == "BF16_BF16_F32"  # the default, checked at its row below
     c.matmul_precision = None
     nz = normalization.from_data(linear_data.observations, linear_data.actions)
-    tr = offline_data.normalize(linear_data.transitions(), nz)
+    tr = table.normalize(linear_data.transitions(), nz)
     low, high = offline_train.action_range(tr.actions)
     state = td3bc.init(freeze(c), jax.random.PRNGKey(6), linear_data.obs_dim,
                        linear_data.act_dim, nz, low, high)
