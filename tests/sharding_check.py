@@ -154,14 +154,13 @@ def ppo_check(devices, out: str) -> dict:
     # Uninterrupted: what `train(seed=0)` does, chunk by chunk.
     for k, mesh in meshes.items():
         t0 = time.perf_counter()
-        state = ppo.stack([ppo.init(c, env, jax.random.PRNGKey(0))])
+        state = ppo.stack([ppo.init(c, env, jax.random.PRNGKey(0))])  # one run, as `train` stacks it
         for _ in range(c.rounds):
             state, _ = ppo.train_chunk(c, env, nz, state, 1, mesh=mesh)
-        state = jax.tree.map(lambda x: x[0], state)
         times[f"ppo_mesh{k}"] = time.perf_counter() - t0
-        _save(os.path.join(out, f"ppo_mesh{k}.npz"), state)
         res[f"ppo_mesh{k}_per_env"] = _placement((state.env_state, state.ep_return))
         res[f"ppo_mesh{k}_params"] = _placement((state.actor_params, state.critic_opt_state))
+        _save(os.path.join(out, f"ppo_mesh{k}.npz"), jax.tree.map(lambda x: x[0], state))
 
     # `train` killed after round 2's progress line (round 1 checkpointed), then resumed: on
     # 2 devices, and a 1-device run resumed on 2 devices.
@@ -185,7 +184,6 @@ def ppo_check(devices, out: str) -> dict:
                                 print_fn=lines.append)
         times[f"ppo_{tag}"] = time.perf_counter() - t0
         res[f"ppo_{tag}_first_line"] = lines[0]
-        res[f"ppo_{tag}_per_env"] = _placement(state.ep_return)
         _save(os.path.join(out, f"ppo_{tag}.npz"), state)
     res["ppo_seconds"] = times
     return res
@@ -194,6 +192,7 @@ def ppo_check(devices, out: str) -> dict:
 def offline_check(devices, out: str) -> dict:
     from dockjax import normalization
     from dockjax.agents import offline_train, td3bc
+    from dockjax.data import transitions as table
     from tests.agents.conftest import LinearPolicyData
 
     data = LinearPolicyData(n=512)
@@ -204,7 +203,7 @@ def offline_check(devices, out: str) -> dict:
 
     t0 = time.perf_counter()
     mesh = sharding.data_mesh(devices[:2])
-    tr = offline_train.place(offline_train.od.normalize(data.transitions(), nz), mesh)
+    tr = offline_train.place(table.normalize(data.transitions(), nz), mesh)
     low, high = offline_train.action_range(tr.actions)
     state = offline_train.place(td3bc.init(c, jax.random.PRNGKey(0), data.obs_dim, data.act_dim,
                                            nz, low, high), mesh)

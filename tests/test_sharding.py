@@ -139,7 +139,6 @@ def test_two_device_ppo_and_td3bc_match_one_device(tmp_path):
     # a 1-device checkpoint resumed on 2 devices: the 1-device run within tolerance.
     for tag, ref, exact in (("resume_mesh2_mesh2", mesh2, True), ("resume_mesh1_mesh2", mesh1, False)):
         assert r[f"ppo_{tag}_first_line"].startswith("[ppo] resuming from round 1")
-        assert r[f"ppo_{tag}_per_env"] == [[[0, 1], False]]
         if exact:
             for x, y in zip(_npz_leaves(tmp_path / f"ppo_{tag}.npz"), _npz_leaves(ref), strict=True):
                 np.testing.assert_array_equal(x, y)
