@@ -255,6 +255,22 @@ def _return_bounds(config, learner) -> tuple[float, float] | None:
                                 float(learner.gamma))
 
 
+def _compile_in_background(config, dataset_dir, todo: list[str], later, compiling: dict) -> None:
+    """Each learner's chunk program compiled in a thread while the dataset loads (and the next
+    learner's while the first trains): a chunk's shapes are known from the dataset's metadata
+    alone, and XLA compiles outside the GIL. Then the later stages' jobs."""
+    pool = concurrent.futures.ThreadPoolExecutor(1)  # starts no thread until a job comes
+    if todo:
+        n = int(data.read_metadata(dataset_dir)["total_steps"])
+        chunk = min(int(config.offline.chunk_updates), int(config.offline.updates))
+        for algo in todo:
+            compiling[algo] = pool.submit(_timed, offline_train.compile_chunk, algo,
+                                          config.offline[algo], data.OBS_DIM, data.ACT_DIM, n, chunk)
+    for name, job in later:
+        compiling[name] = pool.submit(_timed, job)
+    pool.shutdown(wait=False)
+
+
 def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
                   later=()) -> dict[str, str]:
     """`compiling` (a dict, filled here): name -> future of each program compiled in the
@@ -266,21 +282,8 @@ def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
     loaded = None
     todo = [a for a in config.offline.algos
             if not os.path.exists(os.path.join(workdir, "policies", f"{a}.npz"))]
-    # Each learner's chunk program is compiled in a thread while the dataset loads (and the
-    # next learner's while the first trains): a chunk's shapes are known from the dataset's
-    # metadata alone, and XLA compiles outside the GIL.
     compiling = {} if compiling is None else compiling
-    pool = concurrent.futures.ThreadPoolExecutor(1)  # starts no thread until a job comes
-    if todo:
-        n = int(data.read_metadata(dataset_dir)["total_steps"])
-        for algo in todo:
-            compiling[algo] = pool.submit(
-                _timed, offline_train.compile_chunk, algo, config.offline[algo], data.OBS_DIM,
-                data.ACT_DIM, n, min(int(config.offline.chunk_updates), int(config.offline.updates)),
-)
-    for name, job in later:
-        compiling[name] = pool.submit(_timed, job)
-    pool.shutdown(wait=False)
+    _compile_in_background(config, dataset_dir, todo, later, compiling)
     for algo in config.offline.algos:
         policy_path = os.path.join(workdir, "policies", f"{algo}.npz")
         paths[algo] = policy_path
