@@ -127,14 +127,9 @@ def tree_where(pred, new, old):
     return jax.tree.map(lambda a, b: jnp.where(pred, a, b), new, old)
 
 
-def update(config, state, batch: Batch, key, train_actor, mesh=None):
-    """All epochs of one round on `batch`; returns (state, metrics).
-
-    Once an epoch's mean approximate KL exceeds `target_kl`, the remaining epochs are dropped
-    (computed, their result discarded: no update, NaN metrics). While `train_actor` is False
-    (critic warm-up) the actor and its optimiser state stay as they are. With a `mesh`, every minibatch (drawn
-    by the same global permutation) is split over its 'data' axis.
-    """
+def _epoch_fn(config, batch: Batch, train_actor, mesh):
+    """`run_epoch(params, key) -> (params, mean metrics)`: one pass over `batch` in
+    `num_minibatches` minibatches of a fresh permutation, one Adam step per network each."""
     n = batch.obs.shape[0]
     num_mb = config.num_minibatches
     mb_size = n // num_mb
@@ -161,6 +156,18 @@ def update(config, state, batch: Batch, key, train_actor, mesh=None):
         params, m = jax.lax.scan(minibatch, params, mbs, unroll=MINIBATCH_UNROLL)
         return params, jax.tree.map(jnp.mean, m)
 
+    return run_epoch
+
+
+def update(config, state, batch: Batch, key, train_actor, mesh=None):
+    """All epochs of one round on `batch`; returns (state, metrics).
+
+    Once an epoch's mean approximate KL exceeds `target_kl`, the remaining epochs are dropped
+    (computed, their result discarded: no update, NaN metrics). While `train_actor` is False
+    (critic warm-up) the actor and its optimiser state stay as they are. With a `mesh`, every minibatch (drawn
+    by the same global permutation) is split over its 'data' axis.
+    """
+    run_epoch = _epoch_fn(config, batch, train_actor, mesh)
     metric_shape = jax.eval_shape(
         lambda p: run_epoch(p, key)[1],
         ({"actor": state.actor_params, "log_std": state.log_std}, state.critic_params,
