@@ -31,12 +31,15 @@ MODULES = {"td3bc": td3bc, "iql": iql}
 
 def synthetic(size: int, obs_dim: int = 42, act_dim: int = 8) -> table.Transitions:
     k = jax.random.split(jax.random.PRNGKey(0), 4)
-    return table.Transitions(
+    data = table.Transitions(
         observations=jax.random.normal(k[0], (size, obs_dim)),
         actions=jnp.clip(jax.random.normal(k[1], (size, act_dim)), -3, 3),
         rewards=jax.random.normal(k[2], (size,)),
         next_observations=jax.random.normal(k[3], (size, obs_dim)),
         terminated=jnp.zeros((size,)), truncated=jnp.zeros((size,)))
+    # The critics' own (clean) observations, as the pipeline loads them: here the same arrays.
+    return data.replace(critic_observations=data.observations,
+                        next_critic_observations=data.next_observations)
 
 
 def _per_update(update):
@@ -81,6 +84,7 @@ def time_algo(name: str, tr: table.Transitions, chunk: int, reps: int, seeds: in
     mod = MODULES[name]
     update = _per_update(mod.update) if path == "per-update" else mod.update
     cfg = make_config(name, batch, overrides)
+    tr = ot.fit_to_learner(cfg, tr)  # the table as the learner trains on it (returns added)
     keys = jax.random.split(jax.random.PRNGKey(1), seeds)
     low, high = jnp.min(tr.actions, 0), jnp.max(tr.actions, 0)
     init = lambda k: mod.init(cfg, k, tr.obs_dim, tr.act_dim, action_low=low, action_high=high)  # noqa: E731

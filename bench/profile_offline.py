@@ -39,7 +39,7 @@ def main():
 
     mod = MODULES[args.algo]
     config = make_config(args.algo, None, parse_overrides(args.set))
-    tr = synthetic(args.size)
+    tr = ot.fit_to_learner(config, synthetic(args.size))  # the table as the learner trains on it
     low, high = ot.action_range(tr.actions)
     state = mod.init(config, jax.random.PRNGKey(0), tr.obs_dim, tr.act_dim, None, low, high)
     run = lambda s: ot.train_chunk(mod.update, config, s, tr, args.updates)  # noqa: E731
