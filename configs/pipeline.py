@@ -19,8 +19,6 @@ def get_config():
     c.expert.episodes = 5000  # [P §4.2]
     c.expert.chunk = 1000  # episodes rolled out per jitted call
     c.expert.noise = True  # [D] collect with sensor noise, as the learners will be evaluated
-    # none | parallel-gzip (every array, on all host cores) | infos-lzf (the infos only) | lzf | gzip
-    c.expert.compression = "parallel-gzip"
     c.expert.dataset_dir = ""  # empty: WORKDIR/dataset (5000 episodes: about 1.5 GB, BENCHMARKS.md)
 
     c.offline = ml_collections.ConfigDict()

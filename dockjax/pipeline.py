@@ -32,7 +32,7 @@ import numpy as np
 from dockjax import data, evaluate, expert, expert_data, progress, render, report, rollout, sim2sim
 from dockjax.agents import amp, offline_train, ppo
 from dockjax.policy import load_policy, save_policy
-from dockjax.sim import DockingEnv, reward
+from dockjax.sim import ACTION_SIZE, OBS_SIZE, DockingEnv, reward
 from dockjax.sim import config as env_config
 from dockjax.training.config import check_matmul_precision
 
@@ -265,7 +265,7 @@ def _compile_in_background(config, dataset_dir, todo: list[str], later, compilin
         chunk = min(int(config.offline.chunk_updates), int(config.offline.updates))
         for algo in todo:
             compiling[algo] = pool.submit(_timed, offline_train.compile_chunk, algo,
-                                          config.offline[algo], data.OBS_DIM, data.ACT_DIM, n, chunk)
+                                          config.offline[algo], OBS_SIZE, ACTION_SIZE, n, chunk)
     for name, job in later:
         compiling[name] = pool.submit(_timed, job)
     pool.shutdown(wait=False)
@@ -323,7 +323,7 @@ def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
                 "dataset_transitions": int(loaded[0].observations.shape[0]),
                 "train_seconds": time.perf_counter() - t0, "eval_seconds": eval_seconds[0],
                 "device": jax.devices()[0].device_kind}
-        save_policy(policy_path, state.actor_params, normalizer, meta)
+        save_policy(policy_path, state.actor_params, normalizer, meta, env_config=env.config)
         _write_json(policy_path[:-4] + ".json", meta)
         log(f"[{algo}] exported {policy_path}")
     return paths

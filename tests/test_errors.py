@@ -12,8 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dockjax import normalization
-from dockjax.agents import networks, policy_io
+from dockjax import normalization, policy
+from dockjax.agents import networks
 from dockjax.sim import ACTION_SIZE, OBS_SIZE
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -50,7 +50,7 @@ def _policy_file(path):
                                  np.random.default_rng(1).normal(size=(64, ACTION_SIZE)))
     actor = networks.Actor(action_dim=ACTION_SIZE, hidden_sizes=(8,))
     params = actor.init(jax.random.PRNGKey(0), jnp.zeros((1, OBS_SIZE)))["params"]
-    policy_io.save_policy(str(path), params, nz, {"algo": "td3bc"})
+    policy.save_policy(str(path), params, nz, {"algo": "td3bc"})
     return str(path)
 
 
@@ -88,7 +88,7 @@ def test_evaluate_debug_keeps_the_traceback(bad_files, capsys):
 
     assert evaluate.main([f"--checkpoint={bad_files / 'nowhere.npz'}"]) == 2
     assert "nowhere.npz: no such file" in capsys.readouterr().err
-    with pytest.raises(policy_io.PolicyFileError, match="nowhere.npz"):
+    with pytest.raises(policy.PolicyFileError, match="nowhere.npz"):
         evaluate.main([f"--checkpoint={bad_files / 'nowhere.npz'}", "--debug"])
     with pytest.raises(SystemExit) as e:
         evaluate.main(["--episodes=0"])

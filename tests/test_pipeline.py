@@ -11,7 +11,7 @@ import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from configs import quick  # noqa: E402
-from dockjax import data, pipeline  # noqa: E402
+from dockjax import data, pipeline, policy  # noqa: E402
 from dockjax.sim import DockingEnv  # noqa: E402
 
 
@@ -123,6 +123,11 @@ def test_pipeline_runs_and_resumes(finished):
     assert meta["updates"] == 60 and meta["seed"] == 0 and "evaluation" in meta
     assert meta["dataset_episodes"] == 3 and meta["dataset_transitions"] > 0
     assert meta["eval_seconds"] == 0.0 < meta["train_seconds"]  # no progress evaluations here
+    # Each learned policy records the env it was trained in (what evaluate checks).
+    want = policy.env_config_hash(pipeline.DockingEnv(_tiny().env).config)
+    for name in ("td3bc", "td3bc_ppo", "ppo_scratch"):
+        got = policy.load_policy(str(tmp_path / f"policies/{name}.npz"))[2]["env_config_sha256"]
+        assert got == want, name
     table = (tmp_path / "table4.md").read_text()
     assert "TD3BC" in table and "Expert" in table and "65%" in table and "TD3BC+PPO" in table
     assert "| PPO |" in table.replace("**", "")

@@ -351,11 +351,13 @@ def summarize_chunk(metrics: dict) -> dict[str, float | None]:
     return out
 
 
-def export_policy(path: str, state: TrainState, normalizer: Normalizer, meta: dict | None = None):
-    """The fine-tuned mean actor as a policy file (log sigma kept in the meta only)."""
+def export_policy(path: str, state: TrainState, normalizer: Normalizer, meta: dict | None = None,
+                  env_config=None):
+    """The fine-tuned mean actor as a policy file (log sigma kept in the meta only), recording
+    the hash of `env_config`, the env it was trained in, when given."""
     meta = {"algo": ALGO, "rounds": int(state.step),
             "log_std": [float(x) for x in np.asarray(state.log_std)], **(meta or {})}
-    save_policy(path, state.actor_params, normalizer, meta)
+    save_policy(path, state.actor_params, normalizer, meta, env_config=env_config)
 
 
 def _checkpoint_view(state: TrainState) -> TrainState:
@@ -817,5 +819,6 @@ def train(
     for i, (run, state) in enumerate(zip(runs, states, strict=True)):
         if steps[i] >= plan.totals[i]:  # a run stopped short by `until` goes on later
             export_policy(run.export or os.path.join(run.workdir, "policy.npz"), state,
-                          plan.normalizer, {"seed": int(seed), "init_policy_file": run.init_policy})
+                          plan.normalizer, {"seed": int(seed), "init_policy_file": run.init_policy},
+                          env_config=env.config)
     return states, plan.normalizer

@@ -12,11 +12,9 @@ from dockjax.data.reader import (
 )
 from dockjax.data.transitions import Transitions
 from dockjax.data.writer import DEFAULT_DATASET_ID, DatasetWriter, write_minari
-from dockjax.sim.env import ACTION_SIZE as ACT_DIM
-from dockjax.sim.env import OBS_SIZE as OBS_DIM
 
 __all__ = [
-    "ACT_DIM", "DATA_DIR", "DEFAULT_DATASET_ID", "METADATA_FILE", "OBS_DIM", "PARTIAL_FILE",
+    "DATA_DIR", "DEFAULT_DATASET_ID", "METADATA_FILE", "PARTIAL_FILE",
     "STATS_FILE", "DatasetError", "DatasetWriter", "Transitions", "load_transitions",
     "load_transitions_to_device", "read_metadata", "read_normalizer", "read_stats", "write_minari",
 ]

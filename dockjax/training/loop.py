@@ -33,13 +33,11 @@ def overlapped_chunks(run_chunk: Callable, state, step: int, total: int, chunk: 
     would queue behind chunk k+1 and be counted in its seconds, so the next chunk is queued
     only when the caller asks for it, after the evaluation.
 
-    On an H200 (2026-12-15) queueing from the caller's thread did not overlap: each chunk's
-    seconds were the next one's, the last chunk's near zero. Either the call of a looped
-    program returned only when it was nearly done (XLA's GPU while loops can wait on the host),
-    or a read issued after chunk k+1 was queued waited for it; which, was not measured. So
-    chunks after the first are queued from a worker thread, which covers the first, and chunk
-    k's metrics start their copy to the host before chunk k+1 is queued, which covers the
-    second (on an H100, 2026-12-15, the fine-tune's chunks then each logged their own time).
+    On a GPU, queueing from the caller's thread did not overlap: each chunk's seconds were the
+    next one's, the last chunk's near zero (a looped program's call can return only when it is
+    nearly done, and a read issued after chunk k+1 is queued can wait for it). So chunks after
+    the first are queued from a worker thread, and chunk k's metrics start their copy to the
+    host before chunk k+1 is queued; then each chunk logs its own time.
     The first chunk, which compiles, runs in the caller's thread, under its JAX settings
     (jax.log_compiles and the like are per thread)."""
     pool = concurrent.futures.ThreadPoolExecutor(1)
