@@ -820,5 +820,5 @@ def train(
         if steps[i] >= plan.totals[i]:  # a run stopped short by `until` goes on later
             export_policy(run.export or os.path.join(run.workdir, "policy.npz"), state,
                           plan.normalizer, {"seed": int(seed), "init_policy_file": run.init_policy},
-                          env_config=env.config)
+                          env_config=getattr(env, "config", None))  # None: an env of no config
     return states, plan.normalizer
