@@ -15,6 +15,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from dockjax.policy import layer_names
+
 _ACTIVATIONS = {
     "relu": nn.relu,
     "leaky_relu": nn.leaky_relu,
@@ -125,16 +127,8 @@ class Actor(nn.Module):
 def actor_from_params(actor_params) -> Actor:
     """Rebuild the `Actor` definition from its parameter shapes, so that a policy file or a
     checkpoint does not need to carry the architecture separately."""
-    hidden = []
-    i = 0
-    while f"hidden_{i}" in actor_params:
-        hidden.append(int(actor_params[f"hidden_{i}"]["kernel"].shape[-1]))
-        i += 1
-    if "out" not in actor_params or len(actor_params) != i + 1:
-        raise ValueError(
-            f"not an Actor parameter tree: layers {sorted(actor_params)} "
-            f"(expected hidden_0..hidden_{{n-1}} and out)"
-        )
+    *hidden_layers, _ = layer_names(actor_params)
+    hidden = [int(actor_params[name]["kernel"].shape[-1]) for name in hidden_layers]
     act_dim = int(actor_params["out"]["kernel"].shape[-1])
     return Actor(action_dim=act_dim, hidden_sizes=tuple(hidden))
 

@@ -44,7 +44,7 @@ from dockjax import normalization, progress, rollout, sharding
 from dockjax.agents import ppo_update as pu
 from dockjax.agents.networks import Actor
 from dockjax.normalization import Normalizer
-from dockjax.policy import load_policy, save_policy
+from dockjax.policy import act, load_policy, sample, save_policy
 from dockjax.training import loop, records
 from dockjax.training.config import check_matmul_precision, freeze, matmul_precision_scope
 
@@ -126,12 +126,9 @@ def make_policy(deterministic: bool = False) -> rollout.Policy:
 
     def policy(params, carry, env_state, key):
         actor_params, log_std, normalizer = params
-        mean = pu.actor_mean(actor_params, normalizer.normalize_obs(env_state.obs))
         if deterministic:
-            a_n = mean
-        else:
-            a_n = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
-        return normalizer.denormalize_action(a_n), carry
+            return act(actor_params, normalizer, env_state.obs), carry
+        return sample(actor_params, normalizer, log_std, env_state.obs, key), carry
 
     return policy
 
