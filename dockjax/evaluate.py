@@ -261,13 +261,19 @@ def sweep_policies(
     """`sweep_actors` over named actors {name: (actor_params, normalizer)} of any shapes, one
     call for each architecture: yields {name: its summaries} as each call ends, so that a
     caller can save what is done before the next call runs."""
-    groups: dict[Any, list[str]] = {}
-    for name, tree in actors.items():
-        groups.setdefault(_architecture(tree), []).append(name)
-    for names in groups.values():
+    for names in by_architecture(actors):
         runs = sweep_actors(env, [actors[n] for n in names], conditions, episodes, seed,
                             num_steps, log)
         yield dict(zip(names, runs, strict=True))
+
+
+def by_architecture(actors: dict[str, Any]) -> list[list[str]]:
+    """The names of `actors` {name: (actor_params, normalizer)} in groups that can share one
+    `sweep_actors` call, in their first appearance's order."""
+    groups: dict[Any, list[str]] = {}
+    for name, tree in actors.items():
+        groups.setdefault(_architecture(tree), []).append(name)
+    return list(groups.values())
 
 
 def _architecture(tree):

@@ -510,17 +510,6 @@ def stage_baselines(config, env, workdir, dataset_dir, log) -> dict[str, str]:
     return outs
 
 
-def _by_architecture(loaded: dict) -> list[list[str]]:
-    """Actors of one architecture share one call (evaluate.sweep_actors), each on the episodes
-    it would get alone: one policy's 2000 episodes leave most of a GPU idle."""
-    by_shape = {}
-    for n, (params, norm) in loaded.items():
-        key = (jax.tree.structure((params, norm)),
-               tuple(np.shape(x) for x in jax.tree.leaves((params, norm))))
-        by_shape.setdefault(key, []).append(n)
-    return list(by_shape.values())
-
-
 def stage_evaluate(config, env, workdir, policies: dict[str, str], log) -> dict:
     out = os.path.join(workdir, "eval.json")
     results = {}
@@ -537,7 +526,9 @@ def stage_evaluate(config, env, workdir, policies: dict[str, str], log) -> dict:
             todo[name] = None if name == "expert" else policies[name]
     loaded = {n: load_policy(p, obs_dim=env.observation_size, act_dim=env.action_size)[:2]
               for n, p in todo.items() if p is not None}
-    groups = ([["expert"]] if "expert" in todo else []) + _by_architecture(loaded)
+    # Actors of one architecture share one call, each on the episodes it would get alone: one
+    # policy's 2000 episodes leave most of a GPU idle.
+    groups = ([["expert"]] if "expert" in todo else []) + evaluate.by_architecture(loaded)
     for names in groups:
         t0 = time.perf_counter()
         if names == ["expert"]:
