@@ -39,9 +39,9 @@ def onnx_runner(path: str):
         raise ExportError("running an ONNX policy needs onnxruntime: pip install 'dockjax[deploy]'") from None
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = opts.inter_op_num_threads = 1  # one episode batch, no pool
-    session = ort.InferenceSession(path, opts, providers=["CPUExecutionProvider"])
-    name = session.get_inputs()[0].name
-    return lambda obs: session.run(None, {name: np.asarray(obs, np.float32)})[0]
+    runtime = ort.InferenceSession(path, opts, providers=["CPUExecutionProvider"])
+    name = runtime.get_inputs()[0].name
+    return lambda obs: runtime.run(None, {name: np.asarray(obs, np.float32)})[0]
 
 
 def host_run(path: str, config, episodes: int, seed: int, noise: float, steps: int | None):
