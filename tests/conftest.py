@@ -8,6 +8,8 @@ import numpy as np
 # the suite on a developer's machine, at that risk. Within one run, tests share compiled
 # programs through session fixtures and the in-memory cache below.
 _CACHE = os.environ.get("DOCKJAX_TEST_CACHE_DIR", "")
+# Workers side by side (pyproject's addopts): on a GPU each would otherwise take most of its memory.
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
 if _CACHE:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
@@ -48,3 +50,19 @@ def _keep_executables_in_memory() -> bool:
 
 if not _CACHE:
     _keep_executables_in_memory()
+
+
+# Files whose compiles take minutes on a CPU go to the workers first, so that the run does not
+# end waiting on one of them started last.
+SLOW_FIRST = ("test_pipeline.py", "test_notebook.py", "test_sharding.py", "test_brax_contract.py",
+              "test_evaluate.py", "test_ppo.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FIRST)))  # stable: order kept within
+
+
+def pytest_xdist_auto_num_workers(config):
+    """`-n auto`: one worker a core, at most four (each holds its own compiled programs)."""
+    return max(1, min(os.cpu_count() or 1, 4))
