@@ -12,6 +12,9 @@ def get_config():
     c = ml_collections.ConfigDict()
     c.stages = "expert,offline,finetune,baselines,evaluate,report"
     c.seed = 0
+    # [D] Training seeds of every Table 4 row: seed I runs with seed + I in WORKDIR/seed_I/ and
+    # the report adds the table across them (configs/seeds.py); 1: one run, in WORKDIR itself.
+    c.seeds = 1
     c.env = env_config()
 
     c.expert = ml_collections.ConfigDict()

@@ -11,6 +11,12 @@ that output is already there, so a killed run resumes where it stopped:
                  WORKDIR/policies/NAME.npz for NAME in ppo_scratch, ppo_curriculum, amp_curriculum
     report    -> WORKDIR/table4.md, table4.csv; WORKDIR/deploy/ (the fine-tuned policy as C and
                  ONNX, and sim2sim.json: it flown in the MuJoCo C engine against MJX)
+
+With config.seeds = N > 1, training seed I (config.seed + I for everything seeded) lives in
+WORKDIR/seed_I/, laid out as the one-seed workdir above, and the report stage adds Table 4
+across the seeds (mean, Student-t interval over the seeds, each seed's figures) as
+WORKDIR/table4.md, table4.csv and table4_seeds.png. The stages run stage by stage over the
+seeds; the fine-tune and the baselines train every seed's runs side by side in one program.
 """
 
 from __future__ import annotations
@@ -38,6 +44,8 @@ from dockjax.training.config import check_matmul_precision
 
 STAGES = ("expert", "offline", "finetune", "baselines", "evaluate", "report")
 OFFLINE_ALGOS = ("bc", "td3bc", "iql")
+# The stages that train every seed's runs side by side in one program (PPO's vmapped runs).
+BATCHED_STAGES = ("finetune", "baselines")
 
 BASELINES = ("ppo_scratch", "ppo_curriculum", "amp_curriculum")
 
@@ -81,6 +89,10 @@ def _within(path: str, check, node, own: str = "config.") -> None:
 def validate(config: ml_collections.ConfigDict) -> None:
     """Check the pipeline's own fields before anything compiles (the env checks its own)."""
     parse_stages(config.stages)
+    n = config.get("seeds", 1)
+    if isinstance(n, bool) or not (isinstance(n, int) and n >= 1):
+        raise ValueError(f"config.seeds = {n!r}: must be an integer >= 1, the training seeds of "
+                         "every Table 4 row")
     _within("config.env", env_config.validate, config.env)
     _within("config.expert.policy", expert.validate, config.expert.policy, own="expert.")
     for path, v in (("expert.episodes", config.expert.episodes), ("expert.chunk", config.expert.chunk),
@@ -160,6 +172,41 @@ def stage_exporting(name: str) -> str | None:
 def dataset_path(config, workdir: str) -> str:
     """WORKDIR/dataset, unless config.expert.dataset_dir puts the (large) dataset elsewhere."""
     return config.expert.dataset_dir or os.path.join(workdir, "dataset")
+
+
+@dataclasses.dataclass
+class Seed:
+    """One training seed of a run: its config (`config.seed` the seed's own, `config.seeds` 1),
+    its folder, and what its stages have made so far."""
+
+    index: int
+    config: ml_collections.ConfigDict
+    workdir: str
+    dataset: str = ""
+    policies: dict = dataclasses.field(default_factory=dict)
+    results: dict | None = None
+    table4: str | None = None
+
+    def log(self, log, many: bool):
+        """`log` with each line tagged by the seed, where a run has several."""
+        return (lambda m: log(f"[seed {self.index}] {m}")) if many else log
+
+
+def seed_configs(config, workdir: str) -> list[tuple[ml_collections.ConfigDict, str]]:
+    """Each training seed's (config, folder). One seed: the run's own, in WORKDIR. N seeds:
+    seed I has config.seed + I and WORKDIR/seed_I (a dataset_dir set outside the workdir gets
+    a seed_I folder too), so that seed 0 is the one-seed run."""
+    n = int(config.get("seeds", 1))
+    if n == 1:
+        return [(config, workdir)]
+    out = []
+    for i in range(n):
+        c = config.copy_and_resolve_references()
+        c.seed, c.seeds = int(config.seed) + i, 1
+        if config.expert.dataset_dir:
+            c.expert.dataset_dir = os.path.join(config.expert.dataset_dir, f"seed_{i}")
+        out.append((c, os.path.join(workdir, f"seed_{i}")))
+    return out
 
 
 # The env fields that decide the rewards a dataset stores, which the learners train on.
@@ -345,21 +392,32 @@ def _finetune_todo(config, workdir) -> dict[str, int]:
             if not os.path.exists(os.path.join(workdir, "policies", f"{n}.npz"))}
 
 
-def finetune_compile_job(config, env, workdir):
-    """A job that compiles the fine-tune's chunk program from shapes alone (None when nothing
-    is left to fine-tune), for the pipeline to run during the offline stage."""
-    todo = _finetune_todo(config, workdir)
-    if not todo:
+def _seed_suffix(seed: Seed, many: bool) -> str:
+    """What tells a seed's PPO runs apart beside other seeds' (nothing with one seed)."""
+    return f" seed {seed.index}" if many else ""
+
+
+def finetune_compile_job(seeds: list[Seed], env):
+    """A job that compiles, from shapes alone, the fine-tune's chunk program for the runs left
+    in `seeds` (None when nothing is left to fine-tune), for the pipeline to run during the
+    offline stage. Runs of several seeds bring their own datasets' normalisers."""
+    todos = [_finetune_todo(s.config, s.workdir) for s in seeds]
+    warmups = [w for todo in todos for w in todo.values()]
+    if not warmups:
         return None
+    config = seeds[0].config
     env = env.variant(noise=bool(config.finetune.noise))
     return functools.partial(ppo.compile_chunk, config.finetune.ppo, env,
-                             int(config.finetune.chunk_rounds), list(todo.values()))
+                             int(config.finetune.chunk_rounds), warmups,
+                             per_run=sum(bool(t) for t in todos) > 1)
 
 
-def _finetune_run_specs(config, workdir, todo: dict[str, int], init_policy: str) -> list[ppo.Run]:
+def _finetune_run_specs(seed: Seed, todo: dict[str, int], suffix: str) -> list[ppo.Run]:
+    config, workdir = seed.config, seed.workdir
     src = config.finetune.init_from
     folder = lambda name, w: os.path.join(workdir, "ppo" if name == f"{src}_ppo" else f"ppo_warmup{w}")  # noqa: E731
-    return [ppo.Run(folder(n, w), name=n, warmup_rounds=w, init_policy=init_policy,
+    return [ppo.Run(folder(n, w), name=n + suffix, warmup_rounds=w,
+                    init_policy=seed.policies[src], seed=int(config.seed),
                     export=os.path.join(workdir, "policies", f"{n}.npz")) for n, w in todo.items()]
 
 
@@ -378,44 +436,51 @@ def _wait_for_compile(compiled, log) -> None:
         log(f"[finetune] compiling ahead failed ({type(e).__name__}: {e}); the run compiles its own")
 
 
-def stage_finetune(config, env, workdir, policies: dict[str, str], log,
-                   compiled=None) -> dict[str, str]:
-    """PPO from the exported offline actor and its normalization [P §3.2]: the fine-tune and
-    its ablation side by side in one program. `compiled`: the future of
-    `finetune_compile_job`'s job, waited for before the first chunk runs."""
-    src = config.finetune.init_from
-    if src not in policies or not os.path.exists(policies[src]):
-        raise ValueError(f"config.finetune.init_from = {src!r}: no exported policy at "
-                         f"{policies.get(src)}; run the offline stage with it first")
+def stage_finetune(seeds: list[Seed], env, log, compiled=None) -> list[dict[str, str]]:
+    """PPO from each seed's exported offline actor and its normalization [P §3.2]: the
+    fine-tune and its ablation, of every seed, side by side in one program (each run is the
+    one it would be alone: its seed's PRNG and normaliser). `compiled`: the future of
+    `finetune_compile_job`'s job, waited for before the first chunk runs. Returns each seed's
+    policy paths."""
+    src, many = seeds[0].config.finetune.init_from, len(seeds) > 1
+    for s in seeds:
+        if src not in s.policies or not os.path.exists(s.policies[src]):
+            raise ValueError(f"config.finetune.init_from = {src!r}: no exported policy at "
+                             f"{s.policies.get(src)}; run the offline stage with it first")
     # PPO's actor learns on noisy observations, its critic on clean ones [P §3.2].
-    env = env.variant(noise=bool(config.finetune.noise))
-    paths = {name: os.path.join(workdir, "policies", f"{name}.npz") for name in finetune_runs(config)}
-    todo = _finetune_todo(config, workdir)
-    for name in (n for n in paths if n not in todo):
-        log(f"[finetune] policy found at {paths[name]}: skipped")
-    if not todo:
+    env = env.variant(noise=bool(seeds[0].config.finetune.noise))
+    paths = [{n: os.path.join(s.workdir, "policies", f"{n}.npz") for n in finetune_runs(s.config)}
+             for s in seeds]
+    todos = [_finetune_todo(s.config, s.workdir) for s in seeds]
+    for p, todo in zip(paths, todos, strict=True):
+        for name in (n for n in p if n not in todo):
+            log(f"[finetune] policy found at {p[name]}: skipped")
+    if not any(todos):
         return paths
     if compiled is not None:
         _wait_for_compile(compiled, log)
-    cfg = config.finetune.ppo
-    for n, w in todo.items():
-        log(f"[finetune] {n}: {cfg.rounds} rounds, {w} of them critic warm-up")
-    if len(todo) > 1:
-        log(f"[finetune] {' and '.join(todo)} side by side in one program")
+    cfg = seeds[0].config.finetune.ppo
+    runs = [r for s, todo in zip(seeds, todos, strict=True)
+            for r in _finetune_run_specs(s, todo, _seed_suffix(s, many))]
+    for r in runs:
+        log(f"[finetune] {r.name}: {cfg.rounds} rounds, {r.warmup_rounds} of them critic warm-up")
+    if len(runs) > 1:
+        log(f"[finetune] {' and '.join(r.name for r in runs)} side by side in one program")
     t0 = time.perf_counter()
-    ppo.train(cfg, env, _finetune_run_specs(config, workdir, todo, policies[src]), seed=config.seed,
-              chunk_rounds=config.finetune.chunk_rounds, print_fn=log)
+    ppo.train(cfg, env, runs, seed=seeds[0].config.seed,
+              chunk_rounds=seeds[0].config.finetune.chunk_rounds, print_fn=log)
     seconds = time.perf_counter() - t0
-    for n, w in todo.items():
-        run_cfg = cfg.copy_and_resolve_references()
-        run_cfg.critic_warmup_rounds = w
-        meta = {"algo": n, "config": run_cfg.to_dict(), "commit": _commit(),
-                "seed": int(config.seed), "init_from": os.path.abspath(policies[src]),
-                "train_seconds": seconds}
-        if len(todo) > 1:
-            meta["trained_with"] = list(todo)  # one program: train_seconds is the group's
-        _write_json(paths[n][:-4] + ".json", meta)
-        log(f"[finetune] exported {paths[n]}")
+    for s, p, todo in zip(seeds, paths, todos, strict=True):
+        for n, w in todo.items():
+            run_cfg = cfg.copy_and_resolve_references()
+            run_cfg.critic_warmup_rounds = w
+            meta = {"algo": n, "config": run_cfg.to_dict(), "commit": _commit(),
+                    "seed": int(s.config.seed), "init_from": os.path.abspath(s.policies[src]),
+                    "train_seconds": seconds}
+            if len(runs) > 1:
+                meta["trained_with"] = [r.name for r in runs]  # one program: the group's seconds
+            _write_json(p[n][:-4] + ".json", meta)
+            log(f"[finetune] exported {p[n]}")
     return paths
 
 
@@ -441,73 +506,107 @@ def _amp_hook(config, env, dataset_dir) -> dict:
                 hook_data=amp.make_expert(obs, nxt))
 
 
-def _baseline_run_specs(config, workdir, todo: list[str], outs: dict[str, str],
-                        half: int) -> list[ppo.Run]:
-    """The PPO runs of one half of the baselines' schedule (`stage_baselines`): half 1 is PPO
-    from scratch up to the pre-dock stage's end beside each curriculum's pre-dock stage, half
-    2 the rest of scratch beside each docking stage, from its pre-dock stage's policy. Beside
-    a curriculum every run carries its task flag, so that both halves share one program;
-    scratch alone flies the env's own task, in the fine-tune's program."""
-    b = config.baselines
+def _baseline_run_specs(seed: Seed, todo: list[str], half: int, flagged: bool,
+                        suffix: str = "") -> list[ppo.Run]:
+    """The PPO runs of one seed in one half of the baselines' schedule (`stage_baselines`):
+    half 1 is PPO from scratch up to the pre-dock stage's end beside each curriculum's pre-dock
+    stage, half 2 the rest of scratch beside each docking stage, from its pre-dock stage's
+    policy. With a curriculum in the program (`flagged`) every run carries its task flag, so
+    that both halves share one program; scratch alone flies the env's own task, in the
+    fine-tune's program. A fresh actor takes the seed's dataset's eq. (9) statistics."""
+    b = seed.config.baselines
     total, stage1 = int(b.ppo.rounds), predock_rounds(b)
-    flagged = any(BASELINE_SPECS[n].curriculum for n in todo)
     dock, predock = ("dock", "predock") if flagged else (None, None)
+    common = dict(seed=int(seed.config.seed), normalizer=data.read_normalizer(seed.dataset))
     runs = []
     for name in todo:
-        spec, folder = BASELINE_SPECS[name], os.path.join(workdir, "baselines", name)
-        first = os.path.join(folder, "stage1.npz")
+        spec, folder = BASELINE_SPECS[name], os.path.join(seed.workdir, "baselines", name)
+        first, out = os.path.join(folder, "stage1.npz"), _baseline_path(seed, name)
         if not spec.curriculum:
-            runs.append(ppo.Run(folder, name=name, rounds=total, until=stage1 if half == 1 else None,
-                                task=dock, hooked=spec.amp, export=outs[name]))
+            runs.append(ppo.Run(folder, name=name + suffix, rounds=total, task=dock, export=out,
+                                until=stage1 if half == 1 else None, hooked=spec.amp, **common))
         elif half == 1:
-            runs.append(ppo.Run(os.path.join(folder, "stage1"), name=f"{name} stage 1",
-                                rounds=stage1, task=predock, hooked=spec.amp, export=first))
+            runs.append(ppo.Run(os.path.join(folder, "stage1"), name=f"{name} stage 1{suffix}",
+                                rounds=stage1, task=predock, hooked=spec.amp, export=first, **common))
         else:
-            runs.append(ppo.Run(os.path.join(folder, "stage2"), name=f"{name} stage 2",
+            runs.append(ppo.Run(os.path.join(folder, "stage2"), name=f"{name} stage 2{suffix}",
                                 rounds=total - stage1, task=dock, init_policy=first,
-                                hooked=spec.amp, export=outs[name]))
+                                hooked=spec.amp, export=out, seed=common["seed"]))
     return runs
 
 
-def stage_baselines(config, env, workdir, dataset_dir, log) -> dict[str, str]:
+def _baseline_path(seed: Seed, name: str) -> str:
+    return os.path.join(seed.workdir, "policies", f"{name}.npz")
+
+
+def _baselines_todo(seed: Seed) -> list[str]:
+    return [n for n in seed.config.baselines.runs if not os.path.exists(_baseline_path(seed, n))]
+
+
+def _half1(seed: Seed, todo: list[str]) -> list[str]:
+    """The runs of `todo` in half 1: scratch, and each curriculum whose pre-dock stage is not
+    exported yet."""
+    return [n for n in todo if not BASELINE_SPECS[n].curriculum or not os.path.exists(
+        os.path.join(seed.workdir, "baselines", n, "stage1.npz"))]
+
+
+def stage_baselines(seeds: list[Seed], env, log) -> list[dict[str, str]]:
     """The online baselines of Table 4, each with the fine-tune run's step budget: PPO from
     scratch; PPO with the two-stage curriculum (contact-free flight to the pre-dock pose,
     then docking from that stage's policy); AMP with the same curriculum. The ones not yet
-    trained train side by side in one program, in two halves (`_baseline_run_specs`); AMP's
-    hook is on in its runs only. A curriculum whose pre-dock stage is done (its export
-    exists) sits half 1 out; so does the half when only scratch is left."""
+    trained, of every seed, train side by side in one program, in two halves
+    (`_baseline_run_specs`); AMP's hook is on in its runs only. A curriculum whose pre-dock
+    stage is done (its export exists) sits half 1 out; so does the half when only scratch is
+    left. AMP learns from its seed's own expert pairs, which one program cannot hold for
+    several seeds (each dataset has its own size): with AMP, the seeds train one by one."""
+    b = seeds[0].config.baselines
+    for s in seeds:
+        for name in (n for n in b.runs if n not in _baselines_todo(s)):
+            log(f"[{name}] policy found at {_baseline_path(s, name)}: skipped")
+    todos = [_baselines_todo(s) for s in seeds]
+    pending = [(s, t) for s, t in zip(seeds, todos, strict=True) if t]
+    if len(pending) > 1 and any(BASELINE_SPECS[n].amp for _, t in pending for n in t):
+        log(f"[baselines] AMP learns from each seed's own expert data: seeds "
+            f"{', '.join(str(s.index) for s, _ in pending)} train one after another")
+        for s, _ in pending:
+            _train_baselines([(s, _baselines_todo(s))], env, log, len(seeds) > 1)
+    elif pending:
+        _train_baselines(pending, env, log, len(seeds) > 1)
+    return [{n: _baseline_path(s, n) for n in b.runs} for s in seeds]
+
+
+def _train_baselines(pending: list[tuple[Seed, list[str]]], env, log, many: bool) -> None:
+    """`stage_baselines`' two halves for the seeds and runs `pending`, in one program."""
+    config = pending[0][0].config
     b = config.baselines
-    outs = {name: os.path.join(workdir, "policies", f"{name}.npz") for name in b.runs}
-    for name in b.runs:
-        if os.path.exists(outs[name]):
-            log(f"[{name}] policy found at {outs[name]}: skipped")
-    todo = [n for n in b.runs if not os.path.exists(outs[n])]
-    if not todo:
-        return outs
-    common = dict(seed=config.seed, chunk_rounds=config.finetune.chunk_rounds, print_fn=log,
-                  normalizer=data.read_normalizer(dataset_dir))  # the dataset's eq. (9) statistics
-    if any(BASELINE_SPECS[n].amp for n in todo):
-        common.update(_amp_hook(config, env, dataset_dir))
+    common = dict(seed=config.seed, chunk_rounds=config.finetune.chunk_rounds, print_fn=log)
+    if any(BASELINE_SPECS[n].amp for _, todo in pending for n in todo):
+        [(seed, _)] = pending  # one seed's hook (stage_baselines)
+        common.update(_amp_hook(seed.config, env, seed.dataset))
     env = env.variant(noise=bool(b.noise))
     t0 = time.perf_counter()
-    curricula = {n for n in todo if BASELINE_SPECS[n].curriculum}
-    half1 = [n for n in todo if n not in curricula
-             or not os.path.exists(os.path.join(workdir, "baselines", n, "stage1.npz"))]
-    if curricula & set(half1):
-        log(f"[baselines] side by side, half 1: {', '.join(half1)} (the curricula's pre-dock "
+    flagged = any(BASELINE_SPECS[n].curriculum for _, todo in pending for n in todo)
+    half1 = [(s, _half1(s, todo)) for s, todo in pending]
+    named = lambda groups: ", ".join(n + _seed_suffix(s, many) for s, g in groups for n in g)  # noqa: E731
+    if any(BASELINE_SPECS[n].curriculum for _, h in half1 for n in h):
+        log(f"[baselines] side by side, half 1: {named(half1)} (the curricula's pre-dock "
             f"stages, {predock_rounds(b)} rounds)")
-        ppo.train(b.ppo, env, _baseline_run_specs(config, workdir, half1, outs, 1), **common)
-    log(f"[baselines] side by side, half 2: {', '.join(todo)} (the curricula's docking stages, "
+        ppo.train(b.ppo, env, [r for s, h in half1 for r in _baseline_run_specs(
+            s, h, 1, flagged, _seed_suffix(s, many))], **common)
+    log(f"[baselines] side by side, half 2: {named(pending)} (the curricula's docking stages, "
         f"{int(b.ppo.rounds) - predock_rounds(b)} rounds)")
-    ppo.train(b.ppo, env, _baseline_run_specs(config, workdir, todo, outs, 2), **common)
-    for name in todo:
-        meta = {"algo": name, "config": b.to_dict(), "commit": _commit(),
-                "seed": int(config.seed), "train_seconds": time.perf_counter() - t0}
-        if len(todo) > 1:
-            meta["trained_with"] = todo  # one program: train_seconds is the group's
-        _write_json(outs[name][:-4] + ".json", meta)
-        log(f"[{name}] exported {outs[name]}")
-    return outs
+    runs = [r for s, todo in pending for r in _baseline_run_specs(s, todo, 2, flagged,
+                                                                  _seed_suffix(s, many))]
+    ppo.train(b.ppo, env, runs, **common)
+    together = [n + _seed_suffix(s, many) for s, todo in pending for n in todo]
+    for s, todo in pending:
+        for name in todo:
+            meta = {"algo": name, "config": b.to_dict(), "commit": _commit(),
+                    "seed": int(s.config.seed), "train_seconds": time.perf_counter() - t0}
+            if len(together) > 1:
+                meta["trained_with"] = together  # one program: train_seconds is the group's
+            _write_json(_baseline_path(s, name)[:-4] + ".json", meta)
+            log(f"[{name}] exported {_baseline_path(s, name)}")
 
 
 def stage_evaluate(config, env, workdir, policies: dict[str, str], log) -> dict:
@@ -663,10 +762,41 @@ def _qpos_from_obs(env, clean_obs: np.ndarray) -> np.ndarray:
     return out
 
 
-def stage_report(config, env, workdir, results: dict, policies: dict[str, str], log) -> str:
-    rows = [report.table4_row(ALGO_TYPE.get(name, "?"), DISPLAY.get(name, name), res[key], noise)
+def _table4_rows(results: dict) -> list[dict]:
+    return [report.table4_row(ALGO_TYPE.get(name, "?"), DISPLAY.get(name, name), res[key], noise)
             for name, res in results.items()
             for key, noise in (("noise_off", False), ("noise_on", True))]
+
+
+def stage_report_seeds(seeds: list[Seed], workdir: str, log) -> tuple[str, dict]:
+    """Table 4 across the seeds, from each seed's eval.json: WORKDIR/table4.md and .csv, and
+    the spread over seeds beside them (table4_seeds.png). Returns the table's path and, by
+    row, the mean success over the seeds and each seed's."""
+    per_seed = []
+    for s in seeds:
+        results = s.results
+        if results is None:
+            with open(os.path.join(s.workdir, "eval.json")) as f:
+                results = json.load(f)
+        per_seed.append(_table4_rows(results))
+    rows = report.across_seeds(per_seed)
+    md, _ = report.write_table4_seeds(rows, os.path.join(workdir, "table4.md"),
+                                      os.path.join(workdir, "table4.csv"))
+    figure = report.seed_spread(rows, os.path.join(workdir, "table4_seeds.png"))
+    with open(md) as f:
+        log(f.read())
+    log(f"[report] Table 4 over {len(seeds)} seeds: {md}, spread {figure}")
+    summary: dict[str, dict] = {}
+    for r in rows:
+        key = "noise_on" if r["noise"] else "noise_off"
+        summary.setdefault(r["algorithm"], {})[key] = {
+            "success_rate": r["success_rate"], "ci_low": r["ci_low"], "ci_high": r["ci_high"],
+            "per_seed": r["success_per_seed"]}
+    return md, summary
+
+
+def stage_report(config, env, workdir, results: dict, policies: dict[str, str], log) -> str:
+    rows = _table4_rows(results)
     md, _ = report.write_table4(rows, os.path.join(workdir, "table4.md"),
                                 os.path.join(workdir, "table4.csv"))
     with open(md) as f:
@@ -692,52 +822,147 @@ def _docking_env(env_json: str):
     return DockingEnv(ml_collections.ConfigDict(json.loads(env_json)))
 
 
+def _open_seeds(config, workdir: str) -> list[Seed]:
+    """Each training seed's part of the run, its folder made and its config written, with the
+    policies earlier runs exported there (the stages add what they make)."""
+    seeds = []
+    for i, (c, w) in enumerate(seed_configs(config, workdir)):
+        os.makedirs(w, exist_ok=True)
+        if w != workdir:
+            _write_json(os.path.join(w, "config.json"), c.to_dict())
+        policies = {a: os.path.join(w, "policies", f"{a}.npz") for a in c.offline.algos}
+        for name in (*finetune_runs(c), *c.baselines.runs):
+            path = os.path.join(w, "policies", f"{name}.npz")
+            if os.path.exists(path):
+                policies[name] = path
+        seeds.append(Seed(i, c, w, dataset=dataset_path(c, w), policies=policies))
+    return seeds
+
+
+def _record_stage(workdir: str, timings: dict | None, stage: str, seconds: float,
+                  **extra) -> None:
+    # After each stage, not only at the end: a run killed later still says what each
+    # finished stage cost. timings.jsonl keeps every invocation's, as a resumed run
+    # rewrites timings.json with its own (near zero for the stages it skips).
+    if timings is not None:
+        timings[stage] = timings.get(stage, 0.0) + seconds
+        _write_json(os.path.join(workdir, "timings.json"), timings)
+    with open(os.path.join(workdir, "timings.jsonl"), "a") as f:
+        f.write(json.dumps({"stage": stage, **extra, "seconds": round(seconds, 2),
+                            "finished_at": round(time.time(), 1), "pid": os.getpid()}) + "\n")
+
+
+def resume_point(workdir: str, stages: list[str], n_seeds: int) -> tuple[int, tuple[str, int] | None]:
+    """(seed-stages an earlier run of WORKDIR finished, the first (stage, seed) left, None when
+    none is), from WORKDIR/timings.jsonl, in the order the stages run: stage by stage over
+    the seeds."""
+    done = set()
+    path = os.path.join(workdir, "timings.jsonl")
+    if os.path.exists(path):
+        with open(path) as f:
+            for line in f:
+                rec = json.loads(line) if line.strip() else {}
+                if "seed" in rec:
+                    done.add((rec["stage"], rec["seed"]))
+    order = [(st, i) for st in stages for i in range(n_seeds)]
+    left = [x for x in order if x not in done]
+    return len(order) - len(left), (left[0] if left else None)
+
+
+def _run_seed_stage(stage: str, seed: Seed, env, log, compiling: dict, later: list) -> None:
+    """One seed's share of a stage the seeds take one by one."""
+    c, w = seed.config, seed.workdir
+    if stage == "expert":
+        seed.dataset = stage_expert(c, env, w, log)
+    elif stage == "offline":
+        seed.policies.update(stage_offline(c, env, w, seed.dataset, log, compiling, later=later))
+    elif stage == "evaluate":
+        present = {a: p for a, p in seed.policies.items() if os.path.exists(p)}
+        seed.results = stage_evaluate(c, env, w, present, log)
+    elif stage == "report":
+        if seed.results is None:
+            with open(os.path.join(w, "eval.json")) as f:
+                seed.results = json.load(f)
+        seed.table4 = stage_report(c, env, w, seed.results, seed.policies, log)
+
+
+def _run_stage(stage: str, seeds: list[Seed], env, stages: list[str], log, compiling: dict,
+               timings: list[dict], top: str) -> float:
+    """A stage over every seed: the fine-tune and the baselines as one program for all,
+    the others seed by seed; returns its seconds. Each seed's time goes to its own timings,
+    and with several seeds a line a seed to WORKDIR `top`'s timings.jsonl, as each seed's
+    part ends (what `resume_point` reads)."""
+    many, t_stage = len(seeds) > 1, time.perf_counter()
+
+    def record(s: Seed, t: dict, seconds: float) -> None:
+        _record_stage(s.workdir, t, stage, seconds)
+        if many:
+            _record_stage(top, None, stage, seconds, seed=s.index)
+
+    if stage in BATCHED_STAGES:
+        if stage == "finetune":
+            made = stage_finetune(seeds, env, log, compiling.get("finetune"))
+        else:
+            made = stage_baselines(seeds, env, log)
+        seconds = time.perf_counter() - t_stage
+        for s, paths, t in zip(seeds, made, timings, strict=True):
+            s.policies.update(paths)
+            s.log(log, many)(f"[pipeline] {stage}: {seconds:.1f} s" + (" (every seed)" if many else ""))
+            record(s, t, seconds)
+        return seconds
+    for s, t in zip(seeds, timings, strict=True):
+        t0, slog = time.perf_counter(), s.log(log, many)
+        # The fine-tune's program compiles while the last seed's learners train.
+        job = (finetune_compile_job(seeds, env) if stage == "offline" and s is seeds[-1]
+               and "finetune" in stages else None)
+        _run_seed_stage(stage, s, env, slog, compiling, [("finetune", job)] if job else [])
+        seconds = time.perf_counter() - t0
+        slog(f"[pipeline] {stage}: {seconds:.1f} s")
+        record(s, t, seconds)
+    return time.perf_counter() - t_stage
+
+
 def run(config: ml_collections.ConfigDict, workdir: str, log=print) -> dict:
-    """Run the configured stages in order; returns what each produced."""
+    """Run the configured stages in order, stage by stage over the training seeds; returns
+    what each produced (with several seeds, each seed's under "seeds")."""
     validate(config)
     stages = parse_stages(config.stages)
     os.makedirs(workdir, exist_ok=True)
     _write_json(os.path.join(workdir, "config.json"), config.to_dict())
     env = _docking_env(json.dumps(config.env.to_dict(), sort_keys=True))
-    out: dict[str, Any] = {}
-    timings = {}
-    dataset_dir = dataset_path(config, workdir)
-    policies = {a: os.path.join(workdir, "policies", f"{a}.npz") for a in config.offline.algos}
-    for name in (*finetune_runs(config), *config.baselines.runs):
-        path = os.path.join(workdir, "policies", f"{name}.npz")
-        if os.path.exists(path):  # made by an earlier run; the stages add what they make
-            policies[name] = path
-    results = None
+    seeds = _open_seeds(config, workdir)
+    many = len(seeds) > 1
+    if many:
+        _log_resume_point(workdir, stages, len(seeds), log)
+    timings = [{} for _ in seeds]
     compiling: dict[str, concurrent.futures.Future] = {}  # programs compiled ahead, by stage
+    total: dict[str, float] = {}
     for stage in stages:
-        t0 = time.perf_counter()
-        if stage == "expert":
-            dataset_dir = stage_expert(config, env, workdir, log)
-        elif stage == "offline":
-            job = finetune_compile_job(config, env, workdir) if "finetune" in stages else None
-            policies = {**policies, **stage_offline(config, env, workdir, dataset_dir, log, compiling,
-                                                    later=[("finetune", job)] if job else [])}
-        elif stage == "finetune":
-            policies = {**policies, **stage_finetune(config, env, workdir, policies, log,
-                                                     compiling.get("finetune"))}
-        elif stage == "baselines":
-            policies = {**policies, **stage_baselines(config, env, workdir, dataset_dir, log)}
-        elif stage == "evaluate":
-            present = {a: p for a, p in policies.items() if os.path.exists(p)}
-            results = stage_evaluate(config, env, workdir, present, log)
-        elif stage == "report":
-            if results is None:
-                with open(os.path.join(workdir, "eval.json")) as f:
-                    results = json.load(f)
-            out["table4"] = stage_report(config, env, workdir, results, policies, log)
-        timings[stage] = time.perf_counter() - t0
-        log(f"[pipeline] {stage}: {timings[stage]:.1f} s")
-        # After each stage, not only at the end: a run killed later still says what each
-        # finished stage cost. timings.jsonl keeps every invocation's, as a resumed run
-        # rewrites timings.json with its own (near zero for the stages it skips).
-        _write_json(os.path.join(workdir, "timings.json"), timings)
-        with open(os.path.join(workdir, "timings.jsonl"), "a") as f:
-            f.write(json.dumps({"stage": stage, "seconds": round(timings[stage], 2),
-                                "finished_at": round(time.time(), 1), "pid": os.getpid()}) + "\n")
-    out.update(dataset=dataset_dir, policies=policies, results=results, timings=timings)
+        seconds = _run_stage(stage, seeds, env, stages, log, compiling, timings, workdir)
+        if many:
+            log(f"[pipeline] {stage}: {seconds:.1f} s over {len(seeds)} seeds")
+            total[stage] = seconds
+            _write_json(os.path.join(workdir, "timings.json"), total)
+    outs = [dict(dataset=s.dataset, policies=s.policies, results=s.results, timings=t,
+                 **({"table4": s.table4} if s.table4 else {}))
+            for s, t in zip(seeds, timings, strict=True)]
+    if not many:
+        return outs[0]
+    out = {"seeds": outs, "timings": total, "results": None}
+    if "report" in stages:
+        out["table4"], out["results"] = stage_report_seeds(seeds, workdir, log)
     return out
+
+
+def _log_resume_point(workdir: str, stages: list[str], n_seeds: int, log) -> None:
+    done, left = resume_point(workdir, stages, n_seeds)
+    if done and left is None:
+        log(f"[pipeline] {n_seeds} seeds: every stage finished before; each finds its output")
+    elif done:
+        where = ("every seed's runs side by side" if left[0] in BATCHED_STAGES
+                 else f"seed {left[1]}")
+        log(f"[pipeline] {n_seeds} seeds: resuming at stage {left[0]}, {where} "
+            f"({done} of {len(stages) * n_seeds} seed-stages finished before)")
+    else:
+        log(f"[pipeline] {n_seeds} seeds (config.seed + 0..{n_seeds - 1}), each in "
+            f"{os.path.join(workdir, 'seed_I')}")

@@ -307,3 +307,144 @@ def write_table4(rows: list[dict[str, Any]], path_md: str | os.PathLike,
         for r in rows:
             writer.writerow([_csv_value(r.get(c)) for c in TABLE4_COLUMNS])
     return str(path_md), str(path_csv)
+
+
+# Table 4 across training seeds.
+SEEDS_COLUMNS = ("type", "algorithm", "noise", "seeds", "success_rate", "ci_low", "ci_high",
+                 "mean_steps", "steps_ci_low", "steps_ci_high", "success_per_seed",
+                 "steps_per_seed", "paper_success", "paper_steps")
+
+
+def _finite(values) -> np.ndarray:
+    """The values that are numbers: a seed without the row, or whose policy never docked (no
+    mean steps), gives None or NaN and is left out."""
+    out = [float(v) for v in values if v is not None and np.isfinite(float(v))]
+    return np.asarray(out, float)
+
+
+def t_interval(values, confidence: float = 0.95) -> tuple[float | None, float | None, float | None]:
+    """(mean, low, high) of per-seed figures: the Student-t interval mean ± t s / sqrt(n), s
+    the sample standard deviation (n - 1), t the (1 + confidence) / 2 quantile at n - 1
+    degrees of freedom. Non-numbers are left out; one value has no interval (None, None)
+    and none no mean either."""
+    from scipy import stats
+
+    x = _finite(values)
+    if x.size == 0:
+        return None, None, None
+    mean = float(x.mean())
+    if x.size < 2:
+        return mean, None, None
+    half = float(stats.t.ppf(0.5 + confidence / 2, x.size - 1) * x.std(ddof=1) / np.sqrt(x.size))
+    return mean, mean - half, mean + half
+
+
+def across_seeds(per_seed: list[list[dict[str, Any]]], confidence: float = 0.95) -> list[dict[str, Any]]:
+    """Table 4 rows across training seeds from each seed's rows (`table4_row`'s), matched by
+    (algorithm, noise), in the first seed's order (a row only a later seed has comes after).
+
+    Each row keeps the type and the paper's numbers, and has `seeds` (how many seeds have the
+    row), `success_per_seed` and `steps_per_seed` (each seed's, None where it lacks the row
+    or never docked), `success_rate` and `mean_steps` (their means over the seeds),
+    `ci_low`/`ci_high` (success's t-interval, `t_interval`, clipped to [0, 1], the range of a
+    rate) and `steps_ci_low`/`steps_ci_high` (that of steps); None where undefined.
+    """
+    keys, first = [], {}
+    for rows in per_seed:
+        for r in rows:
+            key = (r["algorithm"], _noise(r.get("noise")))
+            if key not in first:
+                keys.append(key)
+                first[key] = r
+    by_seed = [{(r["algorithm"], _noise(r.get("noise"))): r for r in rows} for rows in per_seed]
+    out = []
+    for key in keys:
+        mine = [rows.get(key) for rows in by_seed]
+        success = [None if r is None else r.get("success_rate") for r in mine]
+        steps = [None if r is None else r.get("mean_steps") for r in mine]
+        s_mean, s_low, s_high = t_interval(success, confidence)
+        m_mean, m_low, m_high = t_interval(steps, confidence)
+        clip = lambda v: None if v is None else min(1.0, max(0.0, v))  # noqa: E731
+        row = {k: first[key].get(k) for k in ("type", "algorithm", "noise", "paper_success",
+                                               "paper_steps")}
+        row.update(seeds=sum(r is not None for r in mine), success_rate=s_mean, ci_low=clip(s_low),
+                   ci_high=clip(s_high), mean_steps=m_mean, steps_ci_low=m_low,
+                   steps_ci_high=m_high, success_per_seed=success, steps_per_seed=steps)
+        out.append(_with_paper(row))
+    return out
+
+
+def _pct1(v) -> str:
+    if v is None or (isinstance(v, float) and np.isnan(v)):
+        return "-"
+    return f"{100 * float(v):.1f}%"
+
+
+def _interval(low, high, fmt) -> str:
+    return "-" if low is None or high is None else f"[{fmt(low)}, {fmt(high)}]"
+
+
+def _per_seed_csv(values) -> str:
+    return ";".join("" if v is None else str(v) for v in values)
+
+
+def write_table4_seeds(rows: list[dict[str, Any]], path_md: str | os.PathLike,
+                       path_csv: str | os.PathLike) -> tuple[str, str]:
+    """Table 4 across seeds (`across_seeds`' rows) beside the paper's numbers: markdown
+    (formatted; "-" where a number is undefined, as the interval of one seed) and CSV (raw
+    values, each seed's separated by ";", empty where a seed has none)."""
+    n = max((len(r["success_per_seed"]) for r in rows), default=0)
+    lines = [
+        f"| Type | Algorithm | Noise | Success, mean of {n} seeds | 95% CI over seeds (t) "
+        "| Mean steps | 95% CI over seeds (t) | Success per seed | Mean steps per seed "
+        "| Paper success | Paper steps |",
+        "|---|---|---|---:|---|---:|---|---|---|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r.get('type', '-')} | {r.get('algorithm', '-')} | {_noise(r.get('noise'))} "
+            f"| {_pct1(r['success_rate'])} | {_interval(r['ci_low'], r['ci_high'], _pct1)} "
+            f"| {_steps(r['mean_steps'])} "
+            f"| {_interval(r['steps_ci_low'], r['steps_ci_high'], _steps)} "
+            f"| {', '.join(_pct1(v) for v in r['success_per_seed'])} "
+            f"| {', '.join(_steps(v) for v in r['steps_per_seed'])} "
+            f"| {_pct(r['paper_success'])} | {_steps(r['paper_steps'])} |")
+    path_md, path_csv = Path(path_md), Path(path_csv)
+    for p in (path_md, path_csv):
+        p.parent.mkdir(parents=True, exist_ok=True)
+    path_md.write_text("\n".join(lines) + "\n")
+    with path_csv.open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(SEEDS_COLUMNS)
+        for r in rows:
+            writer.writerow([_per_seed_csv(r[c]) if c.endswith("_per_seed") else _csv_value(r.get(c))
+                             for c in SEEDS_COLUMNS])
+    return str(path_md), str(path_csv)
+
+
+def seed_spread(rows: list[dict[str, Any]], path: str | os.PathLike) -> str:
+    """The spread over seeds of each row of `across_seeds`: each seed's success (left) and
+    mean steps (right) as a dot, the mean as a bar with the t-interval as its error bar."""
+    fig, axes = _figure(1, 2, size=(11.0, 0.45 * len(rows) + 1.6), sharey=True)
+    y = np.arange(len(rows))[::-1]  # the table's first row on top
+    panels = ((axes[0, 0], "success_rate", "success_per_seed", "ci_low", "ci_high", 100.0,
+               "success (%)"),
+              (axes[0, 1], "mean_steps", "steps_per_seed", "steps_ci_low", "steps_ci_high", 1.0,
+               "mean steps of the docked episodes"))
+    for ax, mean_key, seed_key, low_key, high_key, scale, label in panels:
+        for yi, r in zip(y, rows, strict=True):
+            values = _finite(r[seed_key]) * scale
+            ax.plot(values, np.full(values.shape, yi), "o", color="tab:blue", alpha=0.6, ms=5)
+            if r[mean_key] is None:
+                continue
+            mean = r[mean_key] * scale
+            err = None
+            if r[low_key] is not None:
+                err = [[mean - r[low_key] * scale], [r[high_key] * scale - mean]]
+            ax.errorbar([mean], [yi], xerr=err, fmt="|", color="black", ms=14, capsize=4, lw=1.2)
+        ax.set_xlabel(label)
+        ax.grid(alpha=0.3, axis="x")
+    axes[0, 0].set_yticks(y, [f"{r['algorithm']} ({_noise(r.get('noise'))})" for r in rows])
+    n = max((len(r["success_per_seed"]) for r in rows), default=0)
+    fig.suptitle(f"Table 4 over {n} seeds: each seed (dots), the mean and its 95% t-interval")
+    return _save(fig, path)

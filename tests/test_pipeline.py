@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -11,7 +12,7 @@ import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from configs import quick  # noqa: E402
-from dockjax import data, pipeline, policy  # noqa: E402
+from dockjax import data, pipeline, policy, report  # noqa: E402
 from dockjax.sim import DockingEnv  # noqa: E402
 
 
@@ -40,6 +41,10 @@ def _tiny():
     return c
 
 
+def _seed(config, workdir, dataset="", policies=None, index=0):
+    return pipeline.Seed(index, config, str(workdir), dataset=str(dataset), policies=policies or {})
+
+
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory):
     """One uninterrupted tiny pipeline, shared: the reference for the resume tests."""
@@ -53,52 +58,70 @@ def _without_seconds(results):
     return {name: {k: v for k, v in r.items() if k != "seconds"} for name, r in results.items()}
 
 
-def test_pipeline_killed_in_each_stage_finishes_with_the_same_table(finished, tmp_path, monkeypatch):
-    """Killed mid-way through the offline learner, the fine-tune, the baseline and the
-    evaluation in turn (each time after a checkpoint, so each restart resumes inside the
-    stage), the run ends with the uninterrupted run's Table 4 and evaluations."""
-    reference, _, _ = finished
-    targets = [("offline", "[td3bc] ", "60/60", 1), ("finetune", "[ppo td3bc_ppo] ", "round 2/2", 1),
-               ("baselines", "[ppo ppo_scratch] ", "round 2/2", 1),
-               ("evaluate", "[evaluate] ", "noise off", 2)]
-    current = {"stage": None, "seen": 0}
-    for stage in ("expert", "offline", "finetune", "baselines", "evaluate", "report"):
-        real = getattr(pipeline, f"stage_{stage}")
+def _killer(targets, logs):
+    """A log that raises KeyboardInterrupt at each target's line in turn: (prefix, needle,
+    n) kills at the n-th line starting with prefix and holding needle."""
+    seen = [0]
 
-        def marked(*args, _real=real, _stage=stage, **kwargs):
-            current["stage"], current["seen"] = _stage, 0
-            return _real(*args, **kwargs)
-
-        monkeypatch.setattr(pipeline, f"stage_{stage}", marked)
-
-    logs = []
-
-    def killer(msg):
+    def log(msg):
         logs.append(msg)
-        if targets and current["stage"] == targets[0][0] and msg.startswith(targets[0][1]) \
-                and targets[0][2] in msg:
-            current["seen"] += 1
-            if current["seen"] == targets[0][3]:
+        if targets and msg.startswith(targets[0][0]) and targets[0][1] in msg:
+            seen[0] += 1
+            if seen[0] == targets[0][2]:
                 targets.pop(0)
+                seen[0] = 0
                 raise KeyboardInterrupt
 
+    return log
+
+
+def test_two_seeds_killed_in_each_stage_finish_with_the_same_tables(finished, tmp_path):
+    """A two-seed run whose seed 0 is the one-seed run (copied in: seed 0 is that run, and
+    each of its stages finds its output) and whose seed 1 is killed mid-way through the
+    offline learner, the fine-tune, the baseline and the evaluation in turn (each time after a
+    checkpoint, so each restart resumes inside the stage) ends with seed 1's tables those of
+    an uninterrupted one-seed run at config.seed = 1, and Table 4 across the two seeds."""
+    reference, _, _ = finished
+    run_dir, ref1 = tmp_path / "run", tmp_path / "ref1"
+    shutil.copytree(reference, run_dir / "seed_0")
+    one = _tiny()
+    one.seed = 1
+    pipeline.run(one, str(ref1), log=lambda m: None)
+    targets = [("[seed 1] [td3bc] ", "60/60", 1), ("[ppo td3bc_ppo seed 1] ", "round 2/2", 1),
+               ("[ppo ppo_scratch seed 1] ", "round 2/2", 1), ("[seed 1] [evaluate] ", "noise off", 2)]
+    logs = []
+    c = _tiny()
+    c.seeds = 2
     kills = 0
     while True:
         try:
-            pipeline.run(_tiny(), str(tmp_path), log=killer)
+            pipeline.run(c, str(run_dir), log=_killer(targets, logs))
             break
         except KeyboardInterrupt:
             kills += 1
             assert kills <= 4
     assert kills == 4 and not targets
-    assert any("[td3bc] resuming from update 30" in m for m in logs)
-    assert any("[ppo td3bc_ppo] resuming from round 1" in m for m in logs)
-    assert any("[ppo ppo_scratch] resuming from round 1" in m for m in logs)
-    assert any("[evaluate] expert: found" in m for m in logs)
-    assert (tmp_path / "table4.md").read_text() == (reference / "table4.md").read_text()
-    got = json.loads((tmp_path / "eval.json").read_text())
-    want = json.loads((reference / "eval.json").read_text())
-    assert _without_seconds(got) == _without_seconds(want)
+    for line in ("[seed 1] [td3bc] resuming from update 30", "[ppo td3bc_ppo seed 1] resuming from round 1",
+                 "[ppo ppo_scratch seed 1] resuming from round 1", "[seed 1] [evaluate] expert: found",
+                 "[pipeline] 2 seeds: resuming at stage offline, seed 1 (3 of 12",
+                 "[pipeline] 2 seeds: resuming at stage finetune, every seed's runs side by side",
+                 "[pipeline] 2 seeds: resuming at stage baselines, every seed's runs side by side",
+                 "[pipeline] 2 seeds: resuming at stage evaluate, seed 1 (9 of 12"):
+        assert any(m.startswith(line) for m in logs), line
+    assert not any("resuming from" in m and "seed 0" in m for m in logs)  # seed 0: all found
+    got, want = run_dir / "seed_1", ref1
+    assert (got / "table4.md").read_text() == (want / "table4.md").read_text()
+    assert _without_seconds(json.loads((got / "eval.json").read_text())) == \
+        _without_seconds(json.loads((want / "eval.json").read_text()))
+    assert json.loads((got / "policies" / "td3bc_ppo.json").read_text())["seed"] == 1
+    assert (run_dir / "seed_0" / "table4.md").read_text() == (reference / "table4.md").read_text()
+    per_seed = [pipeline._table4_rows(json.loads((d / "eval.json").read_text())) for d in (reference, ref1)]
+    report.write_table4_seeds(report.across_seeds(per_seed), tmp_path / "t4.md", tmp_path / "t4.csv")
+    assert (run_dir / "table4.md").read_text() == (tmp_path / "t4.md").read_text()
+    assert (run_dir / "table4.csv").read_text() == (tmp_path / "t4.csv").read_text()
+    assert (run_dir / "table4_seeds.png").exists()
+    for f in ("figures/fig9_alignment.png", "deploy/sim2sim.json", "policies/ppo_scratch.npz"):
+        assert (got / f).exists(), f
 
 
 def test_summing_seconds_adds_each_calls_time(monkeypatch):
@@ -175,15 +198,17 @@ def _baselines_case(tmp_path, monkeypatch):
     calls = []
 
     def fake_train(config, env, runs, normalizer=None, reward_hook=None, hook_data=None, **_):
+        assert normalizer is None  # each fresh run brings its seed's dataset's
         rounds = [r.rounds for r in runs]
         until = [r.rounds if r.until is None else r.until for r in runs]
         calls.append({"dirs": [os.path.relpath(r.workdir, tmp_path) for r in runs],
                       "tasks": [r.task for r in runs], "rounds": rounds, "until": until,
                       "init": [r.init_policy for r in runs], "hooked": [r.hooked for r in runs],
-                      "hook": reward_hook,
+                      "hook": reward_hook, "seeds": [r.seed for r in runs],
                       "pairs": None if hook_data is None else hook_data.obs.shape[0],
                       "noise": env.config.noise, "env_task": env.config.task,
-                      "mean": np.asarray(normalizer.obs_mean), "lr": config.actor_lr})
+                      "means": [None if r.normalizer is None else np.asarray(r.normalizer.obs_mean)
+                                for r in runs], "lr": config.actor_lr})
         for i, r in enumerate(runs):
             path = os.path.join(r.workdir, "metrics.jsonl")
             done = len(open(path).readlines()) if os.path.exists(path) else 0
@@ -213,7 +238,7 @@ def test_baselines_side_by_side_wiring(tmp_path, monkeypatch):
     from dockjax.sim import DockingEnv
 
     c, ds, calls = _baselines_case(tmp_path, monkeypatch)
-    paths = pipeline.stage_baselines(c, DockingEnv(c.env), str(tmp_path), str(ds), lambda _: None)
+    [paths] = pipeline.stage_baselines([_seed(c, tmp_path, ds)], DockingEnv(c.env), lambda _: None)
     assert sorted(paths) == sorted(pipeline.BASELINES) and all(os.path.exists(p) for p in paths.values())
     scratch, cl, am = "baselines/ppo_scratch", "baselines/ppo_curriculum", "baselines/amp_curriculum"
     assert [(g["dirs"], g["tasks"], g["rounds"], g["until"], g["hooked"]) for g in calls] == [
@@ -229,7 +254,11 @@ def test_baselines_side_by_side_wiring(tmp_path, monkeypatch):
     for g in calls:
         assert g["noise"] and g["env_task"] == "dock" and g["lr"] == c.baselines.ppo.actor_lr
         assert isinstance(g["hook"], amp.RewardHook) and g["pairs"] == 20
-        np.testing.assert_allclose(g["mean"], stats["obs_mean"], rtol=1e-6)
+        assert g["seeds"] == [c.seed] * 3
+        for i, mean in zip(g["init"], g["means"], strict=True):  # fresh: the dataset's statistics
+            assert (mean is None) == (i is not None)
+            if mean is not None:
+                np.testing.assert_allclose(mean, stats["obs_mean"], rtol=1e-6)
     meta = json.loads(open(paths["ppo_scratch"][:-4] + ".json").read())
     assert meta["trained_with"] == list(pipeline.BASELINES)
     spr = c.baselines.ppo.steps_per_round
@@ -239,7 +268,7 @@ def test_baselines_side_by_side_wiring(tmp_path, monkeypatch):
     np.testing.assert_array_equal(curves["PPO CL"][1], [1, 2, 3, 1, 2, 3, 4, 5, 6, 7])
     # A second call finds every policy and trains nothing.
     calls.clear()
-    pipeline.stage_baselines(c, DockingEnv(c.env), str(tmp_path), str(ds), lambda _: None)
+    pipeline.stage_baselines([_seed(c, tmp_path, ds)], DockingEnv(c.env), lambda _: None)
     assert calls == []
 
 
@@ -249,7 +278,7 @@ def test_baselines_without_amp_leave_the_hook_out(tmp_path, monkeypatch):
 
     c, ds, calls = _baselines_case(tmp_path, monkeypatch)
     c.baselines.runs = ("ppo_scratch",)
-    pipeline.stage_baselines(c, DockingEnv(c.env), str(tmp_path), str(ds), lambda _: None)
+    pipeline.stage_baselines([_seed(c, tmp_path, ds)], DockingEnv(c.env), lambda _: None)
     assert [(g["dirs"], g["rounds"], g["until"], g["hook"]) for g in calls] == [
         (["baselines/ppo_scratch"], [10], [10], None)]
 
@@ -278,8 +307,8 @@ def test_finetune_warmup_ablation(tmp_path, monkeypatch):
     os.makedirs(tmp_path / "policies")
     src = tmp_path / "policies" / "td3bc.npz"
     src.write_bytes(b"offline")
-    paths = pipeline.stage_finetune(c, DockingEnv(c.env), str(tmp_path), {"td3bc": str(src)},
-                                    lambda _: None)
+    [paths] = pipeline.stage_finetune([_seed(c, tmp_path, policies={"td3bc": str(src)})],
+                                      DockingEnv(c.env), lambda _: None)
     assert sorted(paths) == ["td3bc_ppo", "td3bc_ppo_warmup"]
     assert [k[:3] for k in calls] == [(0, 10, str(src)), (3, 10, str(src))]
     assert calls[0][3] != calls[1][3]  # separate run folders, so neither resumes the other
@@ -292,28 +321,144 @@ def test_finetune_warmup_ablation(tmp_path, monkeypatch):
         pipeline.validate(c)
 
 
+def _two_seeds(tmp_path, c) -> list:
+    """config c at two seeds, laid out as pipeline.run does, each with its own dataset."""
+    from tests.test_data import SEEDS, make_traj
+
+    c.seeds = 2
+    seeds = []
+    for i, (ci, wi) in enumerate(pipeline.seed_configs(c, str(tmp_path))):
+        ds = os.path.join(wi, "dataset")
+        data.write_minari(ds, make_traj(np.random.default_rng(10 + i)), SEEDS)
+        os.makedirs(os.path.join(wi, "policies"))
+        seeds.append(_seed(ci, wi, ds, index=i))
+    return seeds
+
+
+def test_baselines_of_two_seeds_train_side_by_side(tmp_path, monkeypatch):
+    """Without AMP, both seeds' baselines share one program a half, each run with its seed
+    and its seed's dataset statistics, in its seed's folder; AMP, which learns from each
+    seed's own expert pairs, trains one seed after the other."""
+    c, _, calls = _baselines_case(tmp_path, monkeypatch)
+    c.baselines.runs = ("ppo_scratch", "ppo_curriculum")
+    seeds = _two_seeds(tmp_path, c)
+    env = DockingEnv(c.env)
+    paths = pipeline.stage_baselines(seeds, env, lambda _: None)
+    half1 = [f"seed_{i}/baselines/{d}" for i in (0, 1) for d in ("ppo_scratch", "ppo_curriculum/stage1")]
+    assert [g["dirs"] for g in calls] == [half1, [d.replace("stage1", "stage2") for d in half1]]
+    for g in calls:
+        assert g["seeds"] == [0, 0, 1, 1] and g["tasks"][0] == "dock"
+        for run, mean in enumerate(g["means"]):
+            if mean is not None:  # a fresh actor: its seed's dataset's statistics
+                want = data.read_stats(seeds[run // 2].dataset)["obs_mean"]
+                np.testing.assert_allclose(mean, want, rtol=1e-6)
+    assert not np.allclose(calls[0]["means"][0], calls[0]["means"][2])
+    assert paths[1]["ppo_scratch"] == os.path.join(seeds[1].workdir, "policies", "ppo_scratch.npz")
+    meta = json.loads(open(paths[1]["ppo_curriculum"][:-4] + ".json").read())
+    assert meta["seed"] == 1 and meta["trained_with"] == [
+        "ppo_scratch seed 0", "ppo_curriculum seed 0", "ppo_scratch seed 1", "ppo_curriculum seed 1"]
+    calls.clear()
+    for s in seeds:
+        s.config.baselines.runs = pipeline.BASELINES
+    pipeline.stage_baselines(seeds, env, lambda _: None)
+    assert [g["dirs"] for g in calls] == [[f"seed_{i}/baselines/amp_curriculum/{h}"]
+                                          for i in (0, 1) for h in ("stage1", "stage2")]
+    assert [g["seeds"] for g in calls] == [[0], [0], [1], [1]] and all(g["pairs"] for g in calls)
+
+
+def test_finetune_of_two_seeds_is_one_program(tmp_path, monkeypatch):
+    """Both seeds' fine-tunes and ablations in one call, each from its seed's offline policy
+    under its seed; the program compiled ahead takes one normaliser per run. A seed whose
+    runs are done sits out, and then the runs left share one normaliser again."""
+    from dockjax.agents import ppo
+
+    calls, compiles = [], []
+
+    def fake_train(config, env, runs, **_):
+        calls.append([(os.path.relpath(r.workdir, tmp_path), r.name, r.seed, r.init_policy,
+                       r.warmup_rounds) for r in runs])
+        for r in runs:
+            with open(r.export, "wb") as f:
+                f.write(b"policy")
+        return [None] * len(runs), None
+
+    monkeypatch.setattr(ppo, "train", fake_train)
+    monkeypatch.setattr(ppo, "compile_chunk", lambda *args, **kw: compiles.append((args[3], kw)))
+    c = _tiny()
+    c.finetune.ppo.rounds = c.baselines.ppo.rounds = 10
+    c.finetune.warmup_ablation_rounds = 3
+    seeds = _two_seeds(tmp_path, c)
+    for s in seeds:
+        s.policies["td3bc"] = os.path.join(s.workdir, "policies", "td3bc.npz")
+        open(s.policies["td3bc"], "wb").write(b"offline")
+    env = DockingEnv(c.env)
+    pipeline.finetune_compile_job(seeds, env)()
+    assert compiles == [([0, 3, 0, 3], {"per_run": True})]
+    paths = pipeline.stage_finetune(seeds, env, lambda _: None)
+    src = [s.policies["td3bc"] for s in seeds]
+    assert calls == [[("seed_0/ppo", "td3bc_ppo seed 0", 0, src[0], 0),
+                      ("seed_0/ppo_warmup3", "td3bc_ppo_warmup seed 0", 0, src[0], 3),
+                      ("seed_1/ppo", "td3bc_ppo seed 1", 1, src[1], 0),
+                      ("seed_1/ppo_warmup3", "td3bc_ppo_warmup seed 1", 1, src[1], 3)]]
+    meta = json.loads(open(paths[1]["td3bc_ppo"][:-4] + ".json").read())
+    assert meta["seed"] == 1 and meta["init_from"] == os.path.abspath(src[1])
+    assert len(meta["trained_with"]) == 4
+    os.remove(paths[1]["td3bc_ppo"])
+    calls.clear()
+    pipeline.finetune_compile_job(seeds, env)()
+    assert compiles[1] == ([0], {"per_run": False})
+    pipeline.stage_finetune(seeds, env, lambda _: None)
+    assert calls == [[("seed_1/ppo", "td3bc_ppo seed 1", 1, src[1], 0)]]
+
+
+def test_seed_layout_and_resume_point(tmp_path):
+    """One seed: the run's own config and folder. N seeds: seed I at config.seed + I in
+    WORKDIR/seed_I, its config otherwise the one-seed run's; the resume point is the first
+    (stage, seed) WORKDIR/timings.jsonl does not record as finished."""
+    c = _tiny()
+    assert pipeline.seed_configs(c, "W") == [(c, "W")]
+    c.seeds, c.seed, c.expert.dataset_dir = 3, 7, "/data/ds"
+    got = pipeline.seed_configs(c, "W")
+    assert [w for _, w in got] == [os.path.join("W", f"seed_{i}") for i in range(3)]
+    assert [(x.seed, x.seeds, x.expert.dataset_dir) for x, _ in got] == [
+        (7 + i, 1, os.path.join("/data/ds", f"seed_{i}")) for i in range(3)]
+    mine, run = got[0][0].to_dict(), c.to_dict()
+    run["seeds"], run["expert"]["dataset_dir"] = 1, mine["expert"]["dataset_dir"]
+    assert mine == run
+    stages = ["expert", "offline", "finetune"]
+    assert pipeline.resume_point(str(tmp_path), stages, 2) == (0, ("expert", 0))
+    with open(tmp_path / "timings.jsonl", "w") as f:
+        for stage, seed in (("expert", 0), ("expert", 1), ("offline", 0)):
+            f.write(json.dumps({"stage": stage, "seed": seed, "seconds": 1.0}) + "\n")
+        f.write(json.dumps({"stage": "offline", "seconds": 1.0}) + "\n")  # a one-seed run's line
+    assert pipeline.resume_point(str(tmp_path), stages, 2) == (3, ("offline", 1))
+    assert pipeline.resume_point(str(tmp_path), stages[:1], 2) == (2, None)
+
+
 def test_finetune_compile_job_compiles_the_program_the_stage_calls(tmp_path, monkeypatch):
     """The job compiles the chunk program of the runs left, one warm-up per run, and none
     when all runs are done."""
     from dockjax.agents import ppo
 
     calls = []
-    monkeypatch.setattr(ppo, "compile_chunk", lambda *args: calls.append(args))
+    monkeypatch.setattr(ppo, "compile_chunk", lambda *args, **kw: calls.append(args + (kw,)))
     c = _tiny()
     c.finetune.ppo.rounds = c.baselines.ppo.rounds = 10
     c.finetune.warmup_ablation_rounds = 3
     env = DockingEnv(c.env)
-    pipeline.finetune_compile_job(c, env, str(tmp_path))()
-    cfg, ft_env, chunk, warmups = calls[0]
+    seeds = [_seed(c, tmp_path)]
+    pipeline.finetune_compile_job(seeds, env)()
+    cfg, ft_env, chunk, warmups, kw = calls[0]
+    assert kw == {"per_run": False}  # one seed: one normaliser for every run
     assert chunk == c.finetune.chunk_rounds and ft_env == env.variant(noise=bool(c.finetune.noise))
     assert warmups == [0, 3] and cfg.critic_warmup_rounds == c.finetune.ppo.critic_warmup_rounds
     # With the main run done, the ablation alone is left.
     os.makedirs(tmp_path / "policies")
     (tmp_path / "policies" / "td3bc_ppo.npz").write_bytes(b"policy")
-    pipeline.finetune_compile_job(c, env, str(tmp_path))()
+    pipeline.finetune_compile_job(seeds, env)()
     assert calls[1][3] == [3]
     (tmp_path / "policies" / "td3bc_ppo_warmup.npz").write_bytes(b"policy")
-    assert pipeline.finetune_compile_job(c, env, str(tmp_path)) is None
+    assert pipeline.finetune_compile_job(seeds, env) is None
 
 
 def test_finetune_program_is_compiled_during_the_offline_stage(finished):
@@ -336,6 +481,7 @@ def test_finetune_program_is_compiled_during_the_offline_stage(finished):
     ("baselines.runs", ("ppo_scratch", "sac"), "config.baselines.runs"),
     ("baselines.predock_fraction", 1.5, "config.baselines.predock_fraction"),
     ("offline.td3bc.matmul_precision", "tf32", "config.offline.td3bc.matmul_precision"),
+    ("seeds", 0, "config.seeds = 0: must be an integer >= 1"),
 ])
 def test_bad_config_names_the_field(field, value, needle):
     c = _tiny()

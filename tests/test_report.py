@@ -131,3 +131,82 @@ def test_table4_keeps_given_paper_numbers(tmp_path):
     assert "| 50% | 1000 |" in open(md).read()
     assert report.paper_numbers("td3bc+ppo") == (0.95, 890)
     assert report.paper_numbers("unknown") == (None, None)
+
+
+def test_t_interval_by_hand_and_scipy():
+    from scipy import stats
+
+    # n = 5: mean 0.9, sample std 0.1 (ddof 1), t_{0.975, 4} = 2.7764451051977987 (tables).
+    mean, low, high = report.t_interval([0.8, 0.85, 0.9, 0.95, 1.0], 0.95)
+    s = np.std([0.8, 0.85, 0.9, 0.95, 1.0], ddof=1)
+    assert mean == pytest.approx(0.9)
+    assert high - mean == pytest.approx(2.7764451051977987 * s / np.sqrt(5), rel=1e-12)
+    assert mean - low == pytest.approx(high - mean, rel=1e-12)
+    # Against scipy's own interval, at another confidence, with None and NaN left out.
+    x = [1012.0, 987.5, None, 1101.25, float("nan")]
+    want = stats.t.interval(0.9, 2, loc=np.mean([1012.0, 987.5, 1101.25]),
+                            scale=stats.sem([1012.0, 987.5, 1101.25]))
+    got = report.t_interval(x, 0.9)
+    assert got[1:] == pytest.approx(want, rel=1e-12)
+    assert report.t_interval([0.7]) == (0.7, None, None)  # one seed: no interval
+    assert report.t_interval([None, float("nan")]) == (None, None, None)
+
+
+def _seed_rows(success, steps):
+    """One seed's Table 4 rows: the expert and TD3BC, noise off and on."""
+    out = []
+    for (algo, type_), (s_off, s_on), (m_off, m_on) in zip(
+            (("Expert", "rule-based"), ("TD3BC", "offline")), success, steps, strict=True):
+        for noise, s, m in ((False, s_off, m_off), (True, s_on, m_on)):
+            out.append(report.table4_row(type_, algo, {"success_rate": s, "ci_low": 0.0,
+                                                       "ci_high": 1.0, "mean_steps": m}, noise))
+    return out
+
+
+def test_across_seeds_means_intervals_and_per_seed_values():
+    per_seed = [_seed_rows(((0.90, 0.80), (0.97, 0.95)), ((1000.0, 1010.0), (950.0, None))),
+                _seed_rows(((0.92, 0.84), (0.99, 0.91)), ((990.0, 1030.0), (930.0, 940.0))),
+                _seed_rows(((0.94, 0.82), (1.00, 1.00)), ((980.0, 1020.0), (910.0, 960.0)))]
+    rows = report.across_seeds(per_seed)
+    assert [(r["algorithm"], r["noise"]) for r in rows] == [
+        ("Expert", False), ("Expert", True), ("TD3BC", False), ("TD3BC", True)]
+    expert_off = rows[0]
+    # mean 0.92, sample std 0.02, t_{0.975, 2} = 4.302652729749464: half-width 0.0496828
+    assert expert_off["seeds"] == 3 and expert_off["success_per_seed"] == [0.90, 0.92, 0.94]
+    assert expert_off["success_rate"] == pytest.approx(0.92)
+    assert expert_off["ci_high"] - 0.92 == pytest.approx(4.302652729749464 * 0.02 / np.sqrt(3))
+    assert expert_off["mean_steps"] == pytest.approx(990.0)
+    assert expert_off["steps_ci_low"] == pytest.approx(990.0 - 4.302652729749464 * 10 / np.sqrt(3))
+    assert expert_off["paper_success"] == 0.40 and expert_off["type"] == "rule-based"
+    td3bc_off = rows[2]  # 0.97, 0.99, 1.00: the interval passes 100 %, a rate does not
+    assert td3bc_off["ci_high"] == 1.0 and td3bc_off["ci_low"] < td3bc_off["success_rate"]
+    td3bc_on = rows[3]  # seed 0 never docked: its steps are left out of the steps' mean
+    assert td3bc_on["steps_per_seed"] == [None, 940.0, 960.0]
+    assert td3bc_on["mean_steps"] == pytest.approx(950.0)
+    # A row that one seed lacks counts the seeds that have it; one seed gives no interval.
+    rows = report.across_seeds([per_seed[0], per_seed[1][:2]])
+    assert rows[2]["seeds"] == 1 and rows[2]["success_per_seed"] == [0.97, None]
+    assert rows[2]["success_rate"] == 0.97 and rows[2]["ci_low"] is None
+
+
+def test_table4_seeds_markdown_csv_and_spread(tmp_path):
+    per_seed = [_seed_rows(((0.90, 0.80), (0.97, 0.0)), ((1000.0, 1010.0), (950.0, None))),
+                _seed_rows(((0.92, 0.84), (0.99, 0.0)), ((990.0, 1030.0), (930.0, None)))]
+    rows = report.across_seeds(per_seed)
+    md, csv_path = report.write_table4_seeds(rows, tmp_path / "t4.md", tmp_path / "t4.csv")
+    lines = open(md).read().strip().splitlines()
+    assert "Success, mean of 2 seeds" in lines[0] and len(lines) == 2 + len(rows)
+    cells = [c.strip() for c in lines[2].split("|")[1:-1]]
+    assert cells[:5] == ["rule-based", "Expert", "off", "91.0%",
+                         f"[{100 * rows[0]['ci_low']:.1f}%, {100 * rows[0]['ci_high']:.1f}%]"]
+    assert cells[5] == "995" and cells[7:] == ["90.0%, 92.0%", "1000, 990", "40%", "-"]
+    never = [c.strip() for c in lines[5].split("|")[1:-1]]  # TD3BC, noise on: never docked
+    assert never[3:9] == ["0.0%", "[0.0%, 0.0%]", "-", "-", "0.0%, 0.0%", "-, -"]
+    with open(csv_path, newline="") as f:
+        table = list(csv.DictReader(f))
+    assert set(table[0]) == set(report.SEEDS_COLUMNS)
+    assert table[0]["success_per_seed"] == "0.9;0.92" and table[3]["steps_per_seed"] == ";"
+    assert table[3]["mean_steps"] == "" and float(table[0]["mean_steps"]) == 995.0
+    _assert_png(report.seed_spread(rows, tmp_path / "spread.png"))
+    one = report.across_seeds(per_seed[:1])  # one seed: dots and means, no intervals
+    _assert_png(report.seed_spread(one, tmp_path / "one.png"))

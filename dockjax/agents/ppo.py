@@ -417,16 +417,31 @@ def _chunk_what(config, capacity: int, runs: int = 1) -> str:
 def _chunk_body(config, env, normalizer, states, warmups, capacity, num_rounds, predock,
                 reward_hook, hook_data, hook_on, mesh=None):
     """`warmups` (K,) critic warm-up rounds; `predock` (K,) bools, or None for every run on
-    `env`'s own task; `hook_on` (K,) bools, or None for the hook (if any) on in every run."""
-    def one_run(state, warmup, task, on):
+    `env`'s own task; `hook_on` (K,) bools, or None for the hook (if any) on in every run;
+    `normalizer` one for every run, or the runs' own stacked (K, ...) (`per_run_normalizers`)."""
+    def one_run(state, warmup, task, on, norm):
         run_env = env if task is None else env.with_task_flag(task)
         return _rounds(
-            lambda s: train_round(config, run_env, normalizer, s, reward_hook, hook_data, mesh,
+            lambda s: train_round(config, run_env, norm, s, reward_hook, hook_data, mesh,
                                   critic_warmup_rounds=warmup, hook_on=on),
             state, num_rounds, capacity)
 
-    axes = (0, 0, None if predock is None else 0, None if hook_on is None else 0)
-    return jax.vmap(one_run, in_axes=axes)(states, warmups, predock, hook_on)
+    axes = (0, 0, None if predock is None else 0, None if hook_on is None else 0,
+            0 if per_run_normalizers(normalizer) else None)
+    return jax.vmap(one_run, in_axes=axes)(states, warmups, predock, hook_on, normalizer)
+
+
+def per_run_normalizers(normalizer: Normalizer) -> bool:
+    """Whether `normalizer` holds each run's own, stacked (K, obs_dim), not one for all: the
+    shapes say it, so each kind is its own program without a static flag."""
+    return np.ndim(normalizer.obs_mean) == 2
+
+
+def _group_normalizer(plan: _Plan, sel: jax.Array) -> Normalizer:
+    """The chunk's normaliser for the runs `sel` of the plan."""
+    if not per_run_normalizers(plan.normalizer):
+        return plan.normalizer
+    return jax.tree.map(lambda x: x[sel], plan.normalizer)
 
 
 _STATIC = (0, 1, 5, 8)  # config, env, capacity, reward_hook
@@ -523,12 +538,13 @@ def _first_rows(metrics, n: int, cap: int):
 
 
 def compile_chunk(config, env, chunk_rounds: int, warmup_rounds: Sequence[int],
-                  eps: float = normalization.DEFAULT_EPS) -> None:
+                  eps: float = normalization.DEFAULT_EPS, per_run: bool = False) -> None:
     """Compile, from shapes alone, the chunk program that `train` will call for runs from an
     offline policy with these warm-ups, with no reward hook, no task flags and no mesh. The
     pipeline calls it in a thread during the offline stage, whose host idles while the device
     trains: the fine-tune's first chunk then finds it compiled. `eps` is the normaliser's (a
-    static field, so part of the program's key)."""
+    static field, so part of the program's key). `per_run`: the runs bring normalisers that
+    differ (runs of several training seeds), which the program takes stacked."""
     config = freeze(config)
     validate(config)
     obs_dim, act_dim = int(env.observation_size), int(env.action_size)
@@ -536,9 +552,11 @@ def compile_chunk(config, env, chunk_rounds: int, warmup_rounds: Sequence[int],
     actor = jax.eval_shape(lambda k: _fresh_actor(tuple(config.actor_hidden_sizes), obs_dim,
                                                    act_dim, k), jax.random.PRNGKey(0))
     state = jax.eval_shape(lambda k, a: _init_state(config, env, k, a), jax.random.PRNGKey(0), actor)
-    normalizer = Normalizer(obs_mean=f32(obs_dim), obs_std=f32(obs_dim), act_mean=f32(act_dim),
-                            act_std=f32(act_dim), eps=float(eps))
     k = len(warmup_rounds)
+    lead = (k,) if per_run else ()
+    normalizer = Normalizer(obs_mean=f32(*lead, obs_dim), obs_std=f32(*lead, obs_dim),
+                            act_mean=f32(*lead, act_dim), act_std=f32(*lead, act_dim),
+                            eps=float(eps))
     stacked = jax.tree.map(lambda x: jax.ShapeDtypeStruct((k,) + x.shape, x.dtype), state)
     warmups = jax.ShapeDtypeStruct((k,), jnp.int32)
     n = jax.ShapeDtypeStruct((), jnp.int32)
@@ -566,6 +584,8 @@ class Run:
     init_policy: str | None = None  # an offline policy file: its actor and normaliser (a fresh actor)
     hooked: bool = True  # the reward hook, if `train` has one, is on in this run
     export: str | None = None  # the final policy file (workdir/policy.npz)
+    seed: int | None = None  # its PRNG seed (train's `seed`): its init, rollouts and updates
+    normalizer: Normalizer | None = None  # a fresh actor's normaliser (train's `normalizer`)
 
     @property
     def tag(self) -> str:
@@ -581,6 +601,10 @@ class _Plan:
     stops: list[int]
     configs: list  # each run's config as its checkpoint holds it
     actors: list  # each run's starting actor params, or None for a fresh one
+    seeds: list[int]
+    normalizers: list[Normalizer]  # each run's
+    # What the chunk takes: the runs' one normaliser, or theirs stacked (K, ...) where they
+    # differ (runs of several training seeds, each from its own dataset's statistics).
     normalizer: Normalizer
     warmups: jax.Array  # (K,) int32
     predock: jax.Array | None  # (K,) bool, or None: every run on the env's own task
@@ -620,18 +644,21 @@ def _check_runs(config, runs: list[Run], reward_hook) -> None:
                          "the hook's metrics out of their records")
 
 
-def _plan(config, env, runs: list[Run], normalizer, reward_hook) -> _Plan:
+def _plan(config, env, runs: list[Run], normalizer, reward_hook, seed: int) -> _Plan:
     _check_runs(config, runs, reward_hook)
     warmups = [int(config.critic_warmup_rounds if r.warmup_rounds is None else r.warmup_rounds)
                for r in runs]
     totals = [int(config.rounds if r.rounds is None else r.rounds) for r in runs]
     configs = [_checkpoint_config(config, w, t) for w, t in zip(warmups, totals, strict=True)]
-    starting = [_starting_actor(env, r.init_policy, None if r.init_policy else normalizer)
+    starting = [_starting_actor(env, r.init_policy, None if r.init_policy
+                                else (normalizer if r.normalizer is None else r.normalizer))
                 for r in runs]
-    for i, (_, norm) in enumerate(starting):
-        if not _same_normalizer(norm, starting[0][1]):
-            raise ValueError(f"train: run {i} ({runs[i].name}) brings another normalizer than "
-                             "run 0's; runs side by side share one")
+    norms = [norm for _, norm in starting]
+    for i, norm in enumerate(norms):
+        if norm.eps != norms[0].eps:  # a static field: one program takes one eps
+            raise ValueError(f"train: run {i} ({runs[i].name}) has normalizer eps {norm.eps}, "
+                             f"run 0 {norms[0].eps}; runs side by side share one eps")
+    shared = all(_same_normalizer(n, norms[0]) for n in norms)
     # With a task on any run the program takes per-run flags, even when all are alike, so
     # that the calls of a curriculum's two halves share one program.
     tasked = any(r.task is not None for r in runs)
@@ -639,24 +666,27 @@ def _plan(config, env, runs: list[Run], normalizer, reward_hook) -> _Plan:
     mixed = reward_hook is not None and not all(hooked)
     return _Plan(runs=runs, totals=totals,
                  stops=[t if r.until is None else int(r.until) for r, t in zip(runs, totals, strict=True)],
-                 configs=configs, actors=[a for a, _ in starting], normalizer=starting[0][1],
+                 configs=configs, actors=[a for a, _ in starting],
+                 seeds=[int(seed if r.seed is None else r.seed) for r in runs], normalizers=norms,
+                 normalizer=norms[0] if shared else stack(norms),
                  warmups=jnp.asarray(warmups, jnp.int32),
                  predock=jnp.asarray([r.task == "predock" for r in runs]) if tasked else None,
                  hooked=hooked, hook_on=jnp.asarray(hooked) if mixed else None,
                  hook_prefix=getattr(reward_hook, "metric_prefix", None) if mixed else None)
 
 
-def _starting_states(config, env, plan: _Plan, files, seed, hook_aux, reward_hook, print_fn):
+def _starting_states(config, env, plan: _Plan, files, hook_aux, reward_hook, print_fn):
     """Each run's state: restored from its checkpoint, or fresh. The warm-up and the task enter
-    no initial value, so runs from one actor share a fresh state. A run without the hook holds
+    no initial value, so runs from one actor and one seed share a fresh state. A run without the hook holds
     none of its state on disk; beside hooked runs it carries the fresh hook state as a
     stand-in, kept as is, so that all stack into one pytree."""
-    fresh_by_file, states = {}, []
+    fresh_by_start, states = {}, []
     for i, run in enumerate(plan.runs):
-        if run.init_policy not in fresh_by_file:
-            fresh_by_file[run.init_policy] = init(config, env, jax.random.PRNGKey(seed),
-                                                  plan.actors[i])
-        fresh = fresh_by_file[run.init_policy].replace(aux=hook_aux if plan.hooked[i] else None)
+        start = (run.init_policy, plan.seeds[i])
+        if start not in fresh_by_start:
+            fresh_by_start[start] = init(config, env, jax.random.PRNGKey(plan.seeds[i]),
+                                         plan.actors[i])
+        fresh = fresh_by_start[start].replace(aux=hook_aux if plan.hooked[i] else None)
         state = files[i].resume(fresh, plan.totals[i], "round", print_fn, _checkpoint_view,
                                 _from_checkpoint_view)
         if reward_hook is not None and not plan.hooked[i]:
@@ -682,7 +712,7 @@ def _group_fns(config, plan: _Plan, active: list[int], base: list[int], t_start:
             record = _chunk_record(config, base[j] + done, own, chunk_rate, t_start)
             if evaluate:
                 params = jax.tree.map(lambda x, j=j: x[j], stacked.actor_params)
-                record["eval/success"] = float(eval_fn(params, plan.normalizer))
+                record["eval/success"] = float(eval_fn(params, plan.normalizers[i]))
             out.append(record)
         return out
 
@@ -708,7 +738,7 @@ def _train_group(ctx: dict, plan: _Plan, files, states, steps, active: list[int]
     stacked = stack([states[i] for i in active])
     if ctx["mesh"] is not None:
         stacked = place_state(stacked, ctx["mesh"])
-    run_chunk = _chunk_runner(ctx, plan.normalizer, stacked, per_run, len(active))
+    run_chunk = _chunk_runner(ctx, _group_normalizer(plan, sel), stacked, per_run, len(active))
     base = [steps[i] for i in active]
     to_records, line, to_saved = _group_fns(config, plan, active, base, ctx["t_start"],
                                             ctx["eval_fn"], print_fn)
@@ -773,11 +803,13 @@ def train(
     done its rounds, resuming each from its folder's latest checkpoint (same round count, same
     RNG stream, same env states).
 
-    Every run starts from the same seed. A run's actor starts from its `init_policy` (with that
-    file's normaliser, which must be every run's) or fresh (with `normalizer`, or an identity
-    one). `log_every`, `checkpoint_every`, `eval_every` count chunks of `chunk_rounds` rounds;
-    the last chunk is always logged and checkpointed. `eval_fn(actor_params, normalizer) ->
-    success rate` is logged as `eval/success`. A run that reaches its rounds is exported (mean
+    Every run starts from `seed` unless its `seed` says otherwise; a run is then the one it
+    would be alone under that seed (training seeds side by side). A run's actor starts from its
+    `init_policy` (with that file's normaliser) or fresh (with its `normalizer`, train's, or an
+    identity one); runs whose normalisers differ each keep their own. `log_every`,
+    `checkpoint_every`, `eval_every` count chunks of `chunk_rounds` rounds; the last chunk is
+    always logged and checkpointed. `eval_fn(actor_params, normalizer) -> success rate` (the
+    run's normaliser) is logged as `eval/success`. A run that reaches its rounds is exported (mean
     actor and normaliser). `reward_hook` (hashable), its initial state `hook_aux` and its data
     `hook_data` go to `train_round` in the runs with `hooked`; the hook's state is
     checkpointed, its own config is not checked on resume. With `mesh`
@@ -786,7 +818,7 @@ def train(
 
     Runs advance together while they all have rounds to go before their `until`. When one
     stops, the rest go on as a smaller group, so runs that stand at different rounds (a kill
-    between two runs' saves) still finish. Returns (the runs' states, the normaliser).
+    between two runs' saves) still finish. Returns (the runs' states, run 0's normaliser).
     """
     config = freeze(config)
     validate(config)
@@ -795,16 +827,17 @@ def train(
         check_mesh(config, mesh)
     if int(chunk_rounds) <= 0:
         raise ValueError("chunk_rounds must be positive")
-    plan = _plan(config, env, runs, normalizer, reward_hook)
+    plan = _plan(config, env, runs, normalizer, reward_hook, seed)
     ctx = dict(config=config, env=env, chunk_rounds=int(chunk_rounds), print_fn=print_fn,
                mesh=mesh, reward_hook=reward_hook, hook_data=hook_data, eval_fn=eval_fn,
                eval_every=eval_every, log_every=log_every, checkpoint_every=checkpoint_every)
-    make = lambda: (loop.RunFiles(r.workdir, ALGO, c, plan.normalizer, seed, r.tag, max_to_keep)  # noqa: E731
-                    for r, c in zip(runs, plan.configs, strict=True))
+    make = lambda: (loop.RunFiles(r.workdir, ALGO, c, n, s, r.tag, max_to_keep)  # noqa: E731
+                    for r, c, n, s in zip(runs, plan.configs, plan.normalizers, plan.seeds,
+                                          strict=True))
     with loop.opened(make) as files:
         for f in files:  # fail fast, before resetting (and compiling) the envs
             f.check()
-        states = _starting_states(config, env, plan, files, seed, hook_aux, reward_hook, print_fn)
+        states = _starting_states(config, env, plan, files, hook_aux, reward_hook, print_fn)
         steps = [int(st.step) for st in states]
         if len({s - st for s, st in zip(plan.stops, steps, strict=True) if st < s}) > 1:
             print_fn(f"[{ALGO}] the runs stand at rounds {steps}: the ones behind go on in a "
@@ -816,6 +849,7 @@ def train(
     for i, (run, state) in enumerate(zip(runs, states, strict=True)):
         if steps[i] >= plan.totals[i]:  # a run stopped short by `until` goes on later
             export_policy(run.export or os.path.join(run.workdir, "policy.npz"), state,
-                          plan.normalizer, {"seed": int(seed), "init_policy_file": run.init_policy},
+                          plan.normalizers[i], {"seed": plan.seeds[i],
+                                                "init_policy_file": run.init_policy},
                           env_config=getattr(env, "config", None))  # None: an env of no config
-    return states, plan.normalizer
+    return states, plan.normalizers[0]

@@ -574,3 +574,41 @@ def test_compile_chunk_builds_the_program_a_run_from_a_policy_calls(offline_poli
     with caplog.at_level(logging.WARNING), jax.log_compiles():
         run(_config(rounds=2, clip_eps=0.0725 if len(warmups) == 1 else 0.0775), tmp_path / "b")
     assert chunk_compiles()
+
+
+def _relative_distance(x, y) -> float:
+    """|x - y| / |y| over every leaf of two parameter trees."""
+    a, b = np.concatenate([v.ravel() for v in _leaves(x)]), np.concatenate([v.ravel() for v in _leaves(y)])
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+
+
+def test_training_seeds_side_by_side_are_each_seed_alone(group_and_separate, tmp_path):
+    """Two runs of other seeds and other normalisers (two training seeds of a pipeline, each
+    from its own dataset's statistics) in one call end where each does alone."""
+    rng = np.random.default_rng(11)
+    obs_dim, act_dim = ENV.observation_size, ENV.action_size
+    identity = normalization.identity(obs_dim, act_dim)  # the group fixture's: compiled there
+    nzs = [identity, identity.replace(
+        obs_mean=jnp.asarray(rng.normal(size=obs_dim) * 0.2, jnp.float32),
+        obs_std=jnp.asarray(rng.uniform(0.5, 2.0, size=obs_dim), jnp.float32))]
+    seeds = (3, 5)
+    common = dict(chunk_rounds=GROUP_CHUNK, print_fn=_quiet)
+    together, _ = ppo.train(GROUP_CFG, ENV, [
+        ppo.Run(str(tmp_path / f"seed{s}"), name=f"seed {s}", seed=s, normalizer=nz)
+        for s, nz in zip(seeds, nzs, strict=True)], **common)
+    params = lambda st: (st.actor_params, st.critic_params, st.log_std)  # noqa: E731
+    apart = _relative_distance(params(together[0]), params(together[1]))
+    for s, nz, got in zip(seeds, nzs, together, strict=True):
+        (alone,), _ = ppo.train(GROUP_CFG, ENV, [ppo.Run(str(tmp_path / f"alone{s}"))],
+                                normalizer=nz, seed=s, **common)
+        # Up to float summation order: a normaliser per run is a vmapped operand, which
+        # reorders the arithmetic, and Adam's 64 steps carry the differences on (single
+        # weights differed by up to 3e-4); another seed is a distance of about `apart`.
+        assert _relative_distance(params(got), params(alone)) < 1e-3 < 0.01 * apart
+        for x, y in zip(_records(str(tmp_path / f"seed{s}")), _records(str(tmp_path / f"alone{s}")),
+                        strict=True):
+            assert x["step"] == y["step"] and x["episodes"] == y["episodes"]
+            assert x["episode_return"] == pytest.approx(y["episode_return"], rel=1e-3, abs=1e-4)
+        _, file_nz, meta = policy.load_policy(str(tmp_path / f"seed{s}" / "policy.npz"))
+        np.testing.assert_array_equal(file_nz.obs_mean, nz.obs_mean)
+        assert meta["seed"] == s
