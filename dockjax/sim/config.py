@@ -129,8 +129,40 @@ def _reward(c):
     c.success_bonus = 1.0
 
 
+def _randomization(c):
+    """Per-env true dynamics [D] (`dynamics.Dynamics`). The world fields are static; the
+    `randomization` section gives, per factor, the (low, high) range `dynamics.sample` draws
+    from at reset when `enabled`. The defaults are a robust-training range; off, every
+    reset gets the nominal model. A range at its nominal point (1, 1 for scales, 0, 0 for
+    offsets, speeds and stds) reproduces the nominal env exactly."""
+    c.max_latency_steps = 4  # [D] capacity of the action queue: 20 ms at 200 Hz
+    # [D] Linear drag, N per m/s of wind: rotor drag, linear in airspeed, is what dominates a
+    # quadrotor's drag at a few m/s; 0.3 N s/m (0.12 per kg of this 2.6 kg airframe) is of
+    # the order reported for small quadrotors. A 1 m/s wind then pushes 0.3 N, 1.2 % of the
+    # weight, a 0.7 deg lean to hold station; bluff-body drag (0.5 rho Cd A v^2, A ~ 0.05
+    # m^2) is ten times less at 1 m/s. Only the wind's part k (wind + gust) is applied: the
+    # nominal model has no drag on the body's own velocity, and adding one only under
+    # randomization would change the nominal flight, not just disturb it.
+    c.wind_drag = 0.3
+    c.gust_tau = 0.5  # [D] s, correlation time of the OU gusts
+    c.drift_tau = 2.0  # [D] s, correlation time of the OU drift of A's target
+    r = ml_collections.ConfigDict()
+    r.enabled = False
+    r.mass_a = (0.85, 1.15)  # true mass (and inertia) of A over nominal
+    r.mass_b = (0.85, 1.15)
+    r.com_offset = (-0.01, 0.01)  # m, per body and axis, in the body frame
+    r.motor_gain = (0.9, 1.1)  # per rotor: true thrust coefficient over nominal
+    r.motor_tau_scale = (0.8, 1.5)  # per vehicle: true motor time constants over nominal
+    r.latency_steps = (0, 2)  # integer control steps the applied action lags
+    r.noise_scale = (0.5, 2.0)  # times noise_pos_std / noise_vel_std; replaces `noise`'s 0 or 1
+    r.wind_speed = (0.0, 1.0)  # m/s, horizontal, heading uniform
+    r.gust_std = (0.0, 0.5)  # m/s, stationary std per body per axis
+    r.drift_std = (0.0, 0.03)  # m, stationary std per axis of A's target
+    c.randomization = r
+
+
 SECTIONS = (_world, _quadrotors, _docking_device, _contact, _controller, _episode, _task,
-            _noise, _reward)
+            _noise, _reward, _randomization)
 """The config's parts in their order; each sets its own fields and no other's."""
 
 
@@ -285,37 +317,128 @@ def _check_episode(c):
         raise ValueError("config.max_steps must be >= config.success_hold_steps")
 
 
+# Randomization ranges by the bound their low must respect: > 0, >= 0, or none.
+RANGES_POSITIVE = ("mass_a", "mass_b", "motor_gain", "motor_tau_scale")
+RANGES_NONNEGATIVE = ("noise_scale", "wind_speed", "gust_std", "drift_std")
+RANGES_FREE = ("com_offset",)
+RANDOMIZATION_FIELDS = ("enabled", *RANGES_POSITIVE, *RANGES_NONNEGATIVE, *RANGES_FREE,
+                        "latency_steps")
+
+
+def _range(c, name):
+    v = c.randomization[name]
+    where = f"config.randomization.{name} = {v!r}"
+    try:
+        low, high = (float(x) for x in v)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: must be a (low, high) pair of numbers") from None
+    if not (math.isfinite(low) and math.isfinite(high)):
+        raise ValueError(f"{where}: must be finite")
+    if not low <= high:
+        raise ValueError(f"{where}: need low <= high")
+    return low, high, where
+
+
+def _check_randomization(c):
+    cap = c.max_latency_steps
+    if not (isinstance(cap, int) and not isinstance(cap, bool) and cap >= 0):
+        raise ValueError(f"config.max_latency_steps = {cap!r}: must be an integer >= 0")
+    _nonneg(c, "wind_drag")
+    _positive(c, "gust_tau")
+    _positive(c, "drift_tau")
+    r = c.randomization
+    if not isinstance(r, ml_collections.ConfigDict):
+        raise ValueError(f"config.randomization = {r!r}: must be a section (ConfigDict)")
+    unknown = sorted(set(r.keys()) - set(RANDOMIZATION_FIELDS))
+    if unknown:
+        raise ValueError(f"unknown env config field(s) {['randomization.' + k for k in unknown]}; "
+                         f"known: {sorted(RANDOMIZATION_FIELDS)}")
+    if not isinstance(r.enabled, bool):
+        raise ValueError(f"config.randomization.enabled = {r.enabled!r}: must be a bool")
+    for name in RANGES_POSITIVE + RANGES_NONNEGATIVE + RANGES_FREE:
+        low, _, where = _range(c, name)
+        if name in RANGES_POSITIVE and not low > 0:
+            raise ValueError(f"{where}: low must be > 0")
+        if name in RANGES_NONNEGATIVE and not low >= 0:
+            raise ValueError(f"{where}: low must be >= 0")
+    low, high, where = _range(c, "latency_steps")
+    if not all(isinstance(x, int) and not isinstance(x, bool) for x in r.latency_steps):
+        raise ValueError(f"{where}: must be integers")
+    if not 0 <= low <= high <= cap:
+        raise ValueError(f"{where}: need 0 <= low <= high <= max_latency_steps ({cap})")
+
+
 def validate(c: ml_collections.ConfigDict) -> None:
     """Raise ValueError naming the first field outside its allowed range: single fields'
     ranges first, then the relations between fields, part by part."""
     for check in (_check_ranges, _check_quadrotor, _check_device, _check_contact, _check_reward,
-                  _check_episode):
+                  _check_episode, _check_randomization):
         check(c)
+
+
+def merge(base: ml_collections.ConfigDict, overrides) -> ml_collections.ConfigDict:
+    """A copy of `base` with `overrides` (a mapping, partial at any depth) merged in: a nested
+    section keeps the fields the overrides leave out. A field `base` lacks, at any depth,
+    raises ValueError."""
+    out = base.copy_and_resolve_references()
+    _check_known(out, overrides, "")
+    out.update(overrides)
+    return out
+
+
+def _check_known(base, overrides, prefix):
+    unknown = sorted(prefix + k for k in overrides.keys() if k not in base)
+    if unknown:
+        raise ValueError(f"unknown env config field(s) {unknown}; known: "
+                         f"{sorted(prefix + k for k in base.keys())}")
+    for k, v in overrides.items():
+        if isinstance(base[k], ml_collections.ConfigDict):
+            if not hasattr(v, "keys"):
+                raise ValueError(f"config.{prefix}{k} = {v!r}: must be a mapping of its fields")
+            _check_known(base[k], v, f"{prefix}{k}.")
 
 
 def parse_overrides(spec: str, defaults=None, what: str = "env") -> dict:
     """'substeps=1,barrel_staves=6' -> {'substeps': 1, 'barrel_staves': 6}, each value cast to
     the type of the default it replaces, so a typo or a bad value fails here, before a compile.
     `defaults`: the config to check against (the env's by default); a field whose default is
-    None takes a string ("none" for None)."""
+    None takes a string ("none" for None). A field of a nested section is named with dots and
+    comes back nested ('randomization.enabled=true' -> {'randomization': {'enabled': True}});
+    a tuple field takes its entries joined by ':' ('randomization.mass_b=1.1:1.3'), as many as
+    its default has, each cast to the type of the default's entry."""
     defaults, out = default_config() if defaults is None else defaults, {}
     for item in filter(None, (kv.strip() for kv in spec.split(","))):
         if "=" not in item:
             raise ValueError(f"{what} override {item!r}: expected name=value")
         key, value = (x.strip() for x in item.split("=", 1))
-        if key not in defaults:
+        *path, name = key.split(".")
+        section, target = defaults, out
+        for part in path:
+            if part not in section or not isinstance(section[part], ml_collections.ConfigDict):
+                raise ValueError(f"{what} override {key!r}: no section {part!r} in the {what} config")
+            section, target = section[part], target.setdefault(part, {})
+        if name not in section or isinstance(section[name], ml_collections.ConfigDict):
             raise ValueError(f"{what} override {key!r}: no such field in the {what} config")
-        kind = type(defaults[key])
-        if defaults[key] is None:
-            out[key] = None if value.lower() == "none" else value
-        elif kind is bool:
-            out[key] = value.lower() in ("1", "true", "yes")
-        elif kind in (int, float, str):
-            try:
-                out[key] = kind(value)
-            except ValueError:
-                raise ValueError(
-                    f"{what} override {key}={value!r}: must be of type {kind.__name__}") from None
-        else:
-            raise ValueError(f"{what} override {key!r}: a {kind.__name__} field cannot be set here")
+        target[name] = _cast(key, value, section[name], what)
     return out
+
+
+def _cast(key: str, value: str, default, what: str):
+    kind = type(default)
+    if default is None:
+        return None if value.lower() == "none" else value
+    if kind is bool:
+        return value.lower() in ("1", "true", "yes")
+    if kind in (int, float, str):
+        try:
+            return kind(value)
+        except ValueError:
+            raise ValueError(
+                f"{what} override {key}={value!r}: must be of type {kind.__name__}") from None
+    if kind is tuple and default and all(type(x) in (int, float) for x in default):
+        parts = value.split(":")
+        if len(parts) != len(default):
+            raise ValueError(f"{what} override {key}={value!r}: must be {len(default)} numbers "
+                             "joined by ':'")
+        return tuple(_cast(key, p.strip(), d, what) for p, d in zip(parts, default, strict=True))
+    raise ValueError(f"{what} override {key!r}: a {kind.__name__} field cannot be set here")

@@ -29,6 +29,8 @@ class ControllerParams:
     dt: float
     alpha_up: float  # 1 - exp(-dt / tau_up): exact discretization of the lag
     alpha_down: float
+    tau_up: float  # motor time constants (s), for a lag other than the nominal one
+    tau_down: float
     action_low: jax.Array  # (4,)
     action_high: jax.Array  # (4,)
 
@@ -69,6 +71,8 @@ def make_params(config) -> ControllerParams:
         dt=float(config.ctrl_dt),
         alpha_up=float(1.0 - math.exp(-config.ctrl_dt / config.motor_tau_up)),
         alpha_down=float(1.0 - math.exp(-config.ctrl_dt / config.motor_tau_down)),
+        tau_up=float(config.motor_tau_up),
+        tau_down=float(config.motor_tau_down),
         action_low=jnp.array([config.az_min, -w, -w, -w], jnp.float32),
         action_high=jnp.array([config.az_max, w, w, w], jnp.float32),
     )
@@ -105,12 +109,33 @@ def normalized_command(
     return jnp.clip(f_hat, 0.0, 1.0), integral
 
 
+def lag_alphas(params: ControllerParams, tau_scale: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(alpha_up, alpha_down) of motors whose time constants are `tau_scale` times the nominal
+    ones: 1 - exp(-dt / (tau scale)). At a scale of exactly 1 the nominal constants are
+    returned as they are, so a nominal motor does not pick up float32 rounding."""
+    def alpha(nominal, tau):
+        recomputed = -jnp.expm1(-params.dt / (tau * tau_scale))
+        return jnp.where(tau_scale == 1.0, jnp.float32(nominal), recomputed.astype(jnp.float32))
+    return alpha(params.alpha_up, params.tau_up), alpha(params.alpha_down, params.tau_down)
+
+
 def step(
-    params: ControllerParams, state: ControllerState, body_rates: jax.Array, action: jax.Array
+    params: ControllerParams,
+    state: ControllerState,
+    body_rates: jax.Array,
+    action: jax.Array,
+    tau_scale: jax.Array | None = None,
 ) -> ControllerState:
-    """One 200 Hz controller step: new integral and rotor thrusts after the motor lag."""
+    """One 200 Hz controller step: new integral and rotor thrusts after the motor lag.
+    `tau_scale` (scalar, may be traced): the motors' true time constants over the nominal
+    ones (None: nominal)."""
     f_hat, integral = normalized_command(params, state, body_rates, action)
     target = params.f_max * f_hat
-    alpha = jnp.where(target > state.thrust, params.alpha_up, params.alpha_down)
+    if tau_scale is None:
+        up, down = params.alpha_up, params.alpha_down
+    else:
+        chex.assert_shape(tau_scale, ())
+        up, down = lag_alphas(params, jnp.asarray(tau_scale, jnp.float32))
+    alpha = jnp.where(target > state.thrust, up, down)
     thrust = state.thrust + alpha * (target - state.thrust)
     return ControllerState(rate_integral=integral, thrust=thrust)

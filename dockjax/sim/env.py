@@ -20,6 +20,8 @@ from mujoco import mjx
 
 from dockjax.sim import config as env_config
 from dockjax.sim import controller, geometry, model, reward
+from dockjax.sim import dynamics as dynamics_lib
+from dockjax.sim.dynamics import Dynamics
 
 OBS_SIZE = 42
 ACTION_SIZE = 8
@@ -45,6 +47,11 @@ class State:
 # solver; the other inputs, ctrl included, are set before each step).
 _STATE_FIELDS = ("qpos", "qvel", "act", "qacc_warmstart", "time")
 
+# Folded into the reset key for the dynamics' own stream (the draw at reset, the gusts and
+# the drift), so the sensor-noise stream, the reset key itself, is the same with or without
+# randomization.
+_DYNAMICS_STREAM = 0x5D1A
+
 
 def _task_select(predock, if_predock, if_dock):
     """`if_predock()` or `if_dock()`: by Python branch for a Python bool (one task's program),
@@ -63,8 +70,28 @@ class SimState:
     jam: jax.Array  # int32 consecutive steps with the tip in contact outside the barrel
     wrench: jax.Array  # (6,) contact wrench of the last step
     key: jax.Array  # PRNG key of the sensor noise
-    noise_scale: jax.Array  # multiplies the configured sensor noise (0: off)
-    mass_scale: jax.Array  # true mass and inertia over the nominal ones the controller assumes
+    dynamics: Dynamics  # this episode's true dynamics, fixed from reset on
+    action_queue: jax.Array  # (max_latency_steps + 1, 8) the policy's actions, newest first
+    gust: jax.Array  # (2, 3) gust velocity on A, B (m/s, world)
+    drift: jax.Array  # (3,) offset of A's target from `a_target` (m, world)
+    dynamics_key: jax.Array  # PRNG key of the gusts and the drift
+
+    @property
+    def noise_scale(self) -> jax.Array:
+        """Multiplies the configured sensor noise (0: off)."""
+        return self.dynamics.noise_scale
+
+    @property
+    def mass_scale(self) -> jax.Array:
+        """(2,) true mass and inertia of A, B over the nominal ones the controller assumes."""
+        return self.dynamics.mass_scale
+
+
+def _hashable(value):
+    """A config value as a cache key: a section as its sorted items."""
+    if isinstance(value, ml_collections.ConfigDict):
+        return tuple(sorted((k, _hashable(v)) for k, v in value.items()))
+    return value
 
 
 class DockingEnv:
@@ -98,17 +125,26 @@ class DockingEnv:
     clipped (`action_low`, `action_high`); a non-finite action ends the episode.
 
     `metrics` holds the reward terms (r_rot, r_pos, r_guide, r_force, penalty); `info` the
-    clean observation, success, failure cause (`FAILURE_NAMES`), steps, truncation and the
-    docking geometry (depth, lateral, tilts, contact wrench, penetration).
+    clean observation, success, failure cause (`FAILURE_NAMES`), steps, truncation, the
+    docking geometry (depth, lateral, tilts, contact wrench, penetration) and the true
+    dynamics as one vector (`privileged`, `dynamics.PRIVILEGED_LAYOUT`), for a critic only.
+
+    True dynamics (`dynamics.Dynamics`, one per episode, in `pipeline_state.dynamics`): the
+    controller and the observation assume the nominal model; the physics flies the true one.
+    Per body mass and inertia scales and a centre-of-mass offset (in the MJX model), per
+    rotor thrust gains (scaling the actuator gear: thrust and yaw reaction torque alike, with
+    no clamp at the nominal maximum thrust), per vehicle motor time-constant scales (the
+    controller's lag), an action latency (the action applied is the one `latency` steps old;
+    the queue starts full of hover actions, zeros), a sensor-noise scale, and wind: each body
+    is pushed by `wind_drag` (wind + gust), wind steady, gust an OU process per body
+    (`gust_tau`). A's target drifts by an OU offset (`drift_tau`): A's observation, B's docked
+    pose, the goals and the reward all move with it; the flight box and the ground do not.
     """
 
     def __init__(self, config: ml_collections.ConfigDict | None = None):
         cfg = env_config.default_config()
         if config is not None:
-            unknown = sorted(set(config.keys()) - set(cfg.keys()))
-            if unknown:
-                raise ValueError(f"unknown env config field(s) {unknown}; known: {sorted(cfg)}")
-            cfg.update(config)
+            cfg = env_config.merge(cfg, config)  # a partial nested section keeps its defaults
         env_config.validate(cfg)
         self.config = cfg
         self._variants: dict[tuple, DockingEnv] = {}
@@ -127,20 +163,19 @@ class DockingEnv:
         self._tip_end = jnp.asarray(cfg.tip_end, jnp.float32)
         self._start_low = jnp.asarray(cfg.b_start_low, jnp.float32)
         self._start_high = jnp.asarray(cfg.b_start_high, jnp.float32)
+        self._gust_ou = dynamics_lib.ou_coefficients(cfg.ctrl_dt, cfg.gust_tau)
+        self._drift_ou = dynamics_lib.ou_coefficients(cfg.ctrl_dt, cfg.drift_tau)
 
     def variant(self, **fields) -> DockingEnv:
-        """This env with some config fields replaced (e.g. noise=True, task="predock"). Asking
-        twice for the same variant returns the same object, so the two share their jitted
-        programs (an env is a static argument of them)."""
-        unknown = sorted(set(fields) - set(self.config.keys()))
-        if unknown:
-            raise ValueError(f"unknown env config field(s) {unknown}; known: {sorted(self.config)}")
-        changed = tuple(sorted((k, v) for k, v in fields.items() if self.config[k] != v))
+        """This env with some config fields replaced (e.g. noise=True, task="predock"; a
+        section by a partial mapping, randomization={"enabled": True}). Asking twice for the
+        same variant returns the same object, so the two share their jitted programs (an env
+        is a static argument of them)."""
+        cfg = env_config.merge(self.config, fields)
+        changed = tuple(sorted((k, _hashable(cfg[k])) for k in fields if cfg[k] != self.config[k]))
         if not changed:
             return self
         if changed not in self._variants:
-            cfg = self.config.copy_and_resolve_references()
-            cfg.update(dict(changed))
             self._variants[changed] = DockingEnv(cfg)
         return self._variants[changed]
 
@@ -198,14 +233,37 @@ class DockingEnv:
         box_scale: jax.Array | float = 1.0,
         noise_scale: jax.Array | float | None = None,
         mass_scale: jax.Array | float = 1.0,
+        dynamics: Dynamics | None = None,
     ) -> State:
         """Reset with B drawn from the start box scaled about its centre by `box_scale`;
-        the scales are traced, so one jitted sweep can vary them across the batch."""
+        the scales are traced, so one jitted sweep can vary them across the batch. The
+        other arguments as `reset_to`'s."""
         rng, key = jax.random.split(rng)
         centre = 0.5 * (self._start_low + self._start_high)
         half = 0.5 * (self._start_high - self._start_low) * box_scale
         b_pos = jax.random.uniform(key, (3,), minval=centre - half, maxval=centre + half)
-        return self.reset_to(rng, b_pos, noise_scale, mass_scale)
+        return self.reset_to(rng, b_pos, noise_scale, mass_scale, dynamics)
+
+    def _reset_dynamics(
+        self,
+        rng: jax.Array,
+        noise_scale: jax.Array | float | None = None,
+        mass_scale: jax.Array | float = 1.0,
+        dynamics: Dynamics | None = None,
+    ) -> Dynamics:
+        """The episode's true dynamics, as `reset_to` picks them from its arguments and the
+        dynamics key `rng`."""
+        if dynamics is not None:
+            return dynamics_lib.check(dynamics)
+        if not self.config.randomization.enabled:
+            if noise_scale is None:
+                noise_scale = 1.0 if self.config.noise else 0.0
+            return dynamics_lib.nominal(noise_scale, mass_scale)
+        drawn = dynamics_lib.sample(rng, self.config.randomization)
+        drawn = drawn.replace(mass_scale=drawn.mass_scale * jnp.asarray(mass_scale, jnp.float32))
+        if noise_scale is not None:
+            drawn = drawn.replace(noise_scale=jnp.asarray(noise_scale, jnp.float32))
+        return drawn
 
     def reset_to(
         self,
@@ -213,12 +271,17 @@ class DockingEnv:
         b_position: jax.Array,
         noise_scale: jax.Array | float | None = None,
         mass_scale: jax.Array | float = 1.0,
+        dynamics: Dynamics | None = None,
     ) -> State:
-        """Start with B at `b_position` (world). `noise_scale` defaults to 1 when the config
-        turns noise on, else 0; `mass_scale` scales both bodies' true mass and inertia."""
+        """Start with B at `b_position` (world); `rng` seeds the sensor noise (and, folded,
+        the dynamics' own stream). The true dynamics: `dynamics` as given, if given (both
+        scales are then ignored); else, with `config.randomization.enabled`, drawn from its
+        ranges, times `mass_scale` on both bodies, and with `noise_scale` in place of the
+        drawn one if given; else the nominal model with `noise_scale` (default 1 when the
+        config turns noise on, else 0) and `mass_scale` on both bodies' mass and inertia."""
         chex.assert_shape(b_position, (3,))
-        if noise_scale is None:
-            noise_scale = 1.0 if self.config.noise else 0.0
+        draw_key, dyn_key = jax.random.split(jax.random.fold_in(rng, _DYNAMICS_STREAM))
+        dyn = self._reset_dynamics(draw_key, noise_scale, mass_scale, dynamics)
         identity = jnp.array([1.0, 0.0, 0.0, 0.0], jnp.float32)
         qpos = jnp.concatenate(
             [self._a_target, identity, jnp.asarray(b_position, jnp.float32), identity]
@@ -232,11 +295,16 @@ class DockingEnv:
             jam=jnp.zeros((), jnp.int32),
             wrench=jnp.zeros(6, jnp.float32),
             key=rng,
-            noise_scale=jnp.asarray(noise_scale, jnp.float32),
-            mass_scale=jnp.asarray(mass_scale, jnp.float32),
+            dynamics=dyn,
+            action_queue=jnp.zeros((self.config.max_latency_steps + 1, ACTION_SIZE), jnp.float32),
+            # Calm air and no drift at the start (A on its target): both processes reach their
+            # stationary spread within a few correlation times.
+            gust=jnp.zeros((2, 3), jnp.float32),
+            drift=jnp.zeros(3, jnp.float32),
+            dynamics_key=dyn_key,
         )
         kin = self._kinematics(data.qpos, data.qvel)
-        clean = self._observation(kin, ps.wrench)
+        clean = self._observation(kin, ps.wrench, ps.drift)
         obs, key = self._noisy(clean, ps.key, ps.noise_scale)
         ps = ps.replace(key=key)
         zero = jnp.zeros((), jnp.float32)
@@ -253,6 +321,7 @@ class DockingEnv:
             "tilt_b": kin["tilt_b"],
             "failure": jnp.zeros((), jnp.int32),
             "penetration": zero,
+            "privileged": dynamics_lib.privileged(dyn, ps.gust, ps.drift),
         }
         return State(ps, obs, zero, zero, metrics, info)
 
@@ -271,19 +340,28 @@ class DockingEnv:
         ps: SimState = state.pipeline_state
         action = action.astype(jnp.float32)
         action_ok = jnp.all(jnp.isfinite(action))
-        action = jnp.where(jnp.isfinite(action), action, 0.0).reshape(2, 4)
+        action = jnp.where(jnp.isfinite(action), action, 0.0)
+        dyn = ps.dynamics
+        with jax.named_scope("dynamics"):
+            queue, gust, drift, dyn_key = self._advance_dynamics(ps, action)
+            applied = queue[jnp.clip(dyn.latency, 0, c.max_latency_steps)].reshape(2, 4)
 
         qvel = ps.data.qvel
         rates = jnp.stack([qvel[3:6], qvel[9:12]])  # free-joint angular velocity is local
         # The named scopes label each part's kernels in a profile (bench/profile_ppo.py).
         with jax.named_scope("controller"):
-            ctrl = jax.vmap(controller.step, in_axes=(None, 0, 0, 0))(
-                self.ctrl_params, ps.ctrl, rates, action
+            ctrl = jax.vmap(controller.step, in_axes=(None, 0, 0, 0, 0))(
+                self.ctrl_params, ps.ctrl, rates, applied, dyn.motor_tau_scale
             )
-        data = ps.data.replace(ctrl=ctrl.thrust.reshape(8))
+        # The wind's push, at each body's centre of mass (MuJoCo's xfrc_applied, world frame),
+        # on top of any force the caller keeps in the state's xfrc_applied, which stays as it was.
+        push = c.wind_drag * (dyn.wind + gust)
+        held = ps.data.xfrc_applied
+        data = ps.data.replace(ctrl=ctrl.thrust.reshape(8), xfrc_applied=held.at[1:, :3].add(push))
         with jax.named_scope("physics"):
-            mx = self._scaled_model(ps.mass_scale)
+            mx = self._true_model(dyn)
             data = jax.lax.fori_loop(0, c.substeps, lambda _, d: mjx.step(mx, d), data)
+        data = data.replace(xfrc_applied=held)
 
         state_ok = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
         # A blown-up state never reaches an observation: keep the last good one, end there.
@@ -303,8 +381,10 @@ class DockingEnv:
         upright = (tilt_a <= c.success_tilt_deg) & (tilt_b <= c.success_tilt_deg)
         predock = self._predock  # a Python bool (one task) or a traced one (both computed)
 
+        b_goal = self._b_goal + drift  # the goals move with A's drifting target
+
         def in_predock_region():
-            return ((jnp.linalg.norm(kin["pos_b"] - self._b_goal) <= c.predock_tolerance)
+            return ((jnp.linalg.norm(kin["pos_b"] - b_goal) <= c.predock_tolerance)
                     & (jnp.linalg.norm(kin["vel_b"]) <= c.predock_max_speed) & upright)
 
         def in_dock_region():
@@ -345,8 +425,8 @@ class DockingEnv:
                 self.reward_params,
                 kin["angle_a"],
                 kin["angle_b"],
-                kin["pos_a"] - self._a_target,
-                kin["pos_b"] - self._b_goal,
+                kin["pos_a"] - (self._a_target + drift),
+                kin["pos_b"] - b_goal,
                 kin["depth"],
                 kin["lateral"],
                 wrench[1],
@@ -358,9 +438,10 @@ class DockingEnv:
             rew = reward.total(self.reward_params, terms, failed, success)
 
         with jax.named_scope("observation"):
-            clean = self._observation(kin, wrench)
-            obs, key = self._noisy(clean, ps.key, ps.noise_scale)
-        ps = ps.replace(data=data, ctrl=ctrl, step=steps, hold=hold, jam=jam, wrench=wrench, key=key)
+            clean = self._observation(kin, wrench, drift)
+            obs, key = self._noisy(clean, ps.key, dyn.noise_scale)
+        ps = ps.replace(data=data, ctrl=ctrl, step=steps, hold=hold, jam=jam, wrench=wrench, key=key,
+                        action_queue=queue, gust=gust, drift=drift, dynamics_key=dyn_key)
         f32 = lambda x: x.astype(jnp.float32)  # strongly typed, as reset's leaves are
         # Keys a wrapper added (Brax's EvalWrapper adds metrics['reward']) are carried through:
         # a scan over step needs its carry's structure unchanged.
@@ -379,14 +460,32 @@ class DockingEnv:
             tilt_b=tilt_b,
             failure=failure,
             penetration=summary.penetration,
+            privileged=dynamics_lib.privileged(dyn, gust, drift),
         )
         return State(ps, obs, rew, f32(terminated | truncation), metrics, info)
 
     # Helpers.
-    def _scaled_model(self, mass_scale: jax.Array):
+    def _advance_dynamics(self, ps: SimState, action: jax.Array):
+        """(action queue with `action` pushed in, next gusts, next drift, next dynamics key)."""
+        queue = jnp.concatenate([action[None], ps.action_queue[:-1]])
+        key, sub = jax.random.split(ps.dynamics_key)
+        normal = jax.random.normal(sub, (9,), jnp.float32)  # one draw drives both processes
+        gust = dynamics_lib.ou_step(ps.gust, normal[:6].reshape(2, 3), ps.dynamics.gust_std,
+                                    self._gust_ou)
+        drift = dynamics_lib.ou_step(ps.drift, normal[6:], ps.dynamics.drift_std, self._drift_ou)
+        return queue, gust, drift, key
+
+    def _true_model(self, dyn: Dynamics):
+        """The MJX model of this episode's airframes: bodies 1 and 2 are A and B, actuators
+        A's four rotors then B's. Nominal factors multiply by 1 and add 0, exactly."""
         m = self.mjx_model
-        scale = jnp.ones(m.nbody).at[1:].set(mass_scale)
-        return m.replace(body_mass=m.body_mass * scale, body_inertia=m.body_inertia * scale[:, None])
+        scale = jnp.ones(m.nbody, jnp.float32).at[1:].set(dyn.mass_scale)
+        return m.replace(
+            body_mass=m.body_mass * scale,
+            body_inertia=m.body_inertia * scale[:, None],
+            body_ipos=jnp.asarray(m.body_ipos).at[1:].add(dyn.com_offset),
+            actuator_gear=m.actuator_gear * dyn.motor_gain.reshape(-1, 1),
+        )
 
     def _kinematics(self, qpos: jax.Array, qvel: jax.Array) -> dict[str, jax.Array]:
         rot_a = geometry.quat_to_mat(qpos[3:7])
@@ -413,15 +512,15 @@ class DockingEnv:
             "lateral": lateral,
         }
 
-    def _observation(self, kin: dict[str, jax.Array], wrench: jax.Array) -> jax.Array:
+    def _observation(self, kin: dict[str, jax.Array], wrench: jax.Array, drift: jax.Array) -> jax.Array:
         obs = jnp.concatenate(
             [
-                kin["pos_a"] - self._a_target,
+                kin["pos_a"] - (self._a_target + drift),
                 kin["vel_a"],
                 kin["rot_a"].reshape(9),
                 kin["rate_a"],
                 wrench,
-                kin["pos_b"] - self._b_target,
+                kin["pos_b"] - (self._b_target + drift),
                 kin["vel_b"],
                 kin["rot_b"].reshape(9),
                 kin["rate_b"],
