@@ -4,6 +4,11 @@ the same jitted, vmapped call.
 
     python -m dockjax.evaluate --policy=expert --episodes=1000 [--noise] [--seed=S]
                                [--checkpoint=FILE [--sample]] [--env=FIELD=VALUE,...] [--json]
+    python -m dockjax.evaluate --suite=robust [--checkpoint=FILE] [--episodes=1000]
+
+`--suite=robust` runs the robustness suite (`ROBUST_SUITE`: heavier B, slower motors, action
+latency, gusts, more sensor noise, A's drifting station, all at once), every row's episodes
+in one jitted call from the same starts, and prints one row per condition.
 
 A mistake in the input (a bad value, a missing or corrupt policy file) stops it with a line
 that names it, exit code 2; --debug shows the traceback too. A policy file trained in another
@@ -31,6 +36,7 @@ from dockjax import expert, policy, progress, rollout, sharding
 from dockjax.errors import ArgumentParser, InputError, run_main
 from dockjax.sim import FAILURE_NAMES, DockingEnv, parse_overrides
 from dockjax.sim import config as env_config
+from dockjax.sim import dynamics as dynamics_lib
 
 # Failure causes as reported (the env's codes, plus the time limit).
 CAUSES = ("tilt", "crash", "collision", "jam", "nonfinite", "timeout")
@@ -38,15 +44,64 @@ CAUSES = ("tilt", "crash", "collision", "jam", "nonfinite", "timeout")
 
 @struct.dataclass
 class Condition:
-    """One evaluation condition; sweeps stack several along a leading axis."""
+    """One evaluation condition: the start box's scale and the true dynamics of every episode
+    run under it. Sweeps stack several along a leading axis."""
 
-    noise_scale: jax.Array
     box_scale: jax.Array
-    mass_scale: jax.Array
+    dynamics: dynamics_lib.Dynamics
 
 
-def condition(noise: float = 0.0, box_scale: float = 1.0, mass_scale: float = 1.0) -> Condition:
-    return Condition(jnp.float32(noise), jnp.float32(box_scale), jnp.float32(mass_scale))
+def condition(noise: float = 0.0, box_scale: float = 1.0, mass_scale: float = 1.0,
+              **dynamics_fields) -> Condition:
+    """The nominal model with sensor noise scaled by `noise`, B's start box by `box_scale`,
+    both bodies' mass and inertia by `mass_scale`, and any other `Dynamics` field replaced
+    (e.g. latency=2, gust_std=1.0, mass_scale=(1.0, 1.2) for B alone)."""
+    unknown = sorted(set(dynamics_fields) - set(dynamics_lib.SHAPES))
+    if unknown:
+        raise ValueError(f"condition: no Dynamics field(s) {unknown}; known: {sorted(dynamics_lib.SHAPES)}")
+    nominal = dynamics_lib.nominal(noise, mass_scale)
+    fields = {k: jnp.broadcast_to(jnp.asarray(v, getattr(nominal, k).dtype), dynamics_lib.SHAPES[k])
+              for k, v in dynamics_fields.items()}
+    return Condition(jnp.float32(box_scale), dynamics_lib.check(nominal.replace(**fields)))
+
+
+# The robustness suite: one stress a row, in physical units, each on top of the nominal model
+# with the sensor noise on. The levels are the suite's design, the same for every policy; "all
+# at once" takes every row's stress, with the milder of the paired latency and gust levels.
+ROBUST_SUITE = (
+    ("nominal", {}),
+    ("B +20% mass", {"mass_b": 1.2}),
+    ("motors 1.5x slower", {"motor_tau_scale": 1.5}),
+    ("latency 10 ms", {"latency_s": 0.010}),
+    ("latency 20 ms", {"latency_s": 0.020}),
+    ("gusts 1 m/s", {"gust_std": 1.0}),
+    ("gusts 2 m/s", {"gust_std": 2.0}),
+    ("noise x3", {"noise": 3.0}),
+    ("A drifting 5 cm", {"drift_std": 0.05}),
+    ("all at once", {"mass_b": 1.2, "motor_tau_scale": 1.5, "latency_s": 0.010, "gust_std": 1.0,
+                     "noise": 3.0, "drift_std": 0.05}),
+)
+SUITES = {"robust": ROBUST_SUITE}
+
+
+def stress_condition(env: DockingEnv, stress: dict[str, float]) -> Condition:
+    """The condition of one suite row: `mass_b` scales B's mass and inertia, `latency_s` is
+    rounded to whole control steps, `noise` scales the sensor noise (1 when absent), and any
+    other key is a `Dynamics` field."""
+    stress = dict(stress)
+    fields = {"mass_scale": (1.0, stress.pop("mass_b", 1.0))}
+    if "latency_s" in stress:
+        steps = int(round(stress.pop("latency_s") / env.config.ctrl_dt))
+        if steps > env.config.max_latency_steps:
+            raise ValueError(f"a latency of {steps} control steps exceeds the env's action queue "
+                             f"(max_latency_steps = {env.config.max_latency_steps}); raise it")
+        fields["latency"] = steps
+    return condition(noise=stress.pop("noise", 1.0), **fields, **stress)
+
+
+def suite_conditions(env: DockingEnv, suite: str = "robust") -> list[tuple[str, Condition]]:
+    """[(row name, Condition)] of a named suite (`SUITES`)."""
+    return [(name, stress_condition(env, stress)) for name, stress in SUITES[suite]]
 
 
 @struct.dataclass
@@ -123,8 +178,8 @@ def make_run(env: DockingEnv, spec: PolicySpec, num_steps: int | None = None, me
 def _make_run(env: DockingEnv, fn, init_carry, steps: int, mesh):
     def run(params, keys, cond: Condition):
         reset_keys, roll_key = keys, jax.random.fold_in(keys[0], 7)
-        states = jax.vmap(env.reset_with)(reset_keys, cond.box_scale, cond.noise_scale,
-                                          cond.mass_scale)
+        states = jax.vmap(lambda k, c: env.reset_with(k, c.box_scale, dynamics=c.dynamics))(
+            reset_keys, cond)
         carry = jax.vmap(init_carry, in_axes=(None, 0))(params, states)
         final, _, _ = rollout.rollout(env, fn, params, carry, states, roll_key, steps,
                                       record=False)
@@ -205,9 +260,14 @@ def _what(episodes: int, env: DockingEnv, num_steps: int | None, actors: int = 1
     return f"the evaluation program ({episodes} episodes of up to {steps} steps{side})"
 
 
+def repeated(cond: Condition, n: int) -> Condition:
+    """`cond` for a batch of `n` episodes: each leaf repeated along a new leading axis."""
+    return jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x)[None], n, axis=0), cond)
+
+
 def _episodes(conditions: list[Condition], episodes: int, seed: int):
     """Reset keys (C * E,) and each episode's condition: `episodes` in a row per condition."""
-    cond = jax.tree.map(lambda *xs: jnp.repeat(jnp.stack(xs), episodes), *conditions)
+    cond = jax.tree.map(lambda *xs: jnp.repeat(jnp.stack(xs), episodes, axis=0), *conditions)
     return jax.random.split(jax.random.PRNGKey(seed), len(conditions) * episodes), cond
 
 
@@ -313,6 +373,8 @@ def _parse(argv):
                          "not its mean")
     ap.add_argument("--env", default="",
                     help="env config overrides, e.g. solver_ls_iterations=3 (a physics variant)")
+    ap.add_argument("--suite", default=None, choices=sorted(SUITES),
+                    help="a named suite of conditions (sensor noise on in each) instead of one")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     ap.add_argument("--debug", action="store_true", help="show the traceback of an input error too")
     args = ap.parse_args(argv)
@@ -333,6 +395,8 @@ def _parse(argv):
         ap.error("--policy=actor needs --checkpoint=FILE")
     if args.sample and args.policy != "actor":
         ap.error("--sample needs a policy file (--checkpoint=FILE)")
+    if args.suite and args.noise:
+        ap.error("--noise with --suite: the suite's conditions set the noise; leave --noise out")
     return args
 
 
@@ -374,6 +438,8 @@ def _main(argv) -> int:
     spec, label = _spec(args, env)
     t0 = time.time()
     log = lambda m: print(m, file=sys.stderr, flush=True)  # stdout holds the result alone
+    if args.suite:
+        return _print_suite(args, env, spec, label, log, t0)
     (result,) = sweep(env, spec, [condition(noise=1.0 if args.noise else 0.0)], args.episodes,
                       args.seed, args.steps, log=log)
     result["policy"] = label
@@ -388,6 +454,24 @@ def _main(argv) -> int:
         print(format_table([(f"{label}, noise {'on' if args.noise else 'off'}", result)]))
         print(f"({args.episodes} episodes in {result['seconds']} s on {jax.devices()[0].device_kind}, "
               "compile included)")
+    return 0
+
+
+def _print_suite(args, env, spec, label: str, log, t0: float) -> int:
+    try:
+        named = suite_conditions(env, args.suite)
+    except ValueError as e:
+        raise InputError(f"--suite={args.suite}: {e}") from None
+    results = sweep(env, spec, [c for _, c in named], args.episodes, args.seed, args.steps, log=log)
+    seconds = round(time.time() - t0, 2)
+    if args.json:
+        print(json.dumps({"policy": label, "suite": args.suite, "seed": args.seed, "seconds": seconds,
+                          "conditions": dict(zip([n for n, _ in named], results, strict=True))}))
+    else:
+        print(f"{label}, suite {args.suite} (sensor noise on)")
+        print(format_table([(n, r) for (n, _), r in zip(named, results, strict=True)]))
+        print(f"({len(named)} x {args.episodes} episodes in {seconds} s on "
+              f"{jax.devices()[0].device_kind}, compile included)")
     return 0
 
 

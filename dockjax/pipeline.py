@@ -259,7 +259,7 @@ def _actor_eval_fn(env, episodes: int, seed: int, noise: float):
     spec = evaluate.actor_spec(None, None)
     run = evaluate.make_run(env, spec)
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
-    cond = jax.tree.map(lambda x: np.repeat(np.asarray(x)[None], episodes), evaluate.condition(noise))
+    cond = evaluate.repeated(evaluate.condition(noise), episodes)
 
     def eval_fn(actor_params, normalizer):
         return evaluate.summarize(run((actor_params, normalizer), keys, cond))["success_rate"]

@@ -22,7 +22,6 @@ import time
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
@@ -57,7 +56,7 @@ def mjx_run(path: str, config, episodes: int, seed: int, noise: float, steps: in
     env = DockingEnv(ml_collections.ConfigDict(config.to_dict()))
     spec = evaluate.actor_spec(params, norm)  # the env clips the action as the file does
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
-    cond = jax.tree.map(lambda x: jnp.repeat(x[None], episodes), evaluate.condition(noise))
+    cond = evaluate.repeated(evaluate.condition(noise), episodes)
     out = evaluate.make_run(env, spec, steps)(spec.params, keys, cond)
     return {k: np.asarray(v) for k, v in out.items()}
 

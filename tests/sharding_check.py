@@ -59,7 +59,7 @@ def main() -> None:
     env, spec = DockingEnv(), tumbling_policy()
     n = 6
     keys = jax.random.split(jax.random.PRNGKey(3), n)
-    cond = jax.tree.map(lambda x: jnp.repeat(x[None], n), evaluate.condition())
+    cond = evaluate.repeated(evaluate.condition(), n)
     res, times = {}, {}
     for k in (1, 2):
         run = evaluate.make_run(env, spec, steps, mesh=sharding.data_mesh(devices[:k]))

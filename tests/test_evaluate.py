@@ -7,12 +7,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dockjax import evaluate, normalization, policy, rollout
+from dockjax import evaluate, normalization, policy, robustness, rollout
 from dockjax.agents.networks import Actor
 from dockjax.sim import FAILURE_NAMES, DockingEnv
 
 STEPS = 150
-COUNT_EPISODES = 12  # test_counts_match_python_loop's batch, and the sweep test's
+# test_counts_match_python_loop's batch, the sweep test's (2 x 5) and the suite test's (10 x 1):
+# one compiled program for the three.
+COUNT_EPISODES = 10
 
 
 def _spinning_policy():
@@ -39,7 +41,7 @@ def test_counts_match_python_loop(env):
     spec = _spinning_policy()
     n = COUNT_EPISODES
     keys = jax.random.split(jax.random.PRNGKey(4), n)
-    cond = jax.tree.map(lambda x: jnp.repeat(x[None], n), evaluate.condition())
+    cond = evaluate.repeated(evaluate.condition(), n)
     out = evaluate.make_run(env, spec, STEPS)(None, keys, cond)
     summary = evaluate.summarize(out)
 
@@ -85,11 +87,11 @@ def test_wilson_interval_known_values():
 def test_sweep_conditions_in_one_call(env):
     spec = _spinning_policy()
     conds = [evaluate.condition(), evaluate.condition(noise=1.0, box_scale=0.0, mass_scale=1.2)]
-    # 2 x 6 episodes: the batch of test_counts_match_python_loop, so that the compiled program
+    # 2 x 5 episodes: the batch of test_counts_match_python_loop, so that the compiled program
     # is the same one (a hit in the compilation cache instead of another MJX compile).
     res = evaluate.sweep(env, spec, conds, episodes=COUNT_EPISODES // 2, seed=0, num_steps=STEPS)
     assert len(res) == 2 and all(r["episodes"] == COUNT_EPISODES // 2 for r in res)
-    # box_scale 0 puts every B at the box centre: all six spin identically.
+    # box_scale 0 puts every B at the box centre: all five spin identically.
     cnt = res[1]["failures"]
     assert max(cnt.values()) == COUNT_EPISODES // 2
     s = env.reset_with(jax.random.PRNGKey(0), 0.0, 1.0, 1.2)
@@ -97,6 +99,51 @@ def test_sweep_conditions_in_one_call(env):
                                0.5 * (np.asarray(env.config.b_start_low) +
                                       np.asarray(env.config.b_start_high)), atol=1e-6)
     assert float(jnp.abs(s.obs - s.info["clean_obs"]).max()) > 0
+
+
+def test_suite_rows_are_their_stresses(env):
+    named = dict(evaluate.suite_conditions(env))
+    assert len(named) == len(evaluate.ROBUST_SUITE) and "nominal" in named
+    nominal = named["nominal"].dynamics
+    np.testing.assert_array_equal(nominal.noise_scale, 1.0)  # the suite flies with noise on
+    np.testing.assert_array_equal(nominal.mass_scale, [1.0, 1.0])
+    np.testing.assert_array_equal(named["B +20% mass"].dynamics.mass_scale, np.float32([1.0, 1.2]))
+    # 10 and 20 ms at the 5 ms control step.
+    assert int(named["latency 10 ms"].dynamics.latency) == 2
+    assert int(named["latency 20 ms"].dynamics.latency) == 4
+    np.testing.assert_array_equal(named["noise x3"].dynamics.noise_scale, 3.0)
+    both = named["all at once"].dynamics
+    assert float(both.gust_std) == 1.0 and float(both.drift_std) == np.float32(0.05)
+    assert int(both.latency) == 2 and float(both.motor_tau_scale[1]) == 1.5
+    # A row changes only its own factor.
+    for name in ("gusts 2 m/s", "A drifting 5 cm", "motors 1.5x slower"):
+        d = named[name].dynamics
+        changed = [f for f in evaluate.dynamics_lib.SHAPES
+                   if not np.array_equal(getattr(d, f), getattr(nominal, f))]
+        assert len(changed) == 1, (name, changed)
+    short = env.variant(max_latency_steps=2)
+    with pytest.raises(ValueError, match="max_latency_steps"):
+        evaluate.suite_conditions(short)
+    with pytest.raises(ValueError, match="no Dynamics field"):
+        evaluate.condition(gusts=1.0)
+
+
+def test_suite_runs_every_condition_in_one_call(env, tmp_path):
+    """The suite's ten rows, one episode each: the counts test's batch, so its program."""
+    spec = _spinning_policy()
+    assert len(evaluate.ROBUST_SUITE) == COUNT_EPISODES
+    results = robustness.run(env, {"spin": spec, "spin again": spec}, {}, episodes=1, seed=3,
+                             num_steps=STEPS)
+    assert list(results) == ["spin", "spin again"]
+    assert list(results["spin"]) == [n for n, _ in evaluate.ROBUST_SUITE]
+    assert results["spin"] == results["spin again"]  # the same starts for every policy
+    assert all(r["episodes"] == 1 for r in results["spin"].values())
+    md, csv_path, png = robustness.write(results, str(tmp_path))
+    text = open(md).read()
+    assert "| spin |" in text and "latency 20 ms" in text
+    rows = open(csv_path).read().splitlines()
+    assert len(rows) == 1 + 2 * COUNT_EPISODES and rows[0].startswith("policy,condition")
+    assert open(png, "rb").read(4) == b"\x89PNG"
 
 
 def test_cli_rejects_bad_flags(capsys):
