@@ -42,6 +42,10 @@ _NOT_HASHED = frozenset({
     "alpha_rot", "alpha_pos", "alpha_guide", "alpha_force", "guide_r_max", "guide_r_min",
     "force_target", "fail_penalty", "force_error_cap", "success_bonus", "noise",
 })
+# The randomized-dynamics section and the static fields only it uses: with randomization off, a
+# nominal episode is the same whatever they hold, so they count only when it is on.
+_RANDOMIZATION_ONLY = frozenset({"randomization", "max_latency_steps", "wind_drag", "gust_tau",
+                                 "drift_tau"})
 
 
 class PolicyFileError(InputError):
@@ -104,10 +108,13 @@ def sample(actor_params, normalizer: Normalizer, log_std, raw_obs, key):
 
 
 def env_config_hash(env_config) -> str:
-    """sha256 of the env config's hashed fields (all but `_NOT_HASHED`) as canonical JSON
-    (sorted keys, tuples as lists); a ConfigDict or a plain dict."""
+    """sha256 of the env config's hashed fields (all but `_NOT_HASHED`, and the randomization
+    fields unless randomization is on) as canonical JSON (sorted keys, tuples as lists); a
+    ConfigDict or a plain dict."""
     d = env_config.to_dict() if hasattr(env_config, "to_dict") else dict(env_config)
-    kept = {k: v for k, v in d.items() if k not in _NOT_HASHED}
+    randomized = bool((d.get("randomization") or {}).get("enabled", False))
+    dropped = _NOT_HASHED if randomized else _NOT_HASHED | _RANDOMIZATION_ONLY
+    kept = {k: v for k, v in d.items() if k not in dropped}
     text = json.dumps(kept, sort_keys=True, separators=(",", ":"), default=list)
     return hashlib.sha256(text.encode()).hexdigest()
 

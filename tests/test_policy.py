@@ -98,6 +98,18 @@ def test_env_hash_counts_physics_not_reward_or_the_noise_switch(tmp_path):
         other = env_config.default_config()
         other[field] = value
         assert policy.env_config_hash(other) == h, field
+    # Randomization's fields count only while it is on (off, a nominal episode ignores them).
+    other = env_config.default_config()
+    other.wind_drag, other.randomization.mass_b = 0.5, (0.5, 2.0)
+    assert policy.env_config_hash(other) == h
+    without = {k: v for k, v in base.to_dict().items()
+               if k not in ("randomization", "max_latency_steps", "wind_drag", "gust_tau", "drift_tau")}
+    assert policy.env_config_hash(without) == h  # a config from before they existed
+    other.randomization.enabled = True
+    randomized = policy.env_config_hash(other)
+    assert randomized != h
+    other.randomization.mass_b = (0.9, 1.1)
+    assert policy.env_config_hash(other) != randomized
     # A file that records no hash is judged by the env config in the JSON beside it.
     path = tmp_path / "old.npz"
     (tmp_path / "old.json").write_text('{"env": {"mass": 3.0}}')
