@@ -134,11 +134,12 @@ class DockingEnv:
     Per body mass and inertia scales and a centre-of-mass offset (in the MJX model), per
     rotor thrust gains (scaling the actuator gear: thrust and yaw reaction torque alike, with
     no clamp at the nominal maximum thrust), per vehicle motor time-constant scales (the
-    controller's lag), an action latency (the action applied is the one `latency` steps old;
-    the queue starts full of hover actions, zeros), a sensor-noise scale, and wind: each body
-    is pushed by `wind_drag` (wind + gust), wind steady, gust an OU process per body
-    (`gust_tau`). A's target drifts by an OU offset (`drift_tau`): A's observation, B's docked
-    pose, the goals and the reward all move with it; the flight box and the ground do not.
+    controller's lag), an action latency (the action applied is the one `latency` steps old,
+    at most `max_latency_steps`; the queue starts full of hover actions, zeros), a
+    sensor-noise scale, and wind: each body is pushed by `wind_drag` (wind + gust), wind
+    steady, gust an OU process per body (`gust_tau`) from calm air at reset. A's target
+    drifts by an OU offset (`drift_tau`, zero at reset): A's observation, B's docked pose, the
+    goals and the reward all move with it; the flight box and the ground do not.
     """
 
     def __init__(self, config: ml_collections.ConfigDict | None = None):
