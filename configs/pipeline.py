@@ -76,4 +76,6 @@ def get_config():
     c.report.box_scales = (0.5, 1.0, 1.5)
     c.report.noise_scales = (0.0, 1.0, 2.0)
     c.report.heatmap_episodes = 200  # per cell
+    # The robustness suite (evaluate.ROBUST_SUITE), episodes per condition and policy; 0: off.
+    c.report.robust_episodes = 1000
     return c

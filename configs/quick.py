@@ -26,5 +26,6 @@ def get_config():
     c.baselines.runs = ("amp_curriculum",)  # the one that exercises both curriculum and AMP
     c.eval.episodes = 16
     c.report.heatmap_episodes = 4
+    c.report.robust_episodes = 0  # two more evaluation compiles: minutes on a CPU
     c.report.video = False
     return c

@@ -35,7 +35,18 @@ import ml_collections
 import mujoco
 import numpy as np
 
-from dockjax import data, evaluate, expert, expert_data, progress, render, report, rollout, sim2sim
+from dockjax import (
+    data,
+    evaluate,
+    expert,
+    expert_data,
+    progress,
+    render,
+    report,
+    robustness,
+    rollout,
+    sim2sim,
+)
 from dockjax.agents import amp, offline_train, ppo
 from dockjax.policy import load_policy, save_policy
 from dockjax.sim import ACTION_SIZE, OBS_SIZE, DockingEnv, reward
@@ -99,9 +110,16 @@ def validate(config: ml_collections.ConfigDict) -> None:
                     ("offline.updates", config.offline.updates),
                     ("offline.chunk_updates", config.offline.chunk_updates),
                     ("eval.episodes", config.eval.episodes),
-                 ("report.heatmap_episodes", config.report.heatmap_episodes)):
+                    ("report.heatmap_episodes", config.report.heatmap_episodes)):
         if not (isinstance(v, int) and v >= 1):
             raise ValueError(f"config.{path} = {v!r}: must be an integer >= 1")
+    v = config.report.robust_episodes
+    if not (isinstance(v, int) and v >= 0):
+        raise ValueError(f"config.report.robust_episodes = {v!r}: an integer >= 0 (0: no robustness suite)")
+    need = max(round(s.get("latency_s", 0.0) / config.env.ctrl_dt) for _, s in evaluate.ROBUST_SUITE)
+    if v and need > config.env.max_latency_steps:
+        raise ValueError(f"config.env.max_latency_steps = {config.env.max_latency_steps}: the robustness "
+                         f"suite's latency needs {need}; raise it, or config.report.robust_episodes=0")
     _within("config.finetune.ppo", ppo.validate, config.finetune.ppo)
     if config.finetune.init_from not in OFFLINE_ALGOS:
         raise ValueError(f"config.finetune.init_from = {config.finetune.init_from!r}: one of {OFFLINE_ALGOS}")
@@ -806,12 +824,33 @@ def stage_report(config, env, workdir, results: dict, policies: dict[str, str], 
     elif config.report.figures:
         for path in _figures(config, env, workdir, policies, log):
             log(f"[report] wrote {path}")
+    if config.report.robust_episodes > 0:
+        stage_robustness(config, env, workdir, policies, log)
     ft = next(iter(finetune_runs(config)))  # the fine-tuned policy: the one a user takes out
     if config.report.get("deploy", True) and ft in results and os.path.exists(policies.get(ft, "")):
         # stage_evaluate's seed: the C engine replays the starts of MJX's noisy figure.
         sim2sim.report_check(workdir, ft, policies[ft], env.config, results[ft]["noise_on"],
                              config.seed + 1000, log)
     return md
+
+
+def stage_robustness(config, env, workdir, policies: dict[str, str], log) -> str:
+    """The robustness suite (`evaluate.ROBUST_SUITE`) for the expert and every policy, from the
+    same starts: WORKDIR/robustness.md, .csv and .png; skipped when the table is there."""
+    out = os.path.join(workdir, "robustness.md")
+    if os.path.exists(out):
+        log(f"[report] {out} found: robustness suite skipped")
+        return out
+    actors = {n: load_policy(p, obs_dim=env.observation_size, act_dim=env.action_size)[:2]
+              for n, p in policies.items() if os.path.exists(p)}
+    results = robustness.run(env, {"expert": evaluate.expert_spec(env, config.expert.policy)}, actors,
+                             config.report.robust_episodes, seed=config.seed + 1000,
+                             log=_tagged("report", log))
+    paths = robustness.write(results, workdir)
+    with open(paths[0]) as f:
+        log(f.read())
+    log(f"[report] robustness suite: {', '.join(paths)}")
+    return out
 
 
 @functools.lru_cache(maxsize=2)

@@ -35,7 +35,10 @@ def _tiny():
     # rest).
     c.baselines.ppo = p.copy_and_resolve_references()
     c.baselines.runs = ("ppo_scratch",)
-    c.eval.episodes = 3
+    # 2 x 5 evaluation episodes, and the robustness suite's 10 conditions x 1: one batch, so the
+    # suite reuses the evaluate stage's compiled programs.
+    c.eval.episodes = 5
+    c.report.robust_episodes = 1
     c.report.heatmap_episodes = 2
     c.report.box_scales, c.report.noise_scales = (0.5, 1.0), (0.0, 1.0)
     return c
@@ -156,7 +159,13 @@ def test_pipeline_runs_and_resumes(finished):
     assert "| PPO |" in table.replace("**", "")
     assert "ppo_scratch" in json.loads((tmp_path / "eval.json").read_text())
     results = json.loads((tmp_path / "eval.json").read_text())
-    assert results["expert"]["noise_on"]["episodes"] == 3
+    assert results["expert"]["noise_on"]["episodes"] == 5
+    # The robustness suite: a row per policy, a column per condition, one episode a cell.
+    suite = (tmp_path / "robustness.md").read_text()
+    for name in ("expert", "td3bc", "td3bc_ppo", "ppo_scratch"):
+        assert f"| {name} |" in suite, name
+    assert "latency 20 ms" in suite and (tmp_path / "robustness.png").exists()
+    assert len((tmp_path / "robustness.csv").read_text().splitlines()) == 1 + 4 * 10
     assert set(out["timings"]) == set(pipeline.STAGES)
     assert json.loads((tmp_path / "timings.json").read_text()).keys() == out["timings"].keys()
     lines = [json.loads(x) for x in (tmp_path / "timings.jsonl").read_text().splitlines()]
