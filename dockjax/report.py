@@ -297,15 +297,20 @@ def write_table4(rows: list[dict[str, Any]], path_md: str | os.PathLike,
             f"| {_pct(r.get('success_rate'))} | {ci} | {_steps(r.get('mean_steps'))} "
             f"| {_pct(r['paper_success'])} | {_steps(r['paper_steps'])} |"
         )
+    return _write_md_csv(lines, path_md, path_csv, TABLE4_COLUMNS,
+                         [[_csv_value(r.get(c)) for c in TABLE4_COLUMNS] for r in rows])
+
+
+def _write_md_csv(lines: list[str], path_md, path_csv, columns, values) -> tuple[str, str]:
+    """The markdown `lines` and a CSV of `columns` and `values` (one list a row); their paths."""
     path_md, path_csv = Path(path_md), Path(path_csv)
     for p in (path_md, path_csv):
         p.parent.mkdir(parents=True, exist_ok=True)
     path_md.write_text("\n".join(lines) + "\n")
     with path_csv.open("w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(TABLE4_COLUMNS)
-        for r in rows:
-            writer.writerow([_csv_value(r.get(c)) for c in TABLE4_COLUMNS])
+        writer.writerow(columns)
+        writer.writerows(values)
     return str(path_md), str(path_csv)
 
 
@@ -409,17 +414,9 @@ def write_table4_seeds(rows: list[dict[str, Any]], path_md: str | os.PathLike,
             f"| {', '.join(_pct1(v) for v in r['success_per_seed'])} "
             f"| {', '.join(_steps(v) for v in r['steps_per_seed'])} "
             f"| {_pct(r['paper_success'])} | {_steps(r['paper_steps'])} |")
-    path_md, path_csv = Path(path_md), Path(path_csv)
-    for p in (path_md, path_csv):
-        p.parent.mkdir(parents=True, exist_ok=True)
-    path_md.write_text("\n".join(lines) + "\n")
-    with path_csv.open("w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(SEEDS_COLUMNS)
-        for r in rows:
-            writer.writerow([_per_seed_csv(r[c]) if c.endswith("_per_seed") else _csv_value(r.get(c))
-                             for c in SEEDS_COLUMNS])
-    return str(path_md), str(path_csv)
+    return _write_md_csv(lines, path_md, path_csv, SEEDS_COLUMNS,
+                         [[_per_seed_csv(r[c]) if c.endswith("_per_seed") else _csv_value(r.get(c))
+                           for c in SEEDS_COLUMNS] for r in rows])
 
 
 def seed_spread(rows: list[dict[str, Any]], path: str | os.PathLike) -> str:
