@@ -84,6 +84,16 @@ ROBUST_SUITE = (
 SUITES = {"robust": ROBUST_SUITE}
 
 
+def latency_steps(seconds: float, ctrl_dt: float) -> int:
+    """A latency in seconds as whole control steps, as the suite's rows apply it."""
+    return int(round(seconds / ctrl_dt))
+
+
+def suite_latency_steps(env_config, suite: str = "robust") -> int:
+    """The longest latency of a suite's rows, in control steps: the action queue it needs."""
+    return max(latency_steps(s.get("latency_s", 0.0), env_config.ctrl_dt) for _, s in SUITES[suite])
+
+
 def stress_condition(env: DockingEnv, stress: dict[str, float]) -> Condition:
     """The condition of one suite row: `mass_b` scales B's mass and inertia, `latency_s` is
     rounded to whole control steps, `noise` scales the sensor noise (1 when absent), and any
@@ -91,7 +101,7 @@ def stress_condition(env: DockingEnv, stress: dict[str, float]) -> Condition:
     stress = dict(stress)
     fields = {"mass_scale": (1.0, stress.pop("mass_b", 1.0))}
     if "latency_s" in stress:
-        steps = int(round(stress.pop("latency_s") / env.config.ctrl_dt))
+        steps = latency_steps(stress.pop("latency_s"), env.config.ctrl_dt)
         if steps > env.config.max_latency_steps:
             raise ValueError(f"a latency of {steps} control steps exceeds the env's action queue "
                              f"(max_latency_steps = {env.config.max_latency_steps}); raise it")

@@ -116,7 +116,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
     v = config.report.robust_episodes
     if not (isinstance(v, int) and v >= 0):
         raise ValueError(f"config.report.robust_episodes = {v!r}: an integer >= 0 (0: no robustness suite)")
-    need = max(round(s.get("latency_s", 0.0) / config.env.ctrl_dt) for _, s in evaluate.ROBUST_SUITE)
+    need = evaluate.suite_latency_steps(config.env)
     if v and need > config.env.max_latency_steps:
         raise ValueError(f"config.env.max_latency_steps = {config.env.max_latency_steps}: the robustness "
                          f"suite's latency needs {need}; raise it, or config.report.robust_episodes=0")
