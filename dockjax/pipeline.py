@@ -40,6 +40,7 @@ from dockjax import (
     evaluate,
     expert,
     expert_data,
+    memory_maps,
     progress,
     render,
     report,
@@ -925,6 +926,17 @@ def _run_seed_stage(stage: str, seed: Seed, env, log, compiling: dict, later: li
         seed.table4 = stage_report(c, env, w, seed.results, seed.policies, log)
 
 
+def _make_room_for_programs(compiling: dict, log) -> None:
+    """On a CPU, the programs of the stages before go (they compile again if needed) once the
+    process holds half the memory mappings Linux allows it, before the next stage's programs
+    could take it to the limit. Not while a program compiles ahead in the background."""
+    if memory_maps.crowded() and all(f.done() for f in compiling.values()):
+        log(f"[pipeline] releasing compiled programs: {memory_maps.count()} memory mappings "
+            f"of the {memory_maps.limit()} a process may hold")
+        progress.forget_compiled()
+        memory_maps.release_programs()
+
+
 def _run_stage(stage: str, seeds: list[Seed], env, stages: list[str], log, compiling: dict,
                timings: list[dict], top: str) -> float:
     """A stage over every seed: the fine-tune and the baselines as one program for all,
@@ -932,6 +944,7 @@ def _run_stage(stage: str, seeds: list[Seed], env, stages: list[str], log, compi
     and with several seeds a line a seed to WORKDIR `top`'s timings.jsonl, as each seed's
     part ends (what `resume_point` reads)."""
     many, t_stage = len(seeds) > 1, time.perf_counter()
+    _make_room_for_programs(compiling, log)
 
     def record(s: Seed, t: dict, seconds: float) -> None:
         _record_stage(s.workdir, t, stage, seconds)

@@ -11,6 +11,8 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
+from dockjax import memory_maps
+
 
 def bar(done: float, total: float, width: int = 20) -> str:
     """'[#######-------------]  35%' for done/total (clamped to [0, 1])."""
@@ -66,6 +68,11 @@ def _signature(args) -> tuple:
 _COMPILED: collections.OrderedDict = collections.OrderedDict()
 
 
+def forget_compiled() -> None:
+    """Lets go of every program `compiled` keeps (for memory_maps.release_programs)."""
+    _COMPILED.clear()
+
+
 def compiled(jitted, args: tuple, what: str, log: Callable[[str], None] | None = print,
              static_argnums: tuple[int, ...] = ()):
     """`jitted`, its program for `args` compiled here, between `compiling`'s lines: a function
@@ -84,7 +91,8 @@ def compiled(jitted, args: tuple, what: str, log: Callable[[str], None] | None =
         with compiling(what, log):
             hit = (jitted, jitted.lower(*args).compile())
         _COMPILED[key] = hit
-        while len(_COMPILED) > 32:  # a bound like jit's own caches
+        # A bound like jit's own caches, and a CPU process's room for mappings (memory_maps).
+        while len(_COMPILED) > 32 or (len(_COMPILED) > 1 and memory_maps.crowded()):
             _COMPILED.popitem(last=False)
     _COMPILED.move_to_end(key)
     exe = hit[1]

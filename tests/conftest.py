@@ -1,6 +1,7 @@
 import os
 
 import numpy as np
+import pytest
 
 # XLA:CPU's reading back of a large executable from JAX's persistent compilation cache can
 # crash the process (SIGSEGV/SIGABRT inside deserialize_executable), so the suite does not use
@@ -17,20 +18,23 @@ if _CACHE:
 
 import jax  # noqa: E402
 
+from dockjax import memory_maps, progress  # noqa: E402
+
 if _CACHE:
     jax.config.update("jax_compilation_cache_dir", _CACHE)
 
 
-def _keep_executables_in_memory() -> bool:
+def _keep_executables_in_memory() -> dict:
     """XLA executables kept for the test process under the key JAX's persistent cache would
     file them by, so that a program traced again (a new closure, another env object of the same
     config) reuses the executable compiled first, as the persistent cache would, without its
-    round trip through serialization. False, changing nothing, where JAX's internals differ."""
+    round trip through serialization; returns the dict that keeps them (an unused one,
+    changing nothing, where JAX's internals differ)."""
     try:
         from jax._src import cache_key, compiler
         compile_fresh = compiler.backend_compile_and_load
     except (ImportError, AttributeError):
-        return False
+        return {}
     kept = {}
 
     def compile_and_load(backend, module, executable_devices, options, host_callbacks):
@@ -41,15 +45,28 @@ def _keep_executables_in_memory() -> bool:
         except Exception:  # a module the key cannot be computed for: compile as usual
             return compile_fresh(backend, module, executable_devices, options, host_callbacks)
         if key not in kept:
+            if memory_maps.crowded(0.4):  # the kept ones go first (memory_maps says why)
+                kept.clear()
             kept[key] = compile_fresh(backend, module, executable_devices, options, host_callbacks)
         return kept[key]
 
     compiler.backend_compile_and_load = compile_and_load
-    return True
+    return kept
 
 
-if not _CACHE:
-    _keep_executables_in_memory()
+_KEPT = {} if _CACHE else _keep_executables_in_memory()
+
+
+@pytest.fixture(autouse=True)
+def _room_for_programs():
+    """After a test, every compiled program goes once the worker holds half the memory
+    mappings Linux allows a process: XLA:CPU maps each kernel in pages of its own, and past
+    the limit the next compile aborts the worker. Later tests compile again what they need."""
+    yield
+    if memory_maps.crowded():
+        _KEPT.clear()
+        progress.forget_compiled()
+        memory_maps.release_programs()
 
 
 # Files whose compiles take minutes on a CPU go to the workers first, so that the run does not
