@@ -143,7 +143,10 @@ def remedy(e: BaseException, config, workdir: str | None) -> str:
     from dockjax import data, pipeline, policy
 
     if isinstance(e, data.DatasetError) and config is not None and workdir:
-        where = pipeline.dataset_path(config, workdir)
+        wheres = [pipeline.dataset_path(c, w) for c, w in pipeline.seed_configs(config, workdir)]
+        # A seed's own dataset where the message names a file of it; every seed's otherwise.
+        named = [w for w in wheres if os.path.abspath(w) in os.path.abspath(str(e).split(": ")[0])]
+        where = " and ".join(named[:1] or dict.fromkeys(wheres))
         return f"{e}\n  delete {where} and run again: the expert stage writes the dataset anew"
     if isinstance(e, policy.PolicyFileError):
         stage = pipeline.stage_exporting(os.path.basename(e.path)[:-4])

@@ -104,6 +104,9 @@ def test_train_py_reports_input_errors_in_a_line(bad_files, tmp_path):
     dataset_run = tmp_path / "dataset_run"
     (dataset_run / "dataset").mkdir(parents=True)
     (dataset_run / "dataset" / "metadata.json").write_text("{ cut off")
+    seeds_run = tmp_path / "seeds_run"  # seed 0's dataset cut off: that one is named
+    (seeds_run / "seed_0" / "dataset").mkdir(parents=True)
+    (seeds_run / "seed_0" / "dataset" / "metadata.json").write_text("{ cut off")
     policy_run = tmp_path / "policy_run"
     (policy_run / "policies").mkdir(parents=True)
     (policy_run / "policies" / "td3bc.npz").write_bytes((bad_files / "truncated.npz").read_bytes())
@@ -112,6 +115,7 @@ def test_train_py_reports_input_errors_in_a_line(bad_files, tmp_path):
         "field": tr + ["--config.offline.updatez=5"],
         "value": tr + ["--config.env.mass=-1"],
         "dataset": tr + [f"--workdir={dataset_run}", "--config.stages=offline"],
+        "seeds": tr + [f"--workdir={seeds_run}", "--config.stages=offline", "--config.seeds=2"],
         "policy": tr + [f"--workdir={policy_run}", "--config.stages=evaluate"],
     }
     out = _run_all(cases, tmp_path)
@@ -120,6 +124,8 @@ def test_train_py_reports_input_errors_in_a_line(bad_files, tmp_path):
     _assert_reported("value", out["value"], "config.env.mass = -1.0", "--config.env.mass=")
     _assert_reported("dataset", out["dataset"], str(dataset_run / "dataset"), "metadata.json",
                      f"delete {dataset_run / 'dataset'}", "expert stage")
+    _assert_reported("seeds", out["seeds"], f"delete {seeds_run / 'seed_0' / 'dataset'} and run")
+    assert "seed_1" not in out["seeds"].stderr
     _assert_reported("policy", out["policy"], str(policy_run / "policies" / "td3bc.npz"),
                      "truncated or corrupt", "offline stage")
     for name in cases:
