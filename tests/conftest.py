@@ -12,6 +12,14 @@ _CACHE = os.environ.get("DOCKJAX_TEST_CACHE_DIR", "")
 # Workers side by side (pyproject's addopts): on a GPU each would otherwise take most of its memory.
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
+# Compiling is most of the suite's time on a CPU, and its programs run on tiny batches: XLA:CPU's
+# older emitters compile an env program in 8 s instead of 13 s on 2 cores, with fewer kernels
+# and the same results. (LLVM's -O0 as well would halve that again, but then two programs of
+# one computation can differ in the last bit, which tests of bit-for-bit equality would see.)
+# Set for the workers and every subprocess a test starts, after a developer's own XLA_FLAGS.
+_FAST_COMPILE = "--xla_cpu_use_fusion_emitters=false --xla_llvm_disable_expensive_passes=true"
+if _FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
 if _CACHE:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "2")

@@ -14,6 +14,12 @@ from dockjax import sharding
 CHECK = Path(__file__).with_name("sharding_check.py")
 
 
+def _two_devices() -> dict:
+    """The environment of a subprocess with 2 host devices, keeping the suite's XLA_FLAGS."""
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
+    return dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
+
+
 @pytest.fixture(scope="module")
 def mesh():
     return sharding.data_mesh(jax.devices()[:1])
@@ -83,7 +89,7 @@ def test_maybe_initialize_distributed_is_noop_alone(monkeypatch):
 
 
 def test_two_device_evaluation_matches_one_device():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env = _two_devices()
     proc = subprocess.run([sys.executable, str(CHECK), "60"], capture_output=True, text=True,
                           env=env, timeout=600, cwd=CHECK.parent.parent)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
@@ -118,7 +124,7 @@ def test_two_device_ppo_and_td3bc_match_one_device(tmp_path):
     global batch: the same states within float tolerance (the split only changes the order
     of the summations), per-env leaves really split, params replicated, gradients all-reduced,
     and a killed PPO run resumed on 2 devices exactly as if uninterrupted."""
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env = _two_devices()
     proc = subprocess.run([sys.executable, str(CHECK), "agents", str(tmp_path)], capture_output=True,
                           text=True, env=env, timeout=600, cwd=CHECK.parent.parent)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
