@@ -78,4 +78,8 @@ def get_config():
     c.report.heatmap_episodes = 200  # per cell
     # The robustness suite (evaluate.ROBUST_SUITE), episodes per condition and policy; 0: off.
     c.report.robust_episodes = 1000
+    # [D] With several seeds, the figures, the robustness suite and the sim-to-sim check are
+    # made for seed 0 alone (Table 4 across seeds is what compares the methods, and these cost
+    # minutes a seed); True: for every seed.
+    c.report.every_seed = False
     return c

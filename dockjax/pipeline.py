@@ -814,12 +814,18 @@ def stage_report_seeds(seeds: list[Seed], workdir: str, log) -> tuple[str, dict]
     return md, summary
 
 
-def stage_report(config, env, workdir, results: dict, policies: dict[str, str], log) -> str:
+def stage_report(config, env, workdir, results: dict, policies: dict[str, str], log,
+                 extras: bool = True) -> str:
+    """Table 4, and with `extras` the figures, the robustness suite and the sim-to-sim check."""
     rows = _table4_rows(results)
     md, _ = report.write_table4(rows, os.path.join(workdir, "table4.md"),
                                 os.path.join(workdir, "table4.csv"))
     with open(md) as f:
         log(f.read())
+    if not extras:
+        log("[report] figures, robustness suite and sim-to-sim check: seed 0's "
+            "(--config.report.every_seed=True makes them for each seed)")
+        return md
     if config.report.figures and os.path.exists(os.path.join(workdir, "figures", "fig9_alignment.png")):
         log("[report] figures found: skipped (delete WORKDIR/figures to redraw)")
     elif config.report.figures:
@@ -923,7 +929,8 @@ def _run_seed_stage(stage: str, seed: Seed, env, log, compiling: dict, later: li
         if seed.results is None:
             with open(os.path.join(w, "eval.json")) as f:
                 seed.results = json.load(f)
-        seed.table4 = stage_report(c, env, w, seed.results, seed.policies, log)
+        extras = seed.index == 0 or bool(c.report.get("every_seed", False))
+        seed.table4 = stage_report(c, env, w, seed.results, seed.policies, log, extras=extras)
 
 
 def _make_room_for_programs(compiling: dict, log) -> None:

@@ -123,8 +123,12 @@ def test_two_seeds_killed_in_each_stage_finish_with_the_same_tables(finished, tm
     assert (run_dir / "table4.md").read_text() == (tmp_path / "t4.md").read_text()
     assert (run_dir / "table4.csv").read_text() == (tmp_path / "t4.csv").read_text()
     assert (run_dir / "table4_seeds.png").exists()
-    for f in ("figures/fig9_alignment.png", "deploy/sim2sim.json", "policies/ppo_scratch.npz"):
-        assert (got / f).exists(), f
+    assert (got / "policies" / "ppo_scratch.npz").exists()
+    # Seed 1 makes Table 4 alone; the figures, the suite and the sim-to-sim check are seed 0's.
+    for f in ("figures/fig9_alignment.png", "deploy/sim2sim.json", "robustness.md"):
+        assert not (got / f).exists() and (want / f).exists(), f
+    assert any(m.startswith("[seed 1] [report] figures, robustness suite and sim-to-sim check: "
+                            "seed 0's") for m in logs)
 
 
 def test_summing_seconds_adds_each_calls_time(monkeypatch):
