@@ -32,7 +32,7 @@ import ml_collections
 import numpy as np
 from flax import struct
 
-from dockjax import expert, policy, progress, rollout, sharding
+from dockjax import expert, memory_maps, policy, progress, rollout, sharding
 from dockjax.errors import ArgumentParser, InputError, run_main
 from dockjax.sim import FAILURE_NAMES, DockingEnv, parse_overrides
 from dockjax.sim import config as env_config
@@ -179,6 +179,9 @@ def make_run(env: DockingEnv, spec: PolicySpec, num_steps: int | None = None, me
     policy would notice. Asked again for the same env, policy functions, steps and mesh, it
     returns the same function, whose traced programs jit keeps.
     """
+    if memory_maps.crowded():  # a long CPU session (a notebook) lets the older programs go
+        _make_run.cache_clear()
+        _actors_run.cache_clear()
     return _make_run(env, spec.fn, spec.init_carry, int(num_steps or env.config.max_steps), mesh)
 
 

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dockjax import evaluate, normalization, policy, robustness, rollout
+from dockjax import evaluate, memory_maps, normalization, policy, robustness, rollout
 from dockjax.agents.networks import Actor
 from dockjax.sim import FAILURE_NAMES, DockingEnv
 
@@ -267,3 +267,13 @@ def test_policies_are_grouped_by_architecture(env, monkeypatch):
     done = list(evaluate.sweep_policies(env, actors, [evaluate.condition()], episodes=4))
     assert calls == [[(42, 16), (42, 16)], [(42, 8)]]
     assert done == [{"a": [{"n": 1, "i": 0}], "b": [{"n": 1, "i": 1}]}, {"small": [{"n": 2, "i": 0}]}]
+
+
+def test_a_crowded_process_makes_its_runs_anew(env, monkeypatch):
+    """The memo of jitted runs is kept until the process nears its limit of memory mappings
+    (dockjax.memory_maps); then the runs, and the programs they hold, go."""
+    spec = _spinning_policy()
+    first = evaluate.make_run(env, spec, STEPS)
+    assert evaluate.make_run(env, spec, STEPS) is first
+    monkeypatch.setattr(memory_maps, "crowded", lambda fraction=0.5: True)
+    assert evaluate.make_run(env, spec, STEPS) is not first
