@@ -1,5 +1,6 @@
 """The main job's stages end to end on tiny settings, then a rerun that skips them all."""
 
+import concurrent.futures
 import json
 import os
 import shutil
@@ -552,3 +553,17 @@ def test_train_py_rejects_a_bad_value_before_any_work(tmp_path):
     assert "config.env.solver_ls_iterations = 0: must be an integer >= 1" in proc.stderr + proc.stdout
     assert "Traceback" not in proc.stderr
     assert not workdir.exists()
+
+
+def test_a_crowded_process_lets_its_programs_go_between_stages(monkeypatch):
+    """Past half the memory mappings a process may hold, a stage starts by releasing the
+    compiled programs, unless one still compiles ahead in the background."""
+    released, logs = [], []
+    monkeypatch.setattr(pipeline.memory_maps, "crowded", lambda fraction=0.5: True)
+    monkeypatch.setattr(pipeline.memory_maps, "release_programs", lambda: released.append(1))
+    pending = concurrent.futures.Future()
+    pipeline._make_room_for_programs({"finetune": pending}, logs.append)
+    assert not released and not logs
+    pending.set_result(None)
+    pipeline._make_room_for_programs({"finetune": pending}, logs.append)
+    assert released == [1] and logs[0].startswith("[pipeline] releasing compiled programs")
