@@ -179,7 +179,7 @@ def make_run(env: DockingEnv, spec: PolicySpec, num_steps: int | None = None, me
     policy would notice. Asked again for the same env, policy functions, steps and mesh, it
     returns the same function, whose traced programs jit keeps.
     """
-    if memory_maps.crowded():  # a long CPU session (a notebook) lets the older programs go
+    if memory_maps.crowded():  # a long-lived CPU process (a notebook kernel) lets old programs go
         _make_run.cache_clear()
         _actors_run.cache_clear()
     return _make_run(env, spec.fn, spec.init_carry, int(num_steps or env.config.max_steps), mesh)
