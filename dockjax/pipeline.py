@@ -936,11 +936,11 @@ def _run_seed_stage(stage: str, seed: Seed, env, log, compiling: dict, later: li
 def _make_room_for_programs(compiling: dict, log) -> None:
     """On a CPU, the programs of the stages before go (they compile again if needed) once the
     process holds half the memory mappings Linux allows it, before the next stage's programs
-    could take it to the limit. Not while a program compiles ahead in the background."""
+    could take it to the limit (progress.compiled drops its own kept programs at its next
+    compile). Not while a program compiles ahead in the background."""
     if memory_maps.crowded() and all(f.done() for f in compiling.values()):
         log(f"[pipeline] releasing compiled programs: {memory_maps.count()} memory mappings "
             f"of the {memory_maps.limit()} a process may hold")
-        progress.forget_compiled()
         memory_maps.release_programs()
 
 

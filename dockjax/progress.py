@@ -68,11 +68,6 @@ def _signature(args) -> tuple:
 _COMPILED: collections.OrderedDict = collections.OrderedDict()
 
 
-def forget_compiled() -> None:
-    """Lets go of every program `compiled` keeps (for memory_maps.release_programs)."""
-    _COMPILED.clear()
-
-
 def compiled(jitted, args: tuple, what: str, log: Callable[[str], None] | None = print,
              static_argnums: tuple[int, ...] = ()):
     """`jitted`, its program for `args` compiled here, between `compiling`'s lines: a function

@@ -26,7 +26,7 @@ if _CACHE:
 
 import jax  # noqa: E402
 
-from dockjax import memory_maps, progress  # noqa: E402
+from dockjax import memory_maps  # noqa: E402
 
 if _CACHE:
     jax.config.update("jax_compilation_cache_dir", _CACHE)
@@ -73,7 +73,6 @@ def _room_for_programs():
     yield
     if memory_maps.crowded():
         _KEPT.clear()
-        progress.forget_compiled()
         memory_maps.release_programs()
 
 
