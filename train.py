@@ -145,8 +145,9 @@ def remedy(e: BaseException, config, workdir: str | None) -> str:
     if isinstance(e, data.DatasetError) and config is not None and workdir:
         wheres = [pipeline.dataset_path(c, w) for c, w in pipeline.seed_configs(config, workdir)]
         # A seed's own dataset where the message names a file of it; every seed's otherwise.
-        named = [w for w in wheres if os.path.abspath(w) in os.path.abspath(str(e).split(": ")[0])]
-        where = " and ".join(named[:1] or dict.fromkeys(wheres))
+        named = os.path.abspath(str(e).split(": ")[0])  # a DatasetError starts with its file
+        mine = [w for w in wheres if (named + os.sep).startswith(os.path.abspath(w) + os.sep)]
+        where = mine[0] if mine else " and ".join(wheres)
         return f"{e}\n  delete {where} and run again: the expert stage writes the dataset anew"
     if isinstance(e, policy.PolicyFileError):
         stage = pipeline.stage_exporting(os.path.basename(e.path)[:-4])
