@@ -850,9 +850,14 @@ def stage_robustness(config, env, workdir, policies: dict[str, str], log) -> str
         return out
     actors = {n: load_policy(p, obs_dim=env.observation_size, act_dim=env.action_size)[:2]
               for n, p in policies.items() if os.path.exists(p)}
+    t0 = time.perf_counter()
     results = robustness.run(env, {"expert": evaluate.expert_spec(env, config.expert.policy)}, actors,
                              config.report.robust_episodes, seed=config.seed + 1000,
                              log=_tagged("report", log))
+    n_cond = len(next(iter(results.values())))
+    log(f"[report] robustness suite flown: {len(results)} policies x {n_cond} conditions x "
+        f"{config.report.robust_episodes} episodes in {time.perf_counter() - t0:.1f} s, "
+        "compiles included")
     paths = robustness.write(results, workdir)
     with open(paths[0]) as f:
         log(f.read())
