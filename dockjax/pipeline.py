@@ -25,6 +25,7 @@ import concurrent.futures
 import dataclasses
 import functools
 import json
+import math
 import os
 import subprocess
 import time
@@ -155,6 +156,40 @@ def validate(config: ml_collections.ConfigDict) -> None:
         if not (isinstance(b, int) and b >= 1):
             raise ValueError(f"config.offline.{a}.batch_size = {b!r}: must be an integer >= 1")
         check_matmul_precision(config.offline[a], f"config.offline.{a}")
+        _check_learner_numbers(config.offline[a], f"config.offline.{a}")
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+# The offline learners' numbers that have a valid range: field -> (test, what it must be).
+_LEARNER_RANGES = {
+    "alpha": (lambda v: _number(v) and v >= 0, "a number >= 0"),
+    "gamma": (lambda v: _number(v) and 0 < v < 1, "a number in (0, 1)"),
+    "tau": (lambda v: _number(v) and 0 < v <= 1, "a number in (0, 1]"),
+    "expectile": (lambda v: _number(v) and 0 < v < 1, "a number in (0, 1)"),
+    "beta": (lambda v: _number(v) and v >= 0, "a number >= 0"),
+    "max_weight": (lambda v: _number(v) and v > 0, "a number > 0"),
+    "policy_noise": (lambda v: _number(v) and v >= 0, "a number >= 0"),
+    "noise_clip": (lambda v: _number(v) and v >= 0, "a number >= 0"),
+    "policy_delay": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 1,
+                     "an integer >= 1"),
+    **{lr: (lambda v: _number(v) and v > 0, "a number > 0")
+       for lr in ("lr", "actor_lr", "critic_lr", "value_lr")},
+    "critic.reward_scale": (lambda v: _number(v) and v > 0, "a number > 0"),
+    "critic.input_clip": (lambda v: v is None or (_number(v) and v > 0), "None or a number > 0"),
+}
+
+
+def _check_learner_numbers(learner, path: str) -> None:
+    for field, (ok, what) in _LEARNER_RANGES.items():
+        node, *rest = field.split(".")
+        if node not in learner or (rest and rest[0] not in learner[node]):
+            continue
+        v = learner[node][rest[0]] if rest else learner[node]
+        if not ok(v):
+            raise ValueError(f"{path}.{field} = {v!r}: must be {what}")
 
 
 def _commit() -> str:
