@@ -9,23 +9,12 @@ leaving the box; a time-out after `max_steps` steps.
 
 from __future__ import annotations
 
-from typing import Any
-
 import jax
 import jax.numpy as jnp
 from flax import struct
 
 from dockjax.rollout import REWARD_TERMS
-
-
-@struct.dataclass
-class State:
-    pipeline_state: Any
-    obs: jax.Array
-    reward: jax.Array
-    done: jax.Array
-    metrics: dict = struct.field(default_factory=dict)
-    info: dict = struct.field(default_factory=dict)
+from dockjax.sim.env import State  # the docking env's own state: the contract under test
 
 
 @struct.dataclass
