@@ -1,5 +1,6 @@
 """The pipeline as the paper's text gives it, where our defaults depart: Table 2's alpha = 2.5,
-the plain critics (noisy inputs, raw rewards, no LayerNorm, no clipping, lambda from mean|Q|),
+the plain critics (noisy inputs, raw rewards, no LayerNorm, no clipping, lambda from mean|Q|,
+TD3's minimum of the twins and its target-action noise),
 and eq. (15)'s reward without the force cap or the success bonus, with the earlier failure
 penalty of -10 (the paper gives none).
 
@@ -13,6 +14,8 @@ from dockjax.agents import critics
 def get_config():
     c = pipeline.get_config()
     c.offline.td3bc.alpha = 2.5
+    c.offline.td3bc.target_pessimism = 1.0  # TD3's minimum of the twins
+    c.offline.td3bc.policy_noise, c.offline.td3bc.noise_clip = 0.2, 0.5
     c.offline.td3bc.lambda_scale = "q"
     for algo in ("td3bc", "iql"):
         c.offline[algo].critic = critics.paper_critic()

@@ -32,6 +32,16 @@ def get_config():
     # 96.9 % [89.3, 99.1] at 0.25 (README, "The learners' critics and rewards"). Table 2's value
     # is configs/paper.py's, or --config.offline.td3bc.alpha=2.5.
     c.offline.td3bc.alpha = 0.25
+    # [D] Targets of half the twins' minimum, half their mean, and target-action noise of 0.05
+    # (clip 0.125), not TD3's minimum and 0.2 (0.5) of Table 2 (configs/paper.py): on an H100,
+    # 1 M updates with the minimum left TD3BC's mean Q 1.38 mean |returns| below the data's
+    # return and falling (BENCHMARKS.md). On a 2-core CPU (64 noisy expert episodes, batch 256,
+    # 256-256 critics, 60 k updates) the calibration was -0.76 with Table 2's values, -0.47
+    # with the smaller noise alone, -0.40 with the half-mean alone and -0.04 with both (IQL's
+    # -0.05 on the same data), each actor 90-95 % of 64 noisy episodes (README).
+    c.offline.td3bc.target_pessimism = 0.5
+    c.offline.td3bc.policy_noise = 0.05
+    c.offline.td3bc.noise_clip = 0.125
     c.offline.iql = iql.default_config()
     c.offline.bc = bc.default_config()
     c.offline.updates = 1_000_000

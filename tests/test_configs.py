@@ -26,7 +26,8 @@ def test_paper_config_departs_only_where_our_defaults_do():
     assert a["offline"]["td3bc"]["alpha"] == 0.25 and b["offline"]["td3bc"]["alpha"] == 2.5
     assert b["offline"]["td3bc"]["critic"]["observation"] == "noisy"
     assert b["env"]["success_bonus"] == 0.0 and b["env"]["force_error_cap"] is None
-    for k in ("alpha", "lambda_scale", "critic"):
+    assert (b["offline"]["td3bc"]["target_pessimism"], b["offline"]["td3bc"]["policy_noise"]) == (1.0, 0.2)
+    for k in ("alpha", "lambda_scale", "critic", "target_pessimism", "policy_noise", "noise_clip"):
         b["offline"]["td3bc"][k] = a["offline"]["td3bc"][k]
     b["offline"]["iql"]["critic"] = a["offline"]["iql"]["critic"]
     for k in ("force_error_cap", "success_bonus", "fail_penalty"):

@@ -497,6 +497,7 @@ def test_finetune_program_is_compiled_during_the_offline_stage(finished):
     ("offline.td3bc.matmul_precision", "tf32", "config.offline.td3bc.matmul_precision"),
     ("seeds", 0, "config.seeds = 0: must be an integer >= 1"),
     ("offline.td3bc.alpha", -5.0, "config.offline.td3bc.alpha = -5.0: must be a number >= 0"),
+    ("offline.td3bc.target_pessimism", 1.5, "config.offline.td3bc.target_pessimism = 1.5"),
     ("offline.iql.expectile", 1.0, "config.offline.iql.expectile = 1.0: must be a number in"),
     ("offline.bc.lr", 0.0, "config.offline.bc.lr = 0.0: must be a number > 0"),
     ("offline.td3bc.critic.reward_scale", -1.0, "config.offline.td3bc.critic.reward_scale = -1.0"),

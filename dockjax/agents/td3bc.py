@@ -46,6 +46,10 @@ def default_config() -> ml_collections.ConfigDict:
     # "returns" divides by the batch's mean |Monte-Carlo return| of the data instead, the
     # number a calibrated critic's mean|Q| tends to, so lambda is right from the first update.
     c.lambda_scale = "returns"
+    # How the twins' values at (s', a') make the target: this weight on their minimum (TD3's
+    # clipped double Q, 1.0 [P]) and the rest on their mean. The minimum at the actor's own
+    # (smoothed) action underestimates, and the error compounds over gamma's horizon.
+    c.target_pessimism = 1.0
     c.gamma = 0.99
     c.hidden_sizes = (512, 256)
     c.critic = critic_defaults()  # how the twins are kept right (agents/critics.py)
@@ -170,9 +174,17 @@ def _targets(config, state: TrainState, batches: Transitions, keys):
     q_next = _critic(config).apply(
         {"params": state.critic_target_params}, next_critic_obs, next_a
     )
-    q_next = jnp.min(q_next, axis=0)
+    q_next = twin_target(q_next, config.target_pessimism)
     return bellman_targets(config, batches.rewards, batches.terminated, q_next, state.value_low,
                            state.value_high)
+
+
+def twin_target(q_next, pessimism: float):
+    """The twins' values (2, ...) at the target action made one: `pessimism` x their minimum +
+    (1 - pessimism) x their mean; 1.0 is exactly the minimum."""
+    if pessimism == 1.0:
+        return jnp.min(q_next, axis=0)
+    return pessimism * jnp.min(q_next, axis=0) + (1.0 - pessimism) * jnp.mean(q_next, axis=0)
 
 
 def critic_update(config, state: TrainState, batch: Transitions):

@@ -28,6 +28,14 @@ def test_default_config_matches_table2():
     assert tuple(c.hidden_sizes) == (512, 256)
 
 
+def test_twin_target_blends_the_minimum_and_the_mean():
+    q = jnp.array([[1.0, -4.0, 2.5], [3.0, 0.0, 2.5]])
+    np.testing.assert_array_equal(td3bc.twin_target(q, 1.0), jnp.min(q, axis=0))
+    np.testing.assert_allclose(td3bc.twin_target(q, 0.0), [2.0, -2.0, 2.5])
+    np.testing.assert_allclose(td3bc.twin_target(q, 0.5), [1.5, -3.0, 2.5])
+    assert td3bc.default_config().target_pessimism == 1.0  # TD3's minimum [P]
+
+
 def _fit_and_eval(module, config, data, num_updates):
     nz = normalization.from_data(data.observations, data.actions)
     tr = table.normalize(data.transitions(), nz)
