@@ -38,7 +38,8 @@ def get_config():
     # return and falling (BENCHMARKS.md). On a 2-core CPU (64 noisy expert episodes, batch 256,
     # 256-256 critics, 60 k updates) the calibration was -0.76 with Table 2's values, -0.47
     # with the smaller noise alone, -0.40 with the half-mean alone and -0.04 with both (IQL's
-    # -0.05 on the same data), each actor 90-95 % of 64 noisy episodes (README).
+    # -0.05 on the same data), each actor 90-95 % of 64 noisy episodes; run on to 150 k, it
+    # levelled at +0.2 (README).
     c.offline.td3bc.target_pessimism = 0.5
     c.offline.td3bc.policy_noise = 0.05
     c.offline.td3bc.noise_clip = 0.125
