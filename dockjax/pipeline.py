@@ -172,8 +172,8 @@ _LEARNER_RANGES = {
     "beta": (lambda v: _number(v) and v >= 0, "a number >= 0"),
     "max_weight": (lambda v: _number(v) and v > 0, "a number > 0"),
     "policy_noise": (lambda v: _number(v) and v >= 0, "a number >= 0"),
-    "target_pessimism": (lambda v: _number(v) and 0 <= v <= 1, "a number in [0, 1]"),
     "noise_clip": (lambda v: _number(v) and v >= 0, "a number >= 0"),
+    "target_pessimism": (lambda v: _number(v) and 0 <= v <= 1, "a number in [0, 1]"),
     "policy_delay": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 1,
                      "an integer >= 1"),
     **{lr: (lambda v: _number(v) and v > 0, "a number > 0")

@@ -25,6 +25,7 @@ def test_default_config_matches_table2():
     assert (c.batch_size, c.tau, c.policy_noise, c.noise_clip, c.policy_delay) == (
         4096, 0.005, 0.2, 0.5, 2)
     assert (c.actor_lr, c.critic_lr, c.alpha, c.gamma) == (3e-4, 3e-4, 2.5, 0.99)
+    assert c.target_pessimism == 1.0  # TD3's minimum of the twins
     assert tuple(c.hidden_sizes) == (512, 256)
 
 
@@ -33,7 +34,6 @@ def test_twin_target_blends_the_minimum_and_the_mean():
     np.testing.assert_array_equal(td3bc.twin_target(q, 1.0), jnp.min(q, axis=0))
     np.testing.assert_allclose(td3bc.twin_target(q, 0.0), [2.0, -2.0, 2.5])
     np.testing.assert_allclose(td3bc.twin_target(q, 0.5), [1.5, -3.0, 2.5])
-    assert td3bc.default_config().target_pessimism == 1.0  # TD3's minimum [P]
 
 
 def _fit_and_eval(module, config, data, num_updates):
