@@ -20,6 +20,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 
 from dockjax.agents import iql, td3bc
 from dockjax.agents import offline_train as ot
@@ -73,9 +74,13 @@ def parse_overrides(text: str) -> dict:
 def make_config(name: str, batch: int | None = None, overrides: dict | None = None):
     cfg = MODULES[name].default_config()
     for key, value in {**(overrides or {}), **({"batch_size": batch} if batch else {})}.items():
-        if key not in cfg:
+        *path, leaf = key.split(".")  # a dotted field reaches into a sub-config (critic.layer_norm)
+        node = cfg
+        for part in path:
+            node = node.get(part) if isinstance(node, ml_collections.ConfigDict) else None
+        if not isinstance(node, ml_collections.ConfigDict) or leaf not in node:
             raise SystemExit(f"--set {key}: {name}'s config has no such field ({', '.join(sorted(cfg))})")
-        cfg[key] = value
+        node[leaf] = None if value == "none" else value
     return freeze(cfg)
 
 

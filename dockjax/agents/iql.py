@@ -24,7 +24,7 @@ from dockjax.agents.critics import (
     value_bounds,
     value_metrics,
 )
-from dockjax.agents.networks import Actor, EnsembleCritic, ValueMLP
+from dockjax.agents.networks import OFFLINE_BIAS_GRAD, Actor, EnsembleCritic, ValueMLP
 from dockjax.data.transitions import Transitions
 
 
@@ -64,17 +64,18 @@ class TrainState:
 
 
 def _actor(config, act_dim) -> Actor:
-    return Actor(action_dim=act_dim, hidden_sizes=tuple(config.hidden_sizes))
+    return Actor(action_dim=act_dim, hidden_sizes=tuple(config.hidden_sizes),
+                 bias_grad=OFFLINE_BIAS_GRAD)
 
 
 def _critic(config) -> EnsembleCritic:
     return EnsembleCritic(hidden_sizes=tuple(config.hidden_sizes), num_critics=2,
-                          layer_norm=bool(config.critic.layer_norm))
+                          bias_grad=OFFLINE_BIAS_GRAD, layer_norm=bool(config.critic.layer_norm))
 
 
 def _value(config) -> ValueMLP:
     return ValueMLP(hidden_sizes=tuple(config.hidden_sizes), activation="relu",
-                    layer_norm=bool(config.critic.layer_norm))
+                    layer_norm=bool(config.critic.layer_norm), bias_grad=OFFLINE_BIAS_GRAD)
 
 
 def expectile_loss(diff, expectile):

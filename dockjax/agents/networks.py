@@ -28,6 +28,9 @@ _ACTIVATIONS = {
 
 
 BIAS_GRADS = ("reduce", "gemm")
+# [D] How the offline learners' networks sum their bias and LayerNorm gradients: GEMMs, which
+# on an H100 are faster than XLA's column reductions (BENCHMARKS.md, the TD3BC profile).
+OFFLINE_BIAS_GRAD = "gemm"
 
 
 @jax.custom_vjp
@@ -69,6 +72,52 @@ class GemmBiasDense(nn.Module):
         return _add_bias_gemm_grad(y, bias)
 
 
+@jax.custom_vjp
+def _affine_gemm_grad(xhat, scale, bias):
+    return xhat * scale + bias
+
+
+def _affine_fwd(xhat, scale, bias):
+    return xhat * scale + bias, (xhat, scale)
+
+
+def _affine_bwd(residuals, g):
+    # LayerNorm's scale and bias gradients are column sums over every row, as a dense bias's
+    # are; on an H100 XLA's reductions for them took 200 of a TD3BC update's 547 us (BENCHMARKS.md,
+    # the TD3BC profile). Both as one GEMM of ones, as in `_add_bias_bwd`.
+    xhat, scale = residuals
+    features = g.shape[-1]
+    g2, x2 = g.reshape(-1, features), xhat.reshape(-1, features)
+    ones = jax.lax.optimization_barrier(jnp.ones((8, g2.shape[0]), g.dtype))
+    sums = jnp.dot(ones, jnp.concatenate([g2 * x2, g2], axis=1),
+                   precision=jax.lax.Precision.HIGHEST)[0]
+    return g * scale, sums[:features], sums[features:]
+
+
+_affine_gemm_grad.defvjp(_affine_fwd, _affine_bwd)
+
+
+class GemmLayerNorm(nn.Module):
+    """nn.LayerNorm (the same parameters and, up to rounding, forward values) whose scale and
+    bias gradients are the GEMM sums of `_affine_bwd`."""
+
+    @nn.compact
+    def __call__(self, x):
+        xhat = nn.LayerNorm(use_bias=False, use_scale=False, name="normalize")(x)
+        scale = self.param("scale", nn.initializers.ones_init(), (x.shape[-1],))
+        bias = self.param("bias", nn.initializers.zeros_init(), (x.shape[-1],))
+        return _affine_gemm_grad(xhat, scale, bias)
+
+
+def layer_norm(bias_grad: str, name: str) -> nn.Module:
+    """The critics' LayerNorm: nn.LayerNorm, or with bias_grad "gemm" its `GemmLayerNorm` twin."""
+    if bias_grad == "reduce":
+        return nn.LayerNorm(name=name)
+    if bias_grad == "gemm":
+        return GemmLayerNorm(name=name)
+    raise ValueError(f"bias_grad = {bias_grad!r}: one of {BIAS_GRADS}")
+
+
 def dense(features: int, bias_grad: str, name: str) -> nn.Module:
     """The layer of our networks: nn.Dense, or with bias_grad "gemm" its `GemmBiasDense` twin."""
     if bias_grad == "reduce":
@@ -104,7 +153,7 @@ class MLP(nn.Module):
         for i, size in enumerate(self.hidden_sizes):
             x = dense(size, self.bias_grad, f"hidden_{i}")(x)
             if self.layer_norm:
-                x = nn.LayerNorm(name=f"norm_{i}")(x)
+                x = layer_norm(self.bias_grad, f"norm_{i}")(x)
             x = act(x)
         return dense(self.out_dim, self.bias_grad, "out")(x)
 
@@ -188,9 +237,10 @@ class ValueMLP(nn.Module):
     hidden_sizes: Sequence[int] = (512, 256)
     activation: str = "relu"
     layer_norm: bool = False
+    bias_grad: str = "reduce"
 
     @nn.compact
     def __call__(self, obs):
-        return MLP(self.hidden_sizes, 1, self.activation, layer_norm=self.layer_norm,
-                   name="mlp")(obs)[..., 0]
+        return MLP(self.hidden_sizes, 1, self.activation, bias_grad=self.bias_grad,
+                   layer_norm=self.layer_norm, name="mlp")(obs)[..., 0]
 

@@ -25,7 +25,7 @@ from dockjax.agents.critics import (
     value_bounds,
     value_metrics,
 )
-from dockjax.agents.networks import Actor, EnsembleCritic, first_critic
+from dockjax.agents.networks import OFFLINE_BIAS_GRAD, Actor, EnsembleCritic, first_critic
 from dockjax.data.transitions import Transitions
 
 
@@ -79,20 +79,16 @@ class TrainState:
     rng: jax.Array
 
 
-# How the networks' backward passes sum bias gradients (networks.dense): as a small GEMM,
-# faster on a GPU than XLA's column reduction; the same gradients up to float summation order
-# (BENCHMARKS.md, Offline learners).
-BIAS_GRAD = "gemm"
 
 
 def _actor(config, act_dim) -> Actor:
     return Actor(action_dim=act_dim, hidden_sizes=tuple(config.hidden_sizes),
-                 bias_grad=BIAS_GRAD)
+                 bias_grad=OFFLINE_BIAS_GRAD)
 
 
 def _critic(config) -> EnsembleCritic:
     return EnsembleCritic(hidden_sizes=tuple(config.hidden_sizes), num_critics=2,
-                          bias_grad=BIAS_GRAD, layer_norm=bool(config.critic.layer_norm))
+                          bias_grad=OFFLINE_BIAS_GRAD, layer_norm=bool(config.critic.layer_norm))
 
 
 def _polyak(target, online, tau):
@@ -244,7 +240,7 @@ def actor_update(config, state: TrainState, batch: Transitions):
     def actor_loss_fn(params):
         pi = actor.apply({"params": params}, batch.observations)
         q1 = first_critic(config.hidden_sizes, state.critic_params, critic_obs, pi,
-                          BIAS_GRAD, bool(config.critic.layer_norm))
+                          OFFLINE_BIAS_GRAD, bool(config.critic.layer_norm))
         lmbda = jax.lax.stop_gradient(config.alpha / (_lambda_scale(config, q1, batch) + 1e-8))
         bc = jnp.mean(jnp.square(pi - batch.actions))
         return -lmbda * jnp.mean(q1) + bc, (bc, lmbda)

@@ -66,12 +66,15 @@ def test_first_critic_is_the_ensembles_first_twin():
 
 
 def test_gemm_bias_grad_changes_the_backward_sum_only():
-    """bias_grad="gemm" keeps nn.Dense's parameters (names, shapes, initial values) and forward
-    values, and gives the same gradients: only how the bias gradient is summed differs."""
+    """bias_grad="gemm" keeps nn.Dense's and nn.LayerNorm's parameters (names, shapes, initial
+    values) and forward values, and gives the same gradients: only how the bias (and LayerNorm
+    scale) gradients are summed differs."""
     obs = jax.random.normal(jax.random.PRNGKey(1), (33, 5))
     act = jax.random.normal(jax.random.PRNGKey(2), (33, 3))
     for make in (lambda g: networks.EnsembleCritic(hidden_sizes=(16, 8), bias_grad=g),
-                 lambda g: networks.Critic(hidden_sizes=(16, 8), bias_grad=g)):
+                 lambda g: networks.Critic(hidden_sizes=(16, 8), bias_grad=g),
+                 lambda g: networks.EnsembleCritic(hidden_sizes=(16, 8), bias_grad=g, layer_norm=True),
+                 lambda g: networks.Critic(hidden_sizes=(16, 8), bias_grad=g, layer_norm=True)):
         ref, gemm = make("reduce"), make("gemm")
         p_ref = ref.init(jax.random.PRNGKey(0), obs, act)["params"]
         p_gemm = gemm.init(jax.random.PRNGKey(0), obs, act)["params"]
@@ -91,7 +94,7 @@ def test_gemm_bias_grad_changes_the_backward_sum_only():
         for a, b in zip(jax.tree_util.tree_leaves(g_ref), jax.tree_util.tree_leaves(g_gemm), strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
         bias_grads = [x for path, x in jax.tree_util.tree_flatten_with_path(g_ref[0])[0]
-                      if "bias" in jax.tree_util.keystr(path)]
+                      if "bias" in jax.tree_util.keystr(path) or "scale" in jax.tree_util.keystr(path)]
         assert all(float(jnp.max(jnp.abs(b))) > 0 for b in bias_grads)  # the sums compared are real
     actor = networks.Actor(action_dim=3, hidden_sizes=(16,), bias_grad="gemm")
     assert actor.init(jax.random.PRNGKey(0), obs)["params"]["out"]["bias"].shape == (3,)
