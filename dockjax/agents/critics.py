@@ -8,6 +8,7 @@ engineering the paper leaves open; `paper_critic()` gives the plain variant of i
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import ml_collections
 
@@ -30,6 +31,12 @@ def critic_defaults() -> ml_collections.ConfigDict:
     # [D] Bellman targets clipped to the discounted-return bounds the rewards imply (the env's
     # reward.return_bounds, times reward_scale): Q cannot run past what any episode could earn.
     c.clip_targets = True
+    # [D] Critic outputs kept inside the same bounds by a soft cap of this width, in raw reward
+    # units (scaled like the rewards; None: unbounded outputs). Clipped targets alone do not
+    # bound the fit: on an H100 at paper scale TD3BC's largest Q on the data reached 211-225
+    # and IQL's 217 against the bound 202. 0.01 is eq. (16)'s best step, so values a few steps
+    # from success keep almost all their gradient.
+    c.output_softness = 0.01
     return c
 
 
@@ -38,7 +45,7 @@ def paper_critic() -> ml_collections.ConfigDict:
     LayerNorm, no clipping."""
     c = critic_defaults()
     c.observation, c.reward_scale, c.layer_norm, c.clip_targets = "noisy", 1.0, False, False
-    c.input_clip = None
+    c.input_clip, c.output_softness = None, None
     return c
 
 
@@ -60,6 +67,24 @@ def bellman_targets(config, rewards, terminated, next_q, value_low, value_high):
     return y
 
 
+def bounded_values(config, values, low, high):
+    """Critic outputs inside (low, high): high - w softplus((high - v) / w), then the same at
+    low, w = output_softness x reward_scale. Within a few w of neither bound they are the
+    outputs themselves; unbounded (infinite) sides and output_softness None leave them as
+    they are."""
+    softness = config.critic.get("output_softness")
+    if softness is None:
+        return values
+    w = softness * config.critic.reward_scale
+
+    def cap(v, bound, sign):  # sign +1: an upper bound, -1: a lower one
+        finite = jnp.isfinite(bound)
+        b = jnp.where(finite, bound, 0.0)  # keeps inf out of the branch where() drops
+        return jnp.where(finite, b - sign * w * jax.nn.softplus(sign * (b - v) / w), v)
+
+    return cap(cap(values, high, 1.0), low, -1.0)
+
+
 def value_bounds(config, bounds) -> tuple[jnp.ndarray, jnp.ndarray]:
     """The (low, high) of a return in raw reward units, scaled into the critics' units;
     None: unbounded."""
@@ -68,11 +93,14 @@ def value_bounds(config, bounds) -> tuple[jnp.ndarray, jnp.ndarray]:
     return jnp.float32(low * scale), jnp.float32(high * scale)
 
 
-def value_metrics(q, batch: Transitions, scale: float) -> dict:
+def value_metrics(q, batch: Transitions, scale: float, fit=None) -> dict:
     """Q on the data's own actions against the data's Monte-Carlo return (both in the critics'
-    units): the calibration the progress lines show."""
+    units): the calibration the progress lines show. `fit`: the critic's outputs before
+    `bounded_values`, whose extremes say how hard the fit leans on the bounds."""
     # `_max`/`_min` names: offline_train keeps the extreme over a chunk, not the mean.
     out = {"q_mean": jnp.mean(q), "q_max": jnp.max(q), "q_min": jnp.min(q)}
+    if fit is not None:
+        out.update(q_fit_max=jnp.max(fit), q_fit_min=jnp.min(fit))
     if batch.mc_returns is not None:
         mc = scale * batch.mc_returns
         out.update(mc_mean=jnp.mean(mc), mc_abs_mean=jnp.mean(jnp.abs(mc)))

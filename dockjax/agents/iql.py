@@ -19,6 +19,7 @@ from flax import struct
 
 from dockjax.agents.critics import (
     bellman_targets,
+    bounded_values,
     critic_defaults,
     critic_inputs,
     value_bounds,
@@ -144,14 +145,20 @@ def update(config, state: TrainState, batch: Transitions):
     actor, critic, value = _actor(config, act_dim), _critic(config), _value(config)
     critic_obs, next_critic_obs = critic_inputs(config, batch)
 
+    def bounded(x):
+        return bounded_values(config, x, state.value_low, state.value_high)
+
+    def v_of(params, obs):
+        return bounded(value.apply({"params": params}, obs))
+
     q_target = jnp.min(
-        critic.apply({"params": state.critic_target_params}, critic_obs, batch.actions),
+        bounded(critic.apply({"params": state.critic_target_params}, critic_obs, batch.actions)),
         axis=0,
     )
     q_target = jax.lax.stop_gradient(q_target)
 
     def value_loss_fn(params):
-        v = value.apply({"params": params}, critic_obs)
+        v = v_of(params, critic_obs)
         chex.assert_shape(v, (n,))
         return expectile_loss(q_target - v, config.expectile), v
 
@@ -160,7 +167,7 @@ def update(config, state: TrainState, batch: Transitions):
     )
 
     # The actor and the Q target both read the freshly updated V (same order as the reference).
-    v_new = value.apply({"params": value_params}, critic_obs)
+    v_new = v_of(value_params, critic_obs)
     adv = q_target - v_new
     weights = jax.lax.stop_gradient(awr_weights(adv, config.beta, config.max_weight))
 
@@ -174,29 +181,26 @@ def update(config, state: TrainState, batch: Transitions):
         config.actor_lr, actor_loss_fn, state.actor_params, state.actor_opt_state
     )
 
-    next_v = value.apply({"params": value_params}, next_critic_obs)
+    next_v = v_of(value_params, next_critic_obs)
     td_target = bellman_targets(config, batch.rewards, batch.terminated, next_v, state.value_low,
                                 state.value_high)
     td_target = jax.lax.stop_gradient(td_target)
 
     def critic_loss_fn(params):
-        q = critic.apply({"params": params}, critic_obs, batch.actions)
-        chex.assert_shape(q, (2, n))
-        return jnp.sum(jnp.mean(jnp.square(q - td_target[None]), axis=1)), q
+        fit = critic.apply({"params": params}, critic_obs, batch.actions)
+        chex.assert_shape(fit, (2, n))
+        q = bounded(fit)
+        return jnp.sum(jnp.mean(jnp.square(q - td_target[None]), axis=1)), (q, fit)
 
-    critic_params, critic_opt_state, critic_loss, q = _adam_step(
+    critic_params, critic_opt_state, critic_loss, (q, fit) = _adam_step(
         config.critic_lr, critic_loss_fn, state.critic_params, state.critic_opt_state
     )
-    critic_target_params = jax.tree_util.tree_map(
-        lambda t, o: (1.0 - config.tau) * t + config.tau * o,
-        state.critic_target_params,
-        critic_params,
-    )
-
     state = state.replace(
         actor_params=actor_params,
         critic_params=critic_params,
-        critic_target_params=critic_target_params,
+        critic_target_params=jax.tree_util.tree_map(
+            lambda t, o: (1.0 - config.tau) * t + config.tau * o, state.critic_target_params,
+            critic_params),
         value_params=value_params,
         actor_opt_state=actor_opt_state,
         critic_opt_state=critic_opt_state,
@@ -204,15 +208,9 @@ def update(config, state: TrainState, batch: Transitions):
         step=state.step + 1,
     )
     metrics = {
-        "value_loss": value_loss,
-        "critic_loss": critic_loss,
-        "actor_loss": actor_loss,
-        "bc_mse": bc_mse,
-        **value_metrics(q, batch, config.critic.reward_scale),
-        "v_mean": jnp.mean(v),
-        "adv_mean": jnp.mean(adv),
-        "adv_std": jnp.std(adv),
-        "weight_mean": jnp.mean(weights),
-        "weight_std": jnp.std(weights),
+        "value_loss": value_loss, "critic_loss": critic_loss, "actor_loss": actor_loss,
+        "bc_mse": bc_mse, **value_metrics(q, batch, config.critic.reward_scale, fit),
+        "v_mean": jnp.mean(v), "adv_mean": jnp.mean(adv), "adv_std": jnp.std(adv),
+        "weight_mean": jnp.mean(weights), "weight_std": jnp.std(weights),
     }
     return state, metrics

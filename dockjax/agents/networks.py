@@ -28,8 +28,10 @@ _ACTIVATIONS = {
 
 
 BIAS_GRADS = ("reduce", "gemm")
-# [D] How the offline learners' networks sum their bias and LayerNorm gradients: GEMMs, which
-# on an H100 are faster than XLA's column reductions (BENCHMARKS.md, the TD3BC profile).
+# How the offline learners' networks sum their bias and LayerNorm gradients over a batch: as
+# GEMMs. Speed alone (the same numbers up to float summation order): on an H100 XLA's column
+# reductions took 252 of a TD3BC update's 547 µs with LayerNorm critics, and with GEMMs the
+# update ran 2,240 a second against 1,748 (BENCHMARKS.md, the TD3BC profile).
 OFFLINE_BIAS_GRAD = "gemm"
 
 

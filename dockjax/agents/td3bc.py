@@ -19,6 +19,7 @@ from flax import struct
 
 from dockjax.agents.critics import (
     bellman_targets,
+    bounded_values,
     critic_defaults,
     critic_inputs,
     reduce_metric,
@@ -170,6 +171,7 @@ def _targets(config, state: TrainState, batches: Transitions, keys):
     q_next = _critic(config).apply(
         {"params": state.critic_target_params}, next_critic_obs, next_a
     )
+    q_next = bounded_values(config, q_next, state.value_low, state.value_high)
     q_next = twin_target(q_next, config.target_pessimism)
     return bellman_targets(config, batches.rewards, batches.terminated, q_next, state.value_low,
                            state.value_high)
@@ -200,12 +202,13 @@ def critic_step(config, state: TrainState, batch: Transitions, target):
     critic_obs, _ = critic_inputs(config, batch)
 
     def critic_loss_fn(params):
-        q = critic.apply({"params": params}, critic_obs, batch.actions)
-        chex.assert_shape(q, (2, n))
+        fit = critic.apply({"params": params}, critic_obs, batch.actions)
+        chex.assert_shape(fit, (2, n))
+        q = bounded_values(config, fit, state.value_low, state.value_high)
         # Sum over the twins (as in TD3): each critic gets its own full-strength gradient.
-        return jnp.sum(jnp.mean(jnp.square(q - target[None]), axis=1)), q
+        return jnp.sum(jnp.mean(jnp.square(q - target[None]), axis=1)), (q, fit)
 
-    (critic_loss, q), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(
+    (critic_loss, (q, fit)), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(
         state.critic_params
     )
     updates, critic_opt_state = optax.adam(config.critic_lr).update(
@@ -215,7 +218,7 @@ def critic_step(config, state: TrainState, batch: Transitions, target):
     state = state.replace(critic_params=critic_params, critic_opt_state=critic_opt_state,
                           step=state.step + 1)
     metrics = {"critic_loss": critic_loss, "target_q_mean": jnp.mean(target),
-               **value_metrics(q, batch, config.critic.reward_scale)}
+               **value_metrics(q, batch, config.critic.reward_scale, fit)}
     return state, metrics
 
 
@@ -241,6 +244,7 @@ def actor_update(config, state: TrainState, batch: Transitions):
         pi = actor.apply({"params": params}, batch.observations)
         q1 = first_critic(config.hidden_sizes, state.critic_params, critic_obs, pi,
                           OFFLINE_BIAS_GRAD, bool(config.critic.layer_norm))
+        q1 = bounded_values(config, q1, state.value_low, state.value_high)
         lmbda = jax.lax.stop_gradient(config.alpha / (_lambda_scale(config, q1, batch) + 1e-8))
         bc = jnp.mean(jnp.square(pi - batch.actions))
         return -lmbda * jnp.mean(q1) + bc, (bc, lmbda)

@@ -72,9 +72,11 @@ def _blow_up(params, factor):
     return jax.tree_util.tree_map_with_path(scale, params)
 
 
-def test_td3bc_targets_stay_inside_the_return_bounds_when_q_explodes(chain_data):
+@pytest.mark.parametrize("softness", [0.01, None], ids=["bounded-outputs", "clip-alone"])
+def test_td3bc_targets_stay_inside_the_return_bounds_when_q_explodes(chain_data, softness):
     data, _ = chain_data
     c = _small(td3bc)
+    c.critic.output_softness = softness
     data = offline_train.fit_to_learner(c, data)
     state = _init(td3bc, c, data)
     state = state.replace(critic_target_params=_blow_up(state.critic_target_params, 1e5))
@@ -86,12 +88,17 @@ def test_td3bc_targets_stay_inside_the_return_bounds_when_q_explodes(chain_data)
         frozen, state, jax.tree.map(lambda x: x[:512], data), jax.random.PRNGKey(1))
     low, high = (c.critic.reward_scale * b for b in BOUNDS)
     assert float(jnp.min(y)) >= low and float(jnp.max(y)) <= high
-    assert float(jnp.min(y)) == pytest.approx(low) or float(jnp.max(y)) == pytest.approx(high)
+    # Pressed against a bound: exactly by the clip alone; within a step's reward and the caps'
+    # width of it when the outputs are bounded too.
+    near = pytest.approx if softness is None else (lambda b: pytest.approx(b, abs=0.01 * (high - low)))
+    assert float(jnp.min(y)) == near(low) or float(jnp.max(y)) == near(high)
 
 
-def test_iql_targets_stay_inside_the_return_bounds_when_v_explodes(chain_data):
+@pytest.mark.parametrize("softness", [0.01, None], ids=["bounded-outputs", "clip-alone"])
+def test_iql_targets_stay_inside_the_return_bounds_when_v_explodes(chain_data, softness):
     data, _ = chain_data
     c = _small(iql)
+    c.critic.output_softness = softness
     data = offline_train.fit_to_learner(c, data)
     state = _init(iql, c, data)
     state = state.replace(value_params=_blow_up(state.value_params, 1e5),
@@ -99,12 +106,54 @@ def test_iql_targets_stay_inside_the_return_bounds_when_v_explodes(chain_data):
     batch = jax.tree.map(lambda x: x[:512], data)
     state, m = jax.jit(iql.update, static_argnums=0)(ml_collections.FrozenConfigDict(c), state,
                                                      batch)
-    assert abs(float(m["v_mean"])) > 1e4
-    # The Q regression's targets were clipped, so one step moved Q toward the bounds, not 1e4.
     low, high = (c.critic.reward_scale * b for b in BOUNDS)
+    if softness is None:
+        assert abs(float(m["v_mean"])) > 1e4
+    else:  # V's outputs are bounded like Q's
+        assert low <= float(m["v_mean"]) <= high
+    # The Q regression's targets were clipped, so one step moved Q toward the bounds, not 1e4.
     y = critics.bellman_targets(c, batch.rewards, batch.terminated, jnp.full((512,), 1e6),
                                 state.value_low, state.value_high)
     assert float(jnp.max(y)) == pytest.approx(high) and float(jnp.min(y)) >= low
+
+
+def test_bounded_values_stay_inside_and_leave_the_interior_alone():
+    c = td3bc.default_config()
+    low, high = jnp.float32(-600.0), jnp.float32(400.0)
+    width = c.critic.output_softness * c.critic.reward_scale
+    v = jnp.linspace(-1e5, 1e5, 20001)
+    out = critics.bounded_values(c, v, low, high)
+    assert float(jnp.min(out)) >= low and float(jnp.max(out)) <= high
+    assert bool(jnp.all(jnp.diff(out) >= 0))  # order kept: the actor's argmax is unchanged
+    inner = (v > low + 10 * width) & (v < high - 10 * width)
+    np.testing.assert_allclose(out[inner], v[inner], atol=1e-3 * width)
+    grad = jax.vmap(jax.grad(lambda x: critics.bounded_values(c, x, low, high)))(v[inner])
+    assert float(jnp.min(grad)) > 0.999
+    # One side unbounded, and the paper's unbounded outputs.
+    np.testing.assert_array_equal(critics.bounded_values(c, v, -jnp.inf, jnp.inf), v)
+    assert float(jnp.min(critics.bounded_values(c, v, -jnp.inf, high))) < low
+    np.testing.assert_array_equal(critics.bounded_values(critics_config_paper(), v, low, high), v)
+
+
+def critics_config_paper():
+    c = td3bc.default_config()
+    c.critic = critics.paper_critic()
+    return c
+
+
+@pytest.mark.parametrize("module", [td3bc, iql], ids=["td3bc", "iql"])
+def test_critic_outputs_stay_inside_the_bounds_when_the_fit_explodes(chain_data, module):
+    data, _ = chain_data
+    c = _small(module)
+    data = offline_train.fit_to_learner(c, data)
+    state = _init(module, c, data)
+    state = state.replace(critic_params=_blow_up(state.critic_params, 1e5))
+    batch = jax.tree.map(lambda x: x[:512], data)
+    _, m = jax.jit(module.update, static_argnums=0)(ml_collections.FrozenConfigDict(c), state,
+                                                    batch)
+    low, high = (c.critic.reward_scale * b for b in BOUNDS)
+    assert max(abs(float(m["q_fit_max"])), abs(float(m["q_fit_min"]))) > 1e4  # the fit is far out
+    assert low <= float(m["q_min"]) and float(m["q_max"]) <= high  # its values are not
 
 
 def test_td3bc_critic_sees_the_clean_observation(chain_data):
@@ -120,6 +169,7 @@ def test_td3bc_critic_sees_the_clean_observation(chain_data):
 
     def expected(next_obs):
         q = td3bc._critic(c).apply({"params": state.critic_target_params}, next_obs, next_a)
+        q = critics.bounded_values(c, q, state.value_low, state.value_high)
         return critics.bellman_targets(c, data.rewards, data.terminated, jnp.min(q, axis=0),
                                        state.value_low, state.value_high)
 
