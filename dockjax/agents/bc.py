@@ -11,7 +11,7 @@ import ml_collections
 import optax
 from flax import struct
 
-from dockjax.agents.networks import OFFLINE_BIAS_GRAD, Actor
+from dockjax.agents.networks import Actor
 from dockjax.data.transitions import Transitions
 
 
@@ -35,8 +35,7 @@ class TrainState:
 
 
 def _actor(config, act_dim) -> Actor:
-    return Actor(action_dim=act_dim, hidden_sizes=tuple(config.hidden_sizes),
-                 bias_grad=OFFLINE_BIAS_GRAD)
+    return Actor(action_dim=act_dim, hidden_sizes=tuple(config.hidden_sizes))
 
 
 def _optimizer(config) -> optax.GradientTransformation:

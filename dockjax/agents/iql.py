@@ -25,7 +25,7 @@ from dockjax.agents.critics import (
     value_bounds,
     value_metrics,
 )
-from dockjax.agents.networks import OFFLINE_BIAS_GRAD, Actor, EnsembleCritic, ValueMLP
+from dockjax.agents.networks import Actor, EnsembleCritic, ValueMLP
 from dockjax.data.transitions import Transitions
 
 
@@ -65,18 +65,17 @@ class TrainState:
 
 
 def _actor(config, act_dim) -> Actor:
-    return Actor(action_dim=act_dim, hidden_sizes=tuple(config.hidden_sizes),
-                 bias_grad=OFFLINE_BIAS_GRAD)
+    return Actor(action_dim=act_dim, hidden_sizes=tuple(config.hidden_sizes))
 
 
 def _critic(config) -> EnsembleCritic:
     return EnsembleCritic(hidden_sizes=tuple(config.hidden_sizes), num_critics=2,
-                          bias_grad=OFFLINE_BIAS_GRAD, layer_norm=bool(config.critic.layer_norm))
+                          layer_norm=bool(config.critic.layer_norm))
 
 
 def _value(config) -> ValueMLP:
     return ValueMLP(hidden_sizes=tuple(config.hidden_sizes), activation="relu",
-                    layer_norm=bool(config.critic.layer_norm), bias_grad=OFFLINE_BIAS_GRAD)
+                    layer_norm=bool(config.critic.layer_norm))
 
 
 def expectile_loss(diff, expectile):

@@ -27,12 +27,10 @@ _ACTIVATIONS = {
 }
 
 
-BIAS_GRADS = ("reduce", "gemm")
-# How the offline learners' networks sum their bias and LayerNorm gradients over a batch: as
-# GEMMs. Speed alone (the same numbers up to float summation order): on an H100 XLA's column
-# reductions took 252 of a TD3BC update's 547 µs with LayerNorm critics, and with GEMMs the
-# update ran 2,240 a second against 1,748 (BENCHMARKS.md, the TD3BC profile).
-OFFLINE_BIAS_GRAD = "gemm"
+# Every dense layer and LayerNorm here sums its bias (and scale) gradients over a batch's rows
+# as a GEMM, not as XLA's column reduction: the same numbers up to float summation order, and on
+# an H100 the reductions took 252 of a TD3BC update's 547 µs with LayerNorm critics; with GEMMs
+# the update ran 2,240 a second against 1,748 (BENCHMARKS.md, the TD3BC profile).
 
 
 @jax.custom_vjp
@@ -111,24 +109,6 @@ class GemmLayerNorm(nn.Module):
         return _affine_gemm_grad(xhat, scale, bias)
 
 
-def layer_norm(bias_grad: str, name: str) -> nn.Module:
-    """The critics' LayerNorm: nn.LayerNorm, or with bias_grad "gemm" its `GemmLayerNorm` twin."""
-    if bias_grad == "reduce":
-        return nn.LayerNorm(name=name)
-    if bias_grad == "gemm":
-        return GemmLayerNorm(name=name)
-    raise ValueError(f"bias_grad = {bias_grad!r}: one of {BIAS_GRADS}")
-
-
-def dense(features: int, bias_grad: str, name: str) -> nn.Module:
-    """The layer of our networks: nn.Dense, or with bias_grad "gemm" its `GemmBiasDense` twin."""
-    if bias_grad == "reduce":
-        return nn.Dense(features, name=name)
-    if bias_grad == "gemm":
-        return GemmBiasDense(features, name=name)
-    raise ValueError(f"bias_grad = {bias_grad!r}: one of {BIAS_GRADS}")
-
-
 def get_activation(name: str):
     try:
         return _ACTIVATIONS[name]
@@ -146,18 +126,17 @@ class MLP(nn.Module):
     hidden_sizes: Sequence[int]
     out_dim: int
     activation: str = "relu"
-    bias_grad: str = "reduce"
     layer_norm: bool = False
 
     @nn.compact
     def __call__(self, x):
         act = get_activation(self.activation)
         for i, size in enumerate(self.hidden_sizes):
-            x = dense(size, self.bias_grad, f"hidden_{i}")(x)
+            x = GemmBiasDense(size, name=f"hidden_{i}")(x)
             if self.layer_norm:
-                x = layer_norm(self.bias_grad, f"norm_{i}")(x)
+                x = GemmLayerNorm(name=f"norm_{i}")(x)
             x = act(x)
-        return dense(self.out_dim, self.bias_grad, "out")(x)
+        return GemmBiasDense(self.out_dim, name="out")(x)
 
 
 class Actor(nn.Module):
@@ -165,14 +144,13 @@ class Actor(nn.Module):
 
     action_dim: int
     hidden_sizes: Sequence[int] = (512, 256)
-    bias_grad: str = "reduce"  # how the backward pass sums bias gradients (`dense`)
 
     @nn.compact
     def __call__(self, obs):
         x = obs
         for i, size in enumerate(self.hidden_sizes):
-            x = nn.relu(dense(size, self.bias_grad, f"hidden_{i}")(x))
-        return dense(self.action_dim, self.bias_grad, "out")(x)
+            x = nn.relu(GemmBiasDense(size, name=f"hidden_{i}")(x))
+        return GemmBiasDense(self.action_dim, name="out")(x)
 
 
 def actor_from_params(actor_params) -> Actor:
@@ -188,14 +166,12 @@ class Critic(nn.Module):
     """Q(s, a): concat(obs, action) -> scalar."""
 
     hidden_sizes: Sequence[int] = (512, 256)
-    bias_grad: str = "reduce"
     layer_norm: bool = False
 
     @nn.compact
     def __call__(self, obs, action):
         x = jnp.concatenate([obs, action], axis=-1)
-        return MLP(self.hidden_sizes, 1, bias_grad=self.bias_grad, layer_norm=self.layer_norm,
-                   name="mlp")(x)[..., 0]
+        return MLP(self.hidden_sizes, 1, layer_norm=self.layer_norm, name="mlp")(x)[..., 0]
 
 
 class EnsembleCritic(nn.Module):
@@ -207,7 +183,6 @@ class EnsembleCritic(nn.Module):
 
     hidden_sizes: Sequence[int] = (512, 256)
     num_critics: int = 2
-    bias_grad: str = "reduce"
     layer_norm: bool = False
 
     @nn.compact
@@ -220,16 +195,14 @@ class EnsembleCritic(nn.Module):
             out_axes=0,
             axis_size=self.num_critics,
         )
-        return ensemble(self.hidden_sizes, self.bias_grad, self.layer_norm,
-                        name="critics")(obs, action)
+        return ensemble(self.hidden_sizes, self.layer_norm, name="critics")(obs, action)
 
 
-def first_critic(hidden_sizes, ensemble_params, obs, action, bias_grad: str = "reduce",
-                 layer_norm: bool = False):
+def first_critic(hidden_sizes, ensemble_params, obs, action, layer_norm: bool = False):
     """Q1 alone, from an `EnsembleCritic`'s parameters: TD3's actor loss needs only the first
     twin, and slicing the stacked parameters skips the second twin's forward pass."""
     params = jax.tree_util.tree_map(lambda x: x[0], ensemble_params["critics"])
-    critic = Critic(hidden_sizes=tuple(hidden_sizes), bias_grad=bias_grad, layer_norm=layer_norm)
+    critic = Critic(hidden_sizes=tuple(hidden_sizes), layer_norm=layer_norm)
     return critic.apply({"params": params}, obs, action)
 
 
@@ -239,10 +212,9 @@ class ValueMLP(nn.Module):
     hidden_sizes: Sequence[int] = (512, 256)
     activation: str = "relu"
     layer_norm: bool = False
-    bias_grad: str = "reduce"
 
     @nn.compact
     def __call__(self, obs):
-        return MLP(self.hidden_sizes, 1, self.activation, bias_grad=self.bias_grad,
-                   layer_norm=self.layer_norm, name="mlp")(obs)[..., 0]
+        return MLP(self.hidden_sizes, 1, self.activation, layer_norm=self.layer_norm,
+                   name="mlp")(obs)[..., 0]
 

@@ -177,7 +177,7 @@ def action_range(normalized_actions):
 
 # The metrics a progress line shows; metrics.jsonl and TensorBoard keep them all.
 _SHOWN = ("critic_loss", "value_loss", "actor_loss", "bc_mse", "lambda", "q_mean", "mc_mean",
-          "q_calibration", "q_abs_max", "adv_std", "weight_std", "eval/success")
+          "q_calibration", "q_min", "q_max", "adv_std", "weight_std", "eval/success")
 
 
 def _bounds_in_units(state):

@@ -26,7 +26,7 @@ from dockjax.agents.critics import (
     value_bounds,
     value_metrics,
 )
-from dockjax.agents.networks import OFFLINE_BIAS_GRAD, Actor, EnsembleCritic, first_critic
+from dockjax.agents.networks import Actor, EnsembleCritic, first_critic
 from dockjax.data.transitions import Transitions
 
 
@@ -83,13 +83,12 @@ class TrainState:
 
 
 def _actor(config, act_dim) -> Actor:
-    return Actor(action_dim=act_dim, hidden_sizes=tuple(config.hidden_sizes),
-                 bias_grad=OFFLINE_BIAS_GRAD)
+    return Actor(action_dim=act_dim, hidden_sizes=tuple(config.hidden_sizes))
 
 
 def _critic(config) -> EnsembleCritic:
     return EnsembleCritic(hidden_sizes=tuple(config.hidden_sizes), num_critics=2,
-                          bias_grad=OFFLINE_BIAS_GRAD, layer_norm=bool(config.critic.layer_norm))
+                          layer_norm=bool(config.critic.layer_norm))
 
 
 def _polyak(target, online, tau):
@@ -243,7 +242,7 @@ def actor_update(config, state: TrainState, batch: Transitions):
     def actor_loss_fn(params):
         pi = actor.apply({"params": params}, batch.observations)
         q1 = first_critic(config.hidden_sizes, state.critic_params, critic_obs, pi,
-                          OFFLINE_BIAS_GRAD, bool(config.critic.layer_norm))
+                          bool(config.critic.layer_norm))
         q1 = bounded_values(config, q1, state.value_low, state.value_high)
         lmbda = jax.lax.stop_gradient(config.alpha / (_lambda_scale(config, q1, batch) + 1e-8))
         bc = jnp.mean(jnp.square(pi - batch.actions))

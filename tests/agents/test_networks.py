@@ -2,6 +2,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import linen as nn
 
 from dockjax import normalization
 from dockjax.agents import networks
@@ -65,38 +66,68 @@ def test_first_critic_is_the_ensembles_first_twin():
     assert not np.allclose(q[0], q[1])  # the twins differ, so the slice picked the first
 
 
-def test_gemm_bias_grad_changes_the_backward_sum_only():
-    """bias_grad="gemm" keeps nn.Dense's and nn.LayerNorm's parameters (names, shapes, initial
-    values) and forward values, and gives the same gradients: only how the bias (and LayerNorm
-    scale) gradients are summed differs."""
+class _FlaxMLP(nn.Module):
+    """Our MLP written with Flax's own nn.Dense and nn.LayerNorm: the reference."""
+
+    hidden_sizes: tuple
+    out_dim: int
+    layer_norm: bool
+
+    @nn.compact
+    def __call__(self, x):
+        for i, size in enumerate(self.hidden_sizes):
+            x = nn.Dense(size, name=f"hidden_{i}")(x)
+            if self.layer_norm:
+                x = nn.LayerNorm(name=f"norm_{i}")(x)
+            x = nn.relu(x)
+        return nn.Dense(self.out_dim, name="out")(x)
+
+
+class _FlaxCritic(nn.Module):
+    layer_norm: bool
+
+    @nn.compact
+    def __call__(self, obs, action):
+        x = jnp.concatenate([obs, action], axis=-1)
+        return _FlaxMLP((16, 8), 1, self.layer_norm, name="mlp")(x)[..., 0]
+
+
+@pytest.mark.parametrize("layer_norm", [False, True], ids=["plain", "layer-norm"])
+def test_gemm_summed_layers_match_flax_dense_and_layer_norm(layer_norm):
+    """Our layers sum their bias and LayerNorm-scale gradients as GEMMs; against nn.Dense and
+    nn.LayerNorm they keep the parameters (names, shapes, initial values), the forward values
+    and the gradients: only the order of the sums differs."""
     obs = jax.random.normal(jax.random.PRNGKey(1), (33, 5))
     act = jax.random.normal(jax.random.PRNGKey(2), (33, 3))
-    for make in (lambda g: networks.EnsembleCritic(hidden_sizes=(16, 8), bias_grad=g),
-                 lambda g: networks.Critic(hidden_sizes=(16, 8), bias_grad=g),
-                 lambda g: networks.EnsembleCritic(hidden_sizes=(16, 8), bias_grad=g, layer_norm=True),
-                 lambda g: networks.Critic(hidden_sizes=(16, 8), bias_grad=g, layer_norm=True)):
-        ref, gemm = make("reduce"), make("gemm")
-        p_ref = ref.init(jax.random.PRNGKey(0), obs, act)["params"]
-        p_gemm = gemm.init(jax.random.PRNGKey(0), obs, act)["params"]
-        assert jax.tree_util.tree_structure(p_ref) == jax.tree_util.tree_structure(p_gemm)
-        for a, b in zip(jax.tree_util.tree_leaves(p_ref), jax.tree_util.tree_leaves(p_gemm), strict=True):
-            np.testing.assert_array_equal(a, b)
-        # Non-zero biases, so that a dropped or misplaced bias would show in the outputs.
-        p = jax.tree_util.tree_map(lambda x: x + 0.1, p_ref)
+    ours, ref = networks.Critic(hidden_sizes=(16, 8), layer_norm=layer_norm), _FlaxCritic(layer_norm)
+    p_ref = ref.init(jax.random.PRNGKey(0), obs, act)["params"]
+    p_ours = ours.init(jax.random.PRNGKey(0), obs, act)["params"]
+    assert jax.tree_util.tree_structure(p_ref) == jax.tree_util.tree_structure(p_ours)
+    for a, b in zip(jax.tree_util.tree_leaves(p_ref), jax.tree_util.tree_leaves(p_ours), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # Non-zero biases, so that a dropped or misplaced bias would show in the outputs.
+    p = jax.tree_util.tree_map(lambda x: x + 0.1, p_ref)
 
-        def loss(model, params, o, a):
-            return jnp.sum(jnp.sin(model.apply({"params": params}, o, a)))
+    def loss(model, params, o, a):
+        return jnp.sum(jnp.sin(model.apply({"params": params}, o, a)))
 
-        np.testing.assert_allclose(gemm.apply({"params": p}, obs, act), ref.apply({"params": p}, obs, act),
-                                   rtol=1e-6, atol=1e-6)
-        g_ref = jax.grad(loss, argnums=(1, 2, 3))(ref, p, obs, act)
-        g_gemm = jax.grad(loss, argnums=(1, 2, 3))(gemm, p, obs, act)
-        for a, b in zip(jax.tree_util.tree_leaves(g_ref), jax.tree_util.tree_leaves(g_gemm), strict=True):
-            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
-        bias_grads = [x for path, x in jax.tree_util.tree_flatten_with_path(g_ref[0])[0]
-                      if "bias" in jax.tree_util.keystr(path) or "scale" in jax.tree_util.keystr(path)]
-        assert all(float(jnp.max(jnp.abs(b))) > 0 for b in bias_grads)  # the sums compared are real
-    actor = networks.Actor(action_dim=3, hidden_sizes=(16,), bias_grad="gemm")
-    assert actor.init(jax.random.PRNGKey(0), obs)["params"]["out"]["bias"].shape == (3,)
-    with pytest.raises(ValueError, match="bias_grad"):
-        networks.Actor(action_dim=3, bias_grad="sum").init(jax.random.PRNGKey(0), obs)
+    np.testing.assert_allclose(ours.apply({"params": p}, obs, act), ref.apply({"params": p}, obs, act),
+                               rtol=1e-6, atol=1e-6)
+    g_ref = jax.grad(loss, argnums=(1, 2, 3))(ref, p, obs, act)
+    g_ours = jax.grad(loss, argnums=(1, 2, 3))(ours, p, obs, act)
+    for a, b in zip(jax.tree_util.tree_leaves(g_ref), jax.tree_util.tree_leaves(g_ours), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    sums = [x for path, x in jax.tree_util.tree_flatten_with_path(g_ref[0])[0]
+            if "bias" in jax.tree_util.keystr(path) or "scale" in jax.tree_util.keystr(path)]
+    assert len(sums) == (4 if layer_norm else 0) + 3
+    assert all(float(jnp.max(jnp.abs(b))) > 0 for b in sums)  # the sums compared are real
+    # The twins, vmapped over their parameters, take the same path.
+    twins = networks.EnsembleCritic(hidden_sizes=(16, 8), layer_norm=layer_norm)
+    pt = twins.init(jax.random.PRNGKey(0), obs, act)["params"]
+    g_twins = jax.grad(lambda q: jnp.sum(jnp.sin(twins.apply({"params": q}, obs, act))))(pt)
+    g_first = jax.grad(loss, argnums=1)(
+        ref, jax.tree_util.tree_map(lambda x: x[0], pt["critics"]), obs, act)
+    for a, b in zip(jax.tree_util.tree_leaves(g_first),
+                    jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda x: x[0], g_twins["critics"])),
+                    strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
