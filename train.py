@@ -100,6 +100,20 @@ def check_override_names(config, argv: list[str]) -> None:
             node, path = node[part], f"{path}.{part}"
 
 
+def split_none_overrides(argv: list[str]) -> tuple[list[str], list[str]]:
+    """--config.A.B=none (any case) sets a field to None, which absl cannot parse for a typed
+    field (e.g. --config.offline.td3bc.critic.input_clip=none: the clip off). Returns the other
+    arguments and the dotted paths set to None."""
+    rest, paths = [], []
+    for arg in argv:
+        m = re.fullmatch(r"--config\.([\w.]+)=(?i:none)", arg)
+        if m:
+            paths.append(m.group(1))
+        else:
+            rest.append(arg)
+    return rest, paths
+
+
 def parse(argv: list[str]):
     """(config, workdir, debug) from the command line; InputError for what the user can fix."""
     from absl import flags
@@ -107,6 +121,7 @@ def parse(argv: list[str]):
 
     config = load_config(_given_config(argv))
     check_override_names(config, argv)
+    argv, none_paths = split_none_overrides(argv)
     fv = flags.FlagValues()
     flag = config_flags.DEFINE_config_file(
         "config", None, "Path to an ml_collections config file; fields can be overridden by "
@@ -124,7 +139,14 @@ def parse(argv: list[str]):
                 node = node[part]
             hint = f"; config.{m.group(1)[7:]} takes a value of type {type(node).__name__} (now {node!r})"
         raise InputError(f"{e}{hint}") from None
-    return flag.value, fv.workdir, fv.debug
+    config = flag.value
+    for path in none_paths:
+        *parents, leaf = path.split(".")
+        node = config
+        for part in parents:
+            node = node[part]
+        node[leaf] = None
+    return config, fv.workdir, fv.debug
 
 
 def validate(config) -> None:

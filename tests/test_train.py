@@ -41,3 +41,18 @@ def test_the_chosen_config_loads_with_overrides(train_py, monkeypatch):
     config, workdir, debug = train_py.parse(argv)
     assert config.expert.episodes == 7 and config.expert.chunk == 16  # quick.py's chunk
     assert workdir == "w" and debug is False
+
+
+def test_none_overrides_a_typed_field(train_py, monkeypatch):
+    monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
+    argv, _ = train_py.choose_config(["train.py", "--config.offline.td3bc.critic.input_clip=none",
+                                      "--config.offline.iql.critic.output_softness=None",
+                                      "--config.offline.iql.critic.input_clip=2.5"])
+    config, _, _ = train_py.parse(argv)
+    assert config.offline.td3bc.critic.input_clip is None
+    assert config.offline.iql.critic.output_softness is None
+    assert config.offline.iql.critic.input_clip == 2.5
+    assert config.offline.td3bc.critic.output_softness == 0.01  # the others keep their values
+    train_py.validate(config)  # None is these fields' "off"
+    with pytest.raises(train_py.InputError, match="no field"):
+        train_py.parse(["train.py", "--config=configs/quick.py", "--config.offline.nothing=none"])
