@@ -85,15 +85,6 @@ def bounded_values(config, values, low, high):
     return cap(cap(values, high, 1.0), low, -1.0)
 
 
-def fit_slack(config) -> float:
-    """How far past a bound the critics' fit may run before `bounded_values` leaves it under
-    1 % of its gradient (five cap widths): past it, the outputs sit pinned on the bound.
-    0 for uncapped critics (and for learners without any)."""
-    critic = config.get("critic")
-    softness = None if critic is None else critic.get("output_softness")
-    return 0.0 if softness is None else 5.0 * softness * critic.reward_scale
-
-
 def value_bounds(config, bounds) -> tuple[jnp.ndarray, jnp.ndarray]:
     """The (low, high) of a return in raw reward units, scaled into the critics' units;
     None: unbounded."""

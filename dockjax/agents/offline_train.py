@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 from dockjax import progress, sharding
 from dockjax.agents import bc, iql, td3bc
-from dockjax.agents.critics import fit_slack, reduce_metric
+from dockjax.agents.critics import reduce_metric
 from dockjax.data import transitions as table
 from dockjax.normalization import Normalizer
 from dockjax.training import loop, records
@@ -186,19 +186,27 @@ def _bounds_in_units(state):
     return float(state.value_low), float(state.value_high)
 
 
-def value_diagnostics(record: dict, bounds, slack: float = 0.0) -> dict:
+# How far past a bound, as a share of the bounds' span, the fit behind capped critic outputs
+# may run before a chunk's record calls it diverged. In normal work the fit leans a few cap
+# widths past the upper bound where the data's returns come close to it (on CPU data 35 units,
+# 1.3 % of the span, at 60 k updates); a diverged critic's runs to 1e4 and more.
+FIT_SLACK = 0.1
+
+
+def value_diagnostics(record: dict, bounds) -> dict:
     """From a chunk's metrics: the critic's calibration, (mean Q on the data - mean Monte-Carlo
     return) / mean |return|; its largest |Q|; whether Q left the bounds of any return; and,
-    for capped outputs, whether the fit behind them ran more than `slack` past a bound
-    (`critics.fit_slack`): a critic diverging under its cap."""
+    for capped outputs, whether the fit behind them ran FIT_SLACK of the span past a bound (a
+    critic diverging under its cap)."""
     out = {}
     if record.get("q_max") is not None and record.get("q_min") is not None:
         out["q_abs_max"] = max(abs(record["q_max"]), abs(record["q_min"]))
         if bounds is not None:
             out["q_out_of_bounds"] = float(record["q_max"] > bounds[1] or record["q_min"] < bounds[0])
     if bounds is not None and record.get("q_fit_max") is not None:
-        out["q_fit_pinned"] = float(record["q_fit_max"] > bounds[1] + slack
-                                    or record["q_fit_min"] < bounds[0] - slack)
+        slack = FIT_SLACK * (bounds[1] - bounds[0])
+        out["q_fit_diverged"] = float(record["q_fit_max"] > bounds[1] + slack
+                                      or record["q_fit_min"] < bounds[0] - slack)
     if record.get("mc_abs_mean") and record.get("q_mean") is not None:
         out["q_calibration"] = (record["q_mean"] - record["mc_mean"]) / record["mc_abs_mean"]
     return out
@@ -214,12 +222,12 @@ def _progress_line(name: str, total: int):
     return line
 
 
-def _record_fn(name: str, normalizer: Normalizer, bounds, slack, eval_fn, print_fn):
+def _record_fn(name: str, normalizer: Normalizer, bounds, eval_fn, print_fn):
     """A chunk's metrics -> its one record, with the critic's diagnostics and, when due, the
     evaluation (whose seconds the learner's own wall clock leaves out)."""
     def to_records(state, metrics, step, chunk_rate, evaluate):
         record = {"step": step, **{k: records.json_value(v) for k, v in metrics.items()}}
-        record.update(value_diagnostics(record, bounds, slack))
+        record.update(value_diagnostics(record, bounds))
         record["updates_per_s"] = chunk_rate
         if evaluate:
             t_eval = time.perf_counter()
@@ -229,8 +237,8 @@ def _record_fn(name: str, normalizer: Normalizer, bounds, slack, eval_fn, print_
             print_fn(f"[{name}] warning: the critic left its bounds at update {step}: Q in "
                      f"[{record['q_min']:.4g}, {record['q_max']:.4g}], returns in "
                      f"[{bounds[0]:.4g}, {bounds[1]:.4g}]")
-        if record.get("q_fit_pinned"):
-            print_fn(f"[{name}] warning: the critic's fit ran past its bounds at update {step}: "
+        if record.get("q_fit_diverged"):
+            print_fn(f"[{name}] warning: the critic's fit diverged at update {step}: "
                      f"the fit in [{record['q_fit_min']:.4g}, {record['q_fit_max']:.4g}] behind "
                      f"outputs capped to [{bounds[0]:.4g}, {bounds[1]:.4g}]")
         return [record]
@@ -306,8 +314,7 @@ def run(
         state = loop.run_chunks(
             lambda s, n: train_chunk(module.update, config, s, data, n, mesh), state, step,
             total_updates, chunk_updates, [files],
-            _record_fn(name, normalizer, _bounds_in_units(state), fit_slack(config),
-                       eval_fn, print_fn),
+            _record_fn(name, normalizer, _bounds_in_units(state), eval_fn, print_fn),
             _progress_line(name, total_updates), lambda s: [s], print_fn=print_fn,
             log_every=log_every, checkpoint_every=checkpoint_every, evaluates=evaluates)
         if int(state.step) != max(step, total_updates):  # the host counted chunks blind

@@ -262,14 +262,13 @@ def test_value_diagnostics_flag_a_critic_out_of_its_bounds():
     assert offline_train.value_diagnostics({**rec, "q_max": 9.0}, (-2.0, 10.0))["q_out_of_bounds"] == 0.0
 
 
-def test_value_diagnostics_flag_a_fit_pinned_on_its_cap():
-    c = td3bc.default_config()
-    slack = critics.fit_slack(c)
-    assert slack == pytest.approx(5 * c.critic.output_softness * c.critic.reward_scale)
-    c.critic.output_softness = None
-    assert critics.fit_slack(c) == 0.0
+def test_value_diagnostics_flag_a_fit_diverging_under_its_cap():
+    bounds = (-2.0, 10.0)
+    slack = offline_train.FIT_SLACK * (bounds[1] - bounds[0])
     rec = {"q_mean": 3.0, "q_max": 9.9, "q_min": -1.0, "q_fit_min": -1.5}
-    near = offline_train.value_diagnostics({**rec, "q_fit_max": 10.0 + 0.5 * slack}, (-2.0, 10.0), slack)
-    far = offline_train.value_diagnostics({**rec, "q_fit_max": 10.0 + 2 * slack}, (-2.0, 10.0), slack)
+    near = offline_train.value_diagnostics({**rec, "q_fit_max": 10.0 + 0.5 * slack}, bounds)
+    far = offline_train.value_diagnostics({**rec, "q_fit_max": 10.0 + 2 * slack}, bounds)
     assert near["q_out_of_bounds"] == far["q_out_of_bounds"] == 0.0  # the outputs are inside
-    assert near["q_fit_pinned"] == 0.0 and far["q_fit_pinned"] == 1.0
+    assert near["q_fit_diverged"] == 0.0 and far["q_fit_diverged"] == 1.0
+    low = offline_train.value_diagnostics({**rec, "q_fit_max": 9.0, "q_fit_min": -2.0 - 2 * slack}, bounds)
+    assert low["q_fit_diverged"] == 1.0
