@@ -114,6 +114,23 @@ def split_none_overrides(argv: list[str]) -> tuple[list[str], list[str]]:
     return rest, paths
 
 
+def bare_tuple_overrides(config, argv: list[str]) -> list[str]:
+    """--config.A.B=x,y for a tuple field as if written --config.A.B=('x','y') (or (1,2) for
+    numbers): absl would read the bare list as one string."""
+    out = []
+    for arg in argv:
+        m = re.fullmatch(r"(--config\.([\w.]+))=([^\s()\[\]'\"]+)", arg)
+        node = config
+        for part in (m.group(2).split(".") if m else []):
+            node = node.get(part) if hasattr(node, "get") else None
+        if m and isinstance(node, tuple | list) and m.group(3).lower() != "none":
+            items = [v for v in m.group(3).split(",") if v]
+            numbers = all(re.fullmatch(r"[-+]?[\d.]+(e[-+]?\d+)?", v) for v in items)
+            arg = f"{m.group(1)}=({','.join(v if numbers else repr(v) for v in items)},)"
+        out.append(arg)
+    return out
+
+
 def parse(argv: list[str]):
     """(config, workdir, debug) from the command line; InputError for what the user can fix."""
     from absl import flags
@@ -121,7 +138,7 @@ def parse(argv: list[str]):
 
     config = load_config(_given_config(argv))
     check_override_names(config, argv)
-    argv, none_paths = split_none_overrides(argv)
+    argv, none_paths = split_none_overrides(bare_tuple_overrides(config, argv))
     fv = flags.FlagValues()
     flag = config_flags.DEFINE_config_file(
         "config", None, "Path to an ml_collections config file; fields can be overridden by "

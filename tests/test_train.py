@@ -56,3 +56,16 @@ def test_none_overrides_a_typed_field(train_py, monkeypatch):
     train_py.validate(config)  # None is these fields' "off"
     with pytest.raises(train_py.InputError, match="no field"):
         train_py.parse(["train.py", "--config=configs/quick.py", "--config.offline.nothing=none"])
+
+
+def test_a_bare_comma_list_sets_a_tuple_field(train_py, monkeypatch):
+    monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
+    argv, _ = train_py.choose_config(["train.py", "--config.offline.algos=td3bc,iql",
+                                      "--config.offline.iql.hidden_sizes=64,32",
+                                      "--config.offline.bc.hidden_sizes=(16, 16)",
+                                      "--config.stages=expert,offline"])
+    config, _, _ = train_py.parse(argv)
+    assert tuple(config.offline.algos) == ("td3bc", "iql")
+    assert tuple(config.offline.iql.hidden_sizes) == (64, 32)
+    assert tuple(config.offline.bc.hidden_sizes) == (16, 16)  # the tuple syntax still works
+    train_py.validate(config)
