@@ -569,11 +569,11 @@ def test_compile_chunk_builds_the_program_a_run_from_a_policy_calls(offline_poli
     with caplog.at_level(logging.WARNING), jax.log_compiles():
         run(cfg, tmp_path / "a")
     assert not chunk_compiles(), chunk_compiles()[0]
-    # and a run of another config compiles its chunk (so the log check can fail)
-    caplog.clear()
-    with caplog.at_level(logging.WARNING), jax.log_compiles():
-        run(_config(rounds=2, clip_eps=0.0725 if len(warmups) == 1 else 0.0775), tmp_path / "b")
-    assert chunk_compiles()
+    if len(warmups) == 1:  # once: a run of another config compiles its chunk, so the check can fail
+        caplog.clear()
+        with caplog.at_level(logging.WARNING), jax.log_compiles():
+            run(_config(rounds=2, clip_eps=0.0725), tmp_path / "b")
+        assert chunk_compiles()
 
 
 def _relative_distance(x, y) -> float:
