@@ -100,6 +100,15 @@ def check_override_names(config, argv: list[str]) -> None:
             node, path = node[part], f"{path}.{part}"
 
 
+def _field(config, path: str):
+    """The value at a dotted path of the config ('offline.td3bc.alpha'); None where the path
+    leads nowhere."""
+    node = config
+    for part in path.split("."):
+        node = node.get(part) if hasattr(node, "get") else None
+    return node
+
+
 def split_none_overrides(argv: list[str]) -> tuple[list[str], list[str]]:
     """--config.A.B=none (any case) sets a field to None, which absl cannot parse for a typed
     field (e.g. --config.offline.td3bc.critic.input_clip=none: the clip off). Returns the other
@@ -120,10 +129,7 @@ def bare_tuple_overrides(config, argv: list[str]) -> list[str]:
     out = []
     for arg in argv:
         m = re.fullmatch(r"(--config\.([\w.]+))=([^\s()\[\]'\"]+)", arg)
-        node = config
-        for part in (m.group(2).split(".") if m else []):
-            node = node.get(part) if hasattr(node, "get") else None
-        if m and isinstance(node, tuple | list) and m.group(3).lower() != "none":
+        if m and isinstance(_field(config, m.group(2)), tuple | list) and m.group(3).lower() != "none":
             items = [v for v in m.group(3).split(",") if v]
             numbers = all(re.fullmatch(r"[-+]?[\d.]+(e[-+]?\d+)?", v) for v in items)
             arg = f"{m.group(1)}=({','.join(v if numbers else repr(v) for v in items)},)"
@@ -151,18 +157,13 @@ def parse(argv: list[str]):
         m = re.search(r"--(config\.[\w.]+)=", str(e))
         hint = ""
         if m:
-            node = config
-            for part in m.group(1).split(".")[1:]:
-                node = node[part]
+            node = _field(config, m.group(1)[len("config."):])
             hint = f"; config.{m.group(1)[7:]} takes a value of type {type(node).__name__} (now {node!r})"
         raise InputError(f"{e}{hint}") from None
     config = flag.value
     for path in none_paths:
-        *parents, leaf = path.split(".")
-        node = config
-        for part in parents:
-            node = node[part]
-        node[leaf] = None
+        parent, _, leaf = path.rpartition(".")
+        (_field(config, parent) if parent else config)[leaf] = None
     return config, fv.workdir, fv.debug
 
 

@@ -80,8 +80,6 @@ class TrainState:
     rng: jax.Array
 
 
-
-
 def _actor(config, act_dim) -> Actor:
     return Actor(action_dim=act_dim, hidden_sizes=tuple(config.hidden_sizes))
 
