@@ -132,10 +132,10 @@ def test_bounded_values_stay_inside_and_leave_the_interior_alone():
     # One side unbounded, and the paper's unbounded outputs.
     np.testing.assert_array_equal(critics.bounded_values(c, v, -jnp.inf, jnp.inf), v)
     assert float(jnp.min(critics.bounded_values(c, v, -jnp.inf, high))) < low
-    np.testing.assert_array_equal(critics.bounded_values(critics_config_paper(), v, low, high), v)
+    np.testing.assert_array_equal(critics.bounded_values(_paper_config(), v, low, high), v)
 
 
-def critics_config_paper():
+def _paper_config():
     c = td3bc.default_config()
     c.critic = critics.paper_critic()
     return c
