@@ -22,12 +22,12 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-from dockjax.agents import iql, td3bc
+from dockjax.agents import bc, iql, td3bc
 from dockjax.agents import offline_train as ot
 from dockjax.data import transitions as table
 from dockjax.training.config import freeze
 
-MODULES = {"td3bc": td3bc, "iql": iql}
+MODULES = {"td3bc": td3bc, "iql": iql, "bc": bc}
 
 
 def synthetic(size: int, obs_dim: int = 42, act_dim: int = 8) -> table.Transitions:

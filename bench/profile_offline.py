@@ -3,7 +3,7 @@ summarised per kernel. Prints the card, the wall time per update, the time the G
 kernels per update (its busy share: a low share means the host's launching, not the kernels,
 bounds the rate), and the kernels that take the most of it.
 
-    python bench/profile_offline.py [--algo td3bc] [--updates 2000] [--size 10000000]
+    python bench/profile_offline.py [--algo td3bc|iql|bc] [--updates 2000] [--size 10000000]
                                     [--trace-dir /tmp/offline_trace] [--top 25] [--json FILE]
 
 The perfetto trace stays in --trace-dir for a closer look (ui.perfetto.dev opens it).
@@ -42,6 +42,9 @@ def main():
     tr = ot.fit_to_learner(config, synthetic(args.size))  # the table as the learner trains on it
     low, high = ot.action_range(tr.actions)
     state = mod.init(config, jax.random.PRNGKey(0), tr.obs_dim, tr.act_dim, None, low, high)
+    # The chunk's program as compiled: its text maps each kernel to the source it computes.
+    ops = ts.op_names(ot.compile_chunk(args.algo, config, tr.obs_dim, tr.act_dim, tr.size,
+                                       args.updates).as_text())
     run = lambda s: ot.train_chunk(mod.update, config, s, tr, args.updates)  # noqa: E731
     state, _ = run(state)  # compile, and warm up
     jax.block_until_ready(state)
@@ -69,7 +72,9 @@ def main():
     print("|---:|---:|---:|---:|")
     print(f"| {out['wall_us_per_update']:.1f} us | {out['busy_us_per_update']:.1f} us | "
           f"{out['busy_us_per_update'] / out['wall_us_per_update']:.0%} | {out['kernels_per_update']:.1f} |")
-    ts.print_kernels(out["top"], "update")
+    for row in out["top"]:
+        row["source"] = ts.source(row["kernel"], ops)
+    ts.print_kernels(out["top"], "update", ops=ops)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)

@@ -95,9 +95,20 @@ def summarise(found: list[dict], per: int, top: int) -> dict:
                     for k, (c, d) in rows[:top]]}
 
 
-def print_kernels(top: list[dict], per_name: str, unit: str = "us", scale: float = 1.0) -> None:
-    """The `summarise` top kernels as a markdown table; times are µs times `scale`, in `unit`."""
-    print(f"\n| kernel | per {per_name} | {unit} per {per_name} | share of busy |")
-    print("|---|---:|---:|---:|")
+def source(kernel: str, ops: dict[str, str], width: int = 90) -> str:
+    """The end of a kernel's op_name path (the source region it computes), "" when unmapped."""
+    path = ops.get(kernel) or ops.get(re.sub(r"_(\d+)$", r".\1", kernel)) or ""
+    return path if len(path) <= width else "..." + path[-width:]
+
+
+def print_kernels(top: list[dict], per_name: str, unit: str = "us", scale: float = 1.0,
+                  ops: dict[str, str] | None = None) -> None:
+    """The `summarise` top kernels as a markdown table; times are µs times `scale`, in `unit`.
+    With `ops` (`op_names` of the compiled program), each kernel's source region too."""
+    extra = " source |" if ops else ""
+    print(f"\n| kernel | per {per_name} | {unit} per {per_name} | share of busy |{extra}")
+    print("|---|---:|---:|---:|" + ("---|" if ops else ""))
     for r in top:
-        print(f"| `{r['kernel'][:70]}` | {r['per']:.2f} | {r['us_per'] * scale:.2f} | {r['share']:.1%} |")
+        tail = f" `{source(r['kernel'], ops)}` |" if ops else ""
+        print(f"| `{r['kernel'][:70]}` | {r['per']:.2f} | {r['us_per'] * scale:.2f} | "
+              f"{r['share']:.1%} |{tail}")

@@ -113,10 +113,11 @@ def fit_to_learner(config, data: table.Transitions) -> table.Transitions:
 
 
 def compile_chunk(algo, config, obs_dim: int, act_dim: int, num_transitions: int,
-                  num_updates: int) -> None:
+                  num_updates: int) -> jax.stages.Compiled:
     """Compile the program of a `num_updates` chunk that `run` will call (one device), from
     shapes alone, before the dataset exists on the device. XLA compiles outside the GIL, so a
-    thread can do it while the dataset loads; `run`'s first chunk then finds it compiled."""
+    thread can do it while the dataset loads; `run`'s first chunk then finds it compiled.
+    Returns the compiled program (its `as_text()` names the kernels a profile shows)."""
     _, module = _resolve(algo)
     config = freeze(config)
     check_matmul_precision(config)
@@ -135,7 +136,7 @@ def compile_chunk(algo, config, obs_dim: int, act_dim: int, num_transitions: int
         lambda low, high: module.init(config, jax.random.PRNGKey(0), obs_dim, act_dim, None,
                                       low, high),
         f32(act_dim), f32(act_dim))
-    _train_chunk.lower(module.update, config, state, data, int(num_updates)).compile()
+    return _train_chunk.lower(module.update, config, state, data, int(num_updates)).compile()
 
 
 def train_chunk(update_fn, config, state, transitions: table.Transitions, num_updates: int,
