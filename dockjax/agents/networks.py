@@ -9,6 +9,7 @@ normalised actions, with no squashing: the dataset's normalised actions are not 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import flax.linen as nn
@@ -27,14 +28,27 @@ _ACTIVATIONS = {
 }
 
 
-# Every dense layer and LayerNorm here sums its bias (and scale) gradients over a batch's rows
-# as a GEMM, not as XLA's column reduction: the same numbers up to float summation order, and on
-# an H100 the reductions took 252 of a TD3BC update's 547 µs with LayerNorm critics; with GEMMs
-# the update ran 2,240 a second against 1,748 (BENCHMARKS.md, the TD3BC profile).
+# Every dense layer and LayerNorm here sums its bias (and scale) gradients over a batch's rows in
+# two stages (`column_sums`), not as XLA's one column reduction: the same numbers up to float
+# summation order. On an H100 with LayerNorm critics, the one-stage reductions took 252 of a
+# TD3BC update's 547 µs; the two stages, against the ones-GEMM sums that replaced them first,
+# took TD3BC from 391 to 338 µs an update, IQL from 242 to 183 and BC from 103 to 83 (BENCHMARKS.md,
+# where an offline update's time goes).
+
+
+def column_sums(x):
+    """The sum over the rows of a (rows, features) array, in two stages: blocks of about
+    sqrt(rows) rows first, then the blocks' sums. One stage leaves one output per feature to
+    spread over the card; the first of two has rows / block times more. The barrier keeps XLA
+    from merging the stages back into one reduction."""
+    rows, features = x.shape
+    block = max(d for d in range(1, math.isqrt(rows) + 1) if rows % d == 0)
+    partial = jnp.sum(x.reshape(rows // block, block, features), axis=1)
+    return jnp.sum(jax.lax.optimization_barrier(partial), axis=0)
 
 
 @jax.custom_vjp
-def _add_bias_gemm_grad(y, bias):
+def _add_bias(y, bias):
     return y + bias
 
 
@@ -43,24 +57,15 @@ def _add_bias_fwd(y, bias):
 
 
 def _add_bias_bwd(_, g):
-    # The bias gradient is g summed over every row. XLA emits that sum as a column reduction,
-    # which on an H100 ran at a fifth of HBM speed with 512 outputs (BENCHMARKS.md, the TD3BC
-    # profile). Here it is a small GEMM, ones (8, rows) @ g (rows, features), row 0 kept: a
-    # GEMM spreads the rows over the whole card. The barrier keeps XLA from folding the ones
-    # back into a reduction; HIGHEST keeps the sum in float32, as the reduction's is.
-    g2 = g.reshape(-1, g.shape[-1])
-    ones = jax.lax.optimization_barrier(jnp.ones((8, g2.shape[0]), g.dtype))
-    db = jnp.dot(ones, g2, precision=jax.lax.Precision.HIGHEST)[0]
-    return g, db
+    return g, column_sums(g.reshape(-1, g.shape[-1]))
 
 
-_add_bias_gemm_grad.defvjp(_add_bias_fwd, _add_bias_bwd)
+_add_bias.defvjp(_add_bias_fwd, _add_bias_bwd)
 
 
-class GemmBiasDense(nn.Module):
+class BlockSumDense(nn.Module):
     """nn.Dense's layer (the same parameters, initialisers and forward values) whose bias
-    gradient is the GEMM sum of `_add_bias_bwd`. Only the backward pass differs, up to float
-    summation order."""
+    gradient is `column_sums`'. Only the backward pass differs, up to float summation order."""
 
     features: int
 
@@ -69,11 +74,11 @@ class GemmBiasDense(nn.Module):
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
         y = jax.lax.dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ())))
-        return _add_bias_gemm_grad(y, bias)
+        return _add_bias(y, bias)
 
 
 @jax.custom_vjp
-def _affine_gemm_grad(xhat, scale, bias):
+def _affine(xhat, scale, bias):
     return xhat * scale + bias
 
 
@@ -82,31 +87,26 @@ def _affine_fwd(xhat, scale, bias):
 
 
 def _affine_bwd(residuals, g):
-    # LayerNorm's scale and bias gradients are column sums over every row, as a dense bias's
-    # are; on an H100 XLA's reductions for them took 200 of a TD3BC update's 547 us (BENCHMARKS.md,
-    # the TD3BC profile). Both as one GEMM of ones, as in `_add_bias_bwd`.
+    # LayerNorm's scale and bias gradients are sums over every row, as a dense bias's is.
     xhat, scale = residuals
     features = g.shape[-1]
     g2, x2 = g.reshape(-1, features), xhat.reshape(-1, features)
-    ones = jax.lax.optimization_barrier(jnp.ones((8, g2.shape[0]), g.dtype))
-    sums = jnp.dot(ones, jnp.concatenate([g2 * x2, g2], axis=1),
-                   precision=jax.lax.Precision.HIGHEST)[0]
-    return g * scale, sums[:features], sums[features:]
+    return g * scale, column_sums(g2 * x2), column_sums(g2)
 
 
-_affine_gemm_grad.defvjp(_affine_fwd, _affine_bwd)
+_affine.defvjp(_affine_fwd, _affine_bwd)
 
 
-class GemmLayerNorm(nn.Module):
+class BlockSumLayerNorm(nn.Module):
     """nn.LayerNorm (the same parameters and, up to rounding, forward values) whose scale and
-    bias gradients are the GEMM sums of `_affine_bwd`."""
+    bias gradients are `column_sums`'."""
 
     @nn.compact
     def __call__(self, x):
         xhat = nn.LayerNorm(use_bias=False, use_scale=False, name="normalize")(x)
         scale = self.param("scale", nn.initializers.ones_init(), (x.shape[-1],))
         bias = self.param("bias", nn.initializers.zeros_init(), (x.shape[-1],))
-        return _affine_gemm_grad(xhat, scale, bias)
+        return _affine(xhat, scale, bias)
 
 
 def get_activation(name: str):
@@ -132,11 +132,11 @@ class MLP(nn.Module):
     def __call__(self, x):
         act = get_activation(self.activation)
         for i, size in enumerate(self.hidden_sizes):
-            x = GemmBiasDense(size, name=f"hidden_{i}")(x)
+            x = BlockSumDense(size, name=f"hidden_{i}")(x)
             if self.layer_norm:
-                x = GemmLayerNorm(name=f"norm_{i}")(x)
+                x = BlockSumLayerNorm(name=f"norm_{i}")(x)
             x = act(x)
-        return GemmBiasDense(self.out_dim, name="out")(x)
+        return BlockSumDense(self.out_dim, name="out")(x)
 
 
 class Actor(nn.Module):
@@ -149,8 +149,8 @@ class Actor(nn.Module):
     def __call__(self, obs):
         x = obs
         for i, size in enumerate(self.hidden_sizes):
-            x = nn.relu(GemmBiasDense(size, name=f"hidden_{i}")(x))
-        return GemmBiasDense(self.action_dim, name="out")(x)
+            x = nn.relu(BlockSumDense(size, name=f"hidden_{i}")(x))
+        return BlockSumDense(self.action_dim, name="out")(x)
 
 
 def actor_from_params(actor_params) -> Actor:

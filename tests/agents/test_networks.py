@@ -92,9 +92,19 @@ class _FlaxCritic(nn.Module):
         return _FlaxMLP((16, 8), 1, self.layer_norm, name="mlp")(x)[..., 0]
 
 
+@pytest.mark.parametrize("rows", [1, 7, 33, 64, 4096])
+def test_column_sums_are_the_sums_over_rows(rows):
+    """Whatever the rows factor into (a prime count leaves blocks of one row), the two-stage sum
+    is the plain one up to float summation order."""
+    x = jax.random.normal(jax.random.PRNGKey(rows), (rows, 12)) + 3.0
+    np.testing.assert_allclose(networks.column_sums(x), jnp.sum(x, axis=0), rtol=1e-5)
+    np.testing.assert_allclose(jax.jit(networks.column_sums)(x), np.sum(np.asarray(x, np.float64), axis=0),
+                               rtol=1e-5)
+
+
 @pytest.mark.parametrize("layer_norm", [False, True], ids=["plain", "layer-norm"])
-def test_gemm_summed_layers_match_flax_dense_and_layer_norm(layer_norm):
-    """Our layers sum their bias and LayerNorm-scale gradients as GEMMs; against nn.Dense and
+def test_block_summed_layers_match_flax_dense_and_layer_norm(layer_norm):
+    """Our layers sum their bias and LayerNorm-scale gradients in two stages; against nn.Dense and
     nn.LayerNorm they keep the parameters (names, shapes, initial values), the forward values
     and the gradients: only the order of the sums differs."""
     obs = jax.random.normal(jax.random.PRNGKey(1), (33, 5))

@@ -174,8 +174,6 @@ def test_block_path_equals_per_update_path_without_a_conditional(linear_data):
 
 
 def test_matmul_precision_reaches_every_dot_of_a_chunk(linear_data):
-    # The GEMM bias sums keep HIGHEST whatever the scope says (networks._add_bias_bwd): they are
-    # counted apart.
     c = _small_td3bc(batch_size=64)
     assert c.matmul_precision == "BF16_BF16_F32"  # the default, checked at its row below
     c.matmul_precision = None
@@ -188,9 +186,7 @@ def test_matmul_precision_reaches_every_dot_of_a_chunk(linear_data):
     def dots(config, mark="precision=(Precision.HIGH, Precision.HIGH)"):
         text = str(jax.make_jaxpr(lambda s: offline_train._chunk(
             td3bc.update, freeze(config), s, tr, 4))(state))
-        bias_sums = text.count("precision=(Precision.HIGHEST, Precision.HIGHEST)")
-        assert bias_sums > 0
-        return text.count("dot_general[") - bias_sums, text.count(mark)
+        return text.count("dot_general["), text.count(mark)
 
     n, marked = dots(c)
     assert n > 0 and marked == 0  # None, JAX's default: no precision on the dots
