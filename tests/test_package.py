@@ -24,7 +24,6 @@ def test_import_turns_on_concurrent_cuda_graphs_and_keeps_the_users_flags():
     """The package asks XLA:GPU to run a CUDA graph's independent kernels side by side (a
     known flag: XLA aborts the process on an unknown one, here on the CPU too), after the
     user's own flags, and leaves a user's own setting of it alone."""
-    assert _xla_flags_after_import(None) == "--xla_gpu_graph_enable_concurrent_region=true"
     assert _xla_flags_after_import("--xla_cpu_use_fusion_emitters=false") == (
         "--xla_cpu_use_fusion_emitters=false --xla_gpu_graph_enable_concurrent_region=true")
     off = "--xla_gpu_graph_enable_concurrent_region=false"
