@@ -1,9 +1,9 @@
-"""Offline learners' speed: updates/s at the paper's batch (4096), the projected time of a
-full 1 M-update run, and several seeds trained at once with `vmap` (the cost of each extra
+"""Offline learners' speed: updates/s at each learner's batch (TD3BC and BC 4096, IQL 1024), the
+projected time of a full 1 M-update run, and several seeds trained at once with `vmap` (the cost of each extra
 seed). The data are synthetic, of the dataset's shapes, made on the device: update speed
 does not depend on their values.
 
-    python bench/offline.py [--algos td3bc,iql] [--size 10000000] [--chunk 10000] [--seeds 1,4]
+    python bench/offline.py [--algos td3bc,iql,bc] [--size 10000000] [--chunk 10000] [--seeds 1,4]
                             [--paths block,per-update] [--batch 1024,4096]
                             [--set matmul_precision=tensorfloat32]
 
@@ -120,7 +120,7 @@ def time_algo(name: str, tr: table.Transitions, chunk: int, reps: int, seeds: in
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--algos", default="td3bc,iql")
+    ap.add_argument("--algos", default="td3bc,iql,bc")
     ap.add_argument("--size", type=int, default=10_000_000, help="transitions on the device")
     ap.add_argument("--chunk", type=int, default=10_000, help="updates per jitted scan")
     ap.add_argument("--reps", type=int, default=3)
