@@ -30,10 +30,10 @@ _ACTIVATIONS = {
 
 # Every dense layer and LayerNorm here sums its bias (and scale) gradients over a batch's rows in
 # two stages (`column_sums`), not as XLA's one column reduction: the same numbers up to float
-# summation order. On an H100 with LayerNorm critics, the one-stage reductions took 252 of a
-# TD3BC update's 547 µs; the two stages, against the ones-GEMM sums that replaced them first,
-# took TD3BC from 391 to 338 µs an update, IQL from 242 to 183 and BC from 103 to 83 (BENCHMARKS.md,
-# where an offline update's time goes).
+# summation order. On an H100 with LayerNorm critics, one-stage reductions took 252 of a TD3BC
+# update's 547 µs. Against the same sums as GEMMs of ones, the two stages ran a TD3BC update in
+# 338 µs instead of 391, IQL's in 183 instead of 242 (BENCHMARKS.md, where an offline update's
+# time goes).
 
 
 def column_sums(x):
