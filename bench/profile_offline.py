@@ -42,10 +42,11 @@ def main():
     tr = ot.fit_to_learner(config, synthetic(args.size))  # the table as the learner trains on it
     low, high = ot.action_range(tr.actions)
     state = mod.init(config, jax.random.PRNGKey(0), tr.obs_dim, tr.act_dim, None, low, high)
-    # The chunk's program as compiled: its text maps each kernel to the source it computes.
-    ops = ts.op_names(ot.compile_chunk(args.algo, config, tr.obs_dim, tr.act_dim, tr.size,
-                                       args.updates).as_text())
-    run = lambda s: ot.train_chunk(mod.update, config, s, tr, args.updates)  # noqa: E731
+    # The chunk's program, compiled once: it runs below, and its text maps each kernel the
+    # profile shows to the source it computes.
+    program = ot.compile_chunk(args.algo, config, tr.obs_dim, tr.act_dim, tr.size, args.updates)
+    ops = ts.op_names(program.as_text())
+    run = lambda s: program(s, tr)  # noqa: E731
     state, _ = run(state)  # compile, and warm up
     jax.block_until_ready(state)
     t0 = time.perf_counter()
