@@ -1,3 +1,4 @@
+import os
 import subprocess
 import sys
 
@@ -10,11 +11,8 @@ def test_import_keeps_stdout_clean():
     assert out.stdout == ""
 
 
-def _xla_flags_after_import(flags: str | None) -> str:
-    import os
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    if flags is not None:
-        env["XLA_FLAGS"] = flags
+def _xla_flags_after_import(flags: str) -> str:
+    env = dict(os.environ, XLA_FLAGS=flags)
     code = "import os, dockjax, jax; jax.numpy.zeros(1).block_until_ready(); print(os.environ['XLA_FLAGS'])"
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                           env=env).stdout.strip()
