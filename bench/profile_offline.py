@@ -75,7 +75,7 @@ def main():
           f"{out['busy_us_per_update'] / out['wall_us_per_update']:.0%} | {out['kernels_per_update']:.1f} |")
     for row in out["top"]:
         row["source"] = ts.source(row["kernel"], ops)
-    ts.print_kernels(out["top"], "update", ops=ops)
+    ts.print_kernels(out["top"], "update")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)

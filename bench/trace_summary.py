@@ -101,14 +101,14 @@ def source(kernel: str, ops: dict[str, str], width: int = 90) -> str:
     return path if len(path) <= width else "..." + path[-width:]
 
 
-def print_kernels(top: list[dict], per_name: str, unit: str = "us", scale: float = 1.0,
-                  ops: dict[str, str] | None = None) -> None:
+def print_kernels(top: list[dict], per_name: str, unit: str = "us", scale: float = 1.0) -> None:
     """The `summarise` top kernels as a markdown table; times are µs times `scale`, in `unit`.
-    With `ops` (`op_names` of the compiled program), each kernel's source region too."""
-    extra = " source |" if ops else ""
+    Rows that carry a "source" (`source`, the kernel's region) get that column too."""
+    sourced = any("source" in r for r in top)
+    extra = " source |" if sourced else ""
     print(f"\n| kernel | per {per_name} | {unit} per {per_name} | share of busy |{extra}")
-    print("|---|---:|---:|---:|" + ("---|" if ops else ""))
+    print("|---|---:|---:|---:|" + ("---|" if sourced else ""))
     for r in top:
-        tail = f" `{source(r['kernel'], ops)}` |" if ops else ""
+        tail = f" `{r.get('source', '')}` |" if sourced else ""
         print(f"| `{r['kernel'][:70]}` | {r['per']:.2f} | {r['us_per'] * scale:.2f} | "
               f"{r['share']:.1%} |{tail}")
