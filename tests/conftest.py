@@ -46,6 +46,7 @@ def _keep_executables_in_memory() -> dict:
     except (ImportError, AttributeError):
         return {}
     kept = {}
+    fresh = [0]
 
     def compile_and_load(backend, module, executable_devices, options, host_callbacks):
         if host_callbacks:  # callbacks are baked into the executable: never shared
@@ -55,7 +56,11 @@ def _keep_executables_in_memory() -> dict:
         except Exception:  # a module the key cannot be computed for: compile as usual
             return compile_fresh(backend, module, executable_devices, options, host_callbacks)
         if key not in kept:
-            if memory_maps.crowded(0.4):  # the kept ones go first (memory_maps says why)
+            fresh[0] += 1
+            # The kept ones go first when crowded (memory_maps says why). Counting the mappings
+            # reads /proc/self/maps, about 30 ms at 20,000 of them, so every 8th compile asks:
+            # 8 env programs add some 16,000 mappings, which 40 % of the limit leaves room for.
+            if fresh[0] % 8 == 0 and memory_maps.crowded(0.4):
                 kept.clear()
             kept[key] = compile_fresh(backend, module, executable_devices, options, host_callbacks)
         return kept[key]

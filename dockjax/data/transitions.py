@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -91,6 +93,9 @@ def critic_inputs(tr: Transitions) -> tuple[jnp.ndarray, jnp.ndarray]:
     return tr.critic_observations, tr.next_critic_observations
 
 
+# Jitted, so that a table's returns are one program, not the scan's dozens of eager ops
+# (each a compile of its own).
+@functools.partial(jax.jit, static_argnums=3)
 def discounted_returns(rewards, terminated, truncated, gamma: float) -> jnp.ndarray:
     """G_t = r_t + gamma * G_{t+1} within an episode of a flat table whose episodes lie one
     after another, each ending on a terminated or truncated row (G = r there). One associative
@@ -107,6 +112,7 @@ def discounted_returns(rewards, terminated, truncated, gamma: float) -> jnp.ndar
     return g
 
 
+@jax.jit  # one program for the whole table (eager, each array's ops would compile apart)
 def normalize(tr: Transitions, normalizer: Normalizer,
               critic_normalizer: Normalizer | None = None) -> Transitions:
     """Map observations and actions into the learners' normalised space (rewards untouched);
