@@ -278,8 +278,10 @@ def repeated(cond: Condition, n: int) -> Condition:
     return jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x)[None], n, axis=0), cond)
 
 
+@functools.partial(jax.jit, static_argnums=(1, 2))
 def _episodes(conditions: list[Condition], episodes: int, seed: int):
-    """Reset keys (C * E,) and each episode's condition: `episodes` in a row per condition."""
+    """Reset keys (C * E,) and each episode's condition: `episodes` in a row per condition
+    (one program: leaf by leaf, each of the conditions' leaves would compile ops of its own)."""
     cond = jax.tree.map(lambda *xs: jnp.repeat(jnp.stack(xs), episodes, axis=0), *conditions)
     return jax.random.split(jax.random.PRNGKey(seed), len(conditions) * episodes), cond
 

@@ -487,9 +487,15 @@ def _sharded_train_chunk(mesh):
                    in_shardings=(rep, st, rep, rep, rep, rep, rep), out_shardings=(st, rep))
 
 
-def stack(states: Sequence[TrainState]) -> TrainState:
-    """Runs' states side by side: the (K, ...) TrainState a chunk takes."""
+@jax.jit
+def _stacked(*states):
     return jax.tree.map(lambda *xs: jnp.stack(xs), *states)
+
+
+def stack(states: Sequence[TrainState]) -> TrainState:
+    """Runs' states side by side: the (K, ...) TrainState a chunk takes (one program for the
+    whole tree: leaf by leaf, each leaf's shape would compile an op of its own)."""
+    return _stacked(*states)
 
 
 def _chunk_length(num_rounds: int, capacity: int | None) -> tuple[int, int]:
@@ -695,9 +701,14 @@ def _starting_states(config, env, plan: _Plan, files, hook_aux, reward_hook, pri
     return states
 
 
+@functools.partial(jax.jit, static_argnums=1)
+def _take(stacked, j: int):
+    return jax.tree.map(lambda x: x[j], stacked)
+
+
 def _run_state(stacked: TrainState, j: int, hooked: bool) -> TrainState:
     """Run j of a stacked group; a run without the hook loses the stand-in hook state."""
-    state = jax.tree.map(lambda x: x[j], stacked)
+    state = _take(stacked, j)
     return state if hooked else state.replace(aux=None)
 
 
