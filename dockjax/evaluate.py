@@ -278,12 +278,17 @@ def repeated(cond: Condition, n: int) -> Condition:
     return jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x)[None], n, axis=0), cond)
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2))
+@functools.partial(jax.jit, static_argnums=1)
+def _episodes_from_key(conditions: list[Condition], episodes: int, key):
+    cond = jax.tree.map(lambda *xs: jnp.repeat(jnp.stack(xs), episodes, axis=0), *conditions)
+    return jax.random.split(key, len(conditions) * episodes), cond
+
+
 def _episodes(conditions: list[Condition], episodes: int, seed: int):
     """Reset keys (C * E,) and each episode's condition: `episodes` in a row per condition
-    (one program: leaf by leaf, each of the conditions' leaves would compile ops of its own)."""
-    cond = jax.tree.map(lambda *xs: jnp.repeat(jnp.stack(xs), episodes, axis=0), *conditions)
-    return jax.random.split(jax.random.PRNGKey(seed), len(conditions) * episodes), cond
+    (one program, whatever the seed: leaf by leaf, each of the conditions' leaves would
+    compile ops of its own)."""
+    return _episodes_from_key(conditions, episodes, jax.random.PRNGKey(seed))
 
 
 def _summaries(out: dict, n_cond: int, episodes: int) -> list[dict[str, Any]]:
