@@ -488,14 +488,10 @@ def _sharded_train_chunk(mesh):
 
 
 @jax.jit
-def _stacked(*states):
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *states)
-
-
 def stack(states: Sequence[TrainState]) -> TrainState:
     """Runs' states side by side: the (K, ...) TrainState a chunk takes (one program for the
     whole tree: leaf by leaf, each leaf's shape would compile an op of its own)."""
-    return _stacked(*states)
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *states)
 
 
 def _chunk_length(num_rounds: int, capacity: int | None) -> tuple[int, int]:
