@@ -22,9 +22,14 @@ from dockjax import sharding
 from dockjax.agents.networks import ValueMLP, actor_from_params
 
 _LOG_2PI_E = math.log(2.0 * math.pi) + 1.0
-# Scan steps per loop trip over an epoch's minibatches: fewer trips on a GPU, the same numbers
-# (BENCHMARKS.md, Fine-tuning).
+# Scan steps per loop trip over an epoch's minibatches on a GPU: fewer trips, the same numbers
+# (BENCHMARKS.md, Fine-tuning). Elsewhere 1: on a CPU a trip costs nothing next to the
+# minibatch, and each unrolled copy adds to the compile (a toy PPO chunk: 15-20 s at 4, 10-15 s at 1).
 MINIBATCH_UNROLL = 4
+
+
+def minibatch_unroll() -> int:
+    return MINIBATCH_UNROLL if jax.default_backend() == "gpu" else 1
 
 
 @struct.dataclass
@@ -153,7 +158,7 @@ def _epoch_fn(config, batch: Batch, train_actor, mesh):
         mbs = jax.tree.map(lambda x: x[perm].reshape((num_mb, mb_size) + x.shape[1:]), batch)
         if mesh is not None:  # (num_mb, mb_size, ...): each minibatch split over 'data'
             mbs = jax.lax.with_sharding_constraint(mbs, sharding.batch_sharding(mesh, 1))
-        params, m = jax.lax.scan(minibatch, params, mbs, unroll=MINIBATCH_UNROLL)
+        params, m = jax.lax.scan(minibatch, params, mbs, unroll=minibatch_unroll())
         return params, jax.tree.map(jnp.mean, m)
 
     return run_epoch

@@ -529,24 +529,26 @@ def test_runs_are_checked():
         ppo.train(GROUP_CFG, ENV, [ppo.Run("a", task="hover")], print_fn=_quiet)
 
 
-def test_last_shorter_chunk_reuses_the_compiled_program(tmp_path):
-    """4 rounds in chunks of 3: the last chunk of 1 round runs the same program, the one
-    compiled before the first chunk (a call of the jitted function would add to its cache)."""
+def test_last_shorter_chunk_reuses_the_compiled_program(group_and_separate, tmp_path):
+    """3 rounds in chunks of 2: the last chunk of 1 round runs the same program, the one
+    compiled before the first chunk (a call of the jitted function would add to its cache).
+    (The group fixture's runs alone compiled that program already.)"""
+    cfg = _config(rounds=3)
     before = ppo._train_chunk._cache_size()
     lines = []
-    (state,), _ = ppo.train(GROUP_CFG, ENV, [ppo.Run(str(tmp_path))], chunk_rounds=3,
+    (state,), _ = ppo.train(cfg, ENV, [ppo.Run(str(tmp_path))], seed=3, chunk_rounds=GROUP_CHUNK,
                             print_fn=lines.append)
     assert sum(m.startswith("[ppo] compiling the chunk program") for m in lines) == 1, lines
     assert ppo._train_chunk._cache_size() == before
-    assert int(state.step) == GROUP_CFG.rounds
+    assert int(state.step) == cfg.rounds
     records = _records(str(tmp_path))
-    assert [r["step"] for r in records] == [3, 4]
+    assert [r["step"] for r in records] == [2, 3]
     nz = normalization.identity(ENV.observation_size, ENV.action_size)
-    one, metrics = ppo.train_chunk(GROUP_CFG, ENV, nz, ppo.stack([state]), 1, capacity=3)
+    one, metrics = ppo.train_chunk(cfg, ENV, nz, ppo.stack([state]), 1, capacity=GROUP_CHUNK)
     assert int(one.step[0]) == int(state.step) + 1
     assert all(np.shape(v)[:2] == (1, 1) for v in jax.tree_util.tree_leaves(metrics))
     with pytest.raises(ValueError, match="capacity"):
-        ppo.train_chunk(GROUP_CFG, ENV, nz, ppo.stack([state]), 4, capacity=3)
+        ppo.train_chunk(cfg, ENV, nz, ppo.stack([state]), GROUP_CHUNK + 1, capacity=GROUP_CHUNK)
 
 
 @pytest.mark.parametrize("warmups", [[0], [0, 1]], ids=["one run", "two runs"])
@@ -570,9 +572,11 @@ def test_compile_chunk_builds_the_program_a_run_from_a_policy_calls(offline_poli
         run(cfg, tmp_path / "a")
     assert not chunk_compiles(), chunk_compiles()[0]
     if len(warmups) == 1:  # once: a run of another config compiles its chunk, so the check can fail
+        # (another round count: the same XLA program, which the suite's executable cache hands
+        # back, but a config that compile_chunk did not build, so the run compiles its own)
         caplog.clear()
         with caplog.at_level(logging.WARNING), jax.log_compiles():
-            run(_config(rounds=2, clip_eps=0.0725), tmp_path / "b")
+            run(_config(rounds=3, clip_eps=cfg.clip_eps), tmp_path / "b")
         assert chunk_compiles()
 
 
