@@ -14,12 +14,12 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
 # Compiling is most of the suite's time on a CPU, and its programs run on tiny batches: XLA:CPU's
 # older emitters compile an env program in 8 s instead of 13 s on 2 cores, with fewer kernels
-# and the same results, and LLVM's -O1 takes the whole suite from 873 s to 659 s on 2 cores.
-# (-O0 would give 550 s, but then two programs of one computation can differ in the last bit,
-# which tests of bit-for-bit equality see.) Set for the workers and every subprocess a test
-# starts, after a developer's own XLA_FLAGS.
+# and the same results, and LLVM's -O0 takes the whole suite from 575 s (-O1) to 462 s on 2
+# cores. At -O0 two programs of one computation can differ in the last bits, so tests compare
+# their floats within a few ulps (tests/numerics.py). Set for the workers and every subprocess a
+# test starts, after a developer's own XLA_FLAGS.
 _FAST_COMPILE = ("--xla_cpu_use_fusion_emitters=false --xla_llvm_disable_expensive_passes=true "
-                 "--xla_backend_optimization_level=1")
+                 "--xla_backend_optimization_level=0")
 if _FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
 if _CACHE:

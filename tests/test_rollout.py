@@ -9,6 +9,7 @@ import pytest
 
 from dockjax.rollout import episode_lengths, rollout, rollout_autoreset
 from tests.agents.toy_env import PointMassEnv
+from tests.numerics import assert_same_computation
 
 MAX_STEPS, STEPS = 40, 45
 ENV = PointMassEnv(max_steps=MAX_STEPS)
@@ -97,7 +98,7 @@ def test_ended_episodes_are_frozen(frozen):
     assert frozen["none"] is None
     for a, b in zip(jax.tree.leaves((end, carry)), jax.tree.leaves((frozen["end2"], frozen["carry2"])),
                     strict=True):
-        np.testing.assert_array_equal(a, b)
+        assert_same_computation(a, b)
 
 
 def _reset_carry(params, s):

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from dockjax.sim import DockingEnv, config, controller, dynamics, parse_overrides
+from tests.numerics import assert_same_computation
 
 from .conftest import CONTRACT_ENV
 
@@ -295,7 +296,7 @@ def test_draws_are_reproducible_and_inside_their_ranges(rand_env, dyn_env):
     s, rev, nominal = _np(resets(keys))
     for (path, a), (_, b) in zip(jax.tree_util.tree_flatten_with_path(s)[0],
                                  jax.tree_util.tree_flatten_with_path(rev)[0], strict=True):
-        np.testing.assert_array_equal(a, b[::-1], err_msg=jax.tree_util.keystr(path))
+        assert_same_computation(a, b[::-1], err_msg=jax.tree_util.keystr(path))
     np.testing.assert_array_equal(s.pipeline_state.key, nominal.pipeline_state.key)
     np.testing.assert_array_equal(s.pipeline_state.data.qpos, nominal.pipeline_state.data.qpos)
     d = s.pipeline_state.dynamics

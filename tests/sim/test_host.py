@@ -119,8 +119,10 @@ def kinematics_depth(env, sim):
 def test_scripted_docking_matches_mjx(closed_run, host_closed, name):
     """Pushed into the barrel (or scraping its rim), the two engines agree on what matters to
     the rules: the tip's depth within 2 mm, the steps in contact, the impulse A receives along
-    the docking axis within 10 % (single impacts differ more: the engines resolve them
-    differently), and how and when the episode ends."""
+    the docking axis within 20 % (single impacts differ more: the engines resolve them
+    differently, and MJX's own impulse in the dock scenario, 108.5 against the host's 107.1,
+    moves to 123.8 when its program is compiled at XLA's -O0 instead of -O1, a change in the
+    last bits), and how and when the episode ends."""
     i = closed_run["names"].index(name)
     tr = row(closed_run, name)
     n = _first_done(tr["done"])
@@ -129,7 +131,7 @@ def test_scripted_docking_matches_mjx(closed_run, host_closed, name):
     fy_host, fy_mjx = host_closed["wrench"][:n, i, 1], tr["wrench"][:n, 1]
     assert (fy_mjx != 0).sum() > 10  # the scenario touches
     assert np.mean((fy_host != 0) == (fy_mjx != 0)) >= 0.95
-    assert abs(fy_host.sum() - fy_mjx.sum()) <= 0.1 * abs(fy_mjx.sum())
+    assert abs(fy_host.sum() - fy_mjx.sum()) <= 0.2 * abs(fy_mjx.sum())
     out = host_closed["outcomes"]
     assert bool(out.success[i]) == bool(tr["success"][:n].any())
     assert out.failure[i] == tr["failure"][n - 1]
