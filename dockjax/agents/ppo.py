@@ -73,6 +73,11 @@ def default_config() -> ml_collections.ConfigDict:
     c.rounds = 842  # includes the critic warm-up rounds
     c.critic_warmup_rounds = 0  # rounds that fit only the critic, on the frozen actor's rollouts
     c.normalize_advantages = True  # [D] per minibatch
+    # [D] Weight of a pull back to the starting actor: anchor_coef * KL(pi || pi_start) of the
+    # means at the starting sigma, on each round's states, joins the actor's loss (0: off, as in
+    # Table 3). A fine-tune's actor otherwise drifts wherever each round's noisy advantages
+    # take it, round after round (BENCHMARKS.md, fine-tunes of several seeds).
+    c.anchor_coef = 0.0
     c.init_log_std = -1.2
     c.actor_hidden_sizes = (512, 256)  # used only when starting from scratch
     c.critic_hidden_sizes = (128, 128, 128)
@@ -96,6 +101,8 @@ def validate(config) -> None:
         )
     if not 0 <= config.critic_warmup_rounds <= config.rounds:
         raise ValueError("critic_warmup_rounds must be in [0, rounds]")
+    if not config.anchor_coef >= 0:
+        raise ValueError(f"anchor_coef = {config.anchor_coef!r}: must be >= 0 (0: off)")
     check_matmul_precision(config)
 
 
@@ -115,6 +122,8 @@ class TrainState:
     # A reward hook's own state (e.g. the AMP discriminator), checkpointed with the rest;
     # None (an empty subtree) without a hook.
     aux: object = None
+    # The starting actor, kept unchanged for the config's anchor_coef > 0; None otherwise.
+    anchor_params: dict | None = None
 
 
 def make_policy(deterministic: bool = False) -> rollout.Policy:
@@ -168,6 +177,7 @@ def _init_state(config, env, key, actor_params) -> TrainState:
         ep_length=jnp.zeros((n,), jnp.int32),
         step=jnp.zeros((), jnp.int32),
         rng=key,
+        anchor_params=actor_params if config.anchor_coef > 0 else None,
     )
 
 
@@ -226,8 +236,11 @@ def make_batch(config, normalizer: Normalizer, state: TrainState,
     adv, ret = pu.gae(traj.reward, values, next_values, traj.terminated, traj.truncated,
                    config.gamma, config.gae_lambda)
     flat = lambda x: x.reshape((t * b,) + x.shape[2:])
+    anchor_mean = (None if state.anchor_params is None
+                   else flat(pu.actor_mean(state.anchor_params, obs_n)))
     batch = pu.Batch(obs=flat(obs_n), clean_obs=flat(clean_n), action=flat(act_n),
-                  old_logp=flat(old_logp), advantages=flat(adv), returns=flat(ret))
+                     old_logp=flat(old_logp), advantages=flat(adv), returns=flat(ret),
+                     anchor_mean=anchor_mean)
     batch = jax.tree.map(jax.lax.stop_gradient, batch)
     resid = ret - values
     explained_var = 1.0 - jnp.var(resid) / (jnp.var(ret) + 1e-8)
@@ -388,6 +401,7 @@ def _progress_line(tag: str, record: dict, total: int, left: float | None) -> st
             f"success {fmt('success_rate')} entropy {fmt('entropy')} "
             f"kl {fmt('approx_kl')} epochs {fmt('epochs_run')} "
             f"critic EV {fmt('explained_var')} V {fmt('value_mean')}"
+            + (f" anchor KL {fmt('anchor_kl')}" if "anchor_kl" in record else "")
             + (f" eval {record['eval/success']:.3f}" if "eval/success" in record else ""))
 
 

@@ -42,6 +42,9 @@ class Batch:
     old_logp: jax.Array
     advantages: jax.Array
     returns: jax.Array
+    # The starting actor's mean on `obs` (N, act_dim), where the config pulls the actor back
+    # to it (anchor_coef > 0); None otherwise.
+    anchor_mean: jax.Array | None = None
 
 
 
@@ -92,6 +95,14 @@ def gae(rewards, values, next_values, terminated, truncated, gamma: float, lam: 
     return adv, adv + values
 
 
+def anchor_kl(mean, anchor_mean, init_log_std: float):
+    """Mean over samples of KL(N(mean, s) || N(anchor_mean, s)) at the starting sigma s: how far
+    the actor's means have moved from the starting actor's, in units of its exploration noise."""
+    chex.assert_equal_shape([mean, anchor_mean])
+    sq = jnp.sum(jnp.square(mean - anchor_mean), axis=-1)
+    return 0.5 * jnp.mean(sq) * math.exp(-2.0 * init_log_std)
+
+
 def clipped_surrogate(ratio, advantages, clip_eps):
     """Per-sample PPO objective (to maximise): min(r A, clip(r, 1-e, 1+e) A). Its gradient in
     r vanishes where the clip is active on the pessimistic side."""
@@ -117,7 +128,11 @@ def loss(config, policy_params, critic_params, batch: Batch):
     chex.assert_shape(v, (n,))
     v_loss = 0.5 * jnp.mean(jnp.square(v - batch.returns))
     total = pg_loss - config.entropy_coef * ent + config.value_coef * v_loss
-    metrics = {
+    anchor = {}
+    if batch.anchor_mean is not None:
+        anchor["anchor_kl"] = anchor_kl(mean, batch.anchor_mean, config.init_log_std)
+        total = total + config.anchor_coef * anchor["anchor_kl"]
+    metrics = {**anchor,
         "pg_loss": pg_loss,
         "v_loss": v_loss,
         "entropy": ent,

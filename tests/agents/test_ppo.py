@@ -221,6 +221,65 @@ def test_critic_warmup_freezes_actor_and_never_stops(huge_lr_update):
                zip(_leaves(new.critic_params), _leaves(state.critic_params), strict=True))
 
 
+def _moved_from_start(config, pull: bool):
+    """One update on a synthetic batch (random advantages, no KL stop) -> (state before,
+    state after, metrics, anchor KL of the updated actor's means from the starting ones)."""
+    state = ppo.init(config, ENV, jax.random.PRNGKey(0))
+    batch = _synthetic_batch(state.actor_params, state.log_std, n=256)
+    start_mean = pu.actor_mean(state.actor_params, batch.obs)
+    if pull:
+        batch = batch.replace(anchor_mean=start_mean)
+    new, m = jax.jit(lambda s, b: pu.update(config, s, b, jax.random.PRNGKey(1), True))(state, batch)
+    moved = pu.anchor_kl(pu.actor_mean(new.actor_params, batch.obs), start_mean,
+                         config.init_log_std)
+    return state, new, m, float(moved)
+
+
+def test_anchor_pulls_the_actor_back_to_the_starting_actor():
+    """With anchor_coef > 0 the state keeps the starting actor and the same large update on
+    the same random advantages leaves the actor's means far nearer the starting ones."""
+    free = _config(actor_lr=1e-2, target_kl=None)
+    _, _, m_free, moved_free = _moved_from_start(free, pull=False)
+    assert "anchor_kl" not in m_free
+    pulled = _config(actor_lr=1e-2, target_kl=None, anchor_coef=100.0)
+    start, new, m, moved = _moved_from_start(pulled, pull=True)
+    for a, b in zip(_leaves(new.anchor_params), _leaves(start.actor_params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert moved_free > 0.01, moved_free  # the update does move the actor
+    assert moved < 0.25 * moved_free, (moved, moved_free)
+    assert 0.0 < float(m["anchor_kl"]) < moved_free
+    assert ppo.init(free, ENV, jax.random.PRNGKey(0)).anchor_params is None
+    with pytest.raises(ValueError, match="anchor_coef"):
+        ppo.validate(_config(anchor_coef=-1.0))
+
+
+def test_an_anchored_run_keeps_its_starting_actor_through_a_resume(tmp_path):
+    """A run with the pull on logs its anchor KL, and a run killed after its first chunk and
+    resumed keeps the starting actor (from its checkpoint) and ends as the uninterrupted one."""
+    config = _config(anchor_coef=1.0, rounds=4)
+    start = ppo.init(config, ENV, jax.random.PRNGKey(0)).actor_params
+    (ref,), _ = ppo.train(config, ENV, [ppo.Run(str(tmp_path / "ref"))], chunk_rounds=2,
+                          print_fn=_quiet)
+    workdir, calls = str(tmp_path / "killed"), []
+
+    def dies_after_the_first_chunk(line):
+        calls.append(line)
+        if len(_progress(calls)) == 2:
+            raise Killed
+
+    with pytest.raises(Killed):
+        ppo.train(config, ENV, [ppo.Run(workdir)], chunk_rounds=2, print_fn=dies_after_the_first_chunk)
+    lines = []
+    (state,), _ = ppo.train(config, ENV, [ppo.Run(workdir)], chunk_rounds=2, print_fn=lines.append)
+    assert lines[0].startswith("[ppo] resuming from round 2")
+    assert all(r["anchor_kl"] > 0 for r in _records(workdir))
+    assert "anchor KL" in _progress(lines)[-1]
+    for a, b in zip(_leaves(state.anchor_params), _leaves(start), strict=True):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(_leaves(state), _leaves(ref), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 # --------------------------------------------------------------------------------------------
 # Starting from an offline policy, the auto-reset rollout
 
