@@ -34,6 +34,15 @@ if _CACHE:
     jax.config.update("jax_compilation_cache_dir", _CACHE)
 
 
+# True while a test marked `optimized` runs: its programs compile at LLVM's -O1 (not under
+# DOCKJAX_TEST_CACHE_DIR, which leaves the compile alone). That is for the few tests whose time
+# goes into running a program thousands of times rather than into compiling it: the critics'
+# three training tests take 16 s at -O1 and 41 s at -O0 on 2 cores, while whole files of other
+# tests run 2-35 % slower at -O1 (test_evaluate, test_amp, test_brax_contract, the offline
+# learners').
+_OPTIMIZED = [False]
+
+
 def _keep_executables_in_memory() -> dict:
     """XLA executables kept for the test process under the key JAX's persistent cache would
     file them by, so that a program traced again (a new closure, another env object of the same
@@ -49,6 +58,8 @@ def _keep_executables_in_memory() -> dict:
     fresh = [0]
 
     def compile_and_load(backend, module, executable_devices, options, host_callbacks):
+        if _OPTIMIZED[0]:
+            options.executable_build_options.debug_options.xla_backend_optimization_level = 1
         if host_callbacks:  # callbacks are baked into the executable: never shared
             return compile_fresh(backend, module, executable_devices, options, host_callbacks)
         try:
@@ -70,6 +81,13 @@ def _keep_executables_in_memory() -> dict:
 
 
 _KEPT = {} if _CACHE else _keep_executables_in_memory()
+
+
+@pytest.fixture(autouse=True)
+def _optimization_level(request):
+    _OPTIMIZED[0] = request.node.get_closest_marker("optimized") is not None
+    yield
+    _OPTIMIZED[0] = False
 
 
 @pytest.fixture(autouse=True)

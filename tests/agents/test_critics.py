@@ -208,6 +208,7 @@ def _calibration(module, config, data, mc):
     return float((jnp.mean(q) - jnp.mean(returns)) / jnp.mean(jnp.abs(returns)))
 
 
+@pytest.mark.optimized
 @pytest.mark.parametrize("module", [td3bc, iql], ids=["td3bc", "iql"])
 def test_critic_tracks_the_monte_carlo_return(chain_data, module):
     """On data with eq. (16)-sized rewards, Q on the data's own actions comes within 30 % of
@@ -227,6 +228,7 @@ def test_critic_tracks_the_monte_carlo_return(chain_data, module):
     assert float(metrics["q_max"]) <= c.critic.reward_scale * BOUNDS[1] * 1.05
 
 
+@pytest.mark.optimized
 def test_td3bc_lambda_and_bc_error_stay_small_at_table2_alpha(chain_data):
     """alpha = 2.5 (Table 2): lambda follows the data's returns, not the untrained critic, and
     the actor stays on the data through the first 5 k updates."""
