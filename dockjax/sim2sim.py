@@ -17,7 +17,9 @@ import argparse
 import json
 import math
 import os
+import subprocess
 import sys
+import tempfile
 import time
 from typing import Any
 
@@ -43,11 +45,65 @@ def onnx_runner(path: str):
     return lambda obs: runtime.run(None, {name: np.asarray(obs, np.float32)})[0]
 
 
-def host_run(path: str, config, episodes: int, seed: int, noise: float, steps: int | None):
+# Episodes a worker process must have at least before the C engine's episodes are split over
+# processes: a worker's start (Python, JAX, MuJoCo, ONNX Runtime) costs about 3 s, some 30
+# episodes' flight on one core.
+MIN_EPISODES_PER_WORKER = 64
+
+
+def fly_onnx(path: str, config, b_pos: np.ndarray, keys: np.ndarray, noise: float,
+             steps: int | None = None, workers: int | None = None) -> host.Outcomes:
+    """The ONNX policy flown in the C engine from these starts (`host.run_episodes`), the
+    episodes split in order over `workers` processes (default: one a core, each with at least
+    MIN_EPISODES_PER_WORKER). The C engine's Python side is most of a flight's time and holds
+    one core. Every worker feeds ONNX Runtime batches of all the episodes' rows (its own,
+    zero-padded), so an episode flies as it does in one process whatever the split."""
+    n = len(b_pos)
+    if workers is None:
+        workers = min(os.cpu_count() or 1, n // MIN_EPISODES_PER_WORKER)
+    workers = max(1, min(int(workers), n))
+    if workers == 1:
+        return host.run_episodes(config, onnx_runner(path), b_pos, keys, noise, steps)[0]
+    with tempfile.TemporaryDirectory(prefix="dockjax_sim2sim_") as folder:
+        procs = []
+        for i, rows in enumerate(np.array_split(np.arange(n), workers)):
+            block = os.path.join(folder, f"block_{i}")
+            np.savez(block + ".npz", b_pos=b_pos[rows], keys=keys[rows])
+            with open(block + ".json", "w") as f:
+                json.dump({"onnx": os.path.abspath(path), "config": config.to_dict(),
+                           "noise": float(noise), "steps": steps, "rows": n}, f)
+            # A worker never needs the accelerator (and must not take its memory).
+            procs.append(subprocess.Popen(
+                [sys.executable, "-c", "import sys; from dockjax import sim2sim; "
+                 "sim2sim._fly_block(sys.argv[1])", block],
+                env={**os.environ, "JAX_PLATFORMS": "cpu"}, stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE, text=True))
+        errors = [p.communicate()[1] for p in procs]
+        for p, err in zip(procs, errors, strict=True):
+            if p.returncode:
+                raise RuntimeError(f"a C-engine worker failed (exit {p.returncode}): {err[-2000:]}")
+        parts = [np.load(os.path.join(folder, f"block_{i}.out.npz")) for i in range(workers)]
+        return host.Outcomes(**{k: np.concatenate([q[k] for q in parts]) for k in parts[0].files})
+
+
+def _fly_block(block: str) -> None:
+    """A worker of `fly_onnx`: BLOCK.json's policy flown from BLOCK.npz's starts, the outcomes
+    written to BLOCK.out.npz."""
+    with open(block + ".json") as f:
+        spec = json.load(f)
+    starts = np.load(block + ".npz")
+    run, rows = onnx_runner(spec["onnx"]), int(spec["rows"])
+    policy = lambda obs: run(np.pad(obs, ((0, rows - len(obs)), (0, 0))))[:len(obs)]  # noqa: E731
+    out, _ = host.run_episodes(host.make_config(spec["config"]), policy, starts["b_pos"],
+                               starts["keys"], spec["noise"], spec["steps"])
+    np.savez(block + ".out.npz", **out.as_dict())
+
+
+def host_run(path: str, config, episodes: int, seed: int, noise: float, steps: int | None,
+             workers: int | None = None):
     """Outcomes of the ONNX policy in the C engine from `evaluate.sweep`'s starts."""
     b_pos, keys = host.mjx_starts(config, seed, episodes)
-    out, _ = host.run_episodes(config, onnx_runner(path), b_pos, keys, noise, steps)
-    return out.as_dict()
+    return fly_onnx(path, config, b_pos, keys, noise, steps, workers).as_dict()
 
 
 def mjx_run(path: str, config, episodes: int, seed: int, noise: float, steps: int | None):
@@ -119,14 +175,14 @@ def report_check(workdir: str, name: str, policy_path: str, config, mjx_noisy: d
     written = export.export(policy_path, "c", os.path.join(folder, f"{name}.c"))
     try:
         written += export.export(policy_path, "onnx", os.path.join(folder, f"{name}.onnx"))
-        policy = onnx_runner(written[-1])
+        onnx_runner(written[-1])  # without onnxruntime: said here, before any flight
     except ExportError as e:
         log(f"[report] wrote {', '.join(written)}; no sim-to-sim check: {e}")
         return None
     n = int(mjx_noisy["episodes"])
     b_pos, keys = host.mjx_starts(config, seed, n, block=1, blocks=2)
     t0 = time.perf_counter()
-    outcomes, _ = host.run_episodes(config, policy, b_pos, keys, 1.0)
+    outcomes = fly_onnx(written[-1], config, b_pos, keys, 1.0)
     summary = evaluate.summarize(outcomes.as_dict())
     result = {"policy": name, "onnx": written[-1], "seed": seed, "episodes": n, "host": summary,
               "mjx": mjx_noisy, "host_seconds": round(time.perf_counter() - t0, 2),

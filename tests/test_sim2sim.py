@@ -57,6 +57,18 @@ def test_c_engine_and_mjx_end_each_episode_alike(spinner_onnx):
     assert p["same_outcome"] == EPISODES and p["both_succeeded"] == 0
 
 
+def test_episodes_split_over_workers_fly_as_in_one_process(spinner_onnx):
+    """Two worker processes (each with its share of the starts) give every episode's outcome
+    of the one-process flight, bit for bit."""
+    config = host.make_config()
+    one = sim2sim.host_run(spinner_onnx, config, EPISODES, SEED, 1.0, STEPS, workers=1)
+    two = sim2sim.host_run(spinner_onnx, config, EPISODES, SEED, 1.0, STEPS, workers=2)
+    assert set(one) == set(two)
+    for k in one:
+        np.testing.assert_array_equal(two[k], one[k], err_msg=k)
+    assert len(set(np.asarray(one["steps"]))) > 1  # the episodes differ: the order is checked
+
+
 def test_paired_counts():
     a = {"success": np.array([1, 1, 0, 0, 1]), "steps": np.array([900, 800, 40, 2000, 700])}
     b = {"success": np.array([1, 0, 1, 0, 1]), "steps": np.array([910, 60, 950, 2000, 690])}
