@@ -101,8 +101,8 @@ def validate(config) -> None:
         )
     if not 0 <= config.critic_warmup_rounds <= config.rounds:
         raise ValueError("critic_warmup_rounds must be in [0, rounds]")
-    if not config.anchor_coef >= 0:
-        raise ValueError(f"anchor_coef = {config.anchor_coef!r}: must be >= 0 (0: off)")
+    if not (math.isfinite(config.anchor_coef) and config.anchor_coef >= 0):
+        raise ValueError(f"anchor_coef = {config.anchor_coef!r}: must be a finite number >= 0 (0: off)")
     check_matmul_precision(config)
 
 
