@@ -221,14 +221,15 @@ def test_critic_warmup_freezes_actor_and_never_stops(huge_lr_update):
                zip(_leaves(new.critic_params), _leaves(state.critic_params), strict=True))
 
 
-def _moved_from_start(config, pull: bool):
-    """One update on a synthetic batch (random advantages, no KL stop) -> (state before,
-    state after, metrics, anchor KL of the updated actor's means from the starting ones)."""
+def _moved_from_start(config):
+    """One update on a synthetic batch (random advantages, no KL stop), the batch carrying the
+    state's anchor where it has one -> (state before, state after, metrics, anchor KL of the
+    updated actor's means from the starting ones)."""
     state = ppo.init(config, ENV, jax.random.PRNGKey(0))
     batch = _synthetic_batch(state.actor_params, state.log_std, n=256)
     start_mean = pu.actor_mean(state.actor_params, batch.obs)
-    if pull:
-        batch = batch.replace(anchor_mean=start_mean)
+    if state.anchor_params is not None:
+        batch = batch.replace(anchor_mean=pu.actor_mean(state.anchor_params, batch.obs))
     new, m = jax.jit(lambda s, b: pu.update(config, s, b, jax.random.PRNGKey(1), True))(state, batch)
     moved = pu.anchor_kl(pu.actor_mean(new.actor_params, batch.obs), start_mean,
                          config.init_log_std)
@@ -239,16 +240,15 @@ def test_anchor_pulls_the_actor_back_to_the_starting_actor():
     """With anchor_coef > 0 the state keeps the starting actor and the same large update on
     the same random advantages leaves the actor's means far nearer the starting ones."""
     free = _config(actor_lr=1e-2, target_kl=None)
-    _, _, m_free, moved_free = _moved_from_start(free, pull=False)
-    assert "anchor_kl" not in m_free
+    free_start, _, m_free, moved_free = _moved_from_start(free)
+    assert free_start.anchor_params is None and "anchor_kl" not in m_free
     pulled = _config(actor_lr=1e-2, target_kl=None, anchor_coef=100.0)
-    start, new, m, moved = _moved_from_start(pulled, pull=True)
+    start, new, m, moved = _moved_from_start(pulled)
     for a, b in zip(_leaves(new.anchor_params), _leaves(start.actor_params), strict=True):
         np.testing.assert_array_equal(a, b)
     assert moved_free > 0.01, moved_free  # the update does move the actor
     assert moved < 0.25 * moved_free, (moved, moved_free)
     assert 0.0 < float(m["anchor_kl"]) < moved_free
-    assert ppo.init(free, ENV, jax.random.PRNGKey(0)).anchor_params is None
     with pytest.raises(ValueError, match="anchor_coef"):
         ppo.validate(_config(anchor_coef=-1.0))
 
