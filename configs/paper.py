@@ -1,8 +1,9 @@
 """The pipeline as the paper's text gives it, where our defaults depart: Table 2's alpha = 2.5,
 the plain critics (noisy inputs, raw rewards, no LayerNorm, no clipping, lambda from mean|Q|,
 TD3's minimum of the twins and its target-action noise),
-and eq. (15)'s reward without the force cap or the success bonus, with the earlier failure
-penalty of -10 (the paper gives none).
+eq. (15)'s reward without the force cap or the success bonus, with the earlier failure
+penalty of -10 (the paper gives none), and Table 3's fine-tune (no pull back to the starting
+actor, critic lr 2e-6).
 
     python train.py --config=configs/paper.py
 """
@@ -22,4 +23,6 @@ def get_config():
     c.env.force_error_cap = None
     c.env.success_bonus = 0.0
     c.env.fail_penalty = -10.0
+    c.finetune.ppo.anchor_coef = 0.0
+    c.finetune.ppo.critic_lr = c.finetune.ppo.actor_lr  # Table 3's one lr, 2e-6
     return c

@@ -55,6 +55,15 @@ def get_config():
     c.finetune = ml_collections.ConfigDict()
     c.finetune.init_from = "td3bc"  # [P]
     c.finetune.ppo = ppo.default_config()  # Table 3: 842 rounds of 40 000 steps
+    # [D] A pull back to the starting actor (anchor_coef) and a critic that fits 50x faster
+    # than Table 3's lr 2e-6 (configs/paper.py keeps Table 3's). On an H100, seeds 0, 1 and 4
+    # from policies/td3bc.npz (95.6 % of 1000 noisy episodes in 948 steps): Table 3's ended at
+    # 89.1, 49.6 and 4.9 %; with these two, 98.8-99.0 % in 804-830 steps, every 100 rounds
+    # at 97.5 % or more. Anchors of 0.1 and more kept the actor at its start (95-98 % in
+    # 900-950 steps); 0.003 traded success for speed (95.5-95.8 % in 749-771 steps).
+    # BENCHMARKS.md, "Fine-tunes of several seeds".
+    c.finetune.ppo.anchor_coef = 0.01
+    c.finetune.ppo.critic_lr = 1e-4
     # [D] Rounds per jitted chunk between progress lines and checkpoints (also the baselines'):
     # 50 is what the GPU timings in BENCHMARKS.md ran with, about 8 s a chunk on an H100/H200.
     c.finetune.chunk_rounds = 50

@@ -32,4 +32,8 @@ def test_paper_config_departs_only_where_our_defaults_do():
     b["offline"]["iql"]["critic"] = a["offline"]["iql"]["critic"]
     for k in ("force_error_cap", "success_bonus", "fail_penalty"):
         b["env"][k] = a["env"][k]
+    assert (b["finetune"]["ppo"]["anchor_coef"], b["finetune"]["ppo"]["critic_lr"]) == (0.0, 2e-6)
+    assert a["finetune"]["ppo"]["anchor_coef"] > 0
+    for k in ("anchor_coef", "critic_lr"):
+        b["finetune"]["ppo"][k] = a["finetune"]["ppo"][k]
     assert a == b
