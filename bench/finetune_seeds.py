@@ -79,10 +79,10 @@ def _train(args, cfg, chunk: int, env, seeds: list[int], workdir: str):
     kept = []
 
     def keep(actor_params, normalizer):
-        # ppo.train's eval_fn: the actors fly later, all in one call, so the progress lines and
-        # metrics.jsonl say "eval nan" (not evaluated yet), not a number.
+        # ppo.train's eval_fn: the actors fly later, all in one call, so it has no success
+        # rate to log yet.
         kept.append((actor_params, normalizer))
-        return float("nan")
+        return None
 
     runs = [ppo.Run(os.path.join(workdir, f"seed_{s}"), name=f"seed {s}", seed=s,
                     init_policy=args.init) for s in seeds]

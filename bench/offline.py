@@ -97,7 +97,7 @@ def time_algo(name: str, tr: table.Transitions, chunk: int, reps: int, seeds: in
     # Every seed samples its own minibatches from the same on-device table. The table is an
     # argument: closed over, jit would bake gigabytes into the program as constants. One seed
     # runs the pipeline's own program, not a vmap over one seed: on an H100 that vmap ran 2,867
-    # updates/s against 3,220 for the plain chunk (BENCHMARKS.md, the profile).
+    # updates/s against 3,220 for the plain chunk.
     if seeds == 1:
         state, run = init(keys[0]), jax.jit(chunk_fn)
     else:

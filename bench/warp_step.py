@@ -1,7 +1,7 @@
 """Physics alone: MJX's JAX implementation against its Warp one, on the docking model.
 
 The PPO rollout spends 83 % of a round in the env step, and at Table 3's 1000 envs that step
-is bound by kernel latency, not arithmetic (BENCHMARKS.md, PPO). MJX 3.17 can also run the
+is bound by kernel latency, not arithmetic (profiled on an H100). MJX 3.17 can also run the
 step as Warp kernels (`impl="warp"`, which needs the `warp-lang` package). This bench times
 `mjx.step` alone (no controller, reward or observation), vmapped over a batch in one jitted
 `lax.scan`, from the same docked states (B's tip in A's barrel, so the docking contacts are

@@ -22,7 +22,7 @@ def get_config():
     c.expert.episodes = 5000  # [P §4.2]
     c.expert.chunk = 1000  # episodes rolled out per jitted call
     c.expert.noise = True  # [D] collect with sensor noise, as the learners will be evaluated
-    c.expert.dataset_dir = ""  # empty: WORKDIR/dataset (5000 episodes: about 1.5 GB, BENCHMARKS.md)
+    c.expert.dataset_dir = ""  # empty: WORKDIR/dataset (5000 episodes: about 1.5 GB)
 
     c.offline = ml_collections.ConfigDict()
     c.offline.algos = ("td3bc", "iql", "bc")  # BC: the row the other two must beat

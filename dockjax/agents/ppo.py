@@ -733,7 +733,9 @@ def _group_fns(config, plan: _Plan, active: list[int], base: list[int], t_start:
             record = _chunk_record(config, base[j] + done, own, chunk_rate, t_start)
             if evaluate:
                 params = jax.tree.map(lambda x, j=j: x[j], stacked.actor_params)
-                record["eval/success"] = float(eval_fn(params, plan.normalizers[i]))
+                success = eval_fn(params, plan.normalizers[i])
+                if success is not None:
+                    record["eval/success"] = float(success)
             out.append(record)
         return out
 
@@ -830,10 +832,10 @@ def train(
     identity one); runs whose normalisers differ each keep their own. `log_every`,
     `checkpoint_every`, `eval_every` count chunks of `chunk_rounds` rounds; the last chunk is
     always logged and checkpointed. `eval_fn(actor_params, normalizer) -> success rate` (the
-    run's normaliser) is logged as `eval/success`. A run that reaches its rounds is exported (mean
-    actor and normaliser). `reward_hook` (hashable), its initial state `hook_aux` and its data
-    `hook_data` go to `train_round` in the runs with `hooked`; the hook's state is
-    checkpointed, its own config is not checked on resume. With `mesh`
+    run's normaliser) is logged as `eval/success`; one that returns None logs nothing. A run
+    that reaches its rounds is exported (mean actor and normaliser). `reward_hook` (hashable),
+    its initial state `hook_aux` and its data `hook_data` go to `train_round` in the runs with
+    `hooked`; the hook's state is checkpointed, its own config is not checked on resume. With `mesh`
     (`dockjax.sharding.data_mesh()`), every chunk runs data-parallel over its devices; a
     checkpoint holds plain arrays, so a run may resume on another device count.
 

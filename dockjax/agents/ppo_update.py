@@ -23,7 +23,7 @@ from dockjax.agents.networks import ValueMLP, actor_from_params
 
 _LOG_2PI_E = math.log(2.0 * math.pi) + 1.0
 # Scan steps per loop trip over an epoch's minibatches on a GPU: fewer trips, the same numbers
-# (BENCHMARKS.md, Fine-tuning). Elsewhere 1: on a CPU a trip costs nothing next to the
+# (measured on an H100). Elsewhere 1: on a CPU a trip costs nothing next to the
 # minibatch, and each unrolled copy adds to the compile (a toy PPO chunk: 15-20 s at 4, 10-15 s at 1).
 MINIBATCH_UNROLL = 4
 

@@ -57,7 +57,7 @@ def default_config() -> ml_collections.ConfigDict:
     # [D] precision of the learner's float32 matmuls on a GPU (training.config.MATMUL_PRECISIONS);
     # None: JAX's default. The CPU computes in float32 whatever this says. bfloat16 operands with
     # float32 accumulation: 1 M updates in 279-292 s on an H100 (float32: 307-311 s of kernels), and the
-    # actor docked as often as float32's (BENCHMARKS.md, Offline learners).
+    # actor docked as often as float32's.
     c.matmul_precision = ml_collections.FieldReference("BF16_BF16_F32", field_type=str)
     return c
 

@@ -16,7 +16,7 @@ def _world(c):
     c.gravity = 9.81  # [P]
     c.ctrl_dt = 0.005  # 200 Hz control [P]
     # [D] Two physics substeps per control step: contact time constant 0.01 s needs a
-    # physics step <= 0.005 s, and halving it keeps the docked wrench steady (BENCHMARKS.md).
+    # physics step <= 0.005 s, and halving it keeps the docked wrench steady.
     c.substeps = 2
     # [D] Newton converges in a few iterations for nv = 12. 3 and 3 pass the physics tests,
     # keep the expert's and the fine-tune's success, and run PPO's 34 M steps in 98 s on an

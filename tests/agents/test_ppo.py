@@ -594,14 +594,16 @@ def test_last_shorter_chunk_reuses_the_compiled_program(group_and_separate, tmp_
     (The group fixture's runs alone compiled that program already.)"""
     cfg = _config(rounds=3)
     before = ppo._train_chunk._cache_size()
-    lines = []
+    lines, answers = [], iter([None, 0.25])  # an eval_fn with nothing to say at first
     (state,), _ = ppo.train(cfg, ENV, [ppo.Run(str(tmp_path))], seed=3, chunk_rounds=GROUP_CHUNK,
-                            print_fn=lines.append)
+                            print_fn=lines.append, eval_fn=lambda p, n: next(answers), eval_every=1)
     assert sum(m.startswith("[ppo] compiling the chunk program") for m in lines) == 1, lines
     assert ppo._train_chunk._cache_size() == before
     assert int(state.step) == cfg.rounds
     records = _records(str(tmp_path))
     assert [r["step"] for r in records] == [2, 3]
+    assert "eval/success" not in records[0] and records[1]["eval/success"] == 0.25
+    assert " eval " not in _progress(lines)[0] and " eval 0.250" in _progress(lines)[1]
     nz = normalization.identity(ENV.observation_size, ENV.action_size)
     one, metrics = ppo.train_chunk(cfg, ENV, nz, ppo.stack([state]), 1, capacity=GROUP_CHUNK)
     assert int(one.step[0]) == int(state.step) + 1

@@ -1,7 +1,7 @@
 """Session fixtures: one env, one compile of each scripted flight, shared by all sim tests.
 
 DOCKJAX_TEST_ENV="substeps=1,barrel_staves=6" runs the physics tests against a variant of the
-env config, to check whether a cheaper setting still passes them (BENCHMARKS.md).
+env config, to check whether a cheaper setting still passes them.
 """
 
 import os
