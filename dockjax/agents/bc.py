@@ -13,6 +13,7 @@ from flax import struct
 
 from dockjax.agents.networks import Actor
 from dockjax.data.transitions import Transitions
+from dockjax.training.config import matmul_precision_field
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -20,9 +21,7 @@ def default_config() -> ml_collections.ConfigDict:
     c.batch_size = 4096
     c.lr = 3e-4
     c.hidden_sizes = (512, 256)
-    # [D] precision of the learner's float32 matmuls on a GPU (training.config.MATMUL_PRECISIONS);
-    # None: JAX's default. The CPU computes in float32 whatever this says.
-    c.matmul_precision = ml_collections.config_dict.placeholder(str)  # None until set
+    c.matmul_precision = matmul_precision_field()  # [D] None: JAX's default
     return c
 
 

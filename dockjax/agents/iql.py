@@ -17,16 +17,10 @@ import ml_collections
 import optax
 from flax import struct
 
-from dockjax.agents.critics import (
-    bellman_targets,
-    bounded_values,
-    critic_defaults,
-    critic_inputs,
-    value_bounds,
-    value_metrics,
-)
+from dockjax.agents import critics
 from dockjax.agents.networks import Actor, EnsembleCritic, ValueMLP
 from dockjax.data.transitions import Transitions
+from dockjax.training.config import matmul_precision_field
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -41,10 +35,8 @@ def default_config() -> ml_collections.ConfigDict:
     c.tau = 0.005
     c.gamma = 0.99
     c.hidden_sizes = (512, 256)
-    c.critic = critic_defaults()  # how Q and V are kept right (agents/critics.py)
-    # [D] precision of the learner's float32 matmuls on a GPU (training.config.MATMUL_PRECISIONS);
-    # None: JAX's default. The CPU computes in float32 whatever this says.
-    c.matmul_precision = ml_collections.config_dict.placeholder(str)  # None until set
+    c.critic = critics.critic_defaults()  # how Q and V are kept right (agents/critics.py)
+    c.matmul_precision = matmul_precision_field()  # [D] None: JAX's default
     return c
 
 
@@ -115,7 +107,7 @@ def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action
         tuple(config.hidden_sizes), int(obs_dim), int(act_dim), bool(config.critic.layer_norm),
         k_params
     )
-    value_low, value_high = value_bounds(config, bounds)
+    value_low, value_high = critics.value_bounds(config, bounds)
     return TrainState(
         actor_params=actor_params,
         critic_params=critic_params,
@@ -142,10 +134,10 @@ def update(config, state: TrainState, batch: Transitions):
     chex.assert_shape(batch.observations, (n, None))
     chex.assert_shape([batch.rewards, batch.terminated], (n,))
     actor, critic, value = _actor(config, act_dim), _critic(config), _value(config)
-    critic_obs, next_critic_obs = critic_inputs(config, batch)
+    critic_obs, next_critic_obs = critics.critic_inputs(config, batch)
 
     def bounded(x):
-        return bounded_values(config, x, state.value_low, state.value_high)
+        return critics.bounded_values(config, x, state.value_low, state.value_high)
 
     def v_of(params, obs):
         return bounded(value.apply({"params": params}, obs))
@@ -181,7 +173,7 @@ def update(config, state: TrainState, batch: Transitions):
     )
 
     next_v = v_of(value_params, next_critic_obs)
-    td_target = bellman_targets(config, batch.rewards, batch.terminated, next_v, state.value_low,
+    td_target = critics.bellman_targets(config, batch.rewards, batch.terminated, next_v, state.value_low,
                                 state.value_high)
     td_target = jax.lax.stop_gradient(td_target)
 
@@ -208,7 +200,7 @@ def update(config, state: TrainState, batch: Transitions):
     )
     metrics = {
         "value_loss": value_loss, "critic_loss": critic_loss, "actor_loss": actor_loss,
-        "bc_mse": bc_mse, **value_metrics(q, batch, config.critic.reward_scale, fit),
+        "bc_mse": bc_mse, **critics.value_metrics(q, batch, config.critic.reward_scale, fit),
         "v_mean": jnp.mean(v), "adv_mean": jnp.mean(adv), "adv_std": jnp.std(adv),
         "weight_mean": jnp.mean(weights), "weight_std": jnp.std(weights),
     }

@@ -46,7 +46,12 @@ from dockjax.agents.networks import Actor
 from dockjax.normalization import Normalizer
 from dockjax.policy import act, load_policy, sample, save_policy
 from dockjax.training import loop, records
-from dockjax.training.config import check_matmul_precision, freeze, matmul_precision_scope
+from dockjax.training.config import (
+    check_matmul_precision,
+    freeze,
+    matmul_precision_field,
+    matmul_precision_scope,
+)
 
 ALGO = "ppo"
 TASKS = ("dock", "predock")
@@ -82,9 +87,7 @@ def default_config() -> ml_collections.ConfigDict:
     c.actor_hidden_sizes = (512, 256)  # used only when starting from scratch
     c.critic_hidden_sizes = (128, 128, 128)
     c.critic_activation = "leaky_relu"
-    # [D] precision of the update's float32 matmuls on a GPU (training.config.MATMUL_PRECISIONS);
-    # the rollout (the physics) keeps JAX's default. The CPU computes in float32 whatever it says.
-    c.matmul_precision = ml_collections.config_dict.placeholder(str)  # None until set
+    c.matmul_precision = matmul_precision_field()  # [D] the update's; None: JAX's default
     return c
 
 

@@ -17,17 +17,10 @@ import ml_collections
 import optax
 from flax import struct
 
-from dockjax.agents.critics import (
-    bellman_targets,
-    bounded_values,
-    critic_defaults,
-    critic_inputs,
-    reduce_metric,
-    value_bounds,
-    value_metrics,
-)
+from dockjax.agents import critics
 from dockjax.agents.networks import Actor, EnsembleCritic, first_critic
 from dockjax.data.transitions import Transitions
+from dockjax.training.config import matmul_precision_field
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -53,12 +46,10 @@ def default_config() -> ml_collections.ConfigDict:
     c.target_pessimism = 1.0
     c.gamma = 0.99
     c.hidden_sizes = (512, 256)
-    c.critic = critic_defaults()  # how the twins are kept right (agents/critics.py)
-    # [D] precision of the learner's float32 matmuls on a GPU (training.config.MATMUL_PRECISIONS);
-    # None: JAX's default. The CPU computes in float32 whatever this says. bfloat16 operands with
-    # float32 accumulation: 1 M updates in 279-292 s on an H100 (float32: 307-311 s of kernels), and the
-    # actor docked as often as float32's.
-    c.matmul_precision = ml_collections.FieldReference("BF16_BF16_F32", field_type=str)
+    c.critic = critics.critic_defaults()  # how the twins are kept right (agents/critics.py)
+    # [D] bfloat16 operands with float32 accumulation: 1 M updates in 279-292 s on an H100
+    # (float32: 307-311 s of kernels), and the actor docked as often as float32's.
+    c.matmul_precision = matmul_precision_field("BF16_BF16_F32")
     return c
 
 
@@ -118,7 +109,7 @@ def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action
         tuple(config.hidden_sizes), int(obs_dim), int(act_dim), bool(config.critic.layer_norm),
         k_params
     )
-    value_low, value_high = value_bounds(config, bounds)
+    value_low, value_high = critics.value_bounds(config, bounds)
     return TrainState(
         actor_params=actor_params,
         actor_target_params=actor_params,
@@ -164,13 +155,13 @@ def _targets(config, state: TrainState, batches: Transitions, keys):
     on a mesh each batch is split along its rows, and a stack keeps that split in place."""
     next_a = _target_actions(config, state.actor_target_params, batches.next_observations,
                              state.action_low, state.action_high, keys)
-    _, next_critic_obs = critic_inputs(config, batches)
+    _, next_critic_obs = critics.critic_inputs(config, batches)
     q_next = _critic(config).apply(
         {"params": state.critic_target_params}, next_critic_obs, next_a
     )
-    q_next = bounded_values(config, q_next, state.value_low, state.value_high)
+    q_next = critics.bounded_values(config, q_next, state.value_low, state.value_high)
     q_next = twin_target(q_next, config.target_pessimism)
-    return bellman_targets(config, batches.rewards, batches.terminated, q_next, state.value_low,
+    return critics.bellman_targets(config, batches.rewards, batches.terminated, q_next, state.value_low,
                            state.value_high)
 
 
@@ -196,12 +187,12 @@ def critic_step(config, state: TrainState, batch: Transitions, target):
     chex.assert_shape([batch.rewards, batch.terminated, target], (n,))
     critic = _critic(config)
     target = jax.lax.stop_gradient(target)
-    critic_obs, _ = critic_inputs(config, batch)
+    critic_obs, _ = critics.critic_inputs(config, batch)
 
     def critic_loss_fn(params):
         fit = critic.apply({"params": params}, critic_obs, batch.actions)
         chex.assert_shape(fit, (2, n))
-        q = bounded_values(config, fit, state.value_low, state.value_high)
+        q = critics.bounded_values(config, fit, state.value_low, state.value_high)
         # Sum over the twins (as in TD3): each critic gets its own full-strength gradient.
         return jnp.sum(jnp.mean(jnp.square(q - target[None]), axis=1)), (q, fit)
 
@@ -215,7 +206,7 @@ def critic_step(config, state: TrainState, batch: Transitions, target):
     state = state.replace(critic_params=critic_params, critic_opt_state=critic_opt_state,
                           step=state.step + 1)
     metrics = {"critic_loss": critic_loss, "target_q_mean": jnp.mean(target),
-               **value_metrics(q, batch, config.critic.reward_scale, fit)}
+               **critics.value_metrics(q, batch, config.critic.reward_scale, fit)}
     return state, metrics
 
 
@@ -235,13 +226,13 @@ def _lambda_scale(config, q1, batch: Transitions):
 def actor_update(config, state: TrainState, batch: Transitions):
     """The delayed step: actor (TD3+BC loss) and both target networks. Uses no randomness."""
     actor = _actor(config, batch.actions.shape[-1])
-    critic_obs, _ = critic_inputs(config, batch)
+    critic_obs, _ = critics.critic_inputs(config, batch)
 
     def actor_loss_fn(params):
         pi = actor.apply({"params": params}, batch.observations)
         q1 = first_critic(config.hidden_sizes, state.critic_params, critic_obs, pi,
                           bool(config.critic.layer_norm))
-        q1 = bounded_values(config, q1, state.value_low, state.value_high)
+        q1 = critics.bounded_values(config, q1, state.value_low, state.value_high)
         lmbda = jax.lax.stop_gradient(config.alpha / (_lambda_scale(config, q1, batch) + 1e-8))
         bc = jnp.mean(jnp.square(pi - batch.actions))
         return -lmbda * jnp.mean(q1) + bc, (bc, lmbda)
@@ -302,7 +293,7 @@ def update_block(config, state: TrainState, draw):
         critic_metrics.append(m)
     state, actor_metrics = actor_update(config, state, batches[-1])
     stacked_metrics = {k: jnp.stack([m[k] for m in critic_metrics]) for k in critic_metrics[0]}
-    block = {k: reduce_metric(k)(v, axis=0) for k, v in stacked_metrics.items()}
+    block = {k: critics.reduce_metric(k)(v, axis=0) for k, v in stacked_metrics.items()}
     return state, {**block, **actor_metrics}
 
 

@@ -14,6 +14,13 @@ import ml_collections
 MATMUL_PRECISIONS = (None, "bfloat16", "tensorfloat32", "float32", "BF16_BF16_F32")
 
 
+def matmul_precision_field(default: str | None = None) -> ml_collections.FieldReference:
+    """A learner config's `matmul_precision` [D]: the precision of its float32 matmuls on a GPU
+    (one of MATMUL_PRECISIONS; None: JAX's default). The CPU computes in float32 whatever it
+    says, and a learner's rollout (the physics) keeps JAX's default."""
+    return ml_collections.FieldReference(default, field_type=str)
+
+
 def freeze(config) -> ml_collections.FrozenConfigDict:
     # Frozen configs are hashable, so they can be static jit arguments and hit the compile cache.
     if isinstance(config, ml_collections.FrozenConfigDict):
