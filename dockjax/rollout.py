@@ -40,10 +40,16 @@ class Trajectory:
     lateral: jax.Array  # (T, B)
     contact_wrench: jax.Array  # (T, B, 6)
     valid: jax.Array  # (T, B) bool: this step belongs to the episode (up to its end)
+    # (T, B, P) the env's true dynamics at the step and after it (info["privileged"]), for a
+    # critic that sees them; recorded only when asked for (None otherwise).
+    privileged: jax.Array | None = None
+    next_privileged: jax.Array | None = None
 
 
-def transition(s, action: jax.Array, s_next, valid: jax.Array) -> Trajectory:
-    """One step's record (batched): what the policy saw, did, and what followed."""
+def transition(s, action: jax.Array, s_next, valid: jax.Array,
+               privileged: bool = False) -> Trajectory:
+    """One step's record (batched): what the policy saw, did, and what followed; with
+    `privileged`, the env's true dynamics too."""
     done = s_next.done > 0
     trunc = s_next.info["truncation"] > 0
     return Trajectory(
@@ -62,6 +68,8 @@ def transition(s, action: jax.Array, s_next, valid: jax.Array) -> Trajectory:
         lateral=s_next.info["lateral"],
         contact_wrench=s_next.info["contact_wrench"],
         valid=valid,
+        privileged=s.info["privileged"] if privileged else None,
+        next_privileged=s_next.info["privileged"] if privileged else None,
     )
 
 
@@ -126,6 +134,7 @@ def rollout_autoreset(
     key: jax.Array,
     num_steps: int,
     reset_carry: Callable[[Any, Any], Any],
+    privileged: bool = False,
 ) -> tuple[Any, Any, jax.Array, Trajectory]:
     """`num_steps` steps of a batch for online RL: an env whose episode ends is reset at once
     (`env.reset` with a fresh key, its carry by `reset_carry(params, new_state)`).
@@ -134,7 +143,8 @@ def rollout_autoreset(
     terminal `next_obs`/`next_clean_obs` (a time-out must bootstrap from it) with
     `terminated`/`truncated` set; the next step starts from the reset state. Every step is
     valid. Returns (state, carry, key, trajectory) so that rounds chain: pass the returned
-    state, carry and key to the next call. Jit it with `num_steps` static.
+    state, carry and key to the next call. Jit it with `num_steps` static. `privileged`
+    records the env's true dynamics (`Trajectory.privileged`).
     """
     batch = state.done.shape[0]
 
@@ -160,7 +170,8 @@ def rollout_autoreset(
         s, c, k = loop
         k, sub = jax.random.split(k)
         action, s_next, s_out, c_out = step_batch(params, c, s, jax.random.split(sub, batch))
-        return (s_out, c_out, k), transition(s, action, s_next, jnp.ones((batch,), bool))
+        return (s_out, c_out, k), transition(s, action, s_next, jnp.ones((batch,), bool),
+                                             privileged)
 
     (state, carry, key), traj = jax.lax.scan(body, (state, carry, key), None, length=num_steps)
     return state, carry, key, traj

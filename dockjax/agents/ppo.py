@@ -10,7 +10,8 @@ kernel latency, not arithmetic. `train` is the one entry: a list of `Run`s, the 
 
 The actor is the shared `networks.Actor` on NOISY observations, normalised with the
 dataset's `Normalizer` carried over from the TD3BC policy file; the critic (3x128 LeakyReLU)
-sees CLEAN observations, normalised with the same statistics. log sigma is a separate
+sees CLEAN observations, normalised with the same statistics (and with `critic_privileged`
+the env's true dynamics beside them). log sigma is a separate
 state-independent vector, so the exported actor is the same parameter tree TD3BC wrote.
 
 Data parallelism (`mesh=`, a `dockjax.sharding.data_mesh`): the chunk is jitted with in/out
@@ -57,6 +58,11 @@ ALGO = "ppo"
 TASKS = ("dock", "predock")
 
 
+# Bound on the critic's scaled true-dynamics inputs (critic_privileged): a gust or drift a few
+# stds out stays an input the critic has seen the like of, as the offline critics' input_clip.
+PRIVILEGED_CLIP = 10.0
+
+
 def default_config() -> ml_collections.ConfigDict:
     """Table 3 of the paper; fields marked [D] are our choices where the paper is silent."""
     c = ml_collections.ConfigDict()
@@ -87,6 +93,11 @@ def default_config() -> ml_collections.ConfigDict:
     c.actor_hidden_sizes = (512, 256)  # used only when starting from scratch
     c.critic_hidden_sizes = (128, 128, 128)
     c.critic_activation = "leaky_relu"
+    # [D] The critic also sees the env's true dynamics (info["privileged"]: masses, motors,
+    # latency, wind, gusts, A's drift), scaled by the randomization ranges and clipped to
+    # +-10: an asymmetric critic for training under randomized dynamics; the actor never
+    # sees them. False: the clean observation alone, as in Table 3.
+    c.critic_privileged = False
     c.matmul_precision = matmul_precision_field()  # [D] the update's; None: JAX's default
     return c
 
@@ -162,9 +173,11 @@ def _init_state(config, env, key, actor_params) -> TrainState:
     # random and optimiser op on its own, and a fresh run and a resumed one share it.
     obs_dim = int(env.observation_size)
     key, k_critic, k_reset = jax.random.split(key, 3)
+    env_state = jax.vmap(env.reset)(jax.random.split(k_reset, config.num_envs))
+    if config.critic_privileged:
+        obs_dim += env_state.info["privileged"].shape[-1]
     critic_params = pu.critic_net(config).init(k_critic, jnp.zeros((1, obs_dim)))["params"]
     log_std = jnp.full((int(env.action_size),), config.init_log_std, jnp.float32)
-    env_state = jax.vmap(env.reset)(jax.random.split(k_reset, config.num_envs))
     n = config.num_envs
     return TrainState(
         actor_params=actor_params,
@@ -189,6 +202,9 @@ def init(config, env, key, actor_params=None, aux=None) -> TrainState:
     `num_envs` freshly reset envs; `aux` is a reward hook's initial state."""
     config = freeze(config)
     validate(config)
+    if config.critic_privileged and not hasattr(env, "privileged_normalization"):
+        raise ValueError(f"config.critic_privileged = True, but {type(env).__name__} has no true "
+                         "dynamics to show the critic (DockingEnv has); set it False")
     obs_dim, act_dim = int(env.observation_size), int(env.action_size)
     key, k_actor = jax.random.split(key)
     if actor_params is None:
@@ -218,17 +234,38 @@ def collect(config, env, normalizer: Normalizer, state: TrainState, deterministi
     env_state, carry, _, traj = rollout.rollout_autoreset(
         env, policy, (state.actor_params, state.log_std, normalizer), state.carry,
         state.env_state, k_roll, config.rollout_steps, _reset_carry,
+        privileged=bool(config.critic_privileged),
     )
     return state.replace(env_state=env_state, carry=carry, rng=rng), traj
 
 
+def critic_inputs(normalizer: Normalizer, clean_obs, privileged=None, privileged_norm=None):
+    """The critic's input: the normalised clean observation, and with `privileged_norm`
+    ((center, scale), the env's `privileged_normalization()`) the true dynamics beside it,
+    scaled and clipped like the offline critics' inputs."""
+    x = normalizer.normalize_obs(clean_obs)
+    if privileged_norm is None:
+        return x
+    center, scale = privileged_norm
+    z = jnp.clip((privileged - center) / scale, -PRIVILEGED_CLIP, PRIVILEGED_CLIP)
+    return jnp.concatenate([x, z.astype(x.dtype)], axis=-1)
+
+
+def _privileged_norm(config, env):
+    if not config.critic_privileged:
+        return None
+    return tuple(jnp.asarray(a) for a in env.privileged_normalization())
+
+
 def make_batch(config, normalizer: Normalizer, state: TrainState,
-               traj: rollout.Trajectory):
-    """Normalise, evaluate the critic and the behaviour log-probs, run GAE, flatten."""
+               traj: rollout.Trajectory, privileged_norm=None):
+    """Normalise, evaluate the critic and the behaviour log-probs, run GAE, flatten.
+    `privileged_norm`: see `critic_inputs` (with `config.critic_privileged`)."""
     t, b = traj.reward.shape
     obs_n = normalizer.normalize_obs(traj.obs)
-    clean_n = normalizer.normalize_obs(traj.clean_obs)
-    next_clean_n = normalizer.normalize_obs(traj.next_clean_obs)
+    clean_n = critic_inputs(normalizer, traj.clean_obs, traj.privileged, privileged_norm)
+    next_clean_n = critic_inputs(normalizer, traj.next_clean_obs, traj.next_privileged,
+                                 privileged_norm)
     # The policy emitted denormalised actions; recover the sampled normalised ones and score
     # them with the (unchanged) behaviour params, so the first epoch's ratio is exactly 1.
     act_n = normalizer.normalize_action(traj.action)
@@ -306,7 +343,8 @@ def train_round(config, env, normalizer: Normalizer, state: TrainState, reward_h
         train_traj = traj.replace(reward=rewards)
     # `collect` moved only the envs: the params are still the behaviour policy's.
     with jax.named_scope("advantages"):
-        batch, value_stats = make_batch(config, normalizer, state, train_traj)
+        batch, value_stats = make_batch(config, normalizer, state, train_traj,
+                                        _privileged_norm(config, env))
     if mesh is not None:
         # The flattened (T * B) batch interleaves every device's envs: gather it once, so that
         # each epoch's global permutation is a local gather (into minibatches split again).

@@ -19,6 +19,7 @@ import math
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 
@@ -148,6 +149,44 @@ def ou_step(x: jax.Array, normal: jax.Array, std: jax.Array,
     chex.assert_equal_shape((x, normal))
     phi, kick = coefficients
     return phi * x + (std * kick) * normal
+
+
+def privileged_normalization(randomization) -> tuple[np.ndarray, np.ndarray]:
+    """(center, scale), each (PRIVILEGED_SIZE,) float32, so that (privileged - center) / scale
+    puts every drawn factor of `randomization` in [-1, 1]: a range's midpoint and half-width
+    (offsets, wind and stds about 0, by their largest magnitude); the current gust velocities
+    and drift offset by their stationary stds' upper bounds, so most of their values fall in
+    [-3, 3]. A factor with an empty range gets scale 1 (it is a constant either way)."""
+    def mid(lo_hi):
+        return 0.5 * (float(lo_hi[0]) + float(lo_hi[1]))
+
+    def half(lo_hi):
+        return 0.5 * (float(lo_hi[1]) - float(lo_hi[0]))
+
+    def top(lo_hi):
+        return max(abs(float(lo_hi[0])), abs(float(lo_hi[1])))
+
+    r = randomization
+    parts = {  # layout name -> (center, scale) of each of its entries
+        "mass_scale": ([mid(r.mass_a), mid(r.mass_b)], [half(r.mass_a), half(r.mass_b)]),
+        "com_offset": (0.0, top(r.com_offset)),
+        "motor_gain": (mid(r.motor_gain), half(r.motor_gain)),
+        "motor_tau_scale": (mid(r.motor_tau_scale), half(r.motor_tau_scale)),
+        "latency": (mid(r.latency_steps), half(r.latency_steps)),
+        "noise_scale": (mid(r.noise_scale), half(r.noise_scale)),
+        "wind": (0.0, top(r.wind_speed)),
+        "gust_std": (mid(r.gust_std), half(r.gust_std)),
+        "drift_std": (mid(r.drift_std), half(r.drift_std)),
+        "gust": (0.0, top(r.gust_std)),
+        "drift": (0.0, top(r.drift_std)),
+    }
+    center, scale = [], []
+    for name, n in PRIVILEGED_LAYOUT:
+        c, w = parts[name]
+        center.append(np.broadcast_to(np.asarray(c, np.float32), (n,)))
+        scale.append(np.broadcast_to(np.asarray(w, np.float32), (n,)))
+    center, scale = np.concatenate(center), np.concatenate(scale)
+    return center, np.where(scale > 0, scale, np.float32(1.0)).astype(np.float32)
 
 
 def privileged(dynamics: Dynamics, gust: jax.Array, drift: jax.Array) -> jax.Array:

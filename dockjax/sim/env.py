@@ -225,6 +225,11 @@ class DockingEnv:
     def action_high(self) -> jax.Array:
         return jnp.tile(self.ctrl_params.action_high, 2)
 
+    def privileged_normalization(self) -> tuple[np.ndarray, np.ndarray]:
+        """(center, scale) that put `info["privileged"]`'s drawn factors in [-1, 1] under this
+        config's randomization ranges (`dynamics.privileged_normalization`)."""
+        return dynamics_lib.privileged_normalization(self.config.randomization)
+
     def reset(self, rng: jax.Array) -> State:
         return self.reset_with(rng)
 

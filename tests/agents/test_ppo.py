@@ -677,3 +677,44 @@ def test_training_seeds_side_by_side_are_each_seed_alone(group_and_separate, tmp
         _, file_nz, meta = policy.load_policy(str(tmp_path / f"seed{s}" / "policy.npz"))
         np.testing.assert_array_equal(file_nz.obs_mean, nz.obs_mean)
         assert meta["seed"] == s
+
+
+class _ToyWithTrueDynamics(PointMassEnv):
+    """The toy env with a privileged vector in its info, as DockingEnv's true dynamics: the
+    step count and a constant that its normalisation puts past the clip."""
+
+    def _state(self, sim, *args):
+        state = super()._state(sim, *args)
+        priv = jnp.stack([sim.step.astype(jnp.float32), jnp.float32(50.0)])
+        return state.replace(info={**state.info, "privileged": priv})
+
+    def privileged_normalization(self):
+        return np.zeros(2, np.float32), np.array([1.0, 2.0], np.float32)
+
+
+def test_privileged_critic_sees_the_true_dynamics_scaled_and_clipped():
+    env, config = _ToyWithTrueDynamics(), _config(critic_privileged=True)
+    obs_dim = env.observation_size
+    state = ppo.init(config, env, jax.random.PRNGKey(0))
+    first = jax.tree_util.tree_leaves(state.critic_params)
+    assert {x.shape for x in first if x.ndim == 2 and x.shape[0] != 128} == {(obs_dim + 2, 128)}
+    nz = normalization.identity(obs_dim, env.action_size)
+    state, traj = jax.jit(lambda s: ppo.collect(config, env, nz, s))(state)
+    assert traj.privileged.shape == traj.next_privileged.shape == traj.reward.shape + (2,)
+    norm = tuple(jnp.asarray(a) for a in env.privileged_normalization())
+    batch, stats = ppo.make_batch(config, nz, state, traj, norm)
+    flat = lambda x: np.asarray(x).reshape((-1,) + x.shape[2:])  # noqa: E731
+    got = np.asarray(batch.clean_obs)
+    np.testing.assert_array_equal(got[:, :obs_dim], flat(nz.normalize_obs(traj.clean_obs)))
+    steps = flat(traj.privileged)[:, 0]
+    assert steps.max() > ppo.PRIVILEGED_CLIP
+    np.testing.assert_array_equal(got[:, obs_dim], np.minimum(steps, ppo.PRIVILEGED_CLIP))
+    np.testing.assert_array_equal(got[:, obs_dim + 1], ppo.PRIVILEGED_CLIP)  # 50 / 2, clipped
+    shifted = traj.replace(privileged=traj.privileged.at[..., 0].add(5.0),
+                           next_privileged=traj.next_privileged.at[..., 0].add(5.0))
+    _, stats_shifted = ppo.make_batch(config, nz, state, shifted, norm)
+    assert float(stats_shifted["value_mean"]) != float(stats["value_mean"])
+    new, m = jax.jit(lambda s: ppo.train_round(config, env, nz, s))(state)
+    assert int(new.step) == 1 and np.isfinite(float(m["v_loss"]))
+    with pytest.raises(ValueError, match="critic_privileged"):
+        ppo.init(config, ENV, jax.random.PRNGKey(0))  # the plain toy env has none

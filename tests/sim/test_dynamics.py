@@ -390,3 +390,25 @@ def test_controller_tau_scale_of_one_is_the_nominal_lag():
         target = p.f_max * controller.normalized_command(p, state, rates, action)[0]
         alpha = (slow.thrust - state.thrust) / (target - state.thrust)
         np.testing.assert_allclose(alpha, 1 - math.exp(-c.ctrl_dt / (1.5 * tau)), rtol=1e-4)
+
+
+def test_privileged_normalization_puts_the_drawn_factors_in_unit_range():
+    """Draws over the default ranges fill [-1, 1] in every drawn entry of the privileged
+    vector; an empty range's entries (and the gusts and drift, zero here) stay at 0 with
+    scale 1."""
+    r = config.default_config().randomization
+    center, scale = dynamics.privileged_normalization(r)
+    assert center.shape == scale.shape == (dynamics.PRIVILEGED_SIZE,) and np.all(scale > 0)
+    draws = jax.vmap(lambda k: dynamics.sample(k, r))(jax.random.split(jax.random.PRNGKey(3), 2000))
+    priv = jax.vmap(lambda d: dynamics.privileged(d, jnp.zeros(6), jnp.zeros(3)))(draws)
+    z = (np.asarray(priv) - center) / scale
+    assert np.all(np.abs(z) <= 1.0 + 1e-6)
+    names = [n for n, k in dynamics.PRIVILEGED_LAYOUT for _ in range(k)]
+    drawn = np.array([n not in ("gust", "drift") for n in names]) & (z.std(0) > 0)
+    assert drawn.sum() >= 20  # every factor but the wind's vertical part
+    assert np.all(z[:, drawn].max(0) > 0.9) and np.all(z[:, drawn].min(0) < -0.9)
+    fixed = config.merge(config.default_config(), {"randomization": ZERO_RANGES}).randomization
+    center, scale = dynamics.privileged_normalization(fixed)
+    nominal = dynamics.privileged(dynamics.nominal(1.0), jnp.zeros(6), jnp.zeros(3))
+    np.testing.assert_array_equal(scale, 1.0)
+    np.testing.assert_array_equal((np.asarray(nominal) - center) / scale, 0.0)
