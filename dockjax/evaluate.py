@@ -8,7 +8,10 @@ the same jitted, vmapped call.
 
 `--suite=robust` runs the robustness suite (`ROBUST_SUITE`: heavier B, slower motors, action
 latency, gusts, more sensor noise, A's drifting station, all at once), every row's episodes
-in one jitted call from the same starts, and prints one row per condition.
+in one jitted call from the same starts, and prints one row per condition. Without it,
+`--env=randomization.enabled=true` flies every episode in an airframe drawn from the env
+config's `randomization` ranges (`randomized_condition`; with `--noise` at the drawn noise
+scale), the starts those of the nominal run.
 
 A mistake in the input (a bad value, a missing or corrupt policy file) stops it with a line
 that names it, exit code 2; --debug shows the traceback too. A policy file trained in another
@@ -38,6 +41,9 @@ from dockjax.sim import FAILURE_NAMES, DockingEnv, parse_overrides
 from dockjax.sim import config as env_config
 from dockjax.sim import dynamics as dynamics_lib
 
+# The fold of an episode's reset key that draws a randomized condition's airframe.
+_DRAW_STREAM = 0x5EED
+
 # Failure causes as reported (the env's codes, plus the time limit).
 CAUSES = ("tilt", "crash", "collision", "jam", "nonfinite", "timeout")
 
@@ -49,6 +55,10 @@ class Condition:
 
     box_scale: jax.Array
     dynamics: dynamics_lib.Dynamics
+    # True: each episode flies its own airframe, drawn from the env config's randomization
+    # ranges (as training under them does), its drawn sensor-noise scale times
+    # `dynamics.noise_scale`; `dynamics`' other fields are then unused.
+    drawn: jax.Array
 
 
 def condition(noise: float = 0.0, box_scale: float = 1.0, mass_scale: float = 1.0,
@@ -62,7 +72,24 @@ def condition(noise: float = 0.0, box_scale: float = 1.0, mass_scale: float = 1.
     nominal = dynamics_lib.nominal(noise, mass_scale)
     fields = {k: jnp.broadcast_to(jnp.asarray(v, getattr(nominal, k).dtype), dynamics_lib.SHAPES[k])
               for k, v in dynamics_fields.items()}
-    return Condition(jnp.float32(box_scale), dynamics_lib.check(nominal.replace(**fields)))
+    return Condition(jnp.float32(box_scale), dynamics_lib.check(nominal.replace(**fields)),
+                     jnp.bool_(False))
+
+
+def randomized_condition(noise: float = 0.0, box_scale: float = 1.0) -> Condition:
+    """Every episode's airframe drawn from the env config's `randomization` ranges (whether
+    or not the config enables them), the drawn sensor-noise scale times `noise` (1: as
+    drawn, 0: off), B's start box scaled by `box_scale`."""
+    return condition(noise, box_scale).replace(drawn=jnp.bool_(True))
+
+
+def episode_start(env: DockingEnv, key: jax.Array, cond: Condition):
+    """One episode's reset under `cond` (unbatched): the airframe of a drawn condition comes
+    from a stream of its own, so the start and the noise are those of a fixed condition."""
+    draw = dynamics_lib.sample(jax.random.fold_in(key, _DRAW_STREAM), env.config.randomization)
+    draw = draw.replace(noise_scale=draw.noise_scale * cond.dynamics.noise_scale)
+    dyn = jax.tree.map(lambda d, f: jnp.where(cond.drawn, d, f), draw, cond.dynamics)
+    return env.reset_with(key, cond.box_scale, dynamics=dyn)
 
 
 # The robustness suite: one stress a row, in physical units, each on top of the nominal model
@@ -191,8 +218,7 @@ def make_run(env: DockingEnv, spec: PolicySpec, num_steps: int | None = None, me
 def _make_run(env: DockingEnv, fn, init_carry, steps: int, mesh):
     def run(params, keys, cond: Condition):
         reset_keys, roll_key = keys, jax.random.fold_in(keys[0], 7)
-        states = jax.vmap(lambda k, c: env.reset_with(k, c.box_scale, dynamics=c.dynamics))(
-            reset_keys, cond)
+        states = jax.vmap(functools.partial(episode_start, env))(reset_keys, cond)
         carry = jax.vmap(init_carry, in_axes=(None, 0))(params, states)
         final, _, _ = rollout.rollout(env, fn, params, carry, states, roll_key, steps,
                                       record=False)
@@ -417,6 +443,9 @@ def _parse(argv):
         ap.error("--sample needs a policy file (--checkpoint=FILE)")
     if args.suite and args.noise:
         ap.error("--noise with --suite: the suite's conditions set the noise; leave --noise out")
+    if args.suite and cfg.randomization.enabled:
+        ap.error("--env randomization.enabled with --suite: each of the suite's rows sets its own "
+                 "dynamics; leave randomization out, or drop --suite to fly drawn airframes")
     return args
 
 
@@ -460,8 +489,10 @@ def _main(argv) -> int:
     log = lambda m: print(m, file=sys.stderr, flush=True)  # stdout holds the result alone
     if args.suite:
         return _print_suite(args, env, spec, label, log, t0)
-    (result,) = sweep(env, spec, [condition(noise=1.0 if args.noise else 0.0)], args.episodes,
-                      args.seed, args.steps, log=log)
+    noise = 1.0 if args.noise else 0.0
+    drawn = env.config.randomization.enabled
+    cond = randomized_condition(noise) if drawn else condition(noise)
+    (result,) = sweep(env, spec, [cond], args.episodes, args.seed, args.steps, log=log)
     result["policy"] = label
     result["noise"] = bool(args.noise)
     result["seed"] = args.seed

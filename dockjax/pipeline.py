@@ -314,7 +314,10 @@ def _actor_eval_fn(env, episodes: int, seed: int, noise: float):
     spec = evaluate.actor_spec(None, None)
     run = evaluate.make_run(env, spec)
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
-    cond = evaluate.repeated(evaluate.condition(noise), episodes)
+    # Under randomized dynamics (configs/robust.py) the progress evaluations fly drawn
+    # airframes too, as the training does.
+    make = evaluate.randomized_condition if env.config.randomization.enabled else evaluate.condition
+    cond = evaluate.repeated(make(noise), episodes)
 
     def eval_fn(actor_params, normalizer):
         return evaluate.summarize(run((actor_params, normalizer), keys, cond))["success_rate"]

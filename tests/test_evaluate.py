@@ -160,6 +160,31 @@ def test_cli_rejects_bad_flags(capsys):
     with pytest.raises(SystemExit):
         evaluate.main(["--env=solver_ls_iterations=three"])
     assert "must be of type int" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        evaluate.main(["--suite=robust", "--env=randomization.enabled=true"])
+    assert "randomization.enabled with --suite" in capsys.readouterr().err
+
+
+def test_a_randomized_condition_draws_each_episode_an_airframe(env):
+    """Drawn airframes differ from episode to episode inside the config's ranges, keep the
+    condition's sensor noise, and leave the start where a fixed condition puts it."""
+    n = 64
+    keys = jax.random.split(jax.random.PRNGKey(8), n)
+    start = jax.jit(jax.vmap(functools.partial(evaluate.episode_start, env)))
+    drawn = start(keys, evaluate.repeated(evaluate.randomized_condition(noise=1.0), n))
+    fixed = start(keys, evaluate.repeated(evaluate.condition(noise=1.0), n))
+    r = env.config.randomization
+    mass = np.asarray(drawn.pipeline_state.dynamics.mass_scale)
+    assert np.all((mass[:, 1] >= r.mass_b[0]) & (mass[:, 1] <= r.mass_b[1])) and mass[:, 1].std() > 0.05
+    lag = np.asarray(drawn.pipeline_state.dynamics.latency)
+    assert set(lag.tolist()) == set(range(r.latency_steps[0], r.latency_steps[1] + 1))
+    noise = np.asarray(drawn.pipeline_state.dynamics.noise_scale)
+    assert np.all((noise >= r.noise_scale[0]) & (noise <= r.noise_scale[1])) and noise.std() > 0.1
+    quiet = start(keys, evaluate.repeated(evaluate.randomized_condition(noise=0.0), n))
+    np.testing.assert_array_equal(quiet.pipeline_state.dynamics.noise_scale, 0.0)
+    np.testing.assert_array_equal(quiet.pipeline_state.dynamics.mass_scale, mass)
+    np.testing.assert_array_equal(fixed.pipeline_state.dynamics.mass_scale, 1.0)
+    np.testing.assert_array_equal(drawn.pipeline_state.data.qpos, fixed.pipeline_state.data.qpos)
 
 
 def test_summary_json_keys():
