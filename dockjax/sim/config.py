@@ -132,8 +132,9 @@ def _reward(c):
 def _randomization(c):
     """Per-env true dynamics [D] (`dynamics.Dynamics`). The world fields are static; the
     `randomization` section gives, per factor, the (low, high) range `dynamics.sample` draws
-    from at reset when `enabled`. The defaults are a robust-training range; off, every
-    reset gets the nominal model. A range at its nominal point (1, 1 for scales, 0, 0 for
+    from at reset when `enabled` (under all the defaults the expert docks about 1 % of noisy
+    episodes; configs/robust.py narrows three of them); off, every reset gets the nominal
+    model. A range at its nominal point (1, 1 for scales, 0, 0 for
     offsets, speeds and stds) reproduces the nominal env exactly."""
     c.max_latency_steps = 4  # [D] capacity of the action queue: 20 ms at 200 Hz
     # [D] Linear drag, N per m/s of wind: rotor drag, linear in airspeed, is what dominates a
