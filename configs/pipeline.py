@@ -45,11 +45,18 @@ def get_config():
     c.offline.td3bc.noise_clip = 0.125
     c.offline.iql = iql.default_config()
     c.offline.bc = bc.default_config()
-    c.offline.updates = 1_000_000
+    # [D] Updates of each offline learner (the paper gives none; TD3+BC's own runs take 1 M).
+    # In 1 M updates on an H100 (commit ab41d22) nothing measured was better after 250 k: TD3BC
+    # docked 94.1 % of 256 noisy episodes at 250 k and 95.3 % at 1 M, IQL 98.1 and 97.3 %, BC
+    # 96.5 and 89.8 %; TD3BC's critic was best calibrated at 250 k (-0.02 of the data's return,
+    # -0.18 at 1 M), IQL's within 0.04 from 100 k on. 250 k take 86 + 48 + 23 s of updates at
+    # the profiled rates, where 1 M took 630 of the pipeline's 1390 s (BENCHMARKS.md).
+    c.offline.updates = 250_000
     c.offline.chunk_updates = 10_000
-    # Chunks between evaluations during training (0: none). [D] 25: every 250 k updates, four
-    # success rates per learner; at 10 the ten evaluations took 130 s of the H100's offline stage.
-    c.offline.eval_every = 25
+    # Chunks between evaluations during training (0: none). [D] 10: at 100 k, 200 k and the
+    # end, three success rates per learner; ten evaluations took 130 s of the H100's offline
+    # stage.
+    c.offline.eval_every = 10
     c.offline.eval_episodes = 256
 
     c.finetune = ml_collections.ConfigDict()
