@@ -98,6 +98,11 @@ def default_config() -> ml_collections.ConfigDict:
     # +-10: an asymmetric critic for training under randomized dynamics; the actor never
     # sees them. False: the clean observation alone, as in Table 3.
     c.critic_privileged = False
+    # [D] A curriculum of the env's randomization ranges: over this many rounds they widen
+    # from the nominal point to their full width, round r's draws at severity min(1, (r + 1) /
+    # this) (`DockingEnv.with_severity`); 0: full width from the start. A no-op without
+    # randomization.
+    c.randomization_ramp_rounds = 0
     c.matmul_precision = matmul_precision_field()  # [D] the update's; None: JAX's default
     return c
 
@@ -115,6 +120,9 @@ def validate(config) -> None:
         )
     if not 0 <= config.critic_warmup_rounds <= config.rounds:
         raise ValueError("critic_warmup_rounds must be in [0, rounds]")
+    ramp = config.randomization_ramp_rounds
+    if not (isinstance(ramp, int) and not isinstance(ramp, bool) and ramp >= 0):
+        raise ValueError(f"randomization_ramp_rounds = {ramp!r}: must be an integer >= 0 (0: off)")
     if not (math.isfinite(config.anchor_coef) and config.anchor_coef >= 0):
         raise ValueError(f"anchor_coef = {config.anchor_coef!r}: must be a finite number >= 0 (0: off)")
     check_matmul_precision(config)
@@ -173,6 +181,7 @@ def _init_state(config, env, key, actor_params) -> TrainState:
     # random and optimiser op on its own, and a fresh run and a resumed one share it.
     obs_dim = int(env.observation_size)
     key, k_critic, k_reset = jax.random.split(key, 3)
+    env = _ramped(config, env, jnp.zeros((), jnp.int32))
     env_state = jax.vmap(env.reset)(jax.random.split(k_reset, config.num_envs))
     if config.critic_privileged:
         obs_dim += env_state.info["privileged"].shape[-1]
@@ -202,6 +211,9 @@ def init(config, env, key, actor_params=None, aux=None) -> TrainState:
     `num_envs` freshly reset envs; `aux` is a reward hook's initial state."""
     config = freeze(config)
     validate(config)
+    if config.randomization_ramp_rounds and not hasattr(env, "with_severity"):
+        raise ValueError(f"config.randomization_ramp_rounds = {config.randomization_ramp_rounds}, "
+                         f"but {type(env).__name__} has no randomization to widen; set it 0")
     if config.critic_privileged and not hasattr(env, "privileged_normalization"):
         raise ValueError(f"config.critic_privileged = True, but {type(env).__name__} has no true "
                          "dynamics to show the critic (DockingEnv has); set it False")
@@ -249,6 +261,14 @@ def critic_inputs(normalizer: Normalizer, clean_obs, privileged=None, privileged
     center, scale = privileged_norm
     z = jnp.clip((privileged - center) / scale, -PRIVILEGED_CLIP, PRIVILEGED_CLIP)
     return jnp.concatenate([x, z.astype(x.dtype)], axis=-1)
+
+
+def _ramped(config, env, step):
+    """The env whose resets round `step` draws from (config.randomization_ramp_rounds)."""
+    ramp = config.randomization_ramp_rounds
+    if not ramp:
+        return env
+    return env.with_severity(jnp.minimum(1.0, (step + 1).astype(jnp.float32) / ramp))
 
 
 def _privileged_norm(config, env):
@@ -328,7 +348,7 @@ def train_round(config, env, normalizer: Normalizer, state: TrainState, reward_h
     """
     # The named scopes label the kernels of a profile (bench/profile_ppo.py).
     with jax.named_scope("rollout"):
-        state, traj = collect(config, env, normalizer, state)
+        state, traj = collect(config, _ramped(config, env, state.step), normalizer, state)
     state, ep = _episode_stats(state, traj)
     train_traj, hook_metrics = traj, {}
     if reward_hook is not None:

@@ -126,6 +126,24 @@ def sample(rng: jax.Array, randomization) -> Dynamics:
     )
 
 
+def toward_nominal(dynamics: Dynamics, severity: jax.Array) -> Dynamics:
+    """`dynamics` moved toward the nominal model: every factor at nominal + severity * (its
+    value - nominal), latency rounded to whole steps; a draw of `sample` so moved is a draw
+    from ranges shrunk about their nominal points by `severity` (in [0, 1], may be traced).
+    At severity >= 1 the dynamics come back unchanged, bit for bit."""
+    s = jnp.clip(jnp.asarray(severity, jnp.float32), 0.0, 1.0)
+    base = nominal(1.0)
+
+    def move(x, n):
+        if jnp.issubdtype(x.dtype, jnp.integer):
+            moved = jnp.round(s * x.astype(jnp.float32)).astype(x.dtype)
+        else:
+            moved = n + s * (x - n)
+        return jnp.where(s >= 1.0, x, moved)
+
+    return jax.tree.map(move, dynamics, base)
+
+
 def check(dynamics: Dynamics, batch_shape: tuple[int, ...] = ()) -> Dynamics:
     """`dynamics` with its leaves cast to their dtypes, after checking their shapes."""
     out = {}

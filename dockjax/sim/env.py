@@ -165,6 +165,9 @@ class DockingEnv:
         self._start_low = jnp.asarray(cfg.b_start_low, jnp.float32)
         self._start_high = jnp.asarray(cfg.b_start_high, jnp.float32)
         self._gust_ou = dynamics_lib.ou_coefficients(cfg.ctrl_dt, cfg.gust_tau)
+        # How far the drawn dynamics reach toward their ranges' ends: None (all the way) here;
+        # `with_severity` makes it a traced number.
+        self._severity = None
         self._drift_ou = dynamics_lib.ou_coefficients(cfg.ctrl_dt, cfg.drift_tau)
 
     def variant(self, **fields) -> DockingEnv:
@@ -194,6 +197,14 @@ class DockingEnv:
         env = copy.copy(self)
         env._predock = jnp.asarray(predock, bool)
         env._b_goal = self._goal(env._predock)
+        return env
+
+    def with_severity(self, severity: jax.Array) -> DockingEnv:
+        """This env with its randomization ranges shrunk about their nominal points by
+        `severity` in [0, 1] (`dynamics.toward_nominal`; traced or not): a curriculum widens
+        them over a training. For use inside a traced function, as `with_task_flag`."""
+        env = copy.copy(self)
+        env._severity = jnp.asarray(severity, jnp.float32)
         return env
 
     # Brax's Env properties.
@@ -266,6 +277,8 @@ class DockingEnv:
                 noise_scale = 1.0 if self.config.noise else 0.0
             return dynamics_lib.nominal(noise_scale, mass_scale)
         drawn = dynamics_lib.sample(rng, self.config.randomization)
+        if self._severity is not None:
+            drawn = dynamics_lib.toward_nominal(drawn, self._severity)
         drawn = drawn.replace(mass_scale=drawn.mass_scale * jnp.asarray(mass_scale, jnp.float32))
         if noise_scale is not None:
             drawn = drawn.replace(noise_scale=jnp.asarray(noise_scale, jnp.float32))

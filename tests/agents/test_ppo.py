@@ -4,6 +4,7 @@ Most tests share one config and one env instance, so the jitted init and trainin
 compile once for the module.
 """
 
+import copy
 import json
 import logging
 import os
@@ -718,3 +719,35 @@ def test_privileged_critic_sees_the_true_dynamics_scaled_and_clipped():
     assert int(new.step) == 1 and np.isfinite(float(m["v_loss"]))
     with pytest.raises(ValueError, match="critic_privileged"):
         ppo.init(config, ENV, jax.random.PRNGKey(0))  # the plain toy env has none
+
+
+class _ToyWithSeverity(PointMassEnv):
+    """The toy env that says in its info the severity its resets and steps were given."""
+
+    severity = 1.0
+
+    def with_severity(self, severity):
+        env = copy.copy(self)
+        env.severity = severity
+        return env
+
+    def _state(self, sim, *args):
+        state = super()._state(sim, *args)
+        return state.replace(info={**state.info, "severity": jnp.asarray(self.severity, jnp.float32)})
+
+
+def test_randomization_ramp_widens_round_by_round():
+    """Round r flies an env of severity min(1, (r + 1) / ramp), its first resets included;
+    an env without randomization to widen is refused."""
+    env, config = _ToyWithSeverity(), _config(randomization_ramp_rounds=4)
+    state = ppo.init(config, env, jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(state.env_state.info["severity"], 0.25)
+    nz = normalization.identity(env.observation_size, env.action_size)
+    round_fn = jax.jit(lambda s: ppo.train_round(config, env, nz, s))
+    for r in range(5):
+        state, _ = round_fn(state)
+        np.testing.assert_array_equal(state.env_state.info["severity"], min(1.0, (r + 1) / 4))
+    with pytest.raises(ValueError, match="randomization_ramp_rounds"):
+        ppo.init(config, ENV, jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="randomization_ramp_rounds"):
+        ppo.validate(_config(randomization_ramp_rounds=-1))

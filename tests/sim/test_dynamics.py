@@ -412,3 +412,23 @@ def test_privileged_normalization_puts_the_drawn_factors_in_unit_range():
     nominal = dynamics.privileged(dynamics.nominal(1.0), jnp.zeros(6), jnp.zeros(3))
     np.testing.assert_array_equal(scale, 1.0)
     np.testing.assert_array_equal((np.asarray(nominal) - center) / scale, 0.0)
+
+
+def test_severity_shrinks_the_draws_toward_nominal(dyn_env):
+    """with_severity(1) draws what the env draws, with_severity(0) the nominal model, and
+    between them every factor sits that far from nominal (latency rounded to whole steps)."""
+    env = dyn_env.variant(randomization={"enabled": True})
+    keys = jax.random.split(jax.random.PRNGKey(2), 64)
+    full = jax.jit(jax.vmap(lambda k: env.reset(k).pipeline_state.dynamics))(keys)
+    at = jax.jit(lambda s: jax.vmap(
+        lambda k: env.with_severity(s).reset(k).pipeline_state.dynamics)(keys))
+    for a, b in zip(jax.tree.leaves(at(1.0)), jax.tree.leaves(full), strict=True):
+        np.testing.assert_array_equal(a, b)
+    nominal = dynamics.nominal(1.0)
+    for a, b in zip(jax.tree.leaves(at(0.0)), jax.tree.leaves(nominal), strict=True):
+        np.testing.assert_array_equal(a, np.broadcast_to(b, a.shape))
+    half = at(0.5)
+    np.testing.assert_allclose(half.mass_scale, 1.0 + 0.5 * (full.mass_scale - 1.0), rtol=1e-6)
+    np.testing.assert_allclose(half.wind, 0.5 * full.wind, rtol=1e-6, atol=1e-7)
+    np.testing.assert_array_equal(half.latency, np.round(0.5 * np.asarray(full.latency)))
+    assert np.abs(np.asarray(full.com_offset)).max() > 0.005  # the draws do spread
