@@ -83,13 +83,25 @@ def randomized_condition(noise: float = 0.0, box_scale: float = 1.0) -> Conditio
     return condition(noise, box_scale).replace(drawn=jnp.bool_(True))
 
 
-def episode_start(env: DockingEnv, key: jax.Array, cond: Condition):
-    """One episode's reset under `cond` (unbatched): the airframe of a drawn condition comes
-    from a stream of its own, so the start and the noise are those of a fixed condition."""
-    draw = dynamics_lib.sample(jax.random.fold_in(key, _DRAW_STREAM), env.config.randomization)
-    draw = draw.replace(noise_scale=draw.noise_scale * cond.dynamics.noise_scale)
-    dyn = jax.tree.map(lambda d, f: jnp.where(cond.drawn, d, f), draw, cond.dynamics)
-    return env.reset_with(key, cond.box_scale, dynamics=dyn)
+def draw_airframes(env: DockingEnv, keys: jax.Array, cond: Condition) -> Condition:
+    """Per-episode conditions (N,) with their reset keys (N,): each drawn episode's airframe
+    drawn from the env config's randomization ranges, from a stream of its key's own (so its
+    start and noise are those of a fixed condition), its noise scale the drawn one times the
+    condition's. Done once, before the run: the rollout's program stays that of fixed
+    conditions."""
+    if not bool(jnp.any(cond.drawn)):
+        return cond
+    return _draw_airframes(env, keys, cond)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _draw_airframes(env: DockingEnv, keys: jax.Array, cond: Condition) -> Condition:
+    def one(key, c):
+        d = dynamics_lib.sample(jax.random.fold_in(key, _DRAW_STREAM), env.config.randomization)
+        d = d.replace(noise_scale=d.noise_scale * c.dynamics.noise_scale)
+        return jax.tree.map(lambda a, b: jnp.where(c.drawn, a, b), d, c.dynamics)
+
+    return cond.replace(dynamics=jax.vmap(one)(keys, cond))
 
 
 # The robustness suite: one stress a row, in physical units, each on top of the nominal model
@@ -218,7 +230,8 @@ def make_run(env: DockingEnv, spec: PolicySpec, num_steps: int | None = None, me
 def _make_run(env: DockingEnv, fn, init_carry, steps: int, mesh):
     def run(params, keys, cond: Condition):
         reset_keys, roll_key = keys, jax.random.fold_in(keys[0], 7)
-        states = jax.vmap(functools.partial(episode_start, env))(reset_keys, cond)
+        states = jax.vmap(lambda k, c: env.reset_with(k, c.box_scale, dynamics=c.dynamics))(
+            reset_keys, cond)
         carry = jax.vmap(init_carry, in_axes=(None, 0))(params, states)
         final, _, _ = rollout.rollout(env, fn, params, carry, states, roll_key, steps,
                                       record=False)
@@ -285,6 +298,7 @@ def sweep(
     `mesh`, the episodes are split over its devices (see `make_run`). `log` (e.g. print)
     gets a line before and after the program's compile."""
     keys, cond = _episodes(conditions, episodes, seed)
+    cond = draw_airframes(env, keys, cond)
     run = progress.compiled(make_run(env, spec, num_steps, mesh), (spec.params, keys, cond),
                             _what(len(conditions) * episodes, env, num_steps), log)
     out = run(spec.params, keys, cond)
@@ -348,6 +362,7 @@ def sweep_actors(
     params = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]),
                           *[s.params for s in specs])
     keys, cond = _episodes(conditions, episodes, seed)
+    cond = draw_airframes(env, keys, cond)
     run = progress.compiled(_actors_run(make_run(env, specs[0], num_steps)), (params, keys, cond),
                             _what(len(conditions) * episodes, env, num_steps, len(actors)), log)
     out = run(params, keys, cond)

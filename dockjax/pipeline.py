@@ -317,7 +317,7 @@ def _actor_eval_fn(env, episodes: int, seed: int, noise: float):
     # Under randomized dynamics (configs/robust.py) the progress evaluations fly drawn
     # airframes too, as the training does.
     make = evaluate.randomized_condition if env.config.randomization.enabled else evaluate.condition
-    cond = evaluate.repeated(make(noise), episodes)
+    cond = evaluate.draw_airframes(env, keys, evaluate.repeated(make(noise), episodes))
 
     def eval_fn(actor_params, normalizer):
         return evaluate.summarize(run((actor_params, normalizer), keys, cond))["success_rate"]

@@ -170,7 +170,11 @@ def test_a_randomized_condition_draws_each_episode_an_airframe(env):
     condition's sensor noise, and leave the start where a fixed condition puts it."""
     n = 64
     keys = jax.random.split(jax.random.PRNGKey(8), n)
-    start = jax.jit(jax.vmap(functools.partial(evaluate.episode_start, env)))
+    reset = jax.jit(jax.vmap(lambda k, c: env.reset_with(k, c.box_scale, dynamics=c.dynamics)))
+
+    def start(keys, cond):
+        return reset(keys, evaluate.draw_airframes(env, keys, cond))
+
     drawn = start(keys, evaluate.repeated(evaluate.randomized_condition(noise=1.0), n))
     fixed = start(keys, evaluate.repeated(evaluate.condition(noise=1.0), n))
     r = env.config.randomization
