@@ -1,15 +1,17 @@
 """Fine-tunes of several training seeds side by side from one offline actor: their wall time
 against one run's, and each run's mean actor over its rounds.
 
-Table 3's PPO (`configs/pipeline.py`'s `finetune`: noisy observations, chunks of
-`finetune.chunk_rounds`) from `--init`, one run per seed of `--seeds`, in one vmapped program
-(`ppo.train`, as the pipeline trains the seeds of `configs/seeds.py`). Every `--keep-every`
+The pipeline's fine-tune (`configs/pipeline.py`'s `finetune`: Table 3's PPO with its pull
+back to the starting actor and faster critic, noisy observations, chunks of
+`finetune.chunk_rounds`; `--set anchor_coef=0.0,critic_lr=2e-6` for Table 3's) from `--init`,
+one run per seed of `--seeds`, in one vmapped program (`ppo.train`, as the pipeline trains
+the seeds of `configs/seeds.py`). Every `--keep-every`
 chunks, and at the end, each run's mean actor is kept. After training, the starting actor and
 every kept one fly the same `--episodes` noisy episodes in one program
 (`evaluate.sweep_actors`), so each row differs from the start only by its training.
 
     python bench/finetune_seeds.py [--seeds 0,1,2,3,4] [--keep-every 2] [--episodes 1000]
-        [--init policies/td3bc.npz] [--set critic_lr=1e-4] [--env fail_penalty=-10.0]
+        [--init policies/td3bc.npz] [--set anchor_coef=0.006] [--env fail_penalty=-10.0]
         [--workdir DIR] [--json OUT]
 
 The training time includes the chunk program's compile, as a pipeline run's does: run once with
