@@ -29,7 +29,7 @@ def get_config():
     c.offline.td3bc = td3bc.default_config()  # Table 2, but for alpha below
     # [D] alpha 0.25, not Table 2's 2.5: with today's critics (calibrated, bounded) 20 k updates
     # on 64 noisy expert episodes docked 35.9 % [25.3, 48.2] of 64 noisy episodes at 2.5 and
-    # 96.9 % [89.3, 99.1] at 0.25 (README, "The learners' critics and rewards"). Table 2's value
+    # 96.9 % [89.3, 99.1] at 0.25 (BENCHMARKS.md, "The offline critics on a CPU"). Table 2's value
     # is configs/paper.py's, or --config.offline.td3bc.alpha=2.5.
     c.offline.td3bc.alpha = 0.25
     # [D] Targets of half the twins' minimum, half their mean, and target-action noise of 0.05
