@@ -465,9 +465,13 @@ def finetune_compile_job(seeds: list[Seed], env):
         return None
     config = seeds[0].config
     env = env.variant(noise=bool(config.finetune.noise))
+    # The runs start from the offline actor, whose layers are its learner's (configs/quick.py
+    # shrinks them), not a fresh PPO actor's.
+    start = config.offline[config.finetune.init_from]
     return functools.partial(ppo.compile_chunk, config.finetune.ppo, env,
                              int(config.finetune.chunk_rounds), warmups,
-                             per_run=sum(bool(t) for t in todos) > 1)
+                             per_run=sum(bool(t) for t in todos) > 1,
+                             actor_hidden_sizes=tuple(start.hidden_sizes))
 
 
 def _finetune_run_specs(seed: Seed, todo: dict[str, int], suffix: str) -> list[ppo.Run]:

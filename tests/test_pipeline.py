@@ -407,7 +407,8 @@ def test_finetune_of_two_seeds_is_one_program(tmp_path, monkeypatch):
         open(s.policies["td3bc"], "wb").write(b"offline")
     env = DockingEnv(c.env)
     pipeline.finetune_compile_job(seeds, env)()
-    assert compiles == [([0, 3, 0, 3], {"per_run": True})]
+    sizes = tuple(c.offline.td3bc.hidden_sizes)  # the offline actor's layers, not a fresh one's
+    assert compiles == [([0, 3, 0, 3], {"per_run": True, "actor_hidden_sizes": sizes})]
     paths = pipeline.stage_finetune(seeds, env, lambda _: None)
     src = [s.policies["td3bc"] for s in seeds]
     assert calls == [[("seed_0/ppo", "td3bc_ppo seed 0", 0, src[0], 0),
@@ -420,7 +421,7 @@ def test_finetune_of_two_seeds_is_one_program(tmp_path, monkeypatch):
     os.remove(paths[1]["td3bc_ppo"])
     calls.clear()
     pipeline.finetune_compile_job(seeds, env)()
-    assert compiles[1] == ([0], {"per_run": False})
+    assert compiles[1] == ([0], {"per_run": False, "actor_hidden_sizes": sizes})
     pipeline.stage_finetune(seeds, env, lambda _: None)
     assert calls == [[("seed_1/ppo", "td3bc_ppo seed 1", 1, src[1], 0)]]
 
@@ -463,7 +464,8 @@ def test_finetune_compile_job_compiles_the_program_the_stage_calls(tmp_path, mon
     seeds = [_seed(c, tmp_path)]
     pipeline.finetune_compile_job(seeds, env)()
     cfg, ft_env, chunk, warmups, kw = calls[0]
-    assert kw == {"per_run": False}  # one seed: one normaliser for every run
+    # One seed: one normaliser for every run; the actor's shapes are the offline learner's.
+    assert kw == {"per_run": False, "actor_hidden_sizes": tuple(c.offline.td3bc.hidden_sizes)}
     assert chunk == c.finetune.chunk_rounds and ft_env == env.variant(noise=bool(c.finetune.noise))
     assert warmups == [0, 3] and cfg.critic_warmup_rounds == c.finetune.ppo.critic_warmup_rounds
     # With the main run done, the ablation alone is left.

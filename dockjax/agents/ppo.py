@@ -615,19 +615,23 @@ def _first_rows(metrics, n: int, cap: int):
 
 
 def compile_chunk(config, env, chunk_rounds: int, warmup_rounds: Sequence[int],
-                  eps: float = normalization.DEFAULT_EPS, per_run: bool = False) -> None:
+                  eps: float = normalization.DEFAULT_EPS, per_run: bool = False,
+                  actor_hidden_sizes: Sequence[int] | None = None) -> None:
     """Compile, from shapes alone, the chunk program that `train` will call for runs from an
     offline policy with these warm-ups, with no reward hook, no task flags and no mesh. The
     pipeline calls it in a thread during the offline stage, whose host idles while the device
     trains: the fine-tune's first chunk then finds it compiled. `eps` is the normaliser's (a
     static field, so part of the program's key). `per_run`: the runs bring normalisers that
-    differ (runs of several training seeds), which the program takes stacked."""
+    differ (runs of several training seeds), which the program takes stacked.
+    `actor_hidden_sizes`: those of the offline actor the runs start from (default: the
+    config's, a fresh actor's), whose shapes the program is compiled for."""
     config = freeze(config)
     validate(config)
     obs_dim, act_dim = int(env.observation_size), int(env.action_size)
     f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
-    actor = jax.eval_shape(lambda k: _fresh_actor(tuple(config.actor_hidden_sizes), obs_dim,
-                                                   act_dim, k), jax.random.PRNGKey(0))
+    sizes = tuple(config.actor_hidden_sizes if actor_hidden_sizes is None else actor_hidden_sizes)
+    actor = jax.eval_shape(lambda k: _fresh_actor(sizes, obs_dim, act_dim, k),
+                           jax.random.PRNGKey(0))
     state = jax.eval_shape(lambda k, a: _init_state(config, env, k, a), jax.random.PRNGKey(0), actor)
     k = len(warmup_rounds)
     lead = (k,) if per_run else ()

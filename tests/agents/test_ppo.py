@@ -617,8 +617,9 @@ def test_last_shorter_chunk_reuses_the_compiled_program(group_and_separate, tmp_
 def test_compile_chunk_builds_the_program_a_run_from_a_policy_calls(offline_policy, tmp_path,
                                                                     caplog, warmups):
     # A config no other test compiles (its clip), so the only compilation a run could find
-    # is compile_chunk's.
-    cfg = _config(rounds=2, clip_eps=0.0625 if len(warmups) == 1 else 0.0675)
+    # is compile_chunk's. Its fresh actor would be 32-32; the runs start from the policy's 64-64.
+    cfg = _config(rounds=2, clip_eps=0.0625 if len(warmups) == 1 else 0.0675,
+                  actor_hidden_sizes=(32, 32))
 
     def run(config, workdir):
         ppo.train(config, ENV, [ppo.Run(str(workdir / f"w{w}"), warmup_rounds=w,
@@ -629,7 +630,7 @@ def test_compile_chunk_builds_the_program_a_run_from_a_policy_calls(offline_poli
         return [r.getMessage() for r in caplog.records
                 if "XLA compilation of jit(_chunk_body)" in r.getMessage()]
 
-    ppo.compile_chunk(cfg, ENV, 2, warmups)
+    ppo.compile_chunk(cfg, ENV, 2, warmups, actor_hidden_sizes=(64, 64))
     with caplog.at_level(logging.WARNING), jax.log_compiles():
         run(cfg, tmp_path / "a")
     assert not chunk_compiles(), chunk_compiles()[0]
@@ -638,7 +639,7 @@ def test_compile_chunk_builds_the_program_a_run_from_a_policy_calls(offline_poli
         # back, but a config that compile_chunk did not build, so the run compiles its own)
         caplog.clear()
         with caplog.at_level(logging.WARNING), jax.log_compiles():
-            run(_config(rounds=3, clip_eps=cfg.clip_eps), tmp_path / "b")
+            run(_config(rounds=3, clip_eps=cfg.clip_eps, actor_hidden_sizes=(32, 32)), tmp_path / "b")
         assert chunk_compiles()
 
 
