@@ -307,7 +307,26 @@ def stage_expert(config, env, workdir, log) -> str:
         progress=log,
     )
     log(f"[expert] {res['successes']}/{res['episodes']} docked; {res['seconds']:.1f} s")
+    warning = few_dockings(res["successes"], res["episodes"], config.env)
+    if warning:
+        log(warning)
     return out
+
+
+# Below this share of docked expert episodes the offline learners have few dockings to learn
+# from: the paper's expert docked 40 %, ours 95 % in the nominal env.
+FEW_DOCKINGS = 0.1
+
+
+def few_dockings(successes: int, episodes: int, env_config) -> str | None:
+    """A warning line when the expert docked in under FEW_DOCKINGS of its episodes; None
+    otherwise."""
+    if episodes == 0 or successes >= FEW_DOCKINGS * episodes:
+        return None
+    why = (" under randomized dynamics (configs/robust.py narrows the ranges the expert is most "
+           "sensitive to; BENCHMARKS.md)" if env_config.randomization.enabled else "")
+    return (f"[expert] warning: only {successes} of {episodes} episodes docked{why}; the offline "
+            "learners will have few dockings to learn from")
 
 
 def _actor_eval_fn(env, episodes: int, seed: int, noise: float):

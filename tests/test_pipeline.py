@@ -576,3 +576,14 @@ def test_a_crowded_process_lets_its_programs_go_between_stages(monkeypatch):
     pending.set_result(None)
     pipeline._make_room_for_programs({"finetune": pending}, logs.append)
     assert released == [1] and logs[0].startswith("[pipeline] releasing compiled programs")
+
+
+def test_an_expert_that_rarely_docks_is_said_so():
+    c = quick.get_config()
+    assert pipeline.few_dockings(15, 16, c.env) is None
+    assert pipeline.few_dockings(2, 16, c.env) is None  # 12.5 %: enough to learn from
+    line = pipeline.few_dockings(1, 16, c.env)
+    assert line.startswith("[expert] warning: only 1 of 16 episodes docked;")
+    assert "randomized" not in line
+    c.env.randomization.enabled = True
+    assert "randomized dynamics" in pipeline.few_dockings(0, 16, c.env)
