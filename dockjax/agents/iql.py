@@ -173,8 +173,8 @@ def update(config, state: TrainState, batch: Transitions):
     )
 
     next_v = v_of(value_params, next_critic_obs)
-    td_target = critics.bellman_targets(config, batch.rewards, batch.terminated, next_v, state.value_low,
-                                state.value_high)
+    td_target = critics.bellman_targets(config, batch.rewards, batch.terminated, next_v,
+                                        state.value_low, state.value_high)
     td_target = jax.lax.stop_gradient(td_target)
 
     def critic_loss_fn(params):

@@ -251,7 +251,7 @@ def collect(config, env, normalizer: Normalizer, state: TrainState, deterministi
     return state.replace(env_state=env_state, carry=carry, rng=rng), traj
 
 
-def critic_inputs(normalizer: Normalizer, clean_obs, privileged=None, privileged_norm=None):
+def _critic_inputs(normalizer: Normalizer, clean_obs, privileged=None, privileged_norm=None):
     """The critic's input: the normalised clean observation, and with `privileged_norm`
     ((center, scale), the env's `privileged_normalization()`) the true dynamics beside it,
     scaled and clipped like the offline critics' inputs."""
@@ -280,12 +280,12 @@ def _privileged_norm(config, env):
 def make_batch(config, normalizer: Normalizer, state: TrainState,
                traj: rollout.Trajectory, privileged_norm=None):
     """Normalise, evaluate the critic and the behaviour log-probs, run GAE, flatten.
-    `privileged_norm`: see `critic_inputs` (with `config.critic_privileged`)."""
+    `privileged_norm`: see `_critic_inputs` (with `config.critic_privileged`)."""
     t, b = traj.reward.shape
     obs_n = normalizer.normalize_obs(traj.obs)
-    clean_n = critic_inputs(normalizer, traj.clean_obs, traj.privileged, privileged_norm)
-    next_clean_n = critic_inputs(normalizer, traj.next_clean_obs, traj.next_privileged,
-                                 privileged_norm)
+    clean_n = _critic_inputs(normalizer, traj.clean_obs, traj.privileged, privileged_norm)
+    next_clean_n = _critic_inputs(normalizer, traj.next_clean_obs, traj.next_privileged,
+                                  privileged_norm)
     # The policy emitted denormalised actions; recover the sampled normalised ones and score
     # them with the (unchanged) behaviour params, so the first epoch's ratio is exactly 1.
     act_n = normalizer.normalize_action(traj.action)

@@ -161,8 +161,8 @@ def _targets(config, state: TrainState, batches: Transitions, keys):
     )
     q_next = critics.bounded_values(config, q_next, state.value_low, state.value_high)
     q_next = twin_target(q_next, config.target_pessimism)
-    return critics.bellman_targets(config, batches.rewards, batches.terminated, q_next, state.value_low,
-                           state.value_high)
+    return critics.bellman_targets(config, batches.rewards, batches.terminated, q_next,
+                                   state.value_low, state.value_high)
 
 
 def twin_target(q_next, pessimism: float):

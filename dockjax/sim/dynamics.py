@@ -136,7 +136,7 @@ def toward_nominal(dynamics: Dynamics, severity: jax.Array) -> Dynamics:
 
     def move(x, n):
         if jnp.issubdtype(x.dtype, jnp.integer):
-            moved = jnp.round(s * x.astype(jnp.float32)).astype(x.dtype)
+            moved = n + jnp.round(s * (x - n).astype(jnp.float32)).astype(x.dtype)
         else:
             moved = n + s * (x - n)
         return jnp.where(s >= 1.0, x, moved)

@@ -165,10 +165,10 @@ class DockingEnv:
         self._start_low = jnp.asarray(cfg.b_start_low, jnp.float32)
         self._start_high = jnp.asarray(cfg.b_start_high, jnp.float32)
         self._gust_ou = dynamics_lib.ou_coefficients(cfg.ctrl_dt, cfg.gust_tau)
+        self._drift_ou = dynamics_lib.ou_coefficients(cfg.ctrl_dt, cfg.drift_tau)
         # How far the drawn dynamics reach toward their ranges' ends: None (all the way) here;
         # `with_severity` makes it a traced number.
         self._severity = None
-        self._drift_ou = dynamics_lib.ou_coefficients(cfg.ctrl_dt, cfg.drift_tau)
 
     def variant(self, **fields) -> DockingEnv:
         """This env with some config fields replaced (e.g. noise=True, task="predock"; a
