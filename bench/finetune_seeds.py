@@ -5,10 +5,10 @@ The pipeline's fine-tune (`configs/pipeline.py`'s `finetune`: Table 3's PPO with
 back to the starting actor and faster critic, noisy observations, chunks of
 `finetune.chunk_rounds`; `--set anchor_coef=0.0,critic_lr=2e-6` for Table 3's) from `--init`,
 one run per seed of `--seeds`, in one vmapped program (`ppo.train`, as the pipeline trains
-the seeds of `configs/seeds.py`). Every `--keep-every`
-chunks, and at the end, each run's mean actor is kept. After training, the starting actor and
-every kept one fly the same `--episodes` noisy episodes in one program
-(`evaluate.sweep_actors`), so each row differs from the start only by its training.
+the seeds of `configs/seeds.py`). Every `--keep-every` chunks, and at the end, each run's mean
+actor is kept. After training, the starting actor and every kept one fly the same `--episodes`
+noisy episodes in one program (`evaluate.sweep_actors`), so each row differs from the start
+only by its training.
 
     python bench/finetune_seeds.py [--seeds 0,1,2,3,4] [--keep-every 2] [--episodes 1000]
         [--init policies/td3bc.npz] [--set anchor_coef=0.006] [--env fail_penalty=-10.0]

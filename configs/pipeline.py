@@ -66,8 +66,8 @@ def get_config():
     # than Table 3's lr 2e-6 (configs/paper.py keeps Table 3's). On an H100, seeds 0, 1 and 4
     # from policies/td3bc.npz (95.6 % of 1000 noisy episodes in 948 steps): Table 3's ended at
     # 89.1, 49.6 and 4.9 %; with these two, 98.8-99.0 % in 804-830 steps, every 100 rounds
-    # at 97.5 % or more. Anchors of 0.1 and more kept the actor at its start (95-98 % in
-    # 900-950 steps); 0.003 traded success for speed (95.5-95.8 % in 749-771 steps).
+    # at 97.5 % or more. Anchors of 0.1 and more kept the actor near its start (94-98 % in
+    # 898-956 steps); 0.003 traded success for speed (95.5-95.8 % in 749-771 steps).
     # BENCHMARKS.md, "Fine-tunes of several seeds".
     c.finetune.ppo.anchor_coef = 0.01
     c.finetune.ppo.critic_lr = 1e-4
