@@ -29,17 +29,17 @@ def get_config():
     c.offline.td3bc = td3bc.default_config()  # Table 2, but for alpha below
     # [D] alpha 0.25, not Table 2's 2.5: with today's critics (calibrated, bounded) 20 k updates
     # on 64 noisy expert episodes docked 35.9 % [25.3, 48.2] of 64 noisy episodes at 2.5 and
-    # 96.9 % [89.3, 99.1] at 0.25 (BENCHMARKS.md, "The offline critics on a CPU"). Table 2's value
-    # is configs/paper.py's, or --config.offline.td3bc.alpha=2.5.
+    # 96.9 % [89.3, 99.1] at 0.25 (docs/STUDIES.md, "TD3BC's alpha"). Table 2's value is
+    # configs/paper.py's, or --config.offline.td3bc.alpha=2.5.
     c.offline.td3bc.alpha = 0.25
     # [D] Targets of half the twins' minimum, half their mean, and target-action noise of 0.05
     # (clip 0.125), not TD3's minimum and 0.2 (0.5) of Table 2 (configs/paper.py): on an H100,
     # 1 M updates with the minimum left TD3BC's mean Q 1.38 mean |returns| below the data's
-    # return and falling (BENCHMARKS.md). On a 2-core CPU (64 noisy expert episodes, batch 256,
-    # 256-256 critics, 60 k updates) the calibration was -0.76 with Table 2's values, -0.47
-    # with the smaller noise alone, -0.40 with the half-mean alone and -0.04 with both (IQL's
-    # -0.05 on the same data), each actor 90-95 % of 64 noisy episodes; run on to 150 k, it
-    # levelled at +0.2 (README).
+    # return and falling. On a 2-core CPU (64 noisy expert episodes, batch 256, 256-256 critics,
+    # 60 k updates) the calibration was -0.76 with Table 2's values, -0.47 with the smaller noise
+    # alone, -0.40 with the half-mean alone and -0.04 with both (IQL's -0.05 on the same data),
+    # each actor 90-95 % of 64 noisy episodes (docs/STUDIES.md, "TD3BC's target"); run on to
+    # 150 k, it levelled at +0.2.
     c.offline.td3bc.target_pessimism = 0.5
     c.offline.td3bc.policy_noise = 0.05
     c.offline.td3bc.noise_clip = 0.125
@@ -49,8 +49,9 @@ def get_config():
     # In 1 M updates on an H100 (commit ab41d22) nothing measured was better after 250 k: TD3BC
     # docked 94.1 % of 256 noisy episodes at 250 k and 95.3 % at 1 M, IQL 98.1 and 97.3 %, BC
     # 96.5 and 89.8 %; TD3BC's critic was best calibrated at 250 k (-0.02 of the data's return,
-    # -0.18 at 1 M), IQL's within 0.04 from 100 k on. 250 k take 86 + 48 + 23 s of updates at
-    # the profiled rates, where 1 M took 630 of the pipeline's 1390 s (BENCHMARKS.md).
+    # -0.18 at 1 M), IQL's within 0.04 from 100 k on (docs/STUDIES.md, "The offline learners at
+    # paper scale"). 250 k take 86 + 48 + 23 s of updates at the profiled rates, where 1 M took
+    # 630 of the pipeline's 1390 s (BENCHMARKS.md, "The whole pipeline").
     c.offline.updates = 250_000
     c.offline.chunk_updates = 10_000
     # Chunks between evaluations during training (0: none). [D] 10: at 100 k, 200 k and the
@@ -68,7 +69,7 @@ def get_config():
     # 89.1, 49.6 and 4.9 %; with these two, 98.8-99.0 % in 804-830 steps, every 100 rounds
     # at 97.5 % or more. Anchors of 0.1 and more kept the actor near its start (94-98 % in
     # 898-956 steps); 0.003 traded success for speed (95.5-95.8 % in 749-771 steps).
-    # BENCHMARKS.md, "Fine-tunes of several seeds".
+    # docs/STUDIES.md, "The fine-tune's anchor to its starting actor".
     c.finetune.ppo.anchor_coef = 0.01
     c.finetune.ppo.critic_lr = 1e-4
     # [D] Rounds per jitted chunk between progress lines and checkpoints (also the baselines'):

@@ -21,7 +21,7 @@ def get_config():
     # centre-of-mass offset alone 6 %, rotor gains of +-10 % alone 7 %, +-15 % of mass alone
     # 17-24 %. With these three narrowed and the other ranges at their defaults it docked
     # 29.7 % [22.4, 38.1], a share like the paper's expert's 40 %, so the expert data holds
-    # dockings to learn from (BENCHMARKS.md, the expert under randomized dynamics).
+    # dockings to learn from (docs/STUDIES.md, "The expert under randomized dynamics").
     r.mass_a = r.mass_b = (0.97, 1.03)
     r.com_offset = (-0.002, 0.002)
     r.motor_gain = (0.98, 1.02)

@@ -324,7 +324,7 @@ def few_dockings(successes: int, episodes: int, env_config) -> str | None:
     if episodes == 0 or successes >= FEW_DOCKINGS * episodes:
         return None
     why = (" under randomized dynamics (configs/robust.py narrows the ranges the expert is most "
-           "sensitive to; BENCHMARKS.md)" if env_config.randomization.enabled else "")
+           "sensitive to; docs/STUDIES.md)" if env_config.randomization.enabled else "")
     return (f"[expert] warning: only {successes} of {episodes} episodes docked{why}; the offline "
             "learners will have few dockings to learn from")
 

@@ -87,7 +87,7 @@ def default_config() -> ml_collections.ConfigDict:
     # [D] Weight of a pull back to the starting actor: anchor_coef * KL(pi || pi_start) of the
     # means at the starting sigma, on each round's states, joins the actor's loss (0: off, as in
     # Table 3). A fine-tune's actor otherwise drifts wherever each round's noisy advantages
-    # take it, round after round (BENCHMARKS.md, fine-tunes of several seeds).
+    # take it, round after round (docs/STUDIES.md, "The fine-tune over five seeds").
     c.anchor_coef = 0.0
     c.init_log_std = -1.2
     c.actor_hidden_sizes = (512, 256)  # used only when starting from scratch
