@@ -64,6 +64,15 @@ def _init(module, config, data):
                        BOUNDS)
 
 
+def _fitted(module, data, softness):
+    """(config, data fitted to it, fresh state) of a small `module` learner whose critics'
+    outputs are bounded with `softness` (None: targets clipped alone)."""
+    c = _small(module)
+    c.critic.output_softness = softness
+    data = offline_train.fit_to_learner(c, data)
+    return c, data, _init(module, c, data)
+
+
 def _blow_up(params, factor):
     """Critic parameters whose output layer is `factor` times larger: Q of order 1e4."""
     def scale(path, x):
@@ -74,11 +83,7 @@ def _blow_up(params, factor):
 
 @pytest.mark.parametrize("softness", [0.01, None], ids=["bounded-outputs", "clip-alone"])
 def test_td3bc_targets_stay_inside_the_return_bounds_when_q_explodes(chain_data, softness):
-    data, _ = chain_data
-    c = _small(td3bc)
-    c.critic.output_softness = softness
-    data = offline_train.fit_to_learner(c, data)
-    state = _init(td3bc, c, data)
+    c, data, state = _fitted(td3bc, chain_data[0], softness)
     state = state.replace(critic_target_params=_blow_up(state.critic_target_params, 1e5))
     frozen = ml_collections.FrozenConfigDict(c)
     q = td3bc._critic(c).apply({"params": state.critic_target_params},
@@ -96,11 +101,7 @@ def test_td3bc_targets_stay_inside_the_return_bounds_when_q_explodes(chain_data,
 
 @pytest.mark.parametrize("softness", [0.01, None], ids=["bounded-outputs", "clip-alone"])
 def test_iql_targets_stay_inside_the_return_bounds_when_v_explodes(chain_data, softness):
-    data, _ = chain_data
-    c = _small(iql)
-    c.critic.output_softness = softness
-    data = offline_train.fit_to_learner(c, data)
-    state = _init(iql, c, data)
+    c, data, state = _fitted(iql, chain_data[0], softness)
     state = state.replace(value_params=_blow_up(state.value_params, 1e5),
                           critic_target_params=_blow_up(state.critic_target_params, 1e5))
     batch = jax.tree.map(lambda x: x[:512], data)
