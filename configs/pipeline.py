@@ -68,7 +68,8 @@ def get_config():
     # from policies/td3bc.npz (95.6 % of 1000 noisy episodes in 948 steps): Table 3's ended at
     # 89.1, 49.6 and 4.9 %; with these two, 98.8-99.0 % in 804-830 steps, every 100 rounds
     # at 97.5 % or more. Anchors of 0.1 and more kept the actor near its start (94-98 % in
-    # 898-956 steps); 0.003 traded success for speed (95.5-95.8 % in 749-771 steps).
+    # 898-956 steps); 0.006 (on an H200) ended at 97.3-98.1 % in 785-798 steps and 0.003 at
+    # 95.5-95.8 % in 749-771: a smaller anchor trades success for speed.
     # docs/STUDIES.md, "The fine-tune's anchor to its starting actor".
     c.finetune.ppo.anchor_coef = 0.01
     c.finetune.ppo.critic_lr = 1e-4
