@@ -83,6 +83,13 @@ def randomized_condition(noise: float = 0.0, box_scale: float = 1.0) -> Conditio
     return condition(noise, box_scale).replace(drawn=jnp.bool_(True))
 
 
+def env_condition(env: DockingEnv, noise: float = 0.0) -> Condition:
+    """The condition of flying `env` as its config says: drawn airframes where the config's
+    randomization is on (`randomized_condition`), the nominal one otherwise."""
+    make = randomized_condition if env.config.randomization.enabled else condition
+    return make(noise)
+
+
 def draw_airframes(env: DockingEnv, keys: jax.Array, cond: Condition) -> Condition:
     """Per-episode conditions (N,) with their reset keys (N,): each drawn episode's airframe
     drawn from the env config's randomization ranges, from a stream of its key's own (so its
@@ -504,9 +511,7 @@ def _main(argv) -> int:
     log = lambda m: print(m, file=sys.stderr, flush=True)  # stdout holds the result alone
     if args.suite:
         return _print_suite(args, env, spec, label, log, t0)
-    noise = 1.0 if args.noise else 0.0
-    drawn = env.config.randomization.enabled
-    cond = randomized_condition(noise) if drawn else condition(noise)
+    cond = env_condition(env, 1.0 if args.noise else 0.0)
     (result,) = sweep(env, spec, [cond], args.episodes, args.seed, args.steps, log=log)
     result["policy"] = label
     result["noise"] = bool(args.noise)

@@ -335,8 +335,8 @@ def _actor_eval_fn(env, episodes: int, seed: int, noise: float):
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
     # Under randomized dynamics (configs/robust.py) the progress evaluations fly drawn
     # airframes too, as the training does.
-    make = evaluate.randomized_condition if env.config.randomization.enabled else evaluate.condition
-    cond = evaluate.draw_airframes(env, keys, evaluate.repeated(make(noise), episodes))
+    cond = evaluate.draw_airframes(env, keys,
+                                   evaluate.repeated(evaluate.env_condition(env, noise), episodes))
 
     def eval_fn(actor_params, normalizer):
         return evaluate.summarize(run((actor_params, normalizer), keys, cond))["success_rate"]
