@@ -473,11 +473,16 @@ def _parse(argv):
 
 def env_mismatch(path: str, meta: dict, env: DockingEnv) -> str | None:
     """A one-line warning when the policy file at `path` records an env config (its hash, see
-    `policy.env_config_hash`) other than `env`'s; None when they agree or none is recorded."""
+    `policy.env_config_hash`) other than `env`'s; a note when only the randomized airframes
+    differ (a policy trained under `env.randomization` flown in its nominal world, or the
+    reverse); None when they agree or none is recorded."""
     recorded = policy.recorded_env_hash(path, meta)
     here = policy.env_config_hash(env.config)
     if recorded is None or recorded == here:
         return None
+    if policy.recorded_env_hash(path, meta, nominal=True) == policy.env_config_hash(env.config, nominal=True):
+        return (f"note: {path} was trained in this world with other airframe ranges "
+                "(env.randomization); each condition here draws its own")
     return (f"warning: {path} was trained in another env config (hash {recorded[:12]}, this "
             f"env's {here[:12]}): its results here may not be those it was trained for")
 

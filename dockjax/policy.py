@@ -107,12 +107,13 @@ def sample(actor_params, normalizer: Normalizer, log_std, raw_obs, key):
 # The env a policy belongs to
 
 
-def env_config_hash(env_config) -> str:
+def env_config_hash(env_config, nominal: bool = False) -> str:
     """sha256 of the env config's hashed fields (all but `_NOT_HASHED`, and the randomization
     fields unless randomization is on) as canonical JSON (sorted keys, tuples as lists); a
-    ConfigDict or a plain dict."""
+    ConfigDict or a plain dict. `nominal`: as if randomization were off, the world whose
+    airframes a randomized training drew around."""
     d = env_config.to_dict() if hasattr(env_config, "to_dict") else dict(env_config)
-    randomized = bool((d.get("randomization") or {}).get("enabled", False))
+    randomized = bool((d.get("randomization") or {}).get("enabled", False)) and not nominal
     dropped = _NOT_HASHED if randomized else _NOT_HASHED | _RANDOMIZATION_ONLY
     kept = {k: v for k, v in d.items() if k not in dropped}
     text = json.dumps(kept, sort_keys=True, separators=(",", ":"), default=list)
@@ -129,13 +130,15 @@ def sidecar(path: str) -> dict:
     return side if isinstance(side, dict) else {}
 
 
-def recorded_env_hash(path: str, meta: Mapping) -> str | None:
+def recorded_env_hash(path: str, meta: Mapping, nominal: bool = False) -> str | None:
     """The env-config hash a policy file records, else that of the env config in the JSON
-    beside it, else None."""
-    if isinstance(meta.get("env_config_sha256"), str):
-        return meta["env_config_sha256"]
+    beside it, else None. `nominal` (see `env_config_hash`): the nominal world's hash, from
+    the file's `nominal_env_config_sha256` or the JSON's env config."""
+    key = "nominal_env_config_sha256" if nominal else "env_config_sha256"
+    if isinstance(meta.get(key), str):
+        return meta[key]
     env = sidecar(path).get("env")
-    return env_config_hash(env) if isinstance(env, dict) else None
+    return env_config_hash(env, nominal) if isinstance(env, dict) else None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -149,6 +152,7 @@ def save_policy(path: str, actor_params, normalizer: Normalizer, meta: dict | No
     meta = dict(meta or {})
     if env_config is not None:
         meta["env_config_sha256"] = env_config_hash(env_config)
+        meta["nominal_env_config_sha256"] = env_config_hash(env_config, nominal=True)
     arrays = {}
     for layer, leaves in actor_params.items():
         for name, value in leaves.items():

@@ -280,6 +280,20 @@ def test_a_policy_of_another_env_is_run_with_a_warning(env, tmp_path, capsys):
     assert evaluate.env_mismatch(path, meta, env) is None
 
 
+def test_a_policy_trained_under_randomized_airframes_gets_a_note_not_a_warning(env, tmp_path):
+    randomized = env.config.copy_and_resolve_references()
+    randomized.randomization.enabled = True
+    path, *_ = _policy_file(env, tmp_path, {"algo": "td3bc"}, env_config=randomized)
+    _, _, meta = policy.load_policy(path)
+    line = evaluate.env_mismatch(path, meta, env)
+    assert line is not None and line.startswith("note:") and "env.randomization" in line
+    heavier = randomized.copy_and_resolve_references()
+    heavier.mass = 3.0  # another world, randomized or not
+    path, *_ = _policy_file(env, tmp_path, {"algo": "td3bc"}, env_config=heavier)
+    _, _, meta = policy.load_policy(path)
+    assert evaluate.env_mismatch(path, meta, env).startswith("warning:")
+
+
 def test_policies_are_grouped_by_architecture(env, monkeypatch):
     """One sweep_actors call per architecture, each actor's summaries under its name."""
     nz = normalization.identity(env.observation_size, env.action_size)

@@ -17,7 +17,8 @@ from dockjax.sim import host
 
 ROOT = pathlib.Path(__file__).parents[1]
 POLICY = ROOT / "policies" / "td3bc_ppo.npz"  # the shipped fine-tuned actor
-TOL = 1e-5  # action units
+TOL = 1e-5  # action units, on real observations
+SATURATION = 25.0  # how far `_saturating` pushes observations out
 EPISODES = 16
 
 
@@ -48,7 +49,13 @@ def test_observations_come_from_docking_episodes(episodes):
 
 def _saturating(obs: np.ndarray) -> np.ndarray:
     """Real observations pushed far out, so that the box clips some actions."""
-    return (obs[::50] * 25.0).astype(np.float32)
+    return (obs[::50] * SATURATION).astype(np.float32)
+
+
+def _cases(obs: np.ndarray):
+    """(observations, tolerance): float32 rounding grows with the pre-activations, which grow
+    with the input, so the pushed-out ones get TOL times their scale."""
+    return ((obs, TOL), (_saturating(obs), TOL * SATURATION))
 
 
 def test_onnx_matches_the_jax_actor(shipped, episodes, tmp_path):
@@ -59,11 +66,11 @@ def test_onnx_matches_the_jax_actor(shipped, episodes, tmp_path):
     session = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
     (inp,), (outp,) = session.get_inputs(), session.get_outputs()
     assert (inp.name, inp.shape, outp.name, outp.shape) == ("obs", ["batch", 42], "action", ["batch", 8])
-    for obs in (episodes[1], _saturating(episodes[1])):
+    for obs, tol in _cases(episodes[1]):
         got = session.run(None, {"obs": obs})[0]
         want = np.asarray(reference(obs))
         assert got.dtype == np.float32 and got.shape == (len(obs), 8)
-        assert np.abs(got - want).max() <= TOL
+        assert np.abs(got - want).max() <= tol
     clipped = (want == policy.act_low) | (want == policy.act_high)
     assert clipped.any() and np.all((got >= policy.act_low) & (got <= policy.act_high))
 
@@ -96,12 +103,12 @@ def test_c_matches_the_jax_actor(shipped, episodes, tmp_path):
     subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-pedantic", "-Werror", "-o", str(exe),
                     str(tmp_path / "main.c"), str(tmp_path / "policy.c")], check=True,
                    capture_output=True)
-    for obs in (episodes[1], _saturating(episodes[1])):
+    for obs, tol in _cases(episodes[1]):
         (tmp_path / "obs.bin").write_bytes(np.ascontiguousarray(obs, np.float32).tobytes())
         subprocess.run([str(exe), str(tmp_path / "obs.bin"), str(tmp_path / "act.bin")], check=True)
         got = np.fromfile(tmp_path / "act.bin", np.float32).reshape(-1, 8)
         assert got.shape == (len(obs), 8)
-        assert np.abs(got - np.asarray(reference(obs))).max() <= TOL
+        assert np.abs(got - np.asarray(reference(obs))).max() <= tol
 
 
 def test_c_sources_stand_alone(tmp_path):

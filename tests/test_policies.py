@@ -50,10 +50,14 @@ def test_policy_and_provenance(path):
 @pytest.mark.parametrize("path", POLICIES, ids=lambda p: p.name)
 def test_policy_was_trained_in_todays_env(path):
     """The env-config hash leaves out what does not change an episode's outcome (the reward's
-    weights, noise on or off), so a policy trained under the earlier reward still matches."""
+    weights, noise on or off), so a policy trained under the earlier reward still matches; a
+    policy trained under randomized airframes matches in its nominal world."""
     trained = json.loads(path.with_suffix(".json").read_text())["env"]
-    assert policy.env_config_hash(trained) == policy.env_config_hash(env_config.default_config()), (
+    today = env_config.default_config()
+    assert policy.env_config_hash(trained, nominal=True) == policy.env_config_hash(today, nominal=True), (
         f"{path.name} was trained in another env: retrain it or take it out of policies/")
+    if not trained["randomization"]["enabled"]:
+        assert policy.env_config_hash(trained) == policy.env_config_hash(today)
 
 
 def test_manifest_lists_every_file_with_its_digest():
