@@ -65,11 +65,12 @@ def get_config():
     c.finetune.ppo = ppo.default_config()  # Table 3: 842 rounds of 40 000 steps
     # [D] A pull back to the starting actor (anchor_coef) and a critic that fits 50x faster
     # than Table 3's lr 2e-6 (configs/paper.py keeps Table 3's). On an H100, seeds 0, 1 and 4
-    # from policies/td3bc.npz (95.6 % of 1000 noisy episodes in 948 steps): Table 3's ended at
-    # 89.1, 49.6 and 4.9 %; with these two, 98.8-99.0 % in 804-830 steps, every 100 rounds
-    # at 97.5 % or more. Anchors of 0.1 and more kept the actor near its start (94-98 % in
-    # 898-956 steps); 0.006 (on an H200) ended at 97.3-98.1 % in 785-798 steps and 0.003 at
-    # 95.5-95.8 % in 749-771: a smaller anchor trades success for speed.
+    # from a 1 M-update TD3BC actor (95.6 % of 1000 noisy episodes in 948 steps): Table 3's
+    # ended at 89.1, 49.6 and 4.9 %; with these two, 98.8-99.0 % in 804-830 steps, every 100
+    # rounds at 97.5 % or more; from this config's 250 k-update actor, 98.4 % in 776 (H200).
+    # Anchors of 0.1 and more kept the actor near its start (94-98 % in 898-956 steps); 0.006
+    # (on an H200) ended at 97.3-98.1 % in 785-798 steps and 0.003 at 95.5-95.8 % in 749-771:
+    # a smaller anchor trades success for speed.
     # docs/STUDIES.md, "The fine-tune's anchor to its starting actor".
     c.finetune.ppo.anchor_coef = 0.01
     c.finetune.ppo.critic_lr = 1e-4
