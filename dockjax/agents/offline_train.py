@@ -213,6 +213,26 @@ def value_diagnostics(record: dict, bounds) -> dict:
     return out
 
 
+# How far (a share of the mean |return|) the critic's mean Q on the data may lie from the data's
+# mean Monte-Carlo return when training ends before a line says it is not estimating returns.
+# At paper scale on nominal data both critics ended within 0.03; on randomized data TD3BC's
+# ended at +0.65 while IQL's stayed within 0.07 (docs/STUDIES.md, "Training under randomized
+# dynamics"). Early in training a fresh critic is far off by construction, so only the end counts.
+CALIBRATION_SLACK = 0.3
+
+
+def calibration_warning(name: str, record: dict, total: int) -> str | None:
+    """The warning line for a critic whose last record (step >= total) is off calibration by
+    more than CALIBRATION_SLACK; None otherwise (or before the end)."""
+    cal = record.get("q_calibration")
+    if cal is None or record["step"] < total or abs(cal) <= CALIBRATION_SLACK:
+        return None
+    side = "above" if cal > 0 else "below"
+    return (f"[{name}] warning: at the end of training the critic's mean Q on the data lies "
+            f"{abs(cal):.0%} of the mean |return| {side} the data's Monte-Carlo return "
+            f"(q_calibration {cal:+.2f}): its values are not the returns of the data")
+
+
 def _progress_line(name: str, total: int):
     def line(_, record, left):
         shown = " ".join(f"{k}={v:.4g}" for k, v in record.items() if k in _SHOWN and v is not None)
@@ -223,7 +243,7 @@ def _progress_line(name: str, total: int):
     return line
 
 
-def _record_fn(name: str, normalizer: Normalizer, bounds, eval_fn, print_fn):
+def _record_fn(name: str, normalizer: Normalizer, bounds, eval_fn, print_fn, total: int):
     """A chunk's metrics -> its one record, with the critic's diagnostics and, when due, the
     evaluation (whose seconds the learner's own wall clock leaves out)."""
     def to_records(state, metrics, step, chunk_rate, evaluate):
@@ -242,6 +262,9 @@ def _record_fn(name: str, normalizer: Normalizer, bounds, eval_fn, print_fn):
             print_fn(f"[{name}] warning: the critic's fit diverged at update {step}: "
                      f"the fit in [{record['q_fit_min']:.4g}, {record['q_fit_max']:.4g}] behind "
                      f"outputs capped to [{bounds[0]:.4g}, {bounds[1]:.4g}]")
+        warning = calibration_warning(name, record, total)
+        if warning:
+            print_fn(warning)
         return [record]
 
     return to_records
@@ -315,7 +338,7 @@ def run(
         state = loop.run_chunks(
             lambda s, n: train_chunk(module.update, config, s, data, n, mesh), state, step,
             total_updates, chunk_updates, [files],
-            _record_fn(name, normalizer, _bounds_in_units(state), eval_fn, print_fn),
+            _record_fn(name, normalizer, _bounds_in_units(state), eval_fn, print_fn, total_updates),
             _progress_line(name, total_updates), lambda s: [s], print_fn=print_fn,
             log_every=log_every, checkpoint_every=checkpoint_every, evaluates=evaluates)
         if int(state.step) != max(step, total_updates):  # the host counted chunks blind
