@@ -482,7 +482,7 @@ def env_mismatch(path: str, meta: dict, env: DockingEnv) -> str | None:
         return None
     if policy.recorded_env_hash(path, meta, nominal=True) == policy.env_config_hash(env.config, nominal=True):
         return (f"note: {path} was trained in this world with other airframe ranges "
-                "(env.randomization); each condition here draws its own")
+                "(env.randomization); here it flies this env's airframes")
     return (f"warning: {path} was trained in another env config (hash {recorded[:12]}, this "
             f"env's {here[:12]}): its results here may not be those it was trained for")
 
