@@ -304,14 +304,41 @@ def sweep(
     """Every condition's episodes in one jitted call; one summary per condition. With a
     `mesh`, the episodes are split over its devices (see `make_run`). `log` (e.g. print)
     gets a line before and after the program's compile."""
-    keys, cond = _episodes(conditions, episodes, seed)
-    cond = draw_airframes(env, keys, cond)
-    run = progress.compiled(make_run(env, spec, num_steps, mesh), (spec.params, keys, cond),
-                            _what(len(conditions) * episodes, env, num_steps), log)
-    out = run(spec.params, keys, cond)
+    run, args, what = _sweep_program(env, spec, conditions, episodes, seed, num_steps, mesh)
+    out = progress.compiled(run, args, what, log)(*args)
     if mesh is not None:
         out = sharding.to_host(out)
     return _summaries(out, len(conditions), episodes)
+
+
+def _sweep_program(env, spec, conditions, episodes, seed, num_steps, mesh):
+    """`sweep`'s jitted function, its arguments, and what its compile lines call it."""
+    keys, cond = _episodes(conditions, episodes, seed)
+    cond = draw_airframes(env, keys, cond)
+    return (make_run(env, spec, num_steps, mesh), (spec.params, keys, cond),
+            _what(len(conditions) * episodes, env, num_steps))
+
+
+def compile_sweep(env: DockingEnv, spec: PolicySpec, conditions: list[Condition], episodes: int,
+                  num_steps: int | None = None, log=None) -> None:
+    """Compile `sweep`'s program for these arguments without flying it: a later `sweep` of
+    the same shapes (any seed, any params of the same shapes) runs it at once. Between `log`'s
+    lines, if given."""
+    run, args, what = _sweep_program(env, spec, conditions, episodes, 0, num_steps, None)
+    progress.compiled(run, args, what, log or _quiet)
+
+
+def compile_sweep_actors(env: DockingEnv, actors: list[tuple[Any, Any]],
+                         conditions: list[Condition], episodes: int,
+                         num_steps: int | None = None, log=None) -> None:
+    """`compile_sweep` for `sweep_actors`: `actors` of the shapes the later call will take
+    (their values unused)."""
+    run, args, what = _actors_program(env, actors, conditions, episodes, 0, num_steps)
+    progress.compiled(run, args, what, log or _quiet)
+
+
+def _quiet(_msg: str) -> None:
+    pass
 
 
 def _what(episodes: int, env: DockingEnv, num_steps: int | None, actors: int = 1) -> str:
@@ -362,6 +389,14 @@ def sweep_actors(
     """
     if not actors:
         return []
+    run, args, what = _actors_program(env, actors, conditions, episodes, seed, num_steps)
+    out = progress.compiled(run, args, what, log)(*args)
+    return [_summaries(jax.tree.map(lambda x, i=i: x[i], out), len(conditions), episodes)
+            for i in range(len(actors))]
+
+
+def _actors_program(env, actors, conditions, episodes, seed, num_steps):
+    """`sweep_actors`' jitted function, its arguments, and what its compile lines call it."""
     specs = [actor_spec(p, n) for p, n in actors]
     if any(_architecture(s.params) != _architecture(specs[0].params) for s in specs[1:]):
         raise ValueError("sweep_actors: the actors differ in their parameter trees or shapes; "
@@ -370,11 +405,8 @@ def sweep_actors(
                           *[s.params for s in specs])
     keys, cond = _episodes(conditions, episodes, seed)
     cond = draw_airframes(env, keys, cond)
-    run = progress.compiled(_actors_run(make_run(env, specs[0], num_steps)), (params, keys, cond),
-                            _what(len(conditions) * episodes, env, num_steps, len(actors)), log)
-    out = run(params, keys, cond)
-    return [_summaries(jax.tree.map(lambda x, i=i: x[i], out), len(conditions), episodes)
-            for i in range(len(actors))]
+    return (_actors_run(make_run(env, specs[0], num_steps)), (params, keys, cond),
+            _what(len(conditions) * episodes, env, num_steps, len(actors)))
 
 
 def sweep_policies(

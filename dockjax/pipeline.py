@@ -49,7 +49,7 @@ from dockjax import (
     rollout,
     sim2sim,
 )
-from dockjax.agents import amp, offline_train, ppo
+from dockjax.agents import amp, networks, offline_train, ppo
 from dockjax.policy import load_policy, save_policy
 from dockjax.sim import ACTION_SIZE, OBS_SIZE, DockingEnv, reward
 from dockjax.sim import config as env_config
@@ -330,6 +330,8 @@ def few_dockings(successes: int, episodes: int, env_config) -> str | None:
 
 
 def _actor_eval_fn(env, episodes: int, seed: int, noise: float):
+    """(eval_fn(actor_params, normalizer) -> success rate of the progress evaluations,
+    compile(actor_params, normalizer) of their program for actors of those shapes)."""
     spec = evaluate.actor_spec(None, None)
     run = evaluate.make_run(env, spec)
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
@@ -341,7 +343,21 @@ def _actor_eval_fn(env, episodes: int, seed: int, noise: float):
     def eval_fn(actor_params, normalizer):
         return evaluate.summarize(run((actor_params, normalizer), keys, cond))["success_rate"]
 
-    return eval_fn
+    def compile_for(actor_params, normalizer) -> None:
+        run.lower((actor_params, normalizer), keys, cond).compile()
+
+    return eval_fn, compile_for
+
+
+def _after_compile(fn, compiled: concurrent.futures.Future | None):
+    """`fn` that waits for its program's compile ahead before it runs (the same program
+    compiled twice at once would cost both); one that failed leaves `fn` to compile its own."""
+    def call(*args):
+        if compiled is not None:
+            concurrent.futures.wait([compiled])
+        return fn(*args)
+
+    return call
 
 
 def _timed(fn, *args) -> float:
@@ -379,20 +395,42 @@ def _return_bounds(config, learner) -> tuple[float, float] | None:
                                 float(learner.gamma))
 
 
-def _compile_in_background(config, dataset_dir, todo: list[str], later, compiling: dict) -> None:
+def _compile_in_background(config, dataset_dir, todo: list[str], later, compiling: dict,
+                           compile_eval=None) -> None:
     """Each learner's chunk program compiled in a thread while the dataset loads (and the next
     learner's while the first trains): a chunk's shapes are known from the dataset's metadata
-    alone, and XLA compiles outside the GIL. Then the later stages' jobs."""
-    pool = concurrent.futures.ThreadPoolExecutor(1)  # starts no thread until a job comes
+    alone; after the first, the progress evaluations' program (`compile_eval`, for actors of
+    each learner's layers). Then the later stages' jobs."""
     if todo:
         n = int(data.read_metadata(dataset_dir)["total_steps"])
         chunk = min(int(config.offline.chunk_updates), int(config.offline.updates))
-        for algo in todo:
-            compiling[algo] = pool.submit(_timed, offline_train.compile_chunk, algo,
-                                          config.offline[algo], OBS_SIZE, ACTION_SIZE, n, chunk)
+        for i, algo in enumerate(todo):
+            _queue_ahead(compiling, algo, functools.partial(
+                offline_train.compile_chunk, algo, config.offline[algo], OBS_SIZE, ACTION_SIZE,
+                n, chunk))
+            if i == 0 and compile_eval is not None:
+                normalizer = data.read_normalizer(dataset_dir)
+                sizes = {tuple(config.offline[a].hidden_sizes) for a in todo}
+                _queue_ahead(compiling, "offline evaluation", functools.partial(
+                    _run_all, [functools.partial(compile_eval, networks.actor_shapes(
+                        h, OBS_SIZE, ACTION_SIZE), normalizer) for h in sorted(sizes)]))
     for name, job in later:
-        compiling[name] = pool.submit(_timed, job)
+        _queue_ahead(compiling, name, job)
+
+
+def _queue_ahead(compiling: dict, name: str, job) -> None:
+    """`job` (a compile) in a background thread once every job queued before it is done, as
+    `compiling[name]`, the future of its seconds: the jobs compile one at a time beside the
+    device's work, and XLA compiles outside the GIL."""
+    earlier = list(compiling.values())
+    pool = concurrent.futures.ThreadPoolExecutor(1)
+    compiling[name] = pool.submit(_after, earlier, job)
     pool.shutdown(wait=False)
+
+
+def _after(earlier: list[concurrent.futures.Future], job) -> float:
+    concurrent.futures.wait(earlier)
+    return _timed(job)
 
 
 def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
@@ -407,7 +445,12 @@ def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
     todo = [a for a in config.offline.algos
             if not os.path.exists(os.path.join(workdir, "policies", f"{a}.npz"))]
     compiling = {} if compiling is None else compiling
-    _compile_in_background(config, dataset_dir, todo, later, compiling)
+    eval_fn = compile_eval = None
+    if config.offline.eval_every > 0:
+        eval_fn, compile_eval = _actor_eval_fn(
+            env, config.offline.eval_episodes, config.seed + 17,
+            1.0 if config.eval.noise_during_training else 0.0)
+    _compile_in_background(config, dataset_dir, todo, later, compiling, compile_eval)
     for algo in config.offline.algos:
         policy_path = os.path.join(workdir, "policies", f"{algo}.npz")
         paths[algo] = policy_path
@@ -426,16 +469,14 @@ def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
         transitions, normalizer, _ = loaded
         log(f"[{algo}] chunk program compiled in {compiling[algo].result():.1f} s, "
             f"{time.perf_counter() - t_stage:.1f} s into the stage")
-        eval_fn, eval_seconds = None, [0.0]
-        if config.offline.eval_every > 0:
-            eval_fn = _summing_seconds(_actor_eval_fn(
-                env, config.offline.eval_episodes, config.seed + 17,
-                1.0 if config.eval.noise_during_training else 0.0), eval_seconds)
+        eval_seconds = [0.0]
         t0 = time.perf_counter()
         state = offline_train.run(
             algo, config.offline[algo], transitions, normalizer,
             os.path.join(workdir, "offline", algo), config.offline.updates,
-            config.offline.chunk_updates, eval_fn=eval_fn,
+            config.offline.chunk_updates,
+            eval_fn=eval_fn and _summing_seconds(_after_compile(
+                eval_fn, compiling.get("offline evaluation")), eval_seconds),
             eval_every=max(1, config.offline.eval_every), seed=config.seed, print_fn=log,
             critic_normalizer=loaded[2].get("critic_normalizer"),
             bounds=_return_bounds(config, config.offline[algo]),
@@ -502,19 +543,21 @@ def _finetune_run_specs(seed: Seed, todo: dict[str, int], suffix: str) -> list[p
                     export=os.path.join(workdir, "policies", f"{n}.npz")) for n, w in todo.items()]
 
 
-def _wait_for_compile(compiled, log) -> None:
+def _wait_for_compile(compiled, log, stage: str = "finetune", what: str = "chunk program",
+                      during: str = "offline") -> None:
     # Waited for, not raced: the same program compiled twice at once would cost both. A job
-    # still running here (the offline stage had little or nothing to train) is said so.
+    # still running here (the stage before had little or nothing to train) is said so.
     ready = compiled.done()
     if not ready:
-        log("[finetune] compiling the chunk program (started in the offline stage) ...")
+        log(f"[{stage}] compiling the {what} (started in the {during} stage) ...")
     try:
         seconds = compiled.result()
-        log(f"[finetune] chunk program compiled in {seconds:.1f} s during the offline stage" if ready
-            else f"[finetune] chunk program compiled in {seconds:.1f} s, started in the offline "
+        log(f"[{stage}] {what} compiled in {seconds:.1f} s during the {during} stage" if ready
+            else f"[{stage}] {what} compiled in {seconds:.1f} s, started in the {during} "
                  "stage and finished here")
-    except Exception as e:  # the run compiles its own, and raises then if it must
-        log(f"[finetune] compiling ahead failed ({type(e).__name__}: {e}); the run compiles its own")
+    except Exception as e:  # the stage compiles its own, and raises then if it must
+        log(f"[{stage}] compiling ahead failed ({type(e).__name__}: {e}); the stage compiles "
+            "its own")
 
 
 def stage_finetune(seeds: list[Seed], env, log, compiled=None) -> list[dict[str, str]]:
@@ -579,12 +622,51 @@ def _amp_hook(config, env, dataset_dir) -> dict:
     if len(obs) > b.amp_max_transitions:  # a uniform subsample bounds device memory
         idx = np.random.default_rng(config.seed).choice(len(obs), b.amp_max_transitions, replace=False)
         obs, nxt = obs[idx], nxt[idx]
+    return dict(reward_hook=amp.RewardHook(b.amp), hook_aux=_amp_start(config, env, dataset_dir),
+                hook_data=amp.make_expert(obs, nxt))
+
+
+def _amp_start(config, env, dataset_dir) -> amp.DiscState:
     # D sees clean observations in the dataset's own eq. (9) frame, eps included.
     clean = data.read_normalizer(dataset_dir, observation="clean")
-    return dict(reward_hook=amp.RewardHook(b.amp),
-                hook_aux=amp.init(b.amp, jax.random.PRNGKey(config.seed + 5), env.observation_size,
-                                  clean.obs_mean, clean.obs_std + clean.eps),
-                hook_data=amp.make_expert(obs, nxt))
+    return amp.init(config.baselines.amp, jax.random.PRNGKey(config.seed + 5),
+                    env.observation_size, clean.obs_mean, clean.obs_std + clean.eps)
+
+
+def _amp_hook_shapes(config, env, dataset_dir) -> dict:
+    """`_amp_hook`'s arguments as shapes, from the dataset's metadata alone."""
+    n = min(int(data.read_metadata(dataset_dir)["total_steps"]),
+            int(config.baselines.amp_max_transitions))
+    pair = jax.ShapeDtypeStruct((n, int(env.observation_size)), np.float32)
+    return dict(reward_hook=amp.RewardHook(config.baselines.amp),
+                hook_aux=jax.eval_shape(lambda: _amp_start(config, env, dataset_dir)),
+                hook_data=amp.ExpertData(obs=pair, next_obs=pair))
+
+
+def baselines_compile_job(seeds: list[Seed], env):
+    """A job that compiles, from shapes alone, the baselines' chunk program for the runs left
+    in `seeds` (None when none is left), for the pipeline to run during the fine-tune: the
+    program both halves of `stage_baselines` call, or with AMP beside several seeds the first
+    seed's (those seeds train one after another, each with its own expert data)."""
+    pending = [(s, t) for s in seeds if (t := _baselines_todo(s))]
+    if not pending:
+        return None
+    if any(BASELINE_SPECS[n].amp for _, t in pending for n in t):
+        pending = pending[:1]
+    config, many = pending[0][0].config, len(seeds) > 1
+    flagged = any(BASELINE_SPECS[n].curriculum for _, t in pending for n in t)
+    runs = [r for s, t in pending for r in _baseline_run_specs(s, t, 2, flagged,
+                                                               _seed_suffix(s, many))]
+    b, eps = config.baselines, float(data.read_normalizer(pending[0][0].dataset).eps)
+    hook = {}
+    if any(r.hooked for r in runs):  # the AMP runs'
+        hook = dict(_amp_hook_shapes(config, env, pending[0][0].dataset),
+                    hook_on=[r.hooked for r in runs])
+    return functools.partial(ppo.compile_chunk, b.ppo, env.variant(noise=bool(b.noise)),
+                             int(config.finetune.chunk_rounds),
+                             [int(b.ppo.critic_warmup_rounds)] * len(runs),
+                             eps=eps, per_run=len(pending) > 1,
+                             tasked=flagged, **hook)
 
 
 def _baseline_run_specs(seed: Seed, todo: list[str], half: int, flagged: bool,
@@ -690,13 +772,28 @@ def _train_baselines(pending: list[tuple[Seed, list[str]]], env, log, many: bool
             log(f"[{name}] exported {_baseline_path(s, name)}")
 
 
+def _eval_conditions() -> list[evaluate.Condition]:
+    """Table 4's two conditions: sensor noise off, then on."""
+    return [evaluate.condition(0.0), evaluate.condition(1.0)]
+
+
+def _evaluated(workdir: str) -> dict:
+    """What WORKDIR/eval.json holds already (a resumed run's), by policy name."""
+    out = os.path.join(workdir, "eval.json")
+    if not os.path.exists(out):
+        return {}
+    with open(out) as f:
+        return json.load(f)
+
+
+def _load_actor(env, path: str):
+    return load_policy(path, obs_dim=env.observation_size, act_dim=env.action_size)[:2]
+
+
 def stage_evaluate(config, env, workdir, policies: dict[str, str], log) -> dict:
     out = os.path.join(workdir, "eval.json")
-    results = {}
-    if os.path.exists(out):
-        with open(out) as f:
-            results = json.load(f)
-    conds = [evaluate.condition(0.0), evaluate.condition(1.0)]
+    results = _evaluated(workdir)
+    conds = _eval_conditions()
     seed = config.seed + 1000
     todo = {}
     for name in ["expert"] + list(policies):
@@ -704,8 +801,7 @@ def stage_evaluate(config, env, workdir, policies: dict[str, str], log) -> dict:
             log(f"[evaluate] {name}: found in {out}: skipped")
         else:
             todo[name] = None if name == "expert" else policies[name]
-    loaded = {n: load_policy(p, obs_dim=env.observation_size, act_dim=env.action_size)[:2]
-              for n, p in todo.items() if p is not None}
+    loaded = {n: _load_actor(env, p) for n, p in todo.items() if p is not None}
     # Actors of one architecture share one call, each on the episodes it would get alone: one
     # policy's 2000 episodes leave most of a GPU idle.
     groups = ([["expert"]] if "expert" in todo else []) + evaluate.by_architecture(loaded)
@@ -788,22 +884,75 @@ def _figures(config, env, workdir, policies: dict[str, str], log) -> list[str]:
     curves = baseline_curves(workdir)
     if curves:
         written.append(report.fig5_curves(curves, os.path.join(fig_dir, "fig5_baselines.png")))
-    best = next((n for n in ("td3bc_ppo", "td3bc", "iql") if n in policies
-                 and os.path.exists(policies[n])), None)
-    if best is None:
-        spec, best = evaluate.expert_spec(env, config.expert.policy), "expert"
-    else:
-        actor, norm, _ = load_policy(policies[best])
-        spec = evaluate.actor_spec(actor, norm)
+    best, spec = _heatmap_policy(config, env, policies)
     boxes, noises = list(config.report.box_scales), list(config.report.noise_scales)
-    conds = [evaluate.condition(nz, bx) for nz in noises for bx in boxes]
-    res = evaluate.sweep(env, spec, conds, config.report.heatmap_episodes, seed=config.seed + 2000,
-                         log=_tagged("report", log))
+    res = evaluate.sweep(env, spec, _heatmap_conditions(config), config.report.heatmap_episodes,
+                         seed=config.seed + 2000, log=_tagged("report", log))
     grid = np.array([r["success_rate"] for r in res]).reshape(len(noises), len(boxes))
     written.append(report.robustness_heatmap(grid, [f"{b:g}" for b in boxes],
                                              [f"{n:g}" for n in noises],
                                              os.path.join(fig_dir, f"robustness_{best}.png")))
     return written
+
+
+def _heatmap_policy(config, env, policies: dict[str, str]) -> tuple[str, evaluate.PolicySpec]:
+    """The heat-map's policy: the fine-tune, else TD3BC, else IQL, else the expert."""
+    best = next((n for n in ("td3bc_ppo", "td3bc", "iql") if n in policies
+                 and os.path.exists(policies[n])), None)
+    if best is None:
+        return "expert", evaluate.expert_spec(env, config.expert.policy)
+    return best, evaluate.actor_spec(*_load_actor(env, policies[best]))
+
+
+def _heatmap_conditions(config) -> list[evaluate.Condition]:
+    """The heat-map's cells, noise scale by start-box scale."""
+    return [evaluate.condition(nz, bx) for nz in config.report.noise_scales
+            for bx in config.report.box_scales]
+
+
+def evaluation_compile_job(seeds: list[Seed], env, stages: list[str]):
+    """A job that compiles the programs the evaluate stage, the report's heat-map and its
+    robustness suite will fly, for the pipeline to run during the baselines stage, whose host
+    idles (None when nothing is left to fly). The baselines' policies are not trained yet:
+    a fresh actor of their config stands in for each, of the shapes its export will have."""
+    s, c = seeds[0], seeds[0].config
+    names = [*c.offline.algos, *finetune_runs(c), *c.baselines.runs]
+    paths = {n: os.path.join(s.workdir, "policies", f"{n}.npz") for n in names}
+    actors = {n: _load_actor(env, p) for n, p in paths.items() if os.path.exists(p)}
+    stand_in = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), networks.actor_shapes(
+        c.baselines.ppo.actor_hidden_sizes, env.observation_size, env.action_size))
+    for n in c.baselines.runs:
+        actors.setdefault(n, (stand_in, data.read_normalizer(s.dataset)))
+    expert_spec = evaluate.expert_spec(env, c.expert.policy)
+    log = _quiet
+    jobs = []
+    if "evaluate" in stages:
+        done = _evaluated(s.workdir)
+        left = {n: a for n, a in actors.items() if n not in done}
+        if "expert" not in done:
+            jobs.append(functools.partial(evaluate.compile_sweep, env, expert_spec,
+                                          _eval_conditions(), c.eval.episodes, log=log))
+        jobs += [functools.partial(evaluate.compile_sweep_actors, env, [left[n] for n in g],
+                                   _eval_conditions(), c.eval.episodes, log=log)
+                 for g in evaluate.by_architecture(left)]
+    if "report" in stages and c.report.figures and not os.path.exists(
+            os.path.join(s.workdir, "figures", "fig9_alignment.png")):
+        jobs.append(functools.partial(evaluate.compile_sweep, env, _heatmap_policy(c, env, paths)[1],
+                                      _heatmap_conditions(c), c.report.heatmap_episodes, log=log))
+    if "report" in stages and c.report.robust_episodes > 0 and not os.path.exists(
+            os.path.join(s.workdir, "robustness.md")):
+        jobs.append(functools.partial(robustness.compile, env, {"expert": expert_spec}, actors,
+                                      c.report.robust_episodes, log=log))
+    return functools.partial(_run_all, jobs) if jobs else None
+
+
+def _run_all(jobs) -> None:
+    for job in jobs:
+        job()
+
+
+def _quiet(_msg: str) -> None:
+    pass
 
 
 def baseline_curves(workdir: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -893,13 +1042,19 @@ def stage_report(config, env, workdir, results: dict, policies: dict[str, str], 
     elif config.report.figures:
         for path in _figures(config, env, workdir, policies, log):
             log(f"[report] wrote {path}")
+    ft = next(iter(finetune_runs(config)))  # the fine-tuned policy: the one a user takes out
+    check = None
+    if config.report.get("deploy", True) and ft in results and os.path.exists(policies.get(ft, "")):
+        # The C engine's flights run on the host's cores while the suite's run on the device.
+        # stage_evaluate's seed: the C engine replays the starts of MJX's noisy figure.
+        pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="sim2sim")
+        check = pool.submit(sim2sim.report_check, workdir, ft, policies[ft], env.config,
+                            results[ft]["noise_on"], config.seed + 1000, log)
+        pool.shutdown(wait=False)
     if config.report.robust_episodes > 0:
         stage_robustness(config, env, workdir, policies, log)
-    ft = next(iter(finetune_runs(config)))  # the fine-tuned policy: the one a user takes out
-    if config.report.get("deploy", True) and ft in results and os.path.exists(policies.get(ft, "")):
-        # stage_evaluate's seed: the C engine replays the starts of MJX's noisy figure.
-        sim2sim.report_check(workdir, ft, policies[ft], env.config, results[ft]["noise_on"],
-                             config.seed + 1000, log)
+    if check is not None:
+        check.result()
     return md
 
 
@@ -1025,6 +1180,12 @@ def _run_stage(stage: str, seeds: list[Seed], env, stages: list[str], log, compi
         if many:
             _record_stage(top, None, stage, seconds, seed=s.index)
 
+    _compile_next_stage(stage, seeds, env, stages, compiling)
+    if stage == "baselines" and "baselines" in compiling:
+        _wait_for_compile(compiling["baselines"], log, "baselines", during="fine-tune")
+    if stage in ("evaluate", "report") and "evaluate" in compiling:
+        _wait_for_compile(compiling.pop("evaluate"), log, "evaluate",
+                          "evaluation programs (the report's too)", during="baselines")
     if stage in BATCHED_STAGES:
         if stage == "finetune":
             made = stage_finetune(seeds, env, log, compiling.get("finetune"))
@@ -1046,6 +1207,21 @@ def _run_stage(stage: str, seeds: list[Seed], env, stages: list[str], log, compi
         slog(f"[pipeline] {stage}: {seconds:.1f} s")
         record(s, t, seconds)
     return time.perf_counter() - t_stage
+
+
+def _compile_next_stage(stage: str, seeds: list[Seed], env, stages: list[str],
+                        compiling: dict) -> None:
+    """As the fine-tune starts, the baselines' program is queued to compile beside it; as the
+    baselines start, the evaluate stage's and the report's programs (the offline stage queues
+    its learners' and the fine-tune's itself)."""
+    if stage == "finetune" and "baselines" in stages:
+        job = baselines_compile_job(seeds, env)
+        if job is not None:
+            _queue_ahead(compiling, "baselines", job)
+    if stage == "baselines" and ("evaluate" in stages or "report" in stages):
+        job = evaluation_compile_job(seeds, env, stages)
+        if job is not None:
+            _queue_ahead(compiling, "evaluate", job)
 
 
 def run(config: ml_collections.ConfigDict, workdir: str, log=print) -> dict:

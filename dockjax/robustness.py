@@ -39,6 +39,19 @@ def run(env: DockingEnv, specs: dict[str, evaluate.PolicySpec], actors: dict[str
     return {p: out[p] for p in [*specs, *actors]}
 
 
+def compile(env: DockingEnv, specs: dict[str, evaluate.PolicySpec],
+            actors: dict[str, tuple[Any, Any]], episodes: int, suite: str = "robust",
+            num_steps: int | None = None, log=None) -> None:
+    """Compile the programs `run` will fly for policies of these shapes, without flying them
+    (`actors`' values unused), so that a later `run` starts at once."""
+    conds = [c for _, c in evaluate.suite_conditions(env, suite)]
+    for spec in specs.values():
+        evaluate.compile_sweep(env, spec, conds, episodes, num_steps, log)
+    for names in evaluate.by_architecture(actors):
+        evaluate.compile_sweep_actors(env, [actors[n] for n in names], conds, episodes,
+                                      num_steps, log)
+
+
 def _cell(r: dict[str, Any]) -> str:
     steps = "-" if r["mean_steps"] is None else f"{r['mean_steps']:.0f}"
     return f"{r['success_rate']:.1%} ({steps})"

@@ -477,13 +477,25 @@ def test_finetune_compile_job_compiles_the_program_the_stage_calls(tmp_path, mon
     assert pipeline.finetune_compile_job(seeds, env) is None
 
 
-def test_finetune_program_is_compiled_during_the_offline_stage(finished):
+def test_later_stages_programs_are_compiled_during_the_stage_before(finished):
+    """The fine-tune's program compiles during the offline stage, the baselines' during the
+    fine-tune, and the evaluation programs of the evaluate stage and the report during the
+    baselines, so that neither of those two stages compiles an evaluation program itself."""
     _, _, logs = finished
-    ahead = [i for i, m in enumerate(logs) if m.startswith("[finetune] chunk program compiled in")]
-    assert len(ahead) == 1, [m for m in logs if "compil" in m]
-    offline_done = logs.index(next(m for m in logs if m.startswith("[pipeline] offline:")))
-    first_round = logs.index(next(m for m in logs if m.startswith("[ppo] ")))
-    assert offline_done < ahead[0] < first_round
+
+    def at(prefix):
+        found = [i for i, m in enumerate(logs) if m.startswith(prefix)]
+        assert len(found) == 1, (prefix, [m for m in logs if "compil" in m])
+        return found[0]
+
+    ahead = at("[finetune] chunk program compiled in")
+    assert at("[pipeline] offline:") < ahead < logs.index(next(m for m in logs if m.startswith("[ppo] ")))
+    ahead = at("[baselines] chunk program compiled in")
+    assert at("[pipeline] finetune:") < ahead < at("[pipeline] baselines:")
+    ahead = at("[evaluate] evaluation programs (the report's too) compiled in")
+    assert at("[pipeline] baselines:") < ahead < at("[pipeline] evaluate:")
+    for stage in ("evaluate", "report"):
+        assert not [m for m in logs if m.startswith(f"[{stage}] compiling the evaluation program (")]
 
 
 @pytest.mark.parametrize("field,value,needle", [

@@ -153,6 +153,14 @@ class Actor(nn.Module):
         return BlockSumDense(self.action_dim, name="out")(x)
 
 
+def actor_shapes(hidden_sizes: Sequence[int], obs_dim: int, act_dim: int):
+    """A fresh `Actor`'s parameters as jax.ShapeDtypeStructs: those of every policy file of
+    these layers, for compiling a program before the policy exists."""
+    actor = Actor(action_dim=int(act_dim), hidden_sizes=tuple(hidden_sizes))
+    return jax.eval_shape(lambda k: actor.init(k, jnp.zeros((1, int(obs_dim))))["params"],
+                          jax.random.PRNGKey(0))
+
+
 def actor_from_params(actor_params) -> Actor:
     """Rebuild the `Actor` definition from its parameter shapes, so that a policy file or a
     checkpoint does not need to carry the architecture separately."""

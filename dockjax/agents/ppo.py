@@ -43,7 +43,7 @@ from flax import struct
 
 from dockjax import normalization, progress, rollout, sharding
 from dockjax.agents import ppo_update as pu
-from dockjax.agents.networks import Actor
+from dockjax.agents.networks import Actor, actor_shapes
 from dockjax.normalization import Normalizer
 from dockjax.policy import act, load_policy, sample, save_policy
 from dockjax.training import loop, records
@@ -616,34 +616,40 @@ def _first_rows(metrics, n: int, cap: int):
 
 def compile_chunk(config, env, chunk_rounds: int, warmup_rounds: Sequence[int],
                   eps: float = normalization.DEFAULT_EPS, per_run: bool = False,
-                  actor_hidden_sizes: Sequence[int] | None = None) -> None:
-    """Compile, from shapes alone, the chunk program that `train` will call for runs from an
-    offline policy with these warm-ups, with no reward hook, no task flags and no mesh. The
-    pipeline calls it in a thread during the offline stage, whose host idles while the device
-    trains: the fine-tune's first chunk then finds it compiled. `eps` is the normaliser's (a
+                  actor_hidden_sizes: Sequence[int] | None = None, tasked: bool = False,
+                  reward_hook=None, hook_aux=None, hook_data=None,
+                  hook_on: Sequence[bool] | None = None) -> None:
+    """Compile, from shapes alone, the chunk program that `train` will call for these runs
+    (no mesh). The pipeline calls it in a thread while an earlier stage trains and the host
+    would idle: the stage's first chunk then finds it compiled. `eps` is the normaliser's (a
     static field, so part of the program's key). `per_run`: the runs bring normalisers that
     differ (runs of several training seeds), which the program takes stacked.
-    `actor_hidden_sizes`: those of the offline actor the runs start from (default: the
-    config's, a fresh actor's), whose shapes the program is compiled for."""
+    `actor_hidden_sizes`: those of the actor the runs start from (default: the config's, a
+    fresh actor's). `tasked`: the runs carry task flags (a curriculum among them).
+    `reward_hook`, `hook_aux`, `hook_data` as `train` takes them (arrays or
+    jax.ShapeDtypeStructs); `hook_on`: each run's `hooked`, where not all are."""
     config = freeze(config)
     validate(config)
     obs_dim, act_dim = int(env.observation_size), int(env.action_size)
     f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
     sizes = tuple(config.actor_hidden_sizes if actor_hidden_sizes is None else actor_hidden_sizes)
-    actor = jax.eval_shape(lambda k: _fresh_actor(sizes, obs_dim, act_dim, k),
-                           jax.random.PRNGKey(0))
+    actor = actor_shapes(sizes, obs_dim, act_dim)
     state = jax.eval_shape(lambda k, a: _init_state(config, env, k, a), jax.random.PRNGKey(0), actor)
+    state = state.replace(aux=hook_aux)  # every run carries it, as a stand-in where unhooked
     k = len(warmup_rounds)
     lead = (k,) if per_run else ()
     normalizer = Normalizer(obs_mean=f32(*lead, obs_dim), obs_std=f32(*lead, obs_dim),
                             act_mean=f32(*lead, act_dim), act_std=f32(*lead, act_dim),
                             eps=float(eps))
-    stacked = jax.tree.map(lambda x: jax.ShapeDtypeStruct((k,) + x.shape, x.dtype), state)
-    warmups = jax.ShapeDtypeStruct((k,), jnp.int32)
-    n = jax.ShapeDtypeStruct((), jnp.int32)
+    per_k = lambda x: jax.ShapeDtypeStruct((k,) + tuple(np.shape(x)), x.dtype)  # noqa: E731
+    stacked = jax.tree.map(per_k, state)
+    flags = jax.ShapeDtypeStruct((k,), jnp.bool_)
     # Every argument as `train` passes it: a default left out keys another program.
-    _train_chunk.lower(config, env, normalizer, stacked, warmups, int(chunk_rounds), n, None, None,
-                       None, None).compile()
+    _train_chunk.lower(config, env, normalizer, stacked, jax.ShapeDtypeStruct((k,), jnp.int32),
+                       int(chunk_rounds), jax.ShapeDtypeStruct((), jnp.int32),
+                       flags if tasked else None, reward_hook,
+                       jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype), hook_data),
+                       None if hook_on is None or all(hook_on) else flags).compile()
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """The AMP discriminator on a toy transition distribution, and PPO+AMP on the point-mass env."""
 
 import json
+import logging
 import os
 
 import jax
@@ -8,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dockjax import rollout
+from dockjax import normalization, rollout
 from dockjax.agents import amp, ppo
 
 from .toy_env import PointMassEnv
@@ -203,3 +204,22 @@ def test_runs_with_and_without_the_hook_side_by_side(tmp_path):
     assert any(k.startswith("amp/") for k in first_amp)
     (again,), _ = ppo.train(c, ENV, [ppo.Run(dirs[0])], **quiet)  # a plain checkpoint: resumes at its end
     assert int(again.step) == 4 and again.aux is None
+
+
+def test_compile_chunk_builds_the_program_of_runs_with_the_hook_on_some(tmp_path, caplog):
+    """From shapes alone, the program `train` calls for a run without the hook beside one with
+    it (the baselines' PPO beside AMP): the runs then compile no chunk of their own."""
+    c, hook_kw = _ppo_amp_case()
+    c.clip_eps = 0.0731  # a config no other test compiles: no executable of another to find
+    c.rounds = 2
+    shapes = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
+                                    (hook_kw["hook_aux"], hook_kw["hook_data"]))
+    eps = normalization.identity(ENV.observation_size, ENV.action_size).eps  # train's, given none
+    ppo.compile_chunk(c, ENV, 2, [0, 0], eps=eps, reward_hook=hook_kw["reward_hook"],
+                      hook_aux=shapes[0], hook_data=shapes[1], hook_on=[False, True])
+    runs = [ppo.Run(str(tmp_path / "plain"), hooked=False), ppo.Run(str(tmp_path / "amp"))]
+    with caplog.at_level(logging.WARNING), jax.log_compiles():
+        ppo.train(c, ENV, runs, chunk_rounds=2, print_fn=lambda *_: None, **hook_kw)
+    compiles = [r.getMessage() for r in caplog.records
+                if "XLA compilation of jit(_chunk_body)" in r.getMessage()]
+    assert not compiles, compiles[0]
