@@ -844,19 +844,10 @@ def _figures(config, env, workdir, policies: dict[str, str], log) -> list[str]:
     fig_dir = os.path.join(workdir, "figures")
     os.makedirs(fig_dir, exist_ok=True)
     written = []
-    params = expert.make_params(config.expert.policy, env)
-    centre = 0.5 * (np.asarray(env.config.b_start_low) + np.asarray(env.config.b_start_high))
-    s = env.reset_to(jax.random.PRNGKey(config.seed), jax.numpy.asarray(centre), 1.0)
-    batch = jax.tree.map(lambda x: x[None], s)
-    carry = jax.tree.map(lambda x: x[None], expert.init_carry(params, s))
-    steps = int(env.config.max_steps)
-    roll = jax.jit(functools.partial(rollout.rollout, env, expert.policy), static_argnums=(4, 5))
-    # Compiled by its first call, not ahead through lower().compile(): read back from the
-    # persistent compilation cache, that ahead-compiled executable aborted the CPU process.
-    with progress.compiling(f"and flying the figures' expert flight ({steps} steps, recorded)",
-                            _tagged("report", log)):
-        _, _, traj = roll(params, carry, batch, jax.random.PRNGKey(0), steps, True)
-        traj = jax.device_get(traj)
+    roll, args, what = _figure_flight(config, env)
+    _, _, traj = progress.compiled(roll, args, what, _tagged("report", log),
+                                   static_argnums=_FLIGHT_STATIC)(*args)
+    traj = jax.device_get(traj)
     c = env.config
     written.append(report.fig7_noise(traj, 0, os.path.join(fig_dir, "fig7_noise.png"), dt=env.dt))
     written.append(report.fig8_force(traj, 0, os.path.join(fig_dir, "fig8_force.png"),
@@ -893,6 +884,35 @@ def _figures(config, env, workdir, policies: dict[str, str], log) -> list[str]:
                                              [f"{n:g}" for n in noises],
                                              os.path.join(fig_dir, f"robustness_{best}.png")))
     return written
+
+
+_FLIGHT_STATIC = (4, 5)  # rollout's steps and record
+
+
+@functools.lru_cache(maxsize=2)
+def _flight_roll(env):
+    # One jitted function an env (as `_docking_env` hands out one env a config), so that the
+    # program compiled ahead (evaluation_compile_job) is the one the report's call finds.
+    return jax.jit(functools.partial(rollout.rollout, env, expert.policy),
+                   static_argnums=_FLIGHT_STATIC)
+
+
+def _figure_flight(config, env):
+    """Figs. 7-9's flight: one noisy expert episode from the centre of B's start box,
+    recorded; (jitted rollout, its arguments, what its compile lines call it)."""
+    params = expert.make_params(config.expert.policy, env)
+    centre = 0.5 * (np.asarray(env.config.b_start_low) + np.asarray(env.config.b_start_high))
+    s = env.reset_to(jax.random.PRNGKey(config.seed), jax.numpy.asarray(centre), 1.0)
+    batch = jax.tree.map(lambda x: x[None], s)
+    carry = jax.tree.map(lambda x: x[None], expert.init_carry(params, s))
+    steps = int(env.config.max_steps)
+    return (_flight_roll(env), (params, carry, batch, jax.random.PRNGKey(0), steps, True),
+            f"the figures' expert flight ({steps} steps, recorded)")
+
+
+def _compile_flight(config, env, log) -> None:
+    roll, args, what = _figure_flight(config, env)
+    progress.compiled(roll, args, what, log, static_argnums=_FLIGHT_STATIC)
 
 
 def _heatmap_policy(config, env, policies: dict[str, str]) -> tuple[str, evaluate.PolicySpec]:
@@ -937,6 +957,7 @@ def evaluation_compile_job(seeds: list[Seed], env, stages: list[str]):
                  for g in evaluate.by_architecture(left)]
     if "report" in stages and c.report.figures and not os.path.exists(
             os.path.join(s.workdir, "figures", "fig9_alignment.png")):
+        jobs.append(functools.partial(_compile_flight, c, env, log))
         jobs.append(functools.partial(evaluate.compile_sweep, env, _heatmap_policy(c, env, paths)[1],
                                       _heatmap_conditions(c), c.report.heatmap_episodes, log=log))
     if "report" in stages and c.report.robust_episodes > 0 and not os.path.exists(

@@ -479,8 +479,8 @@ def test_finetune_compile_job_compiles_the_program_the_stage_calls(tmp_path, mon
 
 def test_later_stages_programs_are_compiled_during_the_stage_before(finished):
     """The fine-tune's program compiles during the offline stage, the baselines' during the
-    fine-tune, and the evaluation programs of the evaluate stage and the report during the
-    baselines, so that neither of those two stages compiles an evaluation program itself."""
+    fine-tune, and the evaluation programs of the evaluate stage and the report (the figures'
+    flight among them) during the baselines, so that neither stage compiles one itself."""
     _, _, logs = finished
 
     def at(prefix):
@@ -496,6 +496,7 @@ def test_later_stages_programs_are_compiled_during_the_stage_before(finished):
     assert at("[pipeline] baselines:") < ahead < at("[pipeline] evaluate:")
     for stage in ("evaluate", "report"):
         assert not [m for m in logs if m.startswith(f"[{stage}] compiling the evaluation program (")]
+    assert not [m for m in logs if m.startswith("[report] compiling the figures' expert flight")]
 
 
 @pytest.mark.parametrize("field,value,needle", [
