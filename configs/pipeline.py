@@ -20,7 +20,7 @@ def get_config():
     c.expert = ml_collections.ConfigDict()
     c.expert.policy = expert.default_config()
     c.expert.episodes = 5000  # [P §4.2]
-    c.expert.chunk = 2500  # episodes rolled out per jitted call
+    c.expert.chunk = 1000  # episodes rolled out per jitted call
     c.expert.noise = True  # [D] collect with sensor noise, as the learners will be evaluated
     c.expert.dataset_dir = ""  # empty: WORKDIR/dataset (5000 episodes: about 1.5 GB)
 
