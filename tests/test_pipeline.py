@@ -222,7 +222,7 @@ def _baselines_case(tmp_path, monkeypatch):
                       "pairs": None if hook_data is None else hook_data.obs.shape[0],
                       "noise": env.config.noise, "env_task": env.config.task,
                       "means": [None if r.normalizer is None else np.asarray(r.normalizer.obs_mean)
-                                for r in runs], "lr": config.actor_lr})
+                                for r in runs], "lr": config.actor_lr, "aux": _.get("hook_aux")})
         for i, r in enumerate(runs):
             path = os.path.join(r.workdir, "metrics.jsonl")
             done = len(open(path).readlines()) if os.path.exists(path) else 0
@@ -284,6 +284,47 @@ def test_baselines_side_by_side_wiring(tmp_path, monkeypatch):
     calls.clear()
     pipeline.stage_baselines([_seed(c, tmp_path, ds)], DockingEnv(c.env), lambda _: None)
     assert calls == []
+
+
+def test_baselines_compile_job_builds_the_program_the_stage_calls(tmp_path, monkeypatch):
+    """The job's program takes what the stage's two halves pass `ppo.train`: three runs with
+    task flags, AMP's hook on in its run alone, its expert pairs and discriminator state of
+    the stage's shapes, the dataset normaliser's eps; none once every baseline is exported."""
+    from dockjax import data
+    from dockjax.agents import amp, ppo
+    from dockjax.sim import DockingEnv
+
+    c, ds, calls = _baselines_case(tmp_path, monkeypatch)
+    jobs = []
+    monkeypatch.setattr(ppo, "compile_chunk", lambda *args, **kw: jobs.append((args, kw)))
+    seed, env = _seed(c, tmp_path, ds), DockingEnv(c.env)
+    pipeline.baselines_compile_job([seed], env)()
+    pipeline.stage_baselines([seed], env, lambda _: None)
+    (cfg, job_env, chunk, warmups), kw = jobs[0]
+    assert cfg == c.baselines.ppo and job_env == env.variant(noise=bool(c.baselines.noise))
+    assert chunk == c.finetune.chunk_rounds and warmups == [c.baselines.ppo.critic_warmup_rounds] * 3
+    assert kw["tasked"] and not kw["per_run"] and kw["eps"] == data.read_normalizer(ds).eps
+    for call in calls:  # both halves: one program
+        assert kw["hook_on"] == call["hooked"] and kw["reward_hook"] == call["hook"]
+        assert isinstance(kw["hook_data"], amp.ExpertData)
+        assert kw["hook_data"].obs.shape == (call["pairs"], env.observation_size)
+        shapes = lambda tree: jax.tree.map(lambda x: (x.shape, x.dtype), tree)  # noqa: E731
+        assert shapes(kw["hook_aux"]) == shapes(call["aux"])
+    assert pipeline.baselines_compile_job([seed], env) is None
+
+
+def test_evaluation_compile_job_compiles_only_what_is_left(finished, tmp_path):
+    """Nothing once the evaluation, the figures and the suite are all written (a resumed run
+    compiles no program it will not fly); a job again once the suite's table is gone."""
+    workdir, out, _ = finished
+    env = DockingEnv(_tiny().env)
+    seed = _seed(_tiny(), workdir, out["dataset"], out["policies"])
+    assert pipeline.evaluation_compile_job([seed], env, ["evaluate", "report"]) is None
+    copy = tmp_path / "run"
+    shutil.copytree(workdir, copy, ignore=shutil.ignore_patterns("robustness.md"))
+    seed = _seed(_tiny(), copy, out["dataset"], out["policies"])
+    assert pipeline.evaluation_compile_job([seed], env, ["evaluate", "report"]) is not None
+    assert pipeline.evaluation_compile_job([seed], env, ["evaluate"]) is None
 
 
 def test_baselines_without_amp_leave_the_hook_out(tmp_path, monkeypatch):
