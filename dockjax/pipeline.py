@@ -1201,7 +1201,7 @@ def _run_stage(stage: str, seeds: list[Seed], env, stages: list[str], log, compi
         if many:
             _record_stage(top, None, stage, seconds, seed=s.index)
 
-    _compile_next_stage(stage, seeds, env, stages, compiling)
+    _compile_next_stage(stage, seeds, env, stages, compiling, log)
     if stage == "baselines" and "baselines" in compiling:
         _wait_for_compile(compiling["baselines"], log, "baselines", during="fine-tune")
     if stage in ("evaluate", "report") and "evaluate" in compiling:
@@ -1231,18 +1231,19 @@ def _run_stage(stage: str, seeds: list[Seed], env, stages: list[str], log, compi
 
 
 def _compile_next_stage(stage: str, seeds: list[Seed], env, stages: list[str],
-                        compiling: dict) -> None:
+                        compiling: dict, log) -> None:
     """As the fine-tune starts, the baselines' program is queued to compile beside it; as the
     baselines start, the evaluate stage's and the report's programs (the offline stage queues
     its learners' and the fine-tune's itself)."""
+    job = None
     if stage == "finetune" and "baselines" in stages:
-        job = baselines_compile_job(seeds, env)
-        if job is not None:
-            _queue_ahead(compiling, "baselines", job)
+        name, what, job = "baselines", "the baselines' chunk program", baselines_compile_job(seeds, env)
     if stage == "baselines" and ("evaluate" in stages or "report" in stages):
+        name, what = "evaluate", "the evaluate stage's and the report's evaluation programs"
         job = evaluation_compile_job(seeds, env, stages)
-        if job is not None:
-            _queue_ahead(compiling, "evaluate", job)
+    if job is not None:
+        log(f"[pipeline] compiling {what} in the background while the {stage} stage trains")
+        _queue_ahead(compiling, name, job)
 
 
 def run(config: ml_collections.ConfigDict, workdir: str, log=print) -> dict:
