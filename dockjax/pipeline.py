@@ -910,9 +910,9 @@ def _figure_flight(config, env):
             f"the figures' expert flight ({steps} steps, recorded)")
 
 
-def _compile_flight(config, env, log) -> None:
+def _compile_flight(config, env) -> None:
     roll, args, what = _figure_flight(config, env)
-    progress.compiled(roll, args, what, log, static_argnums=_FLIGHT_STATIC)
+    progress.compiled(roll, args, what, lambda _line: None, static_argnums=_FLIGHT_STATIC)
 
 
 def _heatmap_policy(config, env, policies: dict[str, str]) -> tuple[str, evaluate.PolicySpec]:
@@ -941,39 +941,35 @@ def evaluation_compile_job(seeds: list[Seed], env, stages: list[str]):
     actors = {n: _load_actor(env, p) for n, p in paths.items() if os.path.exists(p)}
     stand_in = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), networks.actor_shapes(
         c.baselines.ppo.actor_hidden_sizes, env.observation_size, env.action_size))
+    normalizer = data.read_normalizer(s.dataset)  # what a fresh baseline's export holds
     for n in c.baselines.runs:
-        actors.setdefault(n, (stand_in, data.read_normalizer(s.dataset)))
+        actors.setdefault(n, (stand_in, normalizer))
     expert_spec = evaluate.expert_spec(env, c.expert.policy)
-    log = _quiet
     jobs = []
     if "evaluate" in stages:
         done = _evaluated(s.workdir)
         left = {n: a for n, a in actors.items() if n not in done}
         if "expert" not in done:
             jobs.append(functools.partial(evaluate.compile_sweep, env, expert_spec,
-                                          _eval_conditions(), c.eval.episodes, log=log))
+                                          _eval_conditions(), c.eval.episodes))
         jobs += [functools.partial(evaluate.compile_sweep_actors, env, [left[n] for n in g],
-                                   _eval_conditions(), c.eval.episodes, log=log)
+                                   _eval_conditions(), c.eval.episodes)
                  for g in evaluate.by_architecture(left)]
     if "report" in stages and c.report.figures and not os.path.exists(
             os.path.join(s.workdir, "figures", "fig9_alignment.png")):
-        jobs.append(functools.partial(_compile_flight, c, env, log))
+        jobs.append(functools.partial(_compile_flight, c, env))
         jobs.append(functools.partial(evaluate.compile_sweep, env, _heatmap_policy(c, env, paths)[1],
-                                      _heatmap_conditions(c), c.report.heatmap_episodes, log=log))
+                                      _heatmap_conditions(c), c.report.heatmap_episodes))
     if "report" in stages and c.report.robust_episodes > 0 and not os.path.exists(
             os.path.join(s.workdir, "robustness.md")):
         jobs.append(functools.partial(robustness.compile, env, {"expert": expert_spec}, actors,
-                                      c.report.robust_episodes, log=log))
+                                      c.report.robust_episodes))
     return functools.partial(_run_all, jobs) if jobs else None
 
 
 def _run_all(jobs) -> None:
     for job in jobs:
         job()
-
-
-def _quiet(_msg: str) -> None:
-    pass
 
 
 def baseline_curves(workdir: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
