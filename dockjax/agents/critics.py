@@ -11,7 +11,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import ml_collections
+import optax
 
+from dockjax.agents.networks import EnsembleCritic
 from dockjax.data import transitions as table
 from dockjax.data.transitions import Transitions
 
@@ -91,6 +93,28 @@ def value_bounds(config, bounds) -> tuple[jnp.ndarray, jnp.ndarray]:
     low, high = (-jnp.inf, jnp.inf) if bounds is None else bounds
     scale = config.critic.reward_scale
     return jnp.float32(low * scale), jnp.float32(high * scale)
+
+
+def twin_critics(config) -> EnsembleCritic:
+    """The two Q networks of a learner config (`hidden_sizes`, `critic.layer_norm`)."""
+    return EnsembleCritic(hidden_sizes=tuple(config.hidden_sizes), num_critics=2,
+                          layer_norm=bool(config.critic.layer_norm))
+
+
+def learner_fields(config, actor_params, critic_params, bounds) -> dict:
+    """The state fields both offline actor-critics start with: the actor and the twin critics
+    (target = online), their Adam states, the return bounds and the step count."""
+    value_low, value_high = value_bounds(config, bounds)
+    return dict(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        critic_target_params=critic_params,
+        actor_opt_state=optax.adam(config.actor_lr).init(actor_params),
+        critic_opt_state=optax.adam(config.critic_lr).init(critic_params),
+        value_low=value_low,
+        value_high=value_high,
+        step=jnp.zeros((), jnp.int32),
+    )
 
 
 def value_metrics(q, batch: Transitions, scale: float, fit=None) -> dict:

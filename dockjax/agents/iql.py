@@ -60,11 +60,6 @@ def _actor(config, act_dim) -> Actor:
     return Actor(action_dim=act_dim, hidden_sizes=tuple(config.hidden_sizes))
 
 
-def _critic(config) -> EnsembleCritic:
-    return EnsembleCritic(hidden_sizes=tuple(config.hidden_sizes), num_critics=2,
-                          layer_norm=bool(config.critic.layer_norm))
-
-
 def _value(config) -> ValueMLP:
     return ValueMLP(hidden_sizes=tuple(config.hidden_sizes), activation="relu",
                     layer_norm=bool(config.critic.layer_norm))
@@ -107,18 +102,10 @@ def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action
         tuple(config.hidden_sizes), int(obs_dim), int(act_dim), bool(config.critic.layer_norm),
         k_params
     )
-    value_low, value_high = critics.value_bounds(config, bounds)
     return TrainState(
-        actor_params=actor_params,
-        critic_params=critic_params,
-        critic_target_params=critic_params,
+        **critics.learner_fields(config, actor_params, critic_params, bounds),
         value_params=value_params,
-        actor_opt_state=optax.adam(config.actor_lr).init(actor_params),
-        critic_opt_state=optax.adam(config.critic_lr).init(critic_params),
         value_opt_state=optax.adam(config.value_lr).init(value_params),
-        value_low=value_low,
-        value_high=value_high,
-        step=jnp.zeros((), jnp.int32),
         rng=key,
     )
 
@@ -133,7 +120,7 @@ def update(config, state: TrainState, batch: Transitions):
     n, act_dim = batch.actions.shape
     chex.assert_shape(batch.observations, (n, None))
     chex.assert_shape([batch.rewards, batch.terminated], (n,))
-    actor, critic, value = _actor(config, act_dim), _critic(config), _value(config)
+    actor, critic, value = _actor(config, act_dim), critics.twin_critics(config), _value(config)
     critic_obs, next_critic_obs = critics.critic_inputs(config, batch)
 
     def bounded(x):

@@ -75,11 +75,6 @@ def _actor(config, act_dim) -> Actor:
     return Actor(action_dim=act_dim, hidden_sizes=tuple(config.hidden_sizes))
 
 
-def _critic(config) -> EnsembleCritic:
-    return EnsembleCritic(hidden_sizes=tuple(config.hidden_sizes), num_critics=2,
-                          layer_norm=bool(config.critic.layer_norm))
-
-
 def _polyak(target, online, tau):
     return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
 
@@ -109,19 +104,11 @@ def init(config, key, obs_dim, act_dim, normalizer=None, action_low=None, action
         tuple(config.hidden_sizes), int(obs_dim), int(act_dim), bool(config.critic.layer_norm),
         k_params
     )
-    value_low, value_high = critics.value_bounds(config, bounds)
     return TrainState(
-        actor_params=actor_params,
+        **critics.learner_fields(config, actor_params, critic_params, bounds),
         actor_target_params=actor_params,
-        critic_params=critic_params,
-        critic_target_params=critic_params,
-        actor_opt_state=optax.adam(config.actor_lr).init(actor_params),
-        critic_opt_state=optax.adam(config.critic_lr).init(critic_params),
         action_low=action_low,
         action_high=action_high,
-        value_low=value_low,
-        value_high=value_high,
-        step=jnp.zeros((), jnp.int32),
         rng=key,
     )
 
@@ -156,7 +143,7 @@ def _targets(config, state: TrainState, batches: Transitions, keys):
     next_a = _target_actions(config, state.actor_target_params, batches.next_observations,
                              state.action_low, state.action_high, keys)
     _, next_critic_obs = critics.critic_inputs(config, batches)
-    q_next = _critic(config).apply(
+    q_next = critics.twin_critics(config).apply(
         {"params": state.critic_target_params}, next_critic_obs, next_a
     )
     q_next = critics.bounded_values(config, q_next, state.value_low, state.value_high)
@@ -185,7 +172,7 @@ def critic_step(config, state: TrainState, batch: Transitions, target):
     n, act_dim = batch.actions.shape
     chex.assert_shape(batch.observations, (n, None))
     chex.assert_shape([batch.rewards, batch.terminated, target], (n,))
-    critic = _critic(config)
+    critic = critics.twin_critics(config)
     target = jax.lax.stop_gradient(target)
     critic_obs, _ = critics.critic_inputs(config, batch)
 

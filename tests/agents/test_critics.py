@@ -86,7 +86,7 @@ def test_td3bc_targets_stay_inside_the_return_bounds_when_q_explodes(chain_data,
     c, data, state = _fitted(td3bc, chain_data[0], softness)
     state = state.replace(critic_target_params=_blow_up(state.critic_target_params, 1e5))
     frozen = ml_collections.FrozenConfigDict(c)
-    q = td3bc._critic(c).apply({"params": state.critic_target_params},
+    q = critics.twin_critics(c).apply({"params": state.critic_target_params},
                                data.critic_observations[:512], data.actions[:512])
     assert float(jnp.max(jnp.abs(q))) > 1e4  # the critic really is far out
     y = jax.jit(td3bc.critic_targets, static_argnums=0)(
@@ -169,7 +169,7 @@ def test_td3bc_critic_sees_the_clean_observation(chain_data):
                                   state.action_low, state.action_high, key)
 
     def expected(next_obs):
-        q = td3bc._critic(c).apply({"params": state.critic_target_params}, next_obs, next_a)
+        q = critics.twin_critics(c).apply({"params": state.critic_target_params}, next_obs, next_a)
         q = critics.bounded_values(c, q, state.value_low, state.value_high)
         return critics.bellman_targets(c, data.rewards, data.terminated, jnp.min(q, axis=0),
                                        state.value_low, state.value_high)
@@ -202,7 +202,7 @@ def test_a_clean_critic_table_needs_clean_rows(chain_data):
 
 
 def _calibration(module, config, data, mc):
-    q = jnp.min(module._critic(config).apply(
+    q = jnp.min(critics.twin_critics(config).apply(
         {"params": data[0].critic_params}, *critics.critic_inputs(config, data[1])[:1],
         data[1].actions), axis=0)
     returns = config.critic.reward_scale * mc

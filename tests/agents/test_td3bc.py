@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from dockjax import normalization, policy
-from dockjax.agents import bc, offline_train, td3bc
+from dockjax.agents import bc, critics, offline_train, td3bc
 from dockjax.data import transitions as table
 from dockjax.training.config import freeze
 
@@ -112,7 +112,7 @@ def test_td3bc_critic_learns_closed_form_q():
     acts = jnp.linspace(-1, 1, 11)[:, None]
     for name, s in STATES.items():
         obs = jnp.tile(jnp.asarray(s)[None], (11, 1))
-        q = td3bc._critic(c).apply({"params": state.critic_params}, obs, acts)
+        q = critics.twin_critics(c).apply({"params": state.critic_params}, obs, acts)
         np.testing.assert_allclose(q, Q_TRUE[name], atol=0.15, err_msg=name)
     assert np.isfinite(float(metrics["critic_loss"]))
 
