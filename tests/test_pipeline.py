@@ -13,7 +13,8 @@ import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from configs import quick  # noqa: E402
-from dockjax import data, pipeline, policy, report  # noqa: E402
+from dockjax import data, policy, report  # noqa: E402
+from dockjax.pipeline import assess, checks, layout, offline, online, plan, runner  # noqa: E402
 from dockjax.sim import DockingEnv  # noqa: E402
 
 
@@ -46,7 +47,7 @@ def _tiny():
 
 
 def _seed(config, workdir, dataset="", policies=None, index=0):
-    return pipeline.Seed(index, config, str(workdir), dataset=str(dataset), policies=policies or {})
+    return layout.Seed(index, config, str(workdir), dataset=str(dataset), policies=policies or {})
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +55,7 @@ def finished(tmp_path_factory):
     """One uninterrupted tiny pipeline, shared: the reference for the resume tests."""
     tmp_path = tmp_path_factory.mktemp("finished")
     logs = []
-    out = pipeline.run(_tiny(), str(tmp_path), log=logs.append)
+    out = runner.run(_tiny(), str(tmp_path), log=logs.append)
     return tmp_path, out, logs
 
 
@@ -90,7 +91,7 @@ def test_two_seeds_killed_in_each_stage_finish_with_the_same_tables(finished, tm
     shutil.copytree(reference, run_dir / "seed_0")
     one = _tiny()
     one.seed = 1
-    pipeline.run(one, str(ref1), log=lambda m: None)
+    runner.run(one, str(ref1), log=lambda m: None)
     targets = [("[seed 1] [td3bc] ", "60/60", 1), ("[ppo td3bc_ppo seed 1] ", "round 2/2", 1),
                ("[ppo ppo_scratch seed 1] ", "round 2/2", 1), ("[seed 1] [evaluate] ", "noise off", 2)]
     logs = []
@@ -99,7 +100,7 @@ def test_two_seeds_killed_in_each_stage_finish_with_the_same_tables(finished, tm
     kills = 0
     while True:
         try:
-            pipeline.run(c, str(run_dir), log=_killer(targets, logs))
+            runner.run(c, str(run_dir), log=_killer(targets, logs))
             break
         except KeyboardInterrupt:
             kills += 1
@@ -119,7 +120,7 @@ def test_two_seeds_killed_in_each_stage_finish_with_the_same_tables(finished, tm
         _without_seconds(json.loads((want / "eval.json").read_text()))
     assert json.loads((got / "policies" / "td3bc_ppo.json").read_text())["seed"] == 1
     assert (run_dir / "seed_0" / "table4.md").read_text() == (reference / "table4.md").read_text()
-    per_seed = [pipeline._table4_rows(json.loads((d / "eval.json").read_text())) for d in (reference, ref1)]
+    per_seed = [assess._table4_rows(json.loads((d / "eval.json").read_text())) for d in (reference, ref1)]
     report.write_table4_seeds(report.across_seeds(per_seed), tmp_path / "t4.md", tmp_path / "t4.csv")
     assert (run_dir / "table4.md").read_text() == (tmp_path / "t4.md").read_text()
     assert (run_dir / "table4.csv").read_text() == (tmp_path / "t4.csv").read_text()
@@ -134,9 +135,9 @@ def test_two_seeds_killed_in_each_stage_finish_with_the_same_tables(finished, tm
 
 def test_summing_seconds_adds_each_calls_time(monkeypatch):
     clock = iter([10.0, 12.5, 20.0, 21.0])  # two calls: 2.5 s, then 1 s
-    monkeypatch.setattr(pipeline.time, "perf_counter", lambda: next(clock))
+    monkeypatch.setattr(offline.time, "perf_counter", lambda: next(clock))
     total = [0.0]
-    timed = pipeline._summing_seconds(lambda x: x / 2, total)
+    timed = offline._summing_seconds(lambda x: x / 2, total)
     assert timed(1) == 0.5 and timed(3) == 1.5
     assert total == [3.5]
 
@@ -155,7 +156,7 @@ def test_pipeline_runs_and_resumes(finished):
     assert meta["dataset_episodes"] == 3 and meta["dataset_transitions"] > 0
     assert meta["eval_seconds"] == 0.0 < meta["train_seconds"]  # no progress evaluations here
     # Each learned policy records the env it was trained in (what evaluate checks).
-    want = policy.env_config_hash(pipeline.DockingEnv(_tiny().env).config)
+    want = policy.env_config_hash(DockingEnv(_tiny().env).config)
     for name in ("td3bc", "td3bc_ppo", "ppo_scratch"):
         got = policy.load_policy(str(tmp_path / f"policies/{name}.npz"))[2]["env_config_sha256"]
         assert got == want, name
@@ -171,15 +172,15 @@ def test_pipeline_runs_and_resumes(finished):
         assert f"| {name} |" in suite, name
     assert "latency 20 ms" in suite and (tmp_path / "robustness.png").exists()
     assert len((tmp_path / "robustness.csv").read_text().splitlines()) == 1 + 4 * 10
-    assert set(out["timings"]) == set(pipeline.STAGES)
+    assert set(out["timings"]) == set(plan.STAGES)
     assert json.loads((tmp_path / "timings.json").read_text()).keys() == out["timings"].keys()
     lines = [json.loads(x) for x in (tmp_path / "timings.jsonl").read_text().splitlines()]
-    assert [x["stage"] for x in lines] == list(pipeline.STAGES)  # one line a stage, in order
+    assert [x["stage"] for x in lines] == list(plan.STAGES)  # one line a stage, in order
 
     # Started again on the same workdir, every stage finds its output and skips.
     mtime = os.path.getmtime(tmp_path / "policies/td3bc.npz")
     logs2 = []
-    pipeline.run(_tiny(), str(tmp_path), log=logs2.append)
+    runner.run(_tiny(), str(tmp_path), log=logs2.append)
     assert any("dataset found" in m for m in logs2)
     assert any("policy found" in m for m in logs2)
     assert sum("skipped" in m for m in logs2) >= 4
@@ -232,12 +233,12 @@ def _baselines_case(tmp_path, monkeypatch):
 
     monkeypatch.setattr(ppo, "train", fake_train)
     c = _tiny()
-    c.baselines.runs = pipeline.BASELINES
+    c.baselines.runs = plan.BASELINES
     c.baselines.ppo.rounds = c.finetune.ppo.rounds = 10
     c.baselines.predock_fraction = 0.3
     c.baselines.amp_max_transitions = 20
     os.makedirs(tmp_path / "policies")
-    pipeline.validate(c)
+    checks.validate(c)
     return c, ds, calls
 
 
@@ -252,8 +253,8 @@ def test_baselines_side_by_side_wiring(tmp_path, monkeypatch):
     from dockjax.sim import DockingEnv
 
     c, ds, calls = _baselines_case(tmp_path, monkeypatch)
-    [paths] = pipeline.stage_baselines([_seed(c, tmp_path, ds)], DockingEnv(c.env), lambda _: None)
-    assert sorted(paths) == sorted(pipeline.BASELINES) and all(os.path.exists(p) for p in paths.values())
+    [paths] = online.stage_baselines([_seed(c, tmp_path, ds)], DockingEnv(c.env), lambda _: None)
+    assert sorted(paths) == sorted(plan.BASELINES) and all(os.path.exists(p) for p in paths.values())
     scratch, cl, am = "baselines/ppo_scratch", "baselines/ppo_curriculum", "baselines/amp_curriculum"
     assert [(g["dirs"], g["tasks"], g["rounds"], g["until"], g["hooked"]) for g in calls] == [
         ([scratch, cl + "/stage1", am + "/stage1"], ["dock", "predock", "predock"], [10, 3, 3], [3, 3, 3],
@@ -274,15 +275,15 @@ def test_baselines_side_by_side_wiring(tmp_path, monkeypatch):
             if mean is not None:
                 np.testing.assert_allclose(mean, stats["obs_mean"], rtol=1e-6)
     meta = json.loads(open(paths["ppo_scratch"][:-4] + ".json").read())
-    assert meta["trained_with"] == list(pipeline.BASELINES)
+    assert meta["trained_with"] == list(plan.BASELINES)
     spr = c.baselines.ppo.steps_per_round
-    curves = pipeline.baseline_curves(str(tmp_path))
+    curves = assess.baseline_curves(str(tmp_path))
     for label in ("PPO", "PPO CL", "AMP CL"):  # scratch over both halves; the curricula's two stages
         np.testing.assert_array_equal(curves[label][0], spr * np.arange(1, 11))
     np.testing.assert_array_equal(curves["PPO CL"][1], [1, 2, 3, 1, 2, 3, 4, 5, 6, 7])
     # A second call finds every policy and trains nothing.
     calls.clear()
-    pipeline.stage_baselines([_seed(c, tmp_path, ds)], DockingEnv(c.env), lambda _: None)
+    online.stage_baselines([_seed(c, tmp_path, ds)], DockingEnv(c.env), lambda _: None)
     assert calls == []
 
 
@@ -298,8 +299,8 @@ def test_baselines_compile_job_builds_the_program_the_stage_calls(tmp_path, monk
     jobs = []
     monkeypatch.setattr(ppo, "compile_chunk", lambda *args, **kw: jobs.append((args, kw)))
     seed, env = _seed(c, tmp_path, ds), DockingEnv(c.env)
-    pipeline.baselines_compile_job([seed], env)()
-    pipeline.stage_baselines([seed], env, lambda _: None)
+    online.baselines_compile_job([seed], env)()
+    online.stage_baselines([seed], env, lambda _: None)
     (cfg, job_env, chunk, warmups), kw = jobs[0]
     assert cfg == c.baselines.ppo and job_env == env.variant(noise=bool(c.baselines.noise))
     assert chunk == c.finetune.chunk_rounds and warmups == [c.baselines.ppo.critic_warmup_rounds] * 3
@@ -310,7 +311,7 @@ def test_baselines_compile_job_builds_the_program_the_stage_calls(tmp_path, monk
         assert kw["hook_data"].obs.shape == (call["pairs"], env.observation_size)
         shapes = lambda tree: jax.tree.map(lambda x: (x.shape, x.dtype), tree)  # noqa: E731
         assert shapes(kw["hook_aux"]) == shapes(call["aux"])
-    assert pipeline.baselines_compile_job([seed], env) is None
+    assert online.baselines_compile_job([seed], env) is None
 
 
 def test_evaluation_compile_job_compiles_only_what_is_left(finished, tmp_path):
@@ -319,12 +320,12 @@ def test_evaluation_compile_job_compiles_only_what_is_left(finished, tmp_path):
     workdir, out, _ = finished
     env = DockingEnv(_tiny().env)
     seed = _seed(_tiny(), workdir, out["dataset"], out["policies"])
-    assert pipeline.evaluation_compile_job([seed], env, ["evaluate", "report"]) is None
+    assert assess.evaluation_compile_job([seed], env, ["evaluate", "report"]) is None
     copy = tmp_path / "run"
     shutil.copytree(workdir, copy, ignore=shutil.ignore_patterns("robustness.md"))
     seed = _seed(_tiny(), copy, out["dataset"], out["policies"])
-    assert pipeline.evaluation_compile_job([seed], env, ["evaluate", "report"]) is not None
-    assert pipeline.evaluation_compile_job([seed], env, ["evaluate"]) is None
+    assert assess.evaluation_compile_job([seed], env, ["evaluate", "report"]) is not None
+    assert assess.evaluation_compile_job([seed], env, ["evaluate"]) is None
 
 
 def test_baselines_without_amp_leave_the_hook_out(tmp_path, monkeypatch):
@@ -333,7 +334,7 @@ def test_baselines_without_amp_leave_the_hook_out(tmp_path, monkeypatch):
 
     c, ds, calls = _baselines_case(tmp_path, monkeypatch)
     c.baselines.runs = ("ppo_scratch",)
-    pipeline.stage_baselines([_seed(c, tmp_path, ds)], DockingEnv(c.env), lambda _: None)
+    online.stage_baselines([_seed(c, tmp_path, ds)], DockingEnv(c.env), lambda _: None)
     assert [(g["dirs"], g["rounds"], g["until"], g["hook"]) for g in calls] == [
         (["baselines/ppo_scratch"], [10], [10], None)]
 
@@ -358,22 +359,22 @@ def test_finetune_warmup_ablation(tmp_path, monkeypatch):
     c = _tiny()
     c.finetune.ppo.rounds = c.baselines.ppo.rounds = 10
     c.finetune.warmup_ablation_rounds = 3
-    pipeline.validate(c)
+    checks.validate(c)
     os.makedirs(tmp_path / "policies")
     src = tmp_path / "policies" / "td3bc.npz"
     src.write_bytes(b"offline")
-    [paths] = pipeline.stage_finetune([_seed(c, tmp_path, policies={"td3bc": str(src)})],
-                                      DockingEnv(c.env), lambda _: None)
+    [paths] = online.stage_finetune([_seed(c, tmp_path, policies={"td3bc": str(src)})],
+                                    DockingEnv(c.env), lambda _: None)
     assert sorted(paths) == ["td3bc_ppo", "td3bc_ppo_warmup"]
     assert [k[:3] for k in calls] == [(0, 10, str(src)), (3, 10, str(src))]
     assert calls[0][3] != calls[1][3]  # separate run folders, so neither resumes the other
     meta = json.loads((tmp_path / "policies" / "td3bc_ppo_warmup.json").read_text())
     assert meta["config"]["critic_warmup_rounds"] == 3
     assert meta["trained_with"] == ["td3bc_ppo", "td3bc_ppo_warmup"]
-    assert pipeline.DISPLAY["td3bc_ppo_warmup"] == "TD3BC+PPO, critic warm-up"
+    assert plan.DISPLAY["td3bc_ppo_warmup"] == "TD3BC+PPO, critic warm-up"
     c.finetune.warmup_ablation_rounds = 10
     with pytest.raises(ValueError, match="warmup_ablation_rounds"):
-        pipeline.validate(c)
+        checks.validate(c)
 
 
 def _two_seeds(tmp_path, c) -> list:
@@ -382,7 +383,7 @@ def _two_seeds(tmp_path, c) -> list:
 
     c.seeds = 2
     seeds = []
-    for i, (ci, wi) in enumerate(pipeline.seed_configs(c, str(tmp_path))):
+    for i, (ci, wi) in enumerate(layout.seed_configs(c, str(tmp_path))):
         ds = os.path.join(wi, "dataset")
         data.write_minari(ds, make_traj(np.random.default_rng(10 + i)), SEEDS)
         os.makedirs(os.path.join(wi, "policies"))
@@ -398,7 +399,7 @@ def test_baselines_of_two_seeds_train_side_by_side(tmp_path, monkeypatch):
     c.baselines.runs = ("ppo_scratch", "ppo_curriculum")
     seeds = _two_seeds(tmp_path, c)
     env = DockingEnv(c.env)
-    paths = pipeline.stage_baselines(seeds, env, lambda _: None)
+    paths = online.stage_baselines(seeds, env, lambda _: None)
     half1 = [f"seed_{i}/baselines/{d}" for i in (0, 1) for d in ("ppo_scratch", "ppo_curriculum/stage1")]
     assert [g["dirs"] for g in calls] == [half1, [d.replace("stage1", "stage2") for d in half1]]
     for g in calls:
@@ -414,8 +415,8 @@ def test_baselines_of_two_seeds_train_side_by_side(tmp_path, monkeypatch):
         "ppo_scratch seed 0", "ppo_curriculum seed 0", "ppo_scratch seed 1", "ppo_curriculum seed 1"]
     calls.clear()
     for s in seeds:
-        s.config.baselines.runs = pipeline.BASELINES
-    pipeline.stage_baselines(seeds, env, lambda _: None)
+        s.config.baselines.runs = plan.BASELINES
+    online.stage_baselines(seeds, env, lambda _: None)
     assert [g["dirs"] for g in calls] == [[f"seed_{i}/baselines/amp_curriculum/{h}"]
                                           for i in (0, 1) for h in ("stage1", "stage2")]
     assert [g["seeds"] for g in calls] == [[0], [0], [1], [1]] and all(g["pairs"] for g in calls)
@@ -447,10 +448,10 @@ def test_finetune_of_two_seeds_is_one_program(tmp_path, monkeypatch):
         s.policies["td3bc"] = os.path.join(s.workdir, "policies", "td3bc.npz")
         open(s.policies["td3bc"], "wb").write(b"offline")
     env = DockingEnv(c.env)
-    pipeline.finetune_compile_job(seeds, env)()
+    online.finetune_compile_job(seeds, env)()
     sizes = tuple(c.offline.td3bc.hidden_sizes)  # the offline actor's layers, not a fresh one's
     assert compiles == [([0, 3, 0, 3], {"per_run": True, "actor_hidden_sizes": sizes})]
-    paths = pipeline.stage_finetune(seeds, env, lambda _: None)
+    paths = online.stage_finetune(seeds, env, lambda _: None)
     src = [s.policies["td3bc"] for s in seeds]
     assert calls == [[("seed_0/ppo", "td3bc_ppo seed 0", 0, src[0], 0),
                       ("seed_0/ppo_warmup3", "td3bc_ppo_warmup seed 0", 0, src[0], 3),
@@ -461,9 +462,9 @@ def test_finetune_of_two_seeds_is_one_program(tmp_path, monkeypatch):
     assert len(meta["trained_with"]) == 4
     os.remove(paths[1]["td3bc_ppo"])
     calls.clear()
-    pipeline.finetune_compile_job(seeds, env)()
+    online.finetune_compile_job(seeds, env)()
     assert compiles[1] == ([0], {"per_run": False, "actor_hidden_sizes": sizes})
-    pipeline.stage_finetune(seeds, env, lambda _: None)
+    online.stage_finetune(seeds, env, lambda _: None)
     assert calls == [[("seed_1/ppo", "td3bc_ppo seed 1", 1, src[1], 0)]]
 
 
@@ -472,9 +473,9 @@ def test_seed_layout_and_resume_point(tmp_path):
     WORKDIR/seed_I, its config otherwise the one-seed run's; the resume point is the first
     (stage, seed) WORKDIR/timings.jsonl does not record as finished."""
     c = _tiny()
-    assert pipeline.seed_configs(c, "W") == [(c, "W")]
+    assert layout.seed_configs(c, "W") == [(c, "W")]
     c.seeds, c.seed, c.expert.dataset_dir = 3, 7, "/data/ds"
-    got = pipeline.seed_configs(c, "W")
+    got = layout.seed_configs(c, "W")
     assert [w for _, w in got] == [os.path.join("W", f"seed_{i}") for i in range(3)]
     assert [(x.seed, x.seeds, x.expert.dataset_dir) for x, _ in got] == [
         (7 + i, 1, os.path.join("/data/ds", f"seed_{i}")) for i in range(3)]
@@ -482,13 +483,13 @@ def test_seed_layout_and_resume_point(tmp_path):
     run["seeds"], run["expert"]["dataset_dir"] = 1, mine["expert"]["dataset_dir"]
     assert mine == run
     stages = ["expert", "offline", "finetune"]
-    assert pipeline.resume_point(str(tmp_path), stages, 2) == (0, ("expert", 0))
+    assert runner.resume_point(str(tmp_path), stages, 2) == (0, ("expert", 0))
     with open(tmp_path / "timings.jsonl", "w") as f:
         for stage, seed in (("expert", 0), ("expert", 1), ("offline", 0)):
             f.write(json.dumps({"stage": stage, "seed": seed, "seconds": 1.0}) + "\n")
         f.write(json.dumps({"stage": "offline", "seconds": 1.0}) + "\n")  # a one-seed run's line
-    assert pipeline.resume_point(str(tmp_path), stages, 2) == (3, ("offline", 1))
-    assert pipeline.resume_point(str(tmp_path), stages[:1], 2) == (2, None)
+    assert runner.resume_point(str(tmp_path), stages, 2) == (3, ("offline", 1))
+    assert runner.resume_point(str(tmp_path), stages[:1], 2) == (2, None)
 
 
 def test_finetune_compile_job_compiles_the_program_the_stage_calls(tmp_path, monkeypatch):
@@ -503,7 +504,7 @@ def test_finetune_compile_job_compiles_the_program_the_stage_calls(tmp_path, mon
     c.finetune.warmup_ablation_rounds = 3
     env = DockingEnv(c.env)
     seeds = [_seed(c, tmp_path)]
-    pipeline.finetune_compile_job(seeds, env)()
+    online.finetune_compile_job(seeds, env)()
     cfg, ft_env, chunk, warmups, kw = calls[0]
     # One seed: one normaliser for every run; the actor's shapes are the offline learner's.
     assert kw == {"per_run": False, "actor_hidden_sizes": tuple(c.offline.td3bc.hidden_sizes)}
@@ -512,10 +513,10 @@ def test_finetune_compile_job_compiles_the_program_the_stage_calls(tmp_path, mon
     # With the main run done, the ablation alone is left.
     os.makedirs(tmp_path / "policies")
     (tmp_path / "policies" / "td3bc_ppo.npz").write_bytes(b"policy")
-    pipeline.finetune_compile_job(seeds, env)()
+    online.finetune_compile_job(seeds, env)()
     assert calls[1][3] == [3]
     (tmp_path / "policies" / "td3bc_ppo_warmup.npz").write_bytes(b"policy")
-    assert pipeline.finetune_compile_job(seeds, env) is None
+    assert online.finetune_compile_job(seeds, env) is None
 
 
 def test_later_stages_programs_are_compiled_during_the_stage_before(finished):
@@ -561,14 +562,14 @@ def test_later_stages_programs_are_compiled_during_the_stage_before(finished):
 def test_bad_config_names_the_field(field, value, needle):
     c = _tiny()
     c.offline.algos = ("td3bc", "iql", "bc")
-    pipeline.validate(c)  # the learners' own defaults pass
+    checks.validate(c)  # the learners' own defaults pass
     *head, last = field.split(".")
     node = c
     for h in head:
         node = node[h]
     node[last] = value
     with pytest.raises(ValueError, match=needle.replace(".", r"\.")):
-        pipeline.validate(c)
+        checks.validate(c)
 
 
 def test_expert_stage_killed_between_chunks_resumes_to_the_same_dataset(tmp_path):
@@ -576,16 +577,16 @@ def test_expert_stage_killed_between_chunks_resumes_to_the_same_dataset(tmp_path
     started again and ends with the dataset of an uninterrupted run."""
     c = _tiny()
     env = DockingEnv(c.env)
-    whole = pipeline.stage_expert(c, env, str(tmp_path / "whole"), log=lambda m: None)
+    whole = offline.stage_expert(c, env, str(tmp_path / "whole"), log=lambda m: None)
 
     def die_after_first_chunk(msg):
         if "episodes/s" in msg:  # the line after a chunk is written
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        pipeline.stage_expert(c, env, str(tmp_path / "cut"), log=die_after_first_chunk)
+        offline.stage_expert(c, env, str(tmp_path / "cut"), log=die_after_first_chunk)
     logs = []
-    cut = pipeline.stage_expert(c, env, str(tmp_path / "cut"), log=logs.append)
+    cut = offline.stage_expert(c, env, str(tmp_path / "cut"), log=logs.append)
     assert any(f"resumed after {c.expert.chunk}/{c.expert.episodes}" in m for m in logs), logs
     ta, na, ia = data.load_transitions(whole)
     tb, nb, ib = data.load_transitions(cut)
@@ -597,7 +598,7 @@ def test_expert_stage_killed_between_chunks_resumes_to_the_same_dataset(tmp_path
     other = _tiny()
     other.expert.episodes = 4
     with pytest.raises(ValueError, match="episodes"):
-        pipeline.stage_expert(other, env, str(tmp_path / "whole"), log=lambda m: None)
+        offline.stage_expert(other, env, str(tmp_path / "whole"), log=lambda m: None)
 
 
 def test_train_py_rejects_a_bad_value_before_any_work(tmp_path):
@@ -622,22 +623,22 @@ def test_a_crowded_process_lets_its_programs_go_between_stages(monkeypatch):
     """Past half the memory mappings a process may hold, a stage starts by releasing the
     compiled programs, unless one still compiles ahead in the background."""
     released, logs = [], []
-    monkeypatch.setattr(pipeline.memory_maps, "crowded", lambda fraction=0.5: True)
-    monkeypatch.setattr(pipeline.memory_maps, "release_programs", lambda: released.append(1))
+    monkeypatch.setattr(runner.memory_maps, "crowded", lambda fraction=0.5: True)
+    monkeypatch.setattr(runner.memory_maps, "release_programs", lambda: released.append(1))
     pending = concurrent.futures.Future()
-    pipeline._make_room_for_programs({"finetune": pending}, logs.append)
+    runner._make_room_for_programs({"finetune": pending}, logs.append)
     assert not released and not logs
     pending.set_result(None)
-    pipeline._make_room_for_programs({"finetune": pending}, logs.append)
+    runner._make_room_for_programs({"finetune": pending}, logs.append)
     assert released == [1] and logs[0].startswith("[pipeline] releasing compiled programs")
 
 
 def test_an_expert_that_rarely_docks_is_said_so():
     c = quick.get_config()
-    assert pipeline.few_dockings(15, 16, c.env) is None
-    assert pipeline.few_dockings(2, 16, c.env) is None  # 12.5 %: enough to learn from
-    line = pipeline.few_dockings(1, 16, c.env)
+    assert checks.few_dockings(15, 16, c.env) is None
+    assert checks.few_dockings(2, 16, c.env) is None  # 12.5 %: enough to learn from
+    line = checks.few_dockings(1, 16, c.env)
     assert line.startswith("[expert] warning: only 1 of 16 episodes docked;")
     assert "randomized" not in line
     c.env.randomization.enabled = True
-    assert "randomized dynamics" in pipeline.few_dockings(0, 16, c.env)
+    assert "randomized dynamics" in checks.few_dockings(0, 16, c.env)

@@ -1,0 +1,187 @@
+"""The expert stage (the expert's noisy episodes as a Minari dataset) and the offline stage
+(BC, TD3BC and IQL trained on it, each exported as a policy file), with the compiles the
+offline stage queues ahead."""
+
+from __future__ import annotations
+
+import functools
+import os
+import time
+
+import jax
+
+from dockjax import data, evaluate, expert_data
+from dockjax.agents import networks, offline_train
+from dockjax.pipeline.ahead import after_compile, queue_ahead, run_all
+from dockjax.pipeline.checks import check_dataset_rewards, few_dockings
+from dockjax.pipeline.layout import commit, dataset_path, write_json
+from dockjax.policy import save_policy
+from dockjax.sim import ACTION_SIZE, OBS_SIZE, reward
+from dockjax.sim import config as env_config
+
+
+def stage_expert(config, env, workdir, log) -> str:
+    out = dataset_path(config, workdir)
+    chunk = min(config.expert.chunk, config.expert.episodes)
+    noise = 1.0 if config.expert.noise else 0.0
+    want = expert_data.generation_key(config.expert.episodes, chunk, config.seed,
+                                      config.expert.policy, noise)
+    try:
+        meta = data.read_metadata(out)
+    except (data.DatasetError, FileNotFoundError, OSError):
+        meta = None
+    if meta is not None:
+        have = meta.get("dockjax", {}).get("generation")
+        if have is not None and have != want:
+            diff = sorted(k for k in want if have.get(k) != want[k])
+            raise ValueError(
+                f"{out} holds a dataset generated with other settings ({', '.join(diff)}: "
+                f"{[have.get(k) for k in diff]} there, {[want[k] for k in diff]} in this config); "
+                "remove it or set config.expert.dataset_dir to another folder")
+        check_dataset_rewards(out, meta, config.env)
+        log(f"[expert] dataset found in {out}: skipped")
+        return out
+    log(f"[expert] {config.expert.episodes} episodes -> {out}")
+    res = expert_data.generate(
+        env, out, config.expert.episodes, chunk,
+        seed=config.seed, expert_config=config.expert.policy, noise_scale=noise,
+        progress=log,
+    )
+    log(f"[expert] {res['successes']}/{res['episodes']} docked; {res['seconds']:.1f} s")
+    warning = few_dockings(res["successes"], res["episodes"], config.env)
+    if warning:
+        log(warning)
+    return out
+
+
+def _actor_eval_fn(env, episodes: int, seed: int, noise: float):
+    """(eval_fn(actor_params, normalizer) -> success rate of the progress evaluations,
+    compile(actor_params, normalizer) of their program for actors of those shapes)."""
+    spec = evaluate.actor_spec(None, None)
+    run = evaluate.make_run(env, spec)
+    keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
+    # Under randomized dynamics (configs/robust.py) the progress evaluations fly drawn
+    # airframes too, as the training does.
+    cond = evaluate.draw_airframes(env, keys,
+                                   evaluate.repeated(evaluate.env_condition(env, noise), episodes))
+
+    def eval_fn(actor_params, normalizer):
+        return evaluate.summarize(run((actor_params, normalizer), keys, cond))["success_rate"]
+
+    def compile_for(actor_params, normalizer) -> None:
+        run.lower((actor_params, normalizer), keys, cond).compile()
+
+    return eval_fn, compile_for
+
+
+def _summing_seconds(fn, total: list):
+    """`fn` that adds each call's seconds to total[0]; its result is read back as a float, so
+    the seconds include the device work (progress evaluations are timed apart with this, so
+    that train_seconds less eval_seconds is the learner's own). The rows' `eval/seconds` of
+    metrics.jsonl cannot give this sum: after a resume they hold the killed process's too."""
+    def timed(*args):
+        t0 = time.perf_counter()
+        out = float(fn(*args))
+        total[0] += time.perf_counter() - t0
+        return out
+    return timed
+
+
+def _clean_critics(config, algos) -> bool:
+    """Whether any of `algos` has critics that see the clean observation."""
+    return any(config.offline[a].get("critic") is not None
+               and config.offline[a].critic.observation == "clean" for a in algos)
+
+
+def _return_bounds(config, learner) -> tuple[float, float] | None:
+    """The bounds of any discounted return of the env's rewards at the learner's gamma (its
+    critics' target clip); None for a learner without critics."""
+    if "gamma" not in learner:
+        return None
+    params = reward.make_params(config.env)
+    return reward.return_bounds(params, env_config.max_target_distance(config.env),
+                                float(learner.gamma))
+
+
+def _compile_in_background(config, dataset_dir, todo: list[str], later, compiling: dict,
+                           compile_eval=None) -> None:
+    """Each learner's chunk program compiled in a thread while the dataset loads (and the next
+    learner's while the first trains): a chunk's shapes are known from the dataset's metadata
+    alone; after the first, the progress evaluations' program (`compile_eval`, for actors of
+    each learner's layers). Then the later stages' jobs."""
+    if todo:
+        n = int(data.read_metadata(dataset_dir)["total_steps"])
+        chunk = min(int(config.offline.chunk_updates), int(config.offline.updates))
+        for i, algo in enumerate(todo):
+            queue_ahead(compiling, algo, functools.partial(
+                offline_train.compile_chunk, algo, config.offline[algo], OBS_SIZE, ACTION_SIZE,
+                n, chunk))
+            if i == 0 and compile_eval is not None:
+                normalizer = data.read_normalizer(dataset_dir)
+                sizes = {tuple(config.offline[a].hidden_sizes) for a in todo}
+                queue_ahead(compiling, "offline evaluation", functools.partial(
+                    run_all, [functools.partial(compile_eval, networks.actor_shapes(
+                        h, OBS_SIZE, ACTION_SIZE), normalizer) for h in sorted(sizes)]))
+    for name, job in later:
+        queue_ahead(compiling, name, job)
+
+
+def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
+                  later=()) -> dict[str, str]:
+    """`compiling` (a dict, filled here): name -> future of each program compiled in the
+    background; `later`: (name, fn) compile jobs of later stages, queued after the learners'
+    own, so that they run while the device trains and the host would idle."""
+    t_stage = time.perf_counter()
+    os.makedirs(os.path.join(workdir, "policies"), exist_ok=True)
+    paths = {}
+    loaded = None
+    todo = [a for a in config.offline.algos
+            if not os.path.exists(os.path.join(workdir, "policies", f"{a}.npz"))]
+    compiling = {} if compiling is None else compiling
+    eval_fn = compile_eval = None
+    if config.offline.eval_every > 0:
+        eval_fn, compile_eval = _actor_eval_fn(
+            env, config.offline.eval_episodes, config.seed + 17,
+            1.0 if config.eval.noise_during_training else 0.0)
+    _compile_in_background(config, dataset_dir, todo, later, compiling, compile_eval)
+    for algo in config.offline.algos:
+        policy_path = os.path.join(workdir, "policies", f"{algo}.npz")
+        paths[algo] = policy_path
+        if os.path.exists(policy_path):
+            log(f"[{algo}] policy found at {policy_path}: skipped")
+            continue
+        if loaded is None:
+            t0 = time.perf_counter()
+            # The actor's (noisy) input, and the clean one for critics that see it [P §3.2],
+            # streamed to the device in blocks: host memory stays small however large the dataset.
+            loaded = data.load_transitions_to_device(
+                dataset_dir, observation="noisy",
+                critic_observation="clean" if _clean_critics(config, todo) else None)
+            log(f"[offline] dataset loaded: {loaded[0].observations.shape[0]:,} transitions in "
+                f"{time.perf_counter() - t0:.1f} s")
+        transitions, normalizer, _ = loaded
+        log(f"[{algo}] chunk program compiled in {compiling[algo].result():.1f} s, "
+            f"{time.perf_counter() - t_stage:.1f} s into the stage")
+        eval_seconds = [0.0]
+        t0 = time.perf_counter()
+        state = offline_train.run(
+            algo, config.offline[algo], transitions, normalizer,
+            os.path.join(workdir, "offline", algo), config.offline.updates,
+            config.offline.chunk_updates,
+            eval_fn=eval_fn and _summing_seconds(after_compile(
+                eval_fn, compiling.get("offline evaluation")), eval_seconds),
+            eval_every=max(1, config.offline.eval_every), seed=config.seed, print_fn=log,
+            critic_normalizer=loaded[2].get("critic_normalizer"),
+            bounds=_return_bounds(config, config.offline[algo]),
+        )
+        meta = {"algo": algo, "config": config.offline[algo].to_dict(), "commit": commit(),
+                "seed": int(config.seed), "updates": int(state.step),
+                "dataset": os.path.abspath(dataset_dir),
+                "dataset_episodes": int(len(loaded[2]["episode_lengths"])),
+                "dataset_transitions": int(loaded[0].observations.shape[0]),
+                "train_seconds": time.perf_counter() - t0, "eval_seconds": eval_seconds[0],
+                "device": jax.devices()[0].device_kind}
+        save_policy(policy_path, state.actor_params, normalizer, meta, env_config=env.config)
+        write_json(policy_path[:-4] + ".json", meta)
+        log(f"[{algo}] exported {policy_path}")
+    return paths
