@@ -340,6 +340,16 @@ def _short_rewards(p):
         f["episode_1"].create_dataset("rewards", data=r[:-1])
 
 
+def _broken_chunk(p):
+    """Zeros over the start of one deflate stream: the chunk no longer inflates."""
+    f = p / "data" / "main_data.hdf5"
+    with h5py.File(f, "r") as h:
+        at = h["episode_3/actions"].id.get_chunk_info(0).byte_offset
+    with open(f, "r+b") as raw:
+        raw.seek(at)
+        raw.write(b"\0\0\0\0")
+
+
 def _edit_metadata(p):
     m = p / "data" / "metadata.json"
     meta = json.loads(m.read_text())
@@ -364,6 +374,7 @@ def _bad_stats_shape(p):
         (_alter_value, {}, r"main_data\.hdf5:/episode_2: content checksum mismatch"),
         (_alter_info, {"with_infos": True}, r"episode_4: content checksum mismatch .*episode_infos_sha256"),
         (_short_rewards, {}, r"episode_1/rewards: 4 rows, expected 5"),
+        (_broken_chunk, {}, r"main_data\.hdf5:/episode_3/actions: unreadable data"),
         (
             _edit_metadata,
             {},
@@ -381,6 +392,7 @@ def _bad_stats_shape(p):
         "altered-value",
         "altered-info",
         "length-mismatch",
+        "broken-chunk",
         "total-steps",
         "no-stats",
         "stats-shape",
@@ -443,6 +455,23 @@ def test_every_array_is_one_deflated_chunk(written):
         for d in (ep["observations/noisy"], ep["actions"], ep["infos/contact_wrench"], ep["infos/success"]):
             assert d.compression == "gzip" and d.shuffle and not d.fletcher32, d.name
             assert d.chunks == d.shape, d.name
+
+
+def test_arrays_laid_out_by_another_writer_read_the_same(written, copy):
+    """Datasets not laid out as the writer lays them out (other filters, several chunks,
+    contiguous) are read through HDF5's own filters: the same values, the digests still hold."""
+    with h5py.File(copy / "data" / "main_data.hdf5", "r+") as f:
+        for key, layout in [("episode_0/actions", dict(compression="lzf")),
+                            ("episode_1/observations/noisy", dict(chunks=(2, 42), compression="gzip",
+                                                                  shuffle=True)),
+                            ("episode_2/rewards", {})]:
+            values = f[key][()]
+            del f[key]
+            f.create_dataset(key, data=values, **layout)
+    want, _, _ = data.load_transitions(written[1])
+    got, _, _ = data.load_transitions(copy)
+    for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def _table(n=40, seed=5):
