@@ -95,8 +95,8 @@ def main() -> None:
     save("write")
     with PeakRss() as rss:
         t0 = time.perf_counter()
-        # What the offline stage loads: the flat noisy transitions and their normaliser, streamed.
-        ds = data.load_transitions_to_device(out, observation="noisy")
+        # What the offline stage loads: the actor's noisy rows and the critics' clean ones, streamed.
+        ds = data.load_transitions_to_device(out, observation="noisy", critic_observation="clean")
         jax.block_until_ready(ds[0].observations)
         res["load_s"] = time.perf_counter() - t0
     res["steps"] = int(ds[0].observations.shape[0])
