@@ -7,7 +7,6 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import dataclasses
-import functools
 import json
 import os
 import pathlib
@@ -35,8 +34,9 @@ from dockjax.data.transitions import Transitions, check
 from dockjax.normalization import Normalizer
 from dockjax.sim.env import ACTION_SIZE, OBS_SIZE
 
-# Episodes are inflated, unshuffled and hashed on this many threads, a few episodes ahead of
-# the one being used: zlib and hashlib release the GIL, h5py does not.
+# Episodes are read, inflated, unshuffled and hashed on this many threads, a few episodes ahead
+# of the one being used: zlib and hashlib release the GIL; h5py's reads take turns under its
+# own lock, beside the caller's copying.
 _DECODE_THREADS = max(1, min(8, os.cpu_count() or 1))
 _SHUFFLE_DEFLATE = (h5py.h5z.FILTER_SHUFFLE, h5py.h5z.FILTER_DEFLATE)
 
@@ -249,15 +249,17 @@ def _checked_episodes(ds: _Opened, obs_dim, act_dim, verify, with_infos):
                                f"total_episodes is {len(ds.lengths)}")
         ahead: collections.deque = collections.deque()
         for i in range(len(ds.lengths)):
-            seed, stored = _stored_episode(f, ds, i, keys)
-            decode = functools.partial(_decoded, ds, i, stored, obs_dim, act_dim, verify, with_infos)
-            ahead.append((i, seed, pool.submit(decode)))
+            ahead.append(pool.submit(_episode, f, ds, i, keys, obs_dim, act_dim, verify, with_infos))
             if len(ahead) > 2 * _DECODE_THREADS:
-                i0, seed0, job = ahead.popleft()
-                yield i0, seed0, job.result()
+                yield ahead.popleft().result()
         while ahead:
-            i0, seed0, job = ahead.popleft()
-            yield i0, seed0, job.result()
+            yield ahead.popleft().result()
+
+
+def _episode(f, ds: _Opened, i: int, keys, obs_dim, act_dim, verify, with_infos):
+    """(i, seed, arrays) of episode i, read, decoded and checked."""
+    seed, stored = _stored_episode(f, ds, i, keys)
+    return i, seed, _decoded(ds, i, stored, obs_dim, act_dim, verify, with_infos)
 
 
 def _stored_episode(f, ds: _Opened, i: int, keys) -> tuple[int, dict]:
