@@ -374,7 +374,7 @@ def _bad_stats_shape(p):
         (_alter_value, {}, r"main_data\.hdf5:/episode_2: content checksum mismatch"),
         (_alter_info, {"with_infos": True}, r"episode_4: content checksum mismatch .*episode_infos_sha256"),
         (_short_rewards, {}, r"episode_1/rewards: 4 rows, expected 5"),
-        (_broken_chunk, {}, r"main_data\.hdf5:/episode_3/actions: unreadable data"),
+        (_broken_chunk, {}, r"main_data\.hdf5:/episode_3: unreadable data"),
         (
             _edit_metadata,
             {},

@@ -4,13 +4,10 @@ checked on the way."""
 
 from __future__ import annotations
 
-import collections
-import concurrent.futures
 import dataclasses
 import json
 import os
 import pathlib
-import zlib
 from typing import Any
 
 import h5py
@@ -34,45 +31,13 @@ from dockjax.data.transitions import Transitions, check
 from dockjax.normalization import Normalizer
 from dockjax.sim.env import ACTION_SIZE, OBS_SIZE
 
-# Episodes are read, inflated, unshuffled and hashed on this many threads, a few episodes ahead
-# of the one being used: zlib and hashlib release the GIL; h5py's reads take turns under its
-# own lock, beside the caller's copying.
-_DECODE_THREADS = max(1, min(8, os.cpu_count() or 1))
-_SHUFFLE_DEFLATE = (h5py.h5z.FILTER_SHUFFLE, h5py.h5z.FILTER_DEFLATE)
 
-
-def _read(group_id, key: str):
-    """One dataset: as its compressed bytes (blob, shape, dtype) where it is laid out as the
-    writer lays it out (one chunk through shuffle + deflate), to decode off h5py's lock;
-    otherwise (another writer's file) read and decoded here, as an array."""
+def _read(group_id, key: str) -> np.ndarray:
     # h5py's high-level indexing costs ~0.3 ms per dataset; 5000 episodes x 16 datasets add up.
     dset = h5py.h5d.open(group_id, key.encode())
-    dcpl = dset.get_create_plist()
-    if (len(dset.shape) and dcpl.get_layout() == h5py.h5d.CHUNKED
-            and dcpl.get_chunk() == dset.shape
-            and tuple(dcpl.get_filter(j)[0] for j in range(dcpl.get_nfilters())) == _SHUFFLE_DEFLATE):
-        mask, blob = dset.read_direct_chunk((0,) * len(dset.shape))
-        if mask == 0:  # no filter skipped on this chunk
-            return blob, dset.shape, dset.dtype
     out = np.empty(dset.shape, dset.dtype)
     dset.read(h5py.h5s.ALL, h5py.h5s.ALL, out)
     return out
-
-
-def _inflate(item, where: str) -> np.ndarray:
-    """`_read`'s result as an array: HDF5's deflate and shuffle filters undone."""
-    if isinstance(item, np.ndarray):
-        return item
-    blob, shape, dtype = item
-    try:
-        raw = zlib.decompress(blob)
-    except zlib.error as e:
-        raise DatasetError(f"{where}: unreadable data ({e})") from e
-    if len(raw) != int(np.prod(shape)) * dtype.itemsize:
-        raise DatasetError(f"{where}: unreadable data ({len(raw)} bytes inflated for {shape} "
-                           f"{dtype})")
-    grouped = np.frombuffer(raw, np.uint8).reshape(dtype.itemsize, -1)
-    return np.ascontiguousarray(grouped.T).view(dtype).reshape(shape)
 
 
 def _resolve(path: str | os.PathLike) -> tuple[pathlib.Path, pathlib.Path]:
@@ -242,51 +207,28 @@ def _checked_episodes(ds: _Opened, obs_dim, act_dim, verify, with_infos):
         f = h5py.File(ds.main, "r")
     except OSError as e:
         raise DatasetError(f"{ds.main}: cannot be opened as HDF5, truncated or corrupt ({e})") from e
-    with f, concurrent.futures.ThreadPoolExecutor(_DECODE_THREADS) as pool:
+    with f:
         groups = [k for k in f.keys() if k.startswith("episode_")]
         if len(groups) != len(ds.lengths):
             raise DatasetError(f"{ds.main}: holds {len(groups)} episodes, {ds.meta_file} "
                                f"total_episodes is {len(ds.lengths)}")
-        ahead: collections.deque = collections.deque()
         for i in range(len(ds.lengths)):
-            ahead.append(pool.submit(_episode, f, ds, i, keys, obs_dim, act_dim, verify, with_infos))
-            if len(ahead) > 2 * _DECODE_THREADS:
-                yield ahead.popleft().result()
-        while ahead:
-            yield ahead.popleft().result()
-
-
-def _episode(f, ds: _Opened, i: int, keys, obs_dim, act_dim, verify, with_infos):
-    """(i, seed, arrays) of episode i, read, decoded and checked."""
-    seed, stored = _stored_episode(f, ds, i, keys)
-    return i, seed, _decoded(ds, i, stored, obs_dim, act_dim, verify, with_infos)
-
-
-def _stored_episode(f, ds: _Opened, i: int, keys) -> tuple[int, dict]:
-    """Episode i's seed and its datasets as `_read` gives them, its length checked."""
-    where = f"{ds.main}:/episode_{i}"
-    try:
-        g = f[f"episode_{i}"]
-        length, seed = int(g.attrs["total_steps"]), int(g.attrs["seed"])
-        stored = {k: _read(g.id, k) for k in keys}
-    except KeyError as e:
-        raise DatasetError(f"{where}: missing {e}") from e
-    except OSError as e:  # a truncated chunk, a failed filter
-        raise DatasetError(f"{where}: unreadable data ({e})") from e
-    if length != ds.lengths[i]:
-        raise DatasetError(f"{where}: total_steps attribute {length} != {ds.lengths[i]} in "
-                           f"{ds.stats_file}")
-    return seed, stored
-
-
-def _decoded(ds: _Opened, i, stored, obs_dim, act_dim, verify, with_infos) -> dict:
-    """Episode i's arrays from `_stored_episode`'s datasets, their shapes and digests checked."""
-    where = f"{ds.main}:/episode_{i}"
-    arrays = {k: _inflate(v, f"{where}/{k}") for k, v in stored.items()}
-    _check_shapes(arrays, int(ds.lengths[i]), obs_dim, act_dim, where)
-    if verify:
-        _check_digests(arrays, ds, i, with_infos, where)
-    return arrays
+            where = f"{ds.main}:/episode_{i}"
+            try:
+                g = f[f"episode_{i}"]
+                length, seed = int(g.attrs["total_steps"]), int(g.attrs["seed"])
+                arrays = {k: _read(g.id, k) for k in keys}
+            except KeyError as e:
+                raise DatasetError(f"{where}: missing {e}") from e
+            except OSError as e:  # a truncated chunk, a failed filter
+                raise DatasetError(f"{where}: unreadable data ({e})") from e
+            if length != ds.lengths[i]:
+                raise DatasetError(f"{where}: total_steps attribute {length} != {ds.lengths[i]} in "
+                                   f"{ds.stats_file}")
+            _check_shapes(arrays, length, obs_dim, act_dim, where)
+            if verify:
+                _check_digests(arrays, ds, i, with_infos, where)
+            yield i, seed, arrays
 
 
 def _check_shapes(arrays, length, obs_dim, act_dim, where) -> None:
