@@ -32,6 +32,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import chex
 import jax
@@ -489,27 +490,45 @@ def _chunk_what(config, capacity: int, runs: int = 1) -> str:
 # Chunks of rounds, K runs side by side
 
 
+@struct.dataclass
+class PerRunHookData:
+    """The runs' own hook data (`Run.hook_data`), stacked (K, ...): the chunk gives each run
+    its row, where plain hook data is the same for every run."""
+
+    data: Any
+
+
 def _chunk_body(config, env, normalizer, states, warmups, capacity, num_rounds, predock,
                 reward_hook, hook_data, hook_on, mesh=None):
     """`warmups` (K,) critic warm-up rounds; `predock` (K,) bools, or None for every run on
     `env`'s own task; `hook_on` (K,) bools, or None for the hook (if any) on in every run;
-    `normalizer` one for every run, or the runs' own stacked (K, ...) (`per_run_normalizers`)."""
-    def one_run(state, warmup, task, on, norm):
+    `normalizer` one for every run, or the runs' own stacked (K, ...) (`per_run_normalizers`);
+    `hook_data` one for every run, or the runs' own (`PerRunHookData`)."""
+    def one_run(state, warmup, task, on, norm, data):
         run_env = env if task is None else env.with_task_flag(task)
         return _rounds(
-            lambda s: train_round(config, run_env, norm, s, reward_hook, hook_data, mesh,
+            lambda s: train_round(config, run_env, norm, s, reward_hook, data, mesh,
                                   critic_warmup_rounds=warmup, hook_on=on),
             state, num_rounds, capacity)
 
+    own_data = isinstance(hook_data, PerRunHookData)
     axes = (0, 0, None if predock is None else 0, None if hook_on is None else 0,
-            0 if per_run_normalizers(normalizer) else None)
-    return jax.vmap(one_run, in_axes=axes)(states, warmups, predock, hook_on, normalizer)
+            0 if per_run_normalizers(normalizer) else None, 0 if own_data else None)
+    return jax.vmap(one_run, in_axes=axes)(states, warmups, predock, hook_on, normalizer,
+                                           hook_data.data if own_data else hook_data)
 
 
 def per_run_normalizers(normalizer: Normalizer) -> bool:
     """Whether `normalizer` holds each run's own, stacked (K, obs_dim), not one for all: the
     shapes say it, so each kind is its own program without a static flag."""
     return np.ndim(normalizer.obs_mean) == 2
+
+
+def _group_hook_data(plan: _Plan, sel: jax.Array):
+    """The chunk's hook data for the runs `sel` of the plan."""
+    if not isinstance(plan.hook_data, PerRunHookData):
+        return plan.hook_data
+    return PerRunHookData(jax.tree.map(lambda x: x[sel], plan.hook_data.data))
 
 
 def _group_normalizer(plan: _Plan, sel: jax.Array) -> Normalizer:
@@ -627,7 +646,8 @@ def compile_chunk(config, env, chunk_rounds: int, warmup_rounds: Sequence[int],
     `actor_hidden_sizes`: those of the actor the runs start from (default: the config's, a
     fresh actor's). `tasked`: the runs carry task flags (a curriculum among them).
     `reward_hook`, `hook_aux`, `hook_data` as `train` takes them (arrays or
-    jax.ShapeDtypeStructs); `hook_on`: each run's `hooked`, where not all are."""
+    jax.ShapeDtypeStructs; one run's `hook_aux`, and `PerRunHookData` for runs' own data);
+    `hook_on`: each run's `hooked`, where not all are."""
     config = freeze(config)
     validate(config)
     obs_dim, act_dim = int(env.observation_size), int(env.action_size)
@@ -673,6 +693,10 @@ class Run:
     export: str | None = None  # the final policy file (workdir/policy.npz)
     seed: int | None = None  # its PRNG seed (train's `seed`): its init, rollouts and updates
     normalizer: Normalizer | None = None  # a fresh actor's normaliser (train's `normalizer`)
+    # Its own reward-hook state to start from and data (train's `hook_aux`, `hook_data`): runs
+    # of several training seeds, each with its seed's expert data. Runs' own data share shapes.
+    hook_aux: Any = None
+    hook_data: Any = None
 
     @property
     def tag(self) -> str:
@@ -698,6 +722,7 @@ class _Plan:
     hooked: list[bool]
     hook_on: jax.Array | None  # (K,) bool, or None: the hook (if any) on in every run
     hook_prefix: str | None  # the hook's metrics, left out of the records of runs without it
+    hook_data: Any  # what the chunk takes: train's hook data, or the runs' own (PerRunHookData)
 
 
 def _checkpoint_config(config, warmup: int, rounds: int) -> ml_collections.ConfigDict:
@@ -731,7 +756,27 @@ def _check_runs(config, runs: list[Run], reward_hook) -> None:
                          "the hook's metrics out of their records")
 
 
-def _plan(config, env, runs: list[Run], normalizer, reward_hook, seed: int) -> _Plan:
+def _plan_hook_data(runs: list[Run], hooked: list[bool], hook_data):
+    """train's `hook_data` for every run, or, where runs bring their own, theirs stacked (a run
+    without the hook carries a stand-in, as it does the hook's state)."""
+    if all(r.hook_data is None for r in runs):
+        return hook_data
+    own = [hook_data if r.hook_data is None else r.hook_data for r in runs]
+    for i, (d, on) in enumerate(zip(own, hooked, strict=True)):
+        if on and d is None:
+            raise ValueError(f"train: run {i} ({runs[i].name}) has the hook but no hook data")
+    stand_in = next(d for d in own if d is not None)
+    own = [stand_in if d is None else d for d in own]
+    shape = lambda d: jax.tree.map(lambda x: (np.shape(x), getattr(x, "dtype", type(x))), d)  # noqa: E731
+    for i, d in enumerate(own):
+        if shape(d) != shape(own[0]):
+            raise ValueError(f"train: run {i} ({runs[i].name})'s hook data has shapes "
+                             f"{shape(d)}, run 0's {shape(own[0])}; runs side by side share them")
+    return PerRunHookData(stack(own))
+
+
+def _plan(config, env, runs: list[Run], normalizer, reward_hook, seed: int,
+          hook_data=None) -> _Plan:
     _check_runs(config, runs, reward_hook)
     warmups = [int(config.critic_warmup_rounds if r.warmup_rounds is None else r.warmup_rounds)
                for r in runs]
@@ -759,7 +804,8 @@ def _plan(config, env, runs: list[Run], normalizer, reward_hook, seed: int) -> _
                  warmups=jnp.asarray(warmups, jnp.int32),
                  predock=jnp.asarray([r.task == "predock" for r in runs]) if tasked else None,
                  hooked=hooked, hook_on=jnp.asarray(hooked) if mixed else None,
-                 hook_prefix=getattr(reward_hook, "metric_prefix", None) if mixed else None)
+                 hook_prefix=getattr(reward_hook, "metric_prefix", None) if mixed else None,
+                 hook_data=_plan_hook_data(runs, hooked, hook_data))
 
 
 def _starting_states(config, env, plan: _Plan, files, hook_aux, reward_hook, print_fn):
@@ -768,16 +814,18 @@ def _starting_states(config, env, plan: _Plan, files, hook_aux, reward_hook, pri
     none of its state on disk; beside hooked runs it carries the fresh hook state as a
     stand-in, kept as is, so that all stack into one pytree."""
     fresh_by_start, states = {}, []
+    stand_in = next((a for a in [hook_aux] + [r.hook_aux for r in plan.runs] if a is not None), None)
     for i, run in enumerate(plan.runs):
         start = (run.init_policy, plan.seeds[i])
         if start not in fresh_by_start:
             fresh_by_start[start] = init(config, env, jax.random.PRNGKey(plan.seeds[i]),
                                          plan.actors[i])
-        fresh = fresh_by_start[start].replace(aux=hook_aux if plan.hooked[i] else None)
+        aux = hook_aux if run.hook_aux is None else run.hook_aux
+        fresh = fresh_by_start[start].replace(aux=aux if plan.hooked[i] else None)
         state = files[i].resume(fresh, plan.totals[i], "round", print_fn, _checkpoint_view,
                                 _from_checkpoint_view)
         if reward_hook is not None and not plan.hooked[i]:
-            state = state.replace(aux=hook_aux)
+            state = state.replace(aux=stand_in)
         states.append(state)
     return states
 
@@ -828,7 +876,7 @@ def _train_group(ctx: dict, plan: _Plan, files, states, steps, active: list[int]
     todo = min(plan.stops[i] - steps[i] for i in active)
     sel = jnp.asarray(active)
     per_run = (plan.warmups[sel], None if plan.predock is None else plan.predock[sel],
-               None if plan.hook_on is None else plan.hook_on[sel])
+               None if plan.hook_on is None else plan.hook_on[sel], _group_hook_data(plan, sel))
     stacked = stack([states[i] for i in active])
     if ctx["mesh"] is not None:
         stacked = place_state(stacked, ctx["mesh"])
@@ -856,8 +904,8 @@ def _chunk_runner(ctx: dict, normalizer, stacked, per_run, k: int):
     """`run_chunk(states, n)` for run_chunks: the chunk program, compiled before the first
     chunk between progress lines (without a mesh), its metrics cut to the chunk's rounds."""
     config, env, cap = ctx["config"], ctx["env"], ctx["chunk_rounds"]
-    warmups, predock, hook_on = per_run
-    hook, hook_data, mesh = ctx["reward_hook"], ctx["hook_data"], ctx["mesh"]
+    warmups, predock, hook_on, hook_data = per_run
+    hook, mesh = ctx["reward_hook"], ctx["mesh"]
     if mesh is not None:
         return lambda s, n: train_chunk(config, env, normalizer, s, n, warmups, predock, hook,
                                         hook_data, hook_on, mesh, capacity=cap)
@@ -906,7 +954,8 @@ def train(
     run's normaliser) is logged as `eval/success`; one that returns None logs nothing. A run
     that reaches its rounds is exported (mean actor and normaliser). `reward_hook` (hashable),
     its initial state `hook_aux` and its data `hook_data` go to `train_round` in the runs with
-    `hooked`; the hook's state is checkpointed, its own config is not checked on resume. With `mesh`
+    `hooked` (a run's own `hook_aux`/`hook_data` in place of train's); the hook's state is
+    checkpointed, its own config is not checked on resume. With `mesh`
     (`dockjax.sharding.data_mesh()`), every chunk runs data-parallel over its devices; a
     checkpoint holds plain arrays, so a run may resume on another device count.
 
@@ -921,9 +970,9 @@ def train(
         check_mesh(config, mesh)
     if int(chunk_rounds) <= 0:
         raise ValueError("chunk_rounds must be positive")
-    plan = _plan(config, env, runs, normalizer, reward_hook, seed)
+    plan = _plan(config, env, runs, normalizer, reward_hook, seed, hook_data)
     ctx = dict(config=config, env=env, chunk_rounds=int(chunk_rounds), print_fn=print_fn,
-               mesh=mesh, reward_hook=reward_hook, hook_data=hook_data, eval_fn=eval_fn,
+               mesh=mesh, reward_hook=reward_hook, eval_fn=eval_fn,
                eval_every=eval_every, log_every=log_every, checkpoint_every=checkpoint_every)
     make = lambda: (loop.RunFiles(r.workdir, ALGO, c, n, s, r.tag, max_to_keep)  # noqa: E731
                     for r, c, n, s in zip(runs, plan.configs, plan.normalizers, plan.seeds,

@@ -206,6 +206,41 @@ def test_runs_with_and_without_the_hook_side_by_side(tmp_path):
     assert int(again.step) == 4 and again.aux is None
 
 
+def _own_hook(seed: int) -> dict:
+    """A run's own expert pairs and discriminator state, as a training seed of its own has."""
+    c, hook_kw = _ppo_amp_case()
+    dc = hook_kw["reward_hook"].config
+    return dict(hook_aux=amp.init(dc, jax.random.PRNGKey(10 + seed), ENV.observation_size),
+                hook_data=amp.make_expert(*_toy_expert(1024, seed=seed)))
+
+
+def test_runs_with_their_own_hook_data_side_by_side(tmp_path):
+    """Two AMP runs (two training seeds), each with its own expert pairs and discriminator, in
+    one program: each is the run it is alone with that data. A run without the hook beside
+    them carries a stand-in."""
+    c, hook_kw = _ppo_amp_case()
+    hook = hook_kw["reward_hook"]
+    quiet = dict(chunk_rounds=2, print_fn=lambda *_: None)
+    own = [_own_hook(1), _own_hook(2)]
+    runs = [ppo.Run(str(tmp_path / f"amp{i}"), seed=i, **own[i]) for i in (0, 1)]
+    grouped, _ = ppo.train(c, ENV, runs + [ppo.Run(str(tmp_path / "plain"), hooked=False)],
+                           reward_hook=hook, **quiet)
+    alone = [ppo.train(c, ENV, [ppo.Run(str(tmp_path / f"alone{i}"), seed=i)], reward_hook=hook,
+                       **own[i], **quiet)[0][0] for i in (0, 1)]
+    for got, want in zip(grouped[:2], alone, strict=True):
+        for a, b in zip(jax.tree_util.tree_leaves((got.actor_params, got.aux)),
+                        jax.tree_util.tree_leaves((want.actor_params, want.aux)), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    # The two data sets trained two different discriminators, so the check above tells them apart.
+    d0, d1 = (jax.tree_util.tree_leaves(x.aux.params)[0] for x in alone)
+    assert not np.allclose(d0, d1)
+    assert grouped[2].aux is None
+    bad = dict(own[1], hook_data=amp.make_expert(*_toy_expert(512, seed=2)))
+    with pytest.raises(ValueError, match="hook data has shapes"):
+        ppo.train(c, ENV, [runs[0], ppo.Run(str(tmp_path / "bad"), **bad)], reward_hook=hook,
+                  **quiet)
+
+
 def test_compile_chunk_builds_the_program_of_runs_with_the_hook_on_some(tmp_path, caplog):
     """From shapes alone, the program `train` calls for a run without the hook beside one with
     it (the baselines' PPO beside AMP): the runs then compile no chunk of their own."""
