@@ -221,6 +221,7 @@ def _baselines_case(tmp_path, monkeypatch):
                       "init": [r.init_policy for r in runs], "hooked": [r.hooked for r in runs],
                       "hook": reward_hook, "seeds": [r.seed for r in runs],
                       "pairs": None if hook_data is None else hook_data.obs.shape[0],
+                      "own": [r.hook_data for r in runs], "own_aux": [r.hook_aux for r in runs],
                       "noise": env.config.noise, "env_task": env.config.task,
                       "means": [None if r.normalizer is None else np.asarray(r.normalizer.obs_mean)
                                 for r in runs], "lr": config.actor_lr, "aux": _.get("hook_aux")})
@@ -314,6 +315,29 @@ def test_baselines_compile_job_builds_the_program_the_stage_calls(tmp_path, monk
     assert online.baselines_compile_job([seed], env) is None
 
 
+def test_baselines_compile_job_of_two_seeds_stacks_their_pairs(tmp_path, monkeypatch):
+    """Two seeds with AMP: one program for all six runs, each seed's normaliser and expert
+    pairs its own (stacked along the runs), the hook on in the AMP runs."""
+    from dockjax.agents import ppo
+
+    c, _, calls = _baselines_case(tmp_path, monkeypatch)
+    jobs = []
+    monkeypatch.setattr(ppo, "compile_chunk", lambda *args, **kw: jobs.append((args, kw)))
+    seeds, env = _two_seeds(tmp_path, c), DockingEnv(c.env)
+    online.baselines_compile_job(seeds, env)()
+    online.stage_baselines(seeds, env, lambda _: None)
+    (_, _, _, warmups), kw = jobs[0]
+    assert len(warmups) == 6 and kw["per_run"] and kw["tasked"]
+    pairs = kw["hook_data"]
+    assert isinstance(pairs, ppo.PerRunHookData)
+    for call in calls:  # both halves: one program
+        assert kw["hook_on"] == call["hooked"] and kw["reward_hook"] == call["hook"]
+        own = [d for d in call["own"] if d is not None]
+        assert pairs.data.obs.shape == (6, *own[0].obs.shape)
+        shapes = lambda tree: jax.tree.map(lambda x: (x.shape, x.dtype), tree)  # noqa: E731
+        assert shapes(kw["hook_aux"]) == shapes(next(a for a in call["own_aux"] if a is not None))
+
+
 def test_evaluation_compile_job_compiles_only_what_is_left(finished, tmp_path):
     """Nothing once the evaluation, the figures and the suite are all written (a resumed run
     compiles no program it will not fly); a job again once the suite's table is gone."""
@@ -392,9 +416,9 @@ def _two_seeds(tmp_path, c) -> list:
 
 
 def test_baselines_of_two_seeds_train_side_by_side(tmp_path, monkeypatch):
-    """Without AMP, both seeds' baselines share one program a half, each run with its seed
-    and its seed's dataset statistics, in its seed's folder; AMP, which learns from each
-    seed's own expert pairs, trains one seed after the other."""
+    """Both seeds' baselines share one program a half, each run with its seed and its seed's
+    dataset statistics, in its seed's folder; each seed's AMP runs with its own expert pairs
+    and discriminator, and one seed after the other where the seeds' pair counts differ."""
     c, _, calls = _baselines_case(tmp_path, monkeypatch)
     c.baselines.runs = ("ppo_scratch", "ppo_curriculum")
     seeds = _two_seeds(tmp_path, c)
@@ -416,6 +440,25 @@ def test_baselines_of_two_seeds_train_side_by_side(tmp_path, monkeypatch):
     calls.clear()
     for s in seeds:
         s.config.baselines.runs = plan.BASELINES
+    amp_dirs = [f"seed_{i}/baselines/amp_curriculum/stage1" for i in (0, 1)]
+    online.stage_baselines(seeds, env, lambda _: None)
+    assert [g["dirs"] for g in calls] == [amp_dirs, [d.replace("stage1", "stage2") for d in amp_dirs]]
+    for g in calls:  # no shared pairs: each run its seed's own, of one shape
+        assert g["seeds"] == [0, 1] and g["pairs"] is None and g["hook"] is not None
+        own = [(d.obs, d.next_obs) for d in g["own"]]
+        assert own[0][0].shape == own[1][0].shape == (c.baselines.amp_max_transitions, env.observation_size)
+        assert not np.allclose(own[0][0], own[1][0])
+        clean = [data.load_transitions(s.dataset, observation="clean")[0].observations for s in seeds]
+        for (obs, _), rows in zip(own, clean, strict=True):  # drawn from its own seed's dataset
+            assert all(any(np.array_equal(o, r) for r in rows) for o in np.asarray(obs))
+        assert all(a is not None for a in g["own_aux"])
+    calls.clear()
+    for s in seeds:
+        for name in ("stage1.npz", "stage2"):
+            p = os.path.join(s.workdir, "baselines", "amp_curriculum", name)
+            shutil.rmtree(p) if os.path.isdir(p) else os.remove(p)
+        os.remove(os.path.join(s.workdir, "policies", "amp_curriculum.npz"))
+    seeds[1].config.baselines.amp_max_transitions -= 1  # the seeds' pair counts now differ
     online.stage_baselines(seeds, env, lambda _: None)
     assert [g["dirs"] for g in calls] == [[f"seed_{i}/baselines/amp_curriculum/{h}"]
                                           for i in (0, 1) for h in ("stage1", "stage2")]

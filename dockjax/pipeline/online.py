@@ -125,25 +125,40 @@ def _amp_start(config, env, dataset_dir) -> amp.DiscState:
                     env.observation_size, clean.obs_mean, clean.obs_std + clean.eps)
 
 
-def _amp_hook_shapes(config, env, dataset_dir) -> dict:
-    """`_amp_hook`'s arguments as shapes, from the dataset's metadata alone."""
-    n = min(int(data.read_metadata(dataset_dir)["total_steps"]),
-            int(config.baselines.amp_max_transitions))
-    pair = jax.ShapeDtypeStruct((n, int(env.observation_size)), np.float32)
+def _amp_pairs(seed: Seed) -> int:
+    """How many expert pairs the seed's AMP learns from, from its dataset's metadata alone."""
+    return min(int(data.read_metadata(seed.dataset)["total_steps"]),
+               int(seed.config.baselines.amp_max_transitions))
+
+
+def _amp_side_by_side(pending: list[tuple[Seed, list[str]]]) -> bool:
+    """Whether the seeds' AMP runs can share one program: each seed's own expert pairs stacked
+    along the runs, which needs the same number of pairs in every seed (at paper scale every
+    seed keeps `amp_max_transitions` of its 5 M)."""
+    return len({_amp_pairs(s) for s, _ in pending}) == 1
+
+
+def _amp_hook_shapes(config, env, seed: Seed, runs: int | None = None) -> dict:
+    """`_amp_hook`'s arguments as shapes, from the dataset's metadata alone; with `runs`, the
+    expert pairs of that many runs' own, stacked (`ppo.PerRunHookData`)."""
+    lead = () if runs is None else (runs,)
+    pair = jax.ShapeDtypeStruct((*lead, _amp_pairs(seed), int(env.observation_size)), np.float32)
+    pairs = amp.ExpertData(obs=pair, next_obs=pair)
     return dict(reward_hook=amp.RewardHook(config.baselines.amp),
-                hook_aux=jax.eval_shape(lambda: _amp_start(config, env, dataset_dir)),
-                hook_data=amp.ExpertData(obs=pair, next_obs=pair))
+                hook_aux=jax.eval_shape(lambda: _amp_start(config, env, seed.dataset)),
+                hook_data=pairs if runs is None else ppo.PerRunHookData(pairs))
 
 
 def baselines_compile_job(seeds: list[Seed], env):
     """A job that compiles, from shapes alone, the baselines' chunk program for the runs left
     in `seeds` (None when none is left), for the pipeline to run during the fine-tune: the
-    program both halves of `stage_baselines` call, or with AMP beside several seeds the first
-    seed's (those seeds train one after another, each with its own expert data)."""
+    program both halves of `stage_baselines` call, or, with AMP beside several seeds whose
+    pair counts differ, the first seed's (those seeds train one after another)."""
     pending = [(s, t) for s in seeds if (t := _baselines_todo(s))]
     if not pending:
         return None
-    if any(BASELINE_SPECS[n].amp for _, t in pending for n in t):
+    with_amp = any(BASELINE_SPECS[n].amp for _, t in pending for n in t)
+    if with_amp and not _amp_side_by_side(pending):
         pending = pending[:1]
     config, many = pending[0][0].config, len(seeds) > 1
     flagged = any(BASELINE_SPECS[n].curriculum for _, t in pending for n in t)
@@ -152,7 +167,8 @@ def baselines_compile_job(seeds: list[Seed], env):
     b, eps = config.baselines, float(data.read_normalizer(pending[0][0].dataset).eps)
     hook = {}
     if any(r.hooked for r in runs):  # the AMP runs'
-        hook = dict(_amp_hook_shapes(config, env, pending[0][0].dataset),
+        own = len(runs) if len(pending) > 1 else None  # several seeds: each its own pairs
+        hook = dict(_amp_hook_shapes(config, env, pending[0][0], own),
                     hook_on=[r.hooked for r in runs])
     return functools.partial(ppo.compile_chunk, b.ppo, env.variant(noise=bool(b.noise)),
                              int(config.finetune.chunk_rounds),
@@ -162,13 +178,15 @@ def baselines_compile_job(seeds: list[Seed], env):
 
 
 def _baseline_run_specs(seed: Seed, todo: list[str], half: int, flagged: bool,
-                        suffix: str = "") -> list[ppo.Run]:
+                        suffix: str = "", own_hook: dict | None = None) -> list[ppo.Run]:
     """The PPO runs of one seed in one half of the baselines' schedule (`stage_baselines`):
     half 1 is PPO from scratch up to the pre-dock stage's end beside each curriculum's pre-dock
     stage, half 2 the rest of scratch beside each docking stage, from its pre-dock stage's
     policy. With a curriculum in the program (`flagged`) every run carries its task flag, so
     that both halves share one program; scratch alone flies the env's own task, in the
-    fine-tune's program. A fresh actor takes the seed's dataset's eq. (9) statistics."""
+    fine-tune's program. A fresh actor takes the seed's dataset's eq. (9) statistics.
+    `own_hook`: the seed's AMP state and expert pairs (`hook_aux`, `hook_data`) for its AMP
+    runs, beside other seeds'."""
     b = seed.config.baselines
     total, stage1 = int(b.ppo.rounds), predock_rounds(b)
     dock, predock = ("dock", "predock") if flagged else (None, None)
@@ -177,16 +195,19 @@ def _baseline_run_specs(seed: Seed, todo: list[str], half: int, flagged: bool,
     for name in todo:
         spec, folder = BASELINE_SPECS[name], os.path.join(seed.workdir, "baselines", name)
         first, out = os.path.join(folder, "stage1.npz"), _baseline_path(seed, name)
+        own = own_hook if spec.amp and own_hook else {}
         if not spec.curriculum:
             runs.append(ppo.Run(folder, name=name + suffix, rounds=total, task=dock, export=out,
-                                until=stage1 if half == 1 else None, hooked=spec.amp, **common))
+                                until=stage1 if half == 1 else None, hooked=spec.amp, **own,
+                                **common))
         elif half == 1:
             runs.append(ppo.Run(os.path.join(folder, "stage1"), name=f"{name} stage 1{suffix}",
-                                rounds=stage1, task=predock, hooked=spec.amp, export=first, **common))
+                                rounds=stage1, task=predock, hooked=spec.amp, export=first, **own,
+                                **common))
         else:
             runs.append(ppo.Run(os.path.join(folder, "stage2"), name=f"{name} stage 2{suffix}",
                                 rounds=total - stage1, task=dock, init_policy=first,
-                                hooked=spec.amp, export=out, seed=common["seed"]))
+                                hooked=spec.amp, export=out, seed=common["seed"], **own))
     return runs
 
 
@@ -212,16 +233,19 @@ def stage_baselines(seeds: list[Seed], env, log) -> list[dict[str, str]]:
     trained, of every seed, train side by side in one program, in two halves
     (`_baseline_run_specs`); AMP's hook is on in its runs only. A curriculum whose pre-dock
     stage is done (its export exists) sits half 1 out; so does the half when only scratch is
-    left. AMP learns from its seed's own expert pairs, which one program cannot hold for
-    several seeds (each dataset has its own size): with AMP, the seeds train one by one."""
+    left. Each seed's AMP learns from its own expert pairs, stacked along the runs; seeds
+    whose pair counts differ (datasets smaller than `amp_max_transitions`) cannot stack them,
+    and then train one by one."""
     b = seeds[0].config.baselines
     for s in seeds:
         for name in (n for n in b.runs if n not in _baselines_todo(s)):
             log(f"[{name}] policy found at {_baseline_path(s, name)}: skipped")
     todos = [_baselines_todo(s) for s in seeds]
     pending = [(s, t) for s, t in zip(seeds, todos, strict=True) if t]
-    if len(pending) > 1 and any(BASELINE_SPECS[n].amp for _, t in pending for n in t):
-        log(f"[baselines] AMP learns from each seed's own expert data: seeds "
+    with_amp = any(BASELINE_SPECS[n].amp for _, t in pending for n in t)
+    if len(pending) > 1 and with_amp and not _amp_side_by_side(pending):
+        log(f"[baselines] AMP learns from each seed's own expert pairs, and the seeds keep "
+            f"{sorted({_amp_pairs(s) for s, _ in pending})} of them: seeds "
             f"{', '.join(str(s.index) for s, _ in pending)} train one after another")
         for s, _ in pending:
             _train_baselines([(s, _baselines_todo(s))], env, log, len(seeds) > 1)
@@ -235,9 +259,14 @@ def _train_baselines(pending: list[tuple[Seed, list[str]]], env, log, many: bool
     config = pending[0][0].config
     b = config.baselines
     common = dict(seed=config.seed, chunk_rounds=config.finetune.chunk_rounds, print_fn=log)
+    own = {s.index: None for s, _ in pending}
     if any(BASELINE_SPECS[n].amp for _, todo in pending for n in todo):
-        [(seed, _)] = pending  # one seed's hook (stage_baselines)
-        common.update(_amp_hook(seed.config, env, seed.dataset))
+        hooks = {s.index: _amp_hook(s.config, env, s.dataset) for s, _ in pending}
+        common["reward_hook"] = [h.pop("reward_hook") for h in hooks.values()][0]  # one config
+        if len(pending) == 1:  # one seed's pairs, for every run
+            common.update(hooks[pending[0][0].index])
+        else:  # each seed's AMP runs their seed's own (`_amp_side_by_side`)
+            own = hooks
     env = env.variant(noise=bool(b.noise))
     t0 = time.perf_counter()
     flagged = any(BASELINE_SPECS[n].curriculum for _, todo in pending for n in todo)
@@ -247,11 +276,11 @@ def _train_baselines(pending: list[tuple[Seed, list[str]]], env, log, many: bool
         log(f"[baselines] side by side, half 1: {named(half1)} (the curricula's pre-dock "
             f"stages, {predock_rounds(b)} rounds)")
         ppo.train(b.ppo, env, [r for s, h in half1 for r in _baseline_run_specs(
-            s, h, 1, flagged, _seed_suffix(s, many))], **common)
+            s, h, 1, flagged, _seed_suffix(s, many), own[s.index])], **common)
     log(f"[baselines] side by side, half 2: {named(pending)} (the curricula's docking stages, "
         f"{int(b.ppo.rounds) - predock_rounds(b)} rounds)")
-    runs = [r for s, todo in pending for r in _baseline_run_specs(s, todo, 2, flagged,
-                                                                  _seed_suffix(s, many))]
+    runs = [r for s, todo in pending for r in _baseline_run_specs(
+        s, todo, 2, flagged, _seed_suffix(s, many), own[s.index])]
     ppo.train(b.ppo, env, runs, **common)
     together = [n + _seed_suffix(s, many) for s, todo in pending for n in todo]
     for s, todo in pending:

@@ -258,3 +258,26 @@ def test_compile_chunk_builds_the_program_of_runs_with_the_hook_on_some(tmp_path
     compiles = [r.getMessage() for r in caplog.records
                 if "XLA compilation of jit(_chunk_body)" in r.getMessage()]
     assert not compiles, compiles[0]
+
+
+def test_compile_chunk_builds_the_program_of_runs_with_their_own_hook_data(tmp_path, caplog):
+    """From shapes alone, the program `train` calls for two runs with their own expert pairs
+    (two seeds' AMP): the runs then compile no chunk of their own."""
+    c, hook_kw = _ppo_amp_case()
+    c.clip_eps = 0.0737  # a config no other test compiles: no executable of another to find
+    c.rounds = 2
+    own = [_own_hook(1), _own_hook(2)]
+    as_shapes = lambda t: jax.tree_util.tree_map(  # noqa: E731
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), t)
+    pairs = ppo.PerRunHookData(as_shapes(jax.tree_util.tree_map(
+        lambda *x: np.stack(x), *[o["hook_data"] for o in own])))
+    eps = normalization.identity(ENV.observation_size, ENV.action_size).eps
+    ppo.compile_chunk(c, ENV, 2, [0, 0], eps=eps, reward_hook=hook_kw["reward_hook"],
+                      hook_aux=as_shapes(own[0]["hook_aux"]), hook_data=pairs)
+    runs = [ppo.Run(str(tmp_path / f"amp{i}"), seed=i, **own[i]) for i in (0, 1)]
+    with caplog.at_level(logging.WARNING), jax.log_compiles():
+        ppo.train(c, ENV, runs, chunk_rounds=2, print_fn=lambda *_: None,
+                  reward_hook=hook_kw["reward_hook"])
+    compiles = [r.getMessage() for r in caplog.records
+                if "XLA compilation of jit(_chunk_body)" in r.getMessage()]
+    assert not compiles, compiles[0]
