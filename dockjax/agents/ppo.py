@@ -525,8 +525,8 @@ def per_run_normalizers(normalizer: Normalizer) -> bool:
 
 
 def _group_hook_data(plan: _Plan, sel: jax.Array):
-    """The chunk's hook data for the runs `sel` of the plan."""
-    if not isinstance(plan.hook_data, PerRunHookData):
+    """The chunk's hook data for the runs `sel` of the plan (no copy when they are all)."""
+    if not isinstance(plan.hook_data, PerRunHookData) or len(sel) == len(plan.runs):
         return plan.hook_data
     return PerRunHookData(jax.tree.map(lambda x: x[sel], plan.hook_data.data))
 
