@@ -107,6 +107,7 @@ def generate(
     noise_scale: float | None = None,
     progress=print,
     collect=None,
+    on_episode=None,
 ) -> dict:
     """Roll out and write `episodes` expert episodes; returns timings and outcome counts.
 
@@ -114,6 +115,7 @@ def generate(
     that was written (the episodes are the same: each one's seed fixes it). `collect` is
     `make_collect(env, expert_config, noise_scale)` already compiled, for a caller that timed
     the compilation apart (bench/expert_data.py); it must be made with these same arguments.
+    `on_episode` is the writer's (`data.DatasetWriter`): called with each episode written.
     A run of few chunks (a CPU's) rolls each one out in segments, with a line after each."""
     if episodes < 1 or chunk < 1:
         raise ValueError(f"episodes = {episodes}, chunk = {chunk}: both must be >= 1")
@@ -123,7 +125,7 @@ def generate(
     # A partial dataset made under another key is started over, not continued.
     key = generation_key(episodes, chunk, seed, expert_config, noise_scale)
     with data.DatasetWriter(out_dir, env_config=env.config.to_dict(), overwrite=True,
-                            resume_key=key,
+                            resume_key=key, on_episode=on_episode,
                             action_low=np.asarray(env.action_low),
                             action_high=np.asarray(env.action_high)) as writer:
         first = writer.episodes_written

@@ -217,6 +217,60 @@ def test_writer_streams_several_batches(tmp_path):
     np.testing.assert_allclose(data.read_stats(path)["obs_std"], all_obs.std(0), rtol=1e-12)
 
 
+@pytest.mark.parametrize("critic_observation", [None, "clean"])
+def test_table_gathered_while_writing_equals_the_device_load(tmp_path, critic_observation):
+    """The rows a writer hands over as it writes (two batches, blocks that episodes straddle)
+    are the device loader's rows of the dataset written, with its normalisers and info."""
+    rng = np.random.default_rng(4)
+    batches = [make_traj(rng), make_traj(rng, [(3, 1, 0), (7, 0, 1)], num_t=7)]
+    kinds = {"observation": "noisy", "critic_observation": critic_observation}
+    table = data.DeviceTable(block_steps=4, **kinds)
+    path = tmp_path / "kept"
+    with data.DatasetWriter(path, on_episode=table.add) as w:
+        w.append(batches[0], SEEDS)
+        w.append(batches[1], np.array([5, 6]))
+    kept, knorm, kinfo = table.result(path)
+    dev, dnorm, dinfo = data.load_transitions_to_device(path, block_steps=7, **kinds)
+    assert (kept.critic_observations is None) == (critic_observation is None)
+    for a, b in zip(jax.tree.leaves((dev, dnorm)), jax.tree.leaves((kept, knorm)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert set(kinfo) == set(dinfo)
+    for k in ("seeds", "episode_lengths", "episode_starts", "action_min", "action_max"):
+        np.testing.assert_array_equal(kinfo[k], dinfo[k])
+    if critic_observation is not None:
+        np.testing.assert_array_equal(np.asarray(kinfo["critic_normalizer"].obs_mean),
+                                      np.asarray(dinfo["critic_normalizer"].obs_mean))
+
+
+def test_table_of_a_resumed_writer_is_not_the_dataset(tmp_path):
+    """A writer that continued a partial dataset saw only the episodes it wrote: its table
+    gives None (the caller loads the dataset) rather than a table missing episodes."""
+    rng = np.random.default_rng(6)
+    batches = [make_traj(rng), make_traj(rng)]
+    path = tmp_path / "resumed"
+    with pytest.raises(_Kill):  # killed after its first batch: the partial state is saved
+        with data.DatasetWriter(path, resume_key="k") as w:
+            w.append(batches[0], SEEDS)
+            raise _Kill
+    table = data.DeviceTable()
+    with data.DatasetWriter(path, resume_key="k", on_episode=table.add) as w:
+        assert w.episodes_written == len(SEEDS)
+        w.append(batches[1], SEEDS + 10)
+    assert table.result(path) is None
+    full = data.DeviceTable()
+    with data.DatasetWriter(tmp_path / "whole", on_episode=full.add) as w:
+        for b, sd in zip(batches, [SEEDS, SEEDS + 10], strict=True):
+            w.append(b, sd)
+    assert full.result(tmp_path / "whole") is not None
+
+
+def test_table_rejects_a_bad_block():
+    with pytest.raises(ValueError, match="block_steps"):
+        data.DeviceTable(block_steps=0)
+    with pytest.raises(ValueError, match="observation"):
+        data.DeviceTable(observation="raw")
+
+
 def _files_equal(a, b):
     """Same episodes, metadata (less the size, which HDF5 free-space reuse may change) and stats."""
     ta, na, ia = data.load_transitions(a)

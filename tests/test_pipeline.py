@@ -620,7 +620,8 @@ def test_expert_stage_killed_between_chunks_resumes_to_the_same_dataset(tmp_path
     started again and ends with the dataset of an uninterrupted run."""
     c = _tiny()
     env = DockingEnv(c.env)
-    whole = offline.stage_expert(c, env, str(tmp_path / "whole"), log=lambda m: None)
+    table = offline.offline_table(c, str(tmp_path / "whole"))
+    whole = offline.stage_expert(c, env, str(tmp_path / "whole"), log=lambda m: None, table=table)
 
     def die_after_first_chunk(msg):
         if "episodes/s" in msg:  # the line after a chunk is written
@@ -628,9 +629,21 @@ def test_expert_stage_killed_between_chunks_resumes_to_the_same_dataset(tmp_path
 
     with pytest.raises(KeyboardInterrupt):
         offline.stage_expert(c, env, str(tmp_path / "cut"), log=die_after_first_chunk)
-    logs = []
-    cut = offline.stage_expert(c, env, str(tmp_path / "cut"), log=logs.append)
+    logs, cut_table = [], offline.offline_table(c, str(tmp_path / "cut"))
+    cut = offline.stage_expert(c, env, str(tmp_path / "cut"), log=logs.append, table=cut_table)
     assert any(f"resumed after {c.expert.chunk}/{c.expert.episodes}" in m for m in logs), logs
+    # What the offline stage trains on: the uninterrupted stage's episodes as they were written
+    # are the dataset loaded back; the resumed stage's are not the whole dataset, so it loads.
+    todo = offline.learners_to_train(c, str(tmp_path / "whole"))
+    logs = []
+    kept = offline.training_table(c, todo, whole, table, logs.append)
+    assert "nothing to load" in logs[-1], logs
+    loaded = offline.training_table(c, todo, whole, None, logs.append)
+    assert "dataset loaded" in logs[-1], logs
+    for x, y in zip(jax.tree.leaves(kept[:2]), jax.tree.leaves(loaded[:2]), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    offline.training_table(c, todo, cut, cut_table, logs.append)
+    assert "dataset loaded" in logs[-1], logs
     ta, na, ia = data.load_transitions(whole)
     tb, nb, ib = data.load_transitions(cut)
     for x, y in zip(jax.tree.leaves((ta, na)), jax.tree.leaves((tb, nb)), strict=True):

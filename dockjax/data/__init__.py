@@ -4,6 +4,7 @@ episodes into (`writer`), the readers that load it flat onto the host or the dev
 
 from dockjax.data.layout import DATA_DIR, METADATA_FILE, PARTIAL_FILE, STATS_FILE, DatasetError
 from dockjax.data.reader import (
+    DeviceTable,
     load_transitions,
     load_transitions_to_device,
     read_metadata,
@@ -15,6 +16,6 @@ from dockjax.data.writer import DEFAULT_DATASET_ID, DatasetWriter, write_minari
 
 __all__ = [
     "DATA_DIR", "DEFAULT_DATASET_ID", "METADATA_FILE", "PARTIAL_FILE",
-    "STATS_FILE", "DatasetError", "DatasetWriter", "Transitions", "load_transitions",
+    "STATS_FILE", "DatasetError", "DatasetWriter", "DeviceTable", "Transitions", "load_transitions",
     "load_transitions_to_device", "read_metadata", "read_normalizer", "read_stats", "write_minari",
 ]

@@ -379,6 +379,58 @@ def _device_rows(arrays, observation: str, critic_observation: str | None) -> di
     return rows
 
 
+class DeviceTable:
+    """The table `load_transitions_to_device` gives, gathered episode by episode as a
+    `DatasetWriter(on_episode=table.add)` writes them: a process that has just written a
+    dataset trains on it without reading it back (the same rows, in the same blocks, from the
+    arrays the writer stored and hashed). `result(path)` is `load_transitions_to_device(path,
+    ...)`'s result once the writer has closed; None when the dataset holds episodes this table
+    did not see (a writer that resumed a partial dataset), for the caller to load it."""
+
+    def __init__(self, *, observation: str = "noisy", critic_observation: str | None = None,
+                 device: jax.Device | None = None, block_steps: int = 1 << 18,
+                 obs_dim: int = OBS_SIZE, act_dim: int = ACTION_SIZE):
+        if not (isinstance(block_steps, int) and block_steps >= 1):
+            raise ValueError(f"block_steps = {block_steps!r}: must be an integer >= 1")
+        _keep(observation, None)
+        if critic_observation is not None:
+            _keep(critic_observation, None)
+        self.observation, self.critic_observation = observation, critic_observation
+        self.device, self.obs_dim, self.act_dim = device, obs_dim, act_dim
+        fields = {"observations": (obs_dim,), "next_observations": (obs_dim,),
+                  "actions": (act_dim,), "rewards": (), "terminated": (), "truncated": ()}
+        if critic_observation is not None:
+            fields.update(critic_observations=(obs_dim,), next_critic_observations=(obs_dim,))
+        self._blocks = _DeviceBlocks(fields, block_steps, device)
+        self._seeds: list[int] = []
+        self._lengths: list[int] = []
+
+    def add(self, arrays: dict[str, np.ndarray], seed: int) -> None:
+        """One episode's arrays as stored (`observations/<kind>` one row longer than the rest)."""
+        length = int(arrays["actions"].shape[0])
+        self._blocks.add(_device_rows(arrays, self.observation, self.critic_observation), length)
+        self._seeds.append(int(seed))
+        self._lengths.append(length)
+
+    def _from(self, ds: _Opened) -> tuple[Transitions, Normalizer, dict[str, Any]]:
+        seeds = np.asarray(self._seeds, np.int64)
+        _check_seeds(ds, seeds)
+        transitions = Transitions(**self._blocks.arrays())
+        check(transitions, obs_dim=self.obs_dim, act_dim=self.act_dim)
+        info = _episode_info(ds, seeds)
+        if self.critic_observation is not None:
+            info["critic_normalizer"] = jax.device_put(
+                _normalizer(ds.stats, self.critic_observation), self.device)
+        return transitions, jax.device_put(_normalizer(ds.stats, self.observation), self.device), info
+
+    def result(self, path: str | os.PathLike) -> tuple[Transitions, Normalizer, dict[str, Any]] | None:
+        ds = _open_checked(path, self.obs_dim, self.act_dim)
+        if (len(self._seeds) != len(ds.lengths) or self._lengths != ds.lengths.tolist()
+                or self._seeds != ds.stats["seeds"].tolist()):
+            return None
+        return self._from(ds)
+
+
 def load_transitions_to_device(
     path: str | os.PathLike,
     *,
@@ -396,25 +448,9 @@ def load_transitions_to_device(
     `action_max`, `metadata`, `path`. With `critic_observation` ("clean" or "noisy") the table
     also holds that kind as `critic_observations` (what the critics see), and the info dict its
     normaliser as `critic_normalizer`."""
-    if not (isinstance(block_steps, int) and block_steps >= 1):
-        raise ValueError(f"block_steps = {block_steps!r}: must be an integer >= 1")
-    _keep(observation, None)
-    if critic_observation is not None:
-        _keep(critic_observation, None)
+    table = DeviceTable(observation=observation, critic_observation=critic_observation,
+                        device=device, block_steps=block_steps, obs_dim=obs_dim, act_dim=act_dim)
     ds = _open_checked(path, obs_dim, act_dim)
-    fields = {"observations": (obs_dim,), "next_observations": (obs_dim,), "actions": (act_dim,),
-              "rewards": (), "terminated": (), "truncated": ()}
-    if critic_observation is not None:
-        fields.update(critic_observations=(obs_dim,), next_critic_observations=(obs_dim,))
-    blocks = _DeviceBlocks(fields, block_steps, device)
-    seeds = np.empty((len(ds.lengths),), np.int64)
-    for i, seed, arrays in _checked_episodes(ds, obs_dim, act_dim, verify, False):
-        seeds[i] = seed
-        blocks.add(_device_rows(arrays, observation, critic_observation), int(ds.lengths[i]))
-    _check_seeds(ds, seeds)
-    transitions = Transitions(**blocks.arrays())
-    check(transitions, obs_dim=obs_dim, act_dim=act_dim)
-    info = _episode_info(ds, seeds)
-    if critic_observation is not None:
-        info["critic_normalizer"] = jax.device_put(_normalizer(ds.stats, critic_observation), device)
-    return transitions, jax.device_put(_normalizer(ds.stats, observation), device), info
+    for _, seed, arrays in _checked_episodes(ds, obs_dim, act_dim, verify, False):
+        table.add(arrays, seed)
+    return table._from(ds)

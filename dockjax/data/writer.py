@@ -10,7 +10,7 @@ import json
 import os
 import pathlib
 import zlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import chex
@@ -212,6 +212,9 @@ class DatasetWriter:
     host memory beyond the caller's trajectory is that of the episodes being encoded ahead
     (twice the encoding threads: 32 episodes, about 30 MB, at most).
 
+    `on_episode(arrays, seed)` is called with each episode's arrays as they are stored, once
+    written (`reader.DeviceTable.add` keeps them on the device for training).
+
     After each `append` the file is flushed and the writer's state saved beside it, so that a
     writer opened with `resume_key=K` on the same path continues a partial dataset started
     with the same K (and the same format arguments) after the episodes of its last `append`;
@@ -231,6 +234,7 @@ class DatasetWriter:
         action_high=None,
         overwrite: bool = False,
         resume_key: Any = None,
+        on_episode: Callable[[dict[str, np.ndarray], int], None] | None = None,
     ):
         # minari (and gymnasium with it) takes about 0.5 s to import; only a writer needs it.
         from minari.dataset.minari_dataset import parse_dataset_id
@@ -262,6 +266,7 @@ class DatasetWriter:
             "extra": self._extra, "obs_dim": obs_dim, "act_dim": act_dim,
             "action_low": self._action_low.tolist(), "action_high": self._action_high.tolist(),
         })
+        self._on_episode = on_episode
         self._file = None
         if resume_key is None or not self._try_resume():
             self._start(overwrite or resume_key is not None)
@@ -393,6 +398,8 @@ class DatasetWriter:
         self._seeds.append(seed)
         self._successes += int(np.any(success > 0))
         self._num_episodes += 1
+        if self._on_episode is not None:
+            self._on_episode(arrays, seed)
 
     def close(self) -> dict[str, Any]:
         """Finish the files; returns the metadata written."""

@@ -48,6 +48,8 @@ class Seed:
     policies: dict = dataclasses.field(default_factory=dict)
     results: dict | None = None
     table4: str | None = None
+    # The expert stage's episodes on the device, for the offline stage (`offline.offline_table`).
+    table: Any = None
 
     def log(self, log, many: bool):
         """`log` with each line tagged by the seed, where a run has several."""

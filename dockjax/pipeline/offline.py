@@ -20,7 +20,9 @@ from dockjax.sim import ACTION_SIZE, OBS_SIZE, reward
 from dockjax.sim import config as env_config
 
 
-def stage_expert(config, env, workdir, log) -> str:
+def stage_expert(config, env, workdir, log, table: data.DeviceTable | None = None) -> str:
+    """The dataset's folder, its episodes generated unless found there; `table`
+    (`offline_table`) gathers the episodes generated as they are written."""
     out = dataset_path(config, workdir)
     chunk = min(config.expert.chunk, config.expert.episodes)
     noise = 1.0 if config.expert.noise else 0.0
@@ -45,7 +47,7 @@ def stage_expert(config, env, workdir, log) -> str:
     res = expert_data.generate(
         env, out, config.expert.episodes, chunk,
         seed=config.seed, expert_config=config.expert.policy, noise_scale=noise,
-        progress=log,
+        progress=log, on_episode=None if table is None else table.add,
     )
     log(f"[expert] {res['successes']}/{res['episodes']} docked; {res['seconds']:.1f} s")
     warning = few_dockings(res["successes"], res["episodes"], config.env)
@@ -93,6 +95,46 @@ def _clean_critics(config, algos) -> bool:
                and config.offline[a].critic.observation == "clean" for a in algos)
 
 
+def learners_to_train(config, workdir) -> list[str]:
+    """The offline learners whose policy is not exported yet, in the order they train: the
+    quickest program to compile first, so that the others compile while it trains (on an H200:
+    BC 3.7 s, IQL 8.5 s, TD3BC 14.0 s)."""
+    order = {"bc": 0, "iql": 1, "td3bc": 2}
+    todo = [a for a in config.offline.algos
+            if not os.path.exists(os.path.join(workdir, "policies", f"{a}.npz"))]
+    return sorted(todo, key=order.__getitem__)
+
+
+def _observations(config, todo) -> dict:
+    # The actor's (noisy) input, and the clean one for critics that see it [P §3.2].
+    return {"observation": "noisy",
+            "critic_observation": "clean" if _clean_critics(config, todo) else None}
+
+
+def offline_table(config, workdir) -> data.DeviceTable | None:
+    """The table the offline stage will train on, for the expert stage to fill as it writes
+    the dataset (the stage then reads nothing back); None when no learner is left to train."""
+    todo = learners_to_train(config, workdir)
+    return data.DeviceTable(**_observations(config, todo)) if todo else None
+
+
+def training_table(config, todo, dataset_dir, table, log):
+    """(transitions, normalizer, info) of the dataset: the expert stage's `table` when it holds
+    the whole dataset, else loaded, streamed to the device in blocks (host memory stays small
+    however large the dataset)."""
+    t0, want = time.perf_counter(), _observations(config, todo)
+    if table is not None and (table.observation, table.critic_observation) == tuple(want.values()):
+        loaded = table.result(dataset_dir)
+        if loaded is not None:
+            log(f"[offline] the expert stage's {loaded[0].observations.shape[0]:,} transitions, "
+                "kept on the device as they were written: nothing to load")
+            return loaded
+    loaded = data.load_transitions_to_device(dataset_dir, **want)
+    log(f"[offline] dataset loaded: {loaded[0].observations.shape[0]:,} transitions in "
+        f"{time.perf_counter() - t0:.1f} s")
+    return loaded
+
+
 def _return_bounds(config, learner) -> tuple[float, float] | None:
     """The bounds of any discounted return of the env's rewards at the learner's gamma (its
     critics' target clip); None for a learner without critics."""
@@ -105,8 +147,8 @@ def _return_bounds(config, learner) -> tuple[float, float] | None:
 
 def _compile_in_background(config, dataset_dir, todo: list[str], later, compiling: dict,
                            compile_eval=None) -> None:
-    """Each learner's chunk program compiled in a thread while the dataset loads (and the next
-    learner's while the first trains): a chunk's shapes are known from the dataset's metadata
+    """Each learner's chunk program compiled in a thread while the dataset loads, if it must
+    (and the next learner's while the first trains): a chunk's shapes are known from the dataset's metadata
     alone; after the first, the progress evaluations' program (`compile_eval`, for actors of
     each learner's layers). Then the later stages' jobs."""
     if todo:
@@ -127,16 +169,16 @@ def _compile_in_background(config, dataset_dir, todo: list[str], later, compilin
 
 
 def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
-                  later=()) -> dict[str, str]:
+                  later=(), table: data.DeviceTable | None = None) -> dict[str, str]:
     """`compiling` (a dict, filled here): name -> future of each program compiled in the
     background; `later`: (name, fn) compile jobs of later stages, queued after the learners'
-    own, so that they run while the device trains and the host would idle."""
+    own, so that they run while the device trains and the host would idle; `table`: the
+    expert stage's `offline_table`, filled."""
     t_stage = time.perf_counter()
     os.makedirs(os.path.join(workdir, "policies"), exist_ok=True)
-    paths = {}
+    paths = {a: os.path.join(workdir, "policies", f"{a}.npz") for a in config.offline.algos}
     loaded = None
-    todo = [a for a in config.offline.algos
-            if not os.path.exists(os.path.join(workdir, "policies", f"{a}.npz"))]
+    todo = learners_to_train(config, workdir)
     compiling = {} if compiling is None else compiling
     eval_fn = compile_eval = None
     if config.offline.eval_every > 0:
@@ -144,21 +186,12 @@ def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
             env, config.offline.eval_episodes, config.seed + 17,
             1.0 if config.eval.noise_during_training else 0.0)
     _compile_in_background(config, dataset_dir, todo, later, compiling, compile_eval)
-    for algo in config.offline.algos:
-        policy_path = os.path.join(workdir, "policies", f"{algo}.npz")
-        paths[algo] = policy_path
-        if os.path.exists(policy_path):
-            log(f"[{algo}] policy found at {policy_path}: skipped")
-            continue
+    for algo in (a for a in config.offline.algos if a not in todo):
+        log(f"[{algo}] policy found at {paths[algo]}: skipped")
+    for algo in todo:
+        policy_path = paths[algo]
         if loaded is None:
-            t0 = time.perf_counter()
-            # The actor's (noisy) input, and the clean one for critics that see it [P §3.2],
-            # streamed to the device in blocks: host memory stays small however large the dataset.
-            loaded = data.load_transitions_to_device(
-                dataset_dir, observation="noisy",
-                critic_observation="clean" if _clean_critics(config, todo) else None)
-            log(f"[offline] dataset loaded: {loaded[0].observations.shape[0]:,} transitions in "
-                f"{time.perf_counter() - t0:.1f} s")
+            loaded = training_table(config, todo, dataset_dir, table, log)
         transitions, normalizer, _ = loaded
         log(f"[{algo}] chunk program compiled in {compiling[algo].result():.1f} s, "
             f"{time.perf_counter() - t_stage:.1f} s into the stage")

@@ -17,7 +17,7 @@ from dockjax.pipeline.ahead import queue_ahead, wait_for_compile
 from dockjax.pipeline.assess import evaluation_compile_job, stage_evaluate, stage_report, stage_report_seeds
 from dockjax.pipeline.checks import parse_stages, validate
 from dockjax.pipeline.layout import Seed, open_seeds, write_json
-from dockjax.pipeline.offline import stage_expert, stage_offline
+from dockjax.pipeline.offline import offline_table, stage_expert, stage_offline
 from dockjax.pipeline.online import (
     baselines_compile_job,
     finetune_compile_job,
@@ -66,13 +66,18 @@ def resume_point(workdir: str, stages: list[str], n_seeds: int) -> tuple[int, tu
     return len(order) - len(left), (left[0] if left else None)
 
 
-def _run_seed_stage(stage: str, seed: Seed, env, log, compiling: dict, later: list) -> None:
+def _run_seed_stage(stage: str, seed: Seed, env, log, compiling: dict, later: list,
+                    stages: list[str]) -> None:
     """One seed's share of a stage the seeds take one by one."""
     c, w = seed.config, seed.workdir
     if stage == "expert":
-        seed.dataset = stage_expert(c, env, w, log)
+        # The episodes the offline stage trains on stay on the device as they are written.
+        seed.table = offline_table(c, w) if "offline" in stages else None
+        seed.dataset = stage_expert(c, env, w, log, table=seed.table)
     elif stage == "offline":
-        seed.policies.update(stage_offline(c, env, w, seed.dataset, log, compiling, later=later))
+        seed.policies.update(stage_offline(c, env, w, seed.dataset, log, compiling, later=later,
+                                           table=seed.table))
+        seed.table = None
     elif stage == "evaluate":
         present = {a: p for a, p in seed.policies.items() if os.path.exists(p)}
         seed.results = stage_evaluate(c, env, w, present, log)
@@ -131,7 +136,8 @@ def _run_stage(stage: str, seeds: list[Seed], env, stages: list[str], log, compi
         # The fine-tune's program compiles while the last seed's learners train.
         job = (finetune_compile_job(seeds, env) if stage == "offline" and s is seeds[-1]
                and "finetune" in stages else None)
-        _run_seed_stage(stage, s, env, slog, compiling, [("finetune", job)] if job else [])
+        _run_seed_stage(stage, s, env, slog, compiling, [("finetune", job)] if job else [],
+                        stages)
         seconds = time.perf_counter() - t0
         slog(f"[pipeline] {stage}: {seconds:.1f} s")
         record(s, t, seconds)
