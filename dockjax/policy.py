@@ -46,6 +46,8 @@ _NOT_HASHED = frozenset({
 # nominal episode is the same whatever they hold, so they count only when it is on.
 _RANDOMIZATION_ONLY = frozenset({"randomization", "max_latency_steps", "wind_drag", "gust_tau",
                                  "drift_tau"})
+# The controller's thrust-scale estimator: off (rate 0), its fields change nothing.
+_ESTIMATOR_ONLY = frozenset({"thrust_estimation_rate", "thrust_scale_limits"})
 
 
 class PolicyFileError(InputError):
@@ -108,13 +110,15 @@ def sample(actor_params, normalizer: Normalizer, log_std, raw_obs, key):
 
 
 def env_config_hash(env_config, nominal: bool = False) -> str:
-    """sha256 of the env config's hashed fields (all but `_NOT_HASHED`, and the randomization
-    fields unless randomization is on) as canonical JSON (sorted keys, tuples as lists); a
+    """sha256 of the env config's hashed fields (all but `_NOT_HASHED`, the randomization
+    fields unless randomization is on, the thrust estimator's unless it is on) as canonical JSON (sorted keys, tuples as lists); a
     ConfigDict or a plain dict. `nominal`: as if randomization were off, the world whose
     airframes a randomized training drew around."""
     d = env_config.to_dict() if hasattr(env_config, "to_dict") else dict(env_config)
     randomized = bool((d.get("randomization") or {}).get("enabled", False)) and not nominal
     dropped = _NOT_HASHED if randomized else _NOT_HASHED | _RANDOMIZATION_ONLY
+    if not d.get("thrust_estimation_rate"):
+        dropped = dropped | _ESTIMATOR_ONLY
     kept = {k: v for k, v in d.items() if k not in dropped}
     text = json.dumps(kept, sort_keys=True, separators=(",", ":"), default=list)
     return hashlib.sha256(text.encode()).hexdigest()

@@ -105,6 +105,14 @@ def test_env_hash_counts_physics_not_reward_or_the_noise_switch(tmp_path):
     without = {k: v for k, v in base.to_dict().items()
                if k not in ("randomization", "max_latency_steps", "wind_drag", "gust_tau", "drift_tau")}
     assert policy.env_config_hash(without) == h  # a config from before they existed
+    # So do the thrust estimator's: off (rate 0), its bounds change nothing.
+    est = env_config.default_config()
+    est.thrust_scale_limits = (0.8, 1.5)
+    assert policy.env_config_hash(est) == h
+    assert policy.env_config_hash({k: v for k, v in base.to_dict().items()
+                                   if k not in ("thrust_estimation_rate", "thrust_scale_limits")}) == h
+    est.thrust_estimation_rate = 20.0
+    assert policy.env_config_hash(est) != h
     other.randomization.enabled = True
     randomized = policy.env_config_hash(other)
     assert randomized != h

@@ -68,6 +68,10 @@ def _controller(c):
     c.az_min = -1.0
     c.az_max = 0.939
     c.omega_max = 2.0 * math.pi
+    # [D] Rate (1/s) of the controller's thrust-scale estimator (`controller`); 0: off, the
+    # paper's controller. Its scale stays within thrust_scale_limits.
+    c.thrust_estimation_rate = 0.0
+    c.thrust_scale_limits = (0.5, 2.0)
 
 
 def _episode(c):
@@ -218,7 +222,7 @@ POSITIVE = (
     "success_lateral", "success_tilt_deg", "fail_tilt_deg",
     "predock_standoff", "predock_tolerance", "predock_max_speed",
 )
-NONNEGATIVE = ("rate_ki", "noise_pos_std", "noise_vel_std", "alpha_rot", "alpha_pos",
+NONNEGATIVE = ("rate_ki", "thrust_estimation_rate", "noise_pos_std", "noise_vel_std", "alpha_rot", "alpha_pos",
                "alpha_guide", "alpha_force", "force_target")
 COUNTS = ("substeps", "solver_iterations", "solver_ls_iterations", "max_steps",
           "success_hold_steps", "jam_steps")
@@ -247,6 +251,10 @@ def _check_quadrotor(c):
         raise ValueError(f"config.az_min/az_max = {c.az_min}/{c.az_max}: need az_min < az_max")
     if c.az_min < -1.0:
         raise ValueError(f"config.az_min = {c.az_min!r}: must be >= -1 (no negative thrust)")
+    lo, hi = _vector(c, "thrust_scale_limits", 2, positive=True)
+    if not lo <= 1.0 <= hi:
+        raise ValueError(f"config.thrust_scale_limits = {c.thrust_scale_limits!r}: must be "
+                         "(low, high) with low <= 1 <= high (1: the model's thrust)")
 
 
 def _check_device(c):

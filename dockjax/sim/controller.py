@@ -5,6 +5,13 @@ Input per quadrotor: a = [a_z, w_x, w_y, w_z], a_z the normalized collective acc
 desired angular acceleration; the control-efficiency matrix M of eq. (6) maps normalized
 rotor thrusts to [collective acceleration; angular acceleration], so its inverse gives the
 rotor commands, which the motors follow with a lag.
+
+With `thrust_estimation_rate` > 0 [D] the controller also estimates each vehicle's thrust
+scale: it integrates the gap between the collective acceleration asked for and the specific
+force measured along the body z axis (an accelerometer's reading) into a factor on the
+collective command, so that a vehicle heavier or weaker than the model it assumes flies the
+acceleration asked of it, as a flight stack's hover-thrust estimator does. At 0 (the paper's
+controller) the factor stays out of the computation.
 """
 
 from __future__ import annotations
@@ -33,12 +40,17 @@ class ControllerParams:
     tau_down: float
     action_low: jax.Array  # (4,)
     action_high: jax.Array  # (4,)
+    # Static: the thrust-scale estimator's rate (1/s; 0: off) and the scale's bounds.
+    thrust_rate: float = struct.field(pytree_node=False, default=0.0)
+    thrust_scale_limits: tuple[float, float] = struct.field(pytree_node=False, default=(0.5, 2.0))
 
 
 @struct.dataclass
 class ControllerState:
     rate_integral: jax.Array  # (..., 3) integral of e_Omega
     thrust: jax.Array  # (..., 4) rotor thrusts in N, after the motor lag
+    # (...,) the estimated thrust scale multiplying the collective command (1: the model's)
+    thrust_scale: jax.Array | float = 1.0
 
 
 def efficiency_matrix(config) -> np.ndarray:
@@ -75,6 +87,8 @@ def make_params(config) -> ControllerParams:
         tau_down=float(config.motor_tau_down),
         action_low=jnp.array([config.az_min, -w, -w, -w], jnp.float32),
         action_high=jnp.array([config.az_max, w, w, w], jnp.float32),
+        thrust_rate=float(config.thrust_estimation_rate),
+        thrust_scale_limits=tuple(float(x) for x in config.thrust_scale_limits),
     )
 
 
@@ -85,6 +99,7 @@ def hover_state(params: ControllerParams, batch_shape=()) -> ControllerState:
     return ControllerState(
         rate_integral=jnp.zeros((*batch_shape, 3), jnp.float32),
         thrust=jnp.broadcast_to(params.f_max * f_hat, (*batch_shape, 4)),
+        thrust_scale=jnp.ones(batch_shape, jnp.float32),
     )
 
 
@@ -105,6 +120,8 @@ def normalized_command(
     )
     omega_dot = -params.kp * error - params.ki * integral
     v_z = params.g * (a[0] + 1.0)
+    if params.thrust_rate > 0:
+        v_z = v_z * state.thrust_scale
     f_hat = params.m_inv @ jnp.concatenate([v_z[None], omega_dot])
     return jnp.clip(f_hat, 0.0, 1.0), integral
 
@@ -138,4 +155,17 @@ def step(
         up, down = lag_alphas(params, jnp.asarray(tau_scale, jnp.float32))
     alpha = jnp.where(target > state.thrust, up, down)
     thrust = state.thrust + alpha * (target - state.thrust)
-    return ControllerState(rate_integral=integral, thrust=thrust)
+    return ControllerState(rate_integral=integral, thrust=thrust, thrust_scale=state.thrust_scale)
+
+
+def estimate_thrust_scale(params: ControllerParams, scale: jax.Array, action: jax.Array,
+                          specific_force_z: jax.Array) -> jax.Array:
+    """The thrust scale after one control step of the estimator: `scale` plus `thrust_rate`
+    dt times the relative gap between the collective acceleration `action` asked for and
+    the specific force measured along the body z axis over the step, kept within
+    `thrust_scale_limits` (which bound its wind-up while the rotors saturate). One vehicle's."""
+    chex.assert_shape(action, (4,))
+    wanted = params.g * (clip_action(params, action)[0] + 1.0)
+    lo, hi = params.thrust_scale_limits
+    new = scale + params.thrust_rate * params.dt * (wanted - specific_force_z) / params.g
+    return jnp.clip(new, lo, hi)

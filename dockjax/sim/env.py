@@ -394,6 +394,11 @@ class DockingEnv:
             kin = self._kinematics(data.qpos, data.qvel)
             summary = geometry.contact_summary(self.layout, data, kin["mouth_world"])
             wrench = jnp.where(state_ok, summary.wrench, 0.0)
+        if c.thrust_estimation_rate > 0:
+            # Held while the vehicles touch, as a flight stack holds its hover-thrust estimate
+            # on the ground: a contact force is not the airframe's to learn.
+            free = state_ok & ~(summary.dock_contact | summary.frame_contact)
+            ctrl = self._estimate_thrust(ctrl, applied, qvel, kin, free)
 
         steps = ps.step + 1
         tilt_a, tilt_b = kin["tilt_a"], kin["tilt_b"]
@@ -484,6 +489,20 @@ class DockingEnv:
         return State(ps, obs, rew, f32(terminated | truncation), metrics, info)
 
     # Helpers.
+    def _estimate_thrust(self, ctrl, applied, qvel_before, kin, update):
+        """`ctrl` with each vehicle's thrust scale stepped (`controller.estimate_thrust_scale`)
+        from the specific force along its body z axis over this step, which is what an
+        accelerometer reads: the change of world velocity over dt, gravity added back."""
+        dt, g = self.config.ctrl_dt, self.config.gravity
+        vel = jnp.stack([kin["vel_a"], kin["vel_b"]])
+        before = jnp.stack([qvel_before[0:3], qvel_before[6:9]])
+        body_z = jnp.stack([kin["rot_a"][:, 2], kin["rot_b"][:, 2]])
+        force = (vel - before) / dt + jnp.array([0.0, 0.0, g], jnp.float32)
+        measured = jnp.sum(body_z * force, axis=-1)
+        scale = jax.vmap(controller.estimate_thrust_scale, in_axes=(None, 0, 0, 0))(
+            self.ctrl_params, ctrl.thrust_scale, applied, measured)
+        return ctrl.replace(thrust_scale=jnp.where(update, scale, ctrl.thrust_scale))
+
     def _advance_dynamics(self, ps: SimState, action: jax.Array):
         """(action queue with `action` pushed in, next gusts, next drift, next dynamics key)."""
         queue = jnp.concatenate([action[None], ps.action_queue[:-1]])

@@ -50,6 +50,9 @@ def make_config(overrides: dict | None = None) -> ml_collections.ConfigDict:
     env_config.validate(cfg)
     if cfg.task != "dock":
         raise ValueError(f"config.task = {cfg.task!r}: the host simulator mirrors the docking task only")
+    if cfg.thrust_estimation_rate:
+        raise ValueError(f"config.thrust_estimation_rate = {cfg.thrust_estimation_rate!r}: the host "
+                         "simulator mirrors the paper's controller only; set it to 0")
     return cfg
 
 

@@ -432,3 +432,78 @@ def test_severity_shrinks_the_draws_toward_nominal(dyn_env):
     np.testing.assert_allclose(half.wind, 0.5 * full.wind, rtol=1e-6, atol=1e-7)
     np.testing.assert_array_equal(half.latency, np.round(0.5 * np.asarray(full.latency)))
     assert np.abs(np.asarray(full.com_offset)).max() > 0.005  # the draws do spread
+
+
+ESTIMATOR_ENV = {**CONTRACT_ENV, "thrust_estimation_rate": 20.0}
+ESTIMATOR_STEPS = 120
+
+
+@pytest.fixture(scope="module")
+def estimated():
+    """Hover flights of B heavier (1.2), B's rotors weaker (0.9) and the nominal airframe in a
+    world whose controller estimates each vehicle's thrust scale."""
+    env = DockingEnv(ml_collections.ConfigDict(ESTIMATOR_ENV))
+    base = dynamics.nominal(0.0)
+    cases = {"nominal": base, "heavy_b": base.replace(mass_scale=jnp.array([1.0, 1.2])),
+             "weak_b": base.replace(motor_gain=jnp.ones((2, 4)).at[1].set(0.9))}
+    dyns = jax.tree.map(lambda *x: jnp.stack(x), *cases.values())
+    keys = jax.random.split(jax.random.PRNGKey(3), len(cases))
+
+    def run(key, dyn):
+        def body(s, _):
+            s = env.step(s, jnp.zeros(8))
+            ps = s.pipeline_state
+            return s, {"scale": ps.ctrl.thrust_scale, "qvel": ps.data.qvel}
+        return jax.lax.scan(body, env.reset_to(key, B_START, dynamics=dyn), None,
+                            length=ESTIMATOR_STEPS)[1]
+
+    trace = jax.jit(jax.vmap(run))(keys, dyns)
+    return {n: {k: np.asarray(v[i]) for k, v in trace.items()} for i, n in enumerate(cases)}
+
+
+@pytest.mark.parametrize("name,scale", [("heavy_b", 1.2), ("weak_b", 1 / 0.9), ("nominal", 1.0)])
+def test_thrust_estimator_learns_the_airframe_and_stops_the_sink(estimated, name, scale):
+    """At hover thrust a B 1.2 times heavier (or with rotors at 0.9) sinks; the estimator's
+    scale settles at 1.2 (1 / 0.9) within a few of its time constants (1.2 / 20 s), B stops
+    accelerating, and A, which is nominal, keeps a scale of 1. A nominal airframe keeps 1."""
+    tr = estimated[name]
+    np.testing.assert_allclose(tr["scale"][-1], [1.0, scale], atol=2e-3)
+    np.testing.assert_allclose(tr["scale"][:, 0], 1.0, atol=1e-4)
+    vz = tr["qvel"][:, 8]
+    accel = (vz[-1] - vz[-11]) / (10 * config.default_config().ctrl_dt)
+    assert abs(accel) < 0.02, accel
+    if name != "nominal":
+        assert vz[-1] < -0.05  # the sink before it settled is not undone: that is the policy's
+        assert tr["scale"][10, 1] < tr["scale"][-1, 1]
+
+
+def test_thrust_estimator_step_closes_the_gap_within_its_limits():
+    """One step adds rate dt (asked - measured) / g to the scale, clipped to its limits; asked
+    for is g (a_z + 1) of the clipped action."""
+    c = config.default_config()
+    c.thrust_estimation_rate = 20.0
+    p = controller.make_params(c)
+    g, dt = c.gravity, c.ctrl_dt
+    hover = jnp.zeros(4)
+    same = controller.estimate_thrust_scale(p, jnp.float32(1.1), hover, jnp.float32(g))
+    np.testing.assert_allclose(same, 1.1, rtol=1e-6)
+    low = controller.estimate_thrust_scale(p, jnp.float32(1.0), hover, jnp.float32(0.5 * g))
+    np.testing.assert_allclose(low, 1.0 + 20.0 * dt * 0.5, rtol=1e-5)
+    climb = jnp.array([9.0, 0.0, 0.0, 0.0])  # clipped to az_max
+    asked = g * (c.az_max + 1.0)
+    out = controller.estimate_thrust_scale(p, jnp.float32(1.0), climb, jnp.float32(asked))
+    np.testing.assert_allclose(out, 1.0, rtol=1e-6)
+    capped = controller.estimate_thrust_scale(p, jnp.float32(1.99), hover, jnp.float32(0.0))
+    np.testing.assert_allclose(capped, c.thrust_scale_limits[1], rtol=1e-6)
+
+
+@pytest.mark.parametrize("field,value,needle", [
+    ("thrust_estimation_rate", -1.0, r"config\.thrust_estimation_rate.*>= 0"),
+    ("thrust_scale_limits", (1.1, 2.0), r"config\.thrust_scale_limits.*low <= 1 <= high"),
+    ("thrust_scale_limits", (0.0, 2.0), r"config\.thrust_scale_limits.*> 0"),
+])
+def test_bad_thrust_estimator_fields_fail_at_config_time(field, value, needle):
+    c = config.default_config()
+    c[field] = value
+    with pytest.raises(ValueError, match=needle):
+        config.validate(c)

@@ -136,3 +136,12 @@ def test_scripted_docking_matches_mjx(closed_run, host_closed, name):
     assert bool(out.success[i]) == bool(tr["success"][:n].any())
     assert out.failure[i] == tr["failure"][n - 1]
     assert abs(int(out.steps[i]) - n) <= 5
+
+
+def test_host_refuses_what_it_does_not_mirror():
+    """The C engine's flights mirror the docking task and the paper's controller: a config
+    that asks for the pre-dock task or the thrust estimator is refused, naming the field."""
+    with pytest.raises(ValueError, match=r"config\.task"):
+        host.make_config({"task": "predock"})
+    with pytest.raises(ValueError, match=r"config\.thrust_estimation_rate.*set it to 0"):
+        host.make_config({"thrust_estimation_rate": 20.0})
