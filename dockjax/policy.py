@@ -111,9 +111,9 @@ def sample(actor_params, normalizer: Normalizer, log_std, raw_obs, key):
 
 def env_config_hash(env_config, nominal: bool = False) -> str:
     """sha256 of the env config's hashed fields (all but `_NOT_HASHED`, the randomization
-    fields unless randomization is on, the thrust estimator's unless it is on) as canonical JSON (sorted keys, tuples as lists); a
-    ConfigDict or a plain dict. `nominal`: as if randomization were off, the world whose
-    airframes a randomized training drew around."""
+    fields unless randomization is on, the thrust estimator's unless it is on) as canonical
+    JSON (sorted keys, tuples as lists); a ConfigDict or a plain dict. `nominal`: as if
+    randomization were off, the world whose airframes a randomized training drew around."""
     d = env_config.to_dict() if hasattr(env_config, "to_dict") else dict(env_config)
     randomized = bool((d.get("randomization") or {}).get("enabled", False)) and not nominal
     dropped = _NOT_HASHED if randomized else _NOT_HASHED | _RANDOMIZATION_ONLY

@@ -222,8 +222,8 @@ POSITIVE = (
     "success_lateral", "success_tilt_deg", "fail_tilt_deg",
     "predock_standoff", "predock_tolerance", "predock_max_speed",
 )
-NONNEGATIVE = ("rate_ki", "thrust_estimation_rate", "noise_pos_std", "noise_vel_std", "alpha_rot", "alpha_pos",
-               "alpha_guide", "alpha_force", "force_target")
+NONNEGATIVE = ("rate_ki", "thrust_estimation_rate", "noise_pos_std", "noise_vel_std",
+               "alpha_rot", "alpha_pos", "alpha_guide", "alpha_force", "force_target")
 COUNTS = ("substeps", "solver_iterations", "solver_ls_iterations", "max_steps",
           "success_hold_steps", "jam_steps")
 
