@@ -148,9 +148,9 @@ def _return_bounds(config, learner) -> tuple[float, float] | None:
 def _compile_in_background(config, dataset_dir, todo: list[str], later, compiling: dict,
                            compile_eval=None) -> None:
     """Each learner's chunk program compiled in a thread while the dataset loads, if it must
-    (and the next learner's while the first trains): a chunk's shapes are known from the dataset's metadata
-    alone; after the first, the progress evaluations' program (`compile_eval`, for actors of
-    each learner's layers). Then the later stages' jobs."""
+    (and the next learner's while the first trains): a chunk's shapes are known from the
+    dataset's metadata alone; after the first, the progress evaluations' program
+    (`compile_eval`, for actors of each learner's layers). Then the later stages' jobs."""
     if todo:
         n = int(data.read_metadata(dataset_dir)["total_steps"])
         chunk = min(int(config.offline.chunk_updates), int(config.offline.updates))
