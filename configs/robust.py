@@ -4,7 +4,9 @@ the ranges of `env.randomization` (mass, centre of mass, motor gain and lag, lat
 noise, wind, gusts, A's drifting station). Table 4 is still flown in the nominal env; the
 robustness suite (`python -m dockjax.evaluate --suite=robust`) tells the policies apart.
 `--config.finetune.ppo.critic_privileged=True` also shows the fine-tune's critic the true
-dynamics of each env (its actor never sees them).
+dynamics of each env (its actor never sees them); `--config.env.thrust_estimation_rate=20`
+gives every stage's controller a hover-thrust estimator (docs/STUDIES.md, "The controller's
+thrust-scale estimator"; not yet trained with).
 
     python train.py --config=configs/robust.py
 """
