@@ -123,7 +123,8 @@ def training_table(config, todo, dataset_dir, table, log):
     the whole dataset, else loaded, streamed to the device in blocks (host memory stays small
     however large the dataset)."""
     t0, want = time.perf_counter(), _observations(config, todo)
-    if table is not None and (table.observation, table.critic_observation) == tuple(want.values()):
+    if table is not None and want == {"observation": table.observation,
+                                      "critic_observation": table.critic_observation}:
         loaded = table.result(dataset_dir)
         if loaded is not None:
             log(f"[offline] the expert stage's {loaded[0].observations.shape[0]:,} transitions, "
