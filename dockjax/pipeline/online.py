@@ -262,7 +262,8 @@ def _train_baselines(pending: list[tuple[Seed, list[str]]], env, log, many: bool
     own = {s.index: None for s, _ in pending}
     if any(BASELINE_SPECS[n].amp for _, todo in pending for n in todo):
         hooks = {s.index: _amp_hook(s.config, env, s.dataset) for s, _ in pending}
-        common["reward_hook"] = [h.pop("reward_hook") for h in hooks.values()][0]  # one config
+        common["reward_hook"] = next(iter(hooks.values()))["reward_hook"]  # one config for all
+        hooks = {i: {k: v for k, v in h.items() if k != "reward_hook"} for i, h in hooks.items()}
         if len(pending) == 1:  # one seed's pairs, for every run
             common.update(hooks[pending[0][0].index])
         else:  # each seed's AMP runs their seed's own (`_amp_side_by_side`)
