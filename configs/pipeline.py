@@ -108,6 +108,10 @@ def get_config():
     c.report.heatmap_episodes = 200  # per cell
     # The robustness suite (evaluate.ROBUST_SUITE), episodes per condition and policy; 0: off.
     c.report.robust_episodes = 1000
+    # [D] The online baselines (PPO from scratch, the curricula, AMP), which dock 0-4 % of nominal
+    # episodes, are left out of the suite: a third of its flights, about 19 s of an H200's 56 s.
+    # True: they fly it too.
+    c.report.robust_baselines = False
     # [D] With several seeds, the figures, the robustness suite and the sim-to-sim check are
     # made for seed 0 alone (Table 4 across seeds is what compares the methods, and these cost
     # minutes a seed); True: for every seed.

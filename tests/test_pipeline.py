@@ -41,6 +41,7 @@ def _tiny():
     # suite reuses the evaluate stage's compiled programs.
     c.eval.episodes = 5
     c.report.robust_episodes = 1
+    c.report.robust_baselines = True  # the suite's policies as the evaluate stage's: one program
     c.report.heatmap_episodes = 2
     c.report.box_scales, c.report.noise_scales = (0.5, 1.0), (0.0, 1.0)
     return c
@@ -509,6 +510,14 @@ def test_finetune_of_two_seeds_is_one_program(tmp_path, monkeypatch):
     assert compiles[1] == ([0], {"per_run": False, "actor_hidden_sizes": sizes})
     online.stage_finetune(seeds, env, lambda _: None)
     assert calls == [[("seed_1/ppo", "td3bc_ppo seed 1", 1, src[1], 0)]]
+
+
+def test_robustness_suite_leaves_the_online_baselines_out_unless_asked():
+    c = quick.get_config()
+    names = {n: n + ".npz" for n in (*c.offline.algos, "td3bc_ppo", *c.baselines.runs)}
+    assert set(assess.suite_policies(c, names)) == {*c.offline.algos, "td3bc_ppo"}
+    c.report.robust_baselines = True
+    assert assess.suite_policies(c, names) == names
 
 
 def test_seed_layout_and_resume_point(tmp_path):

@@ -212,8 +212,8 @@ def evaluation_compile_job(seeds: list[Seed], env, stages: list[str]):
                                       _heatmap_conditions(c), c.report.heatmap_episodes))
     if "report" in stages and c.report.robust_episodes > 0 and not os.path.exists(
             os.path.join(s.workdir, "robustness.md")):
-        jobs.append(functools.partial(robustness.compile, env, {"expert": expert_spec}, actors,
-                                      c.report.robust_episodes))
+        jobs.append(functools.partial(robustness.compile, env, {"expert": expert_spec},
+                                      suite_policies(c, actors), c.report.robust_episodes))
     return functools.partial(run_all, jobs) if jobs else None
 
 
@@ -320,15 +320,24 @@ def stage_report(config, env, workdir, results: dict, policies: dict[str, str], 
     return md
 
 
+def suite_policies(config, policies: dict) -> dict:
+    """The entries of `policies` (by name) that fly the robustness suite: all but the online
+    baselines, unless `config.report.robust_baselines`."""
+    if config.report.robust_baselines:
+        return dict(policies)
+    return {n: p for n, p in policies.items() if n not in config.baselines.runs}
+
+
 def stage_robustness(config, env, workdir, policies: dict[str, str], log) -> str:
-    """The robustness suite (`evaluate.ROBUST_SUITE`) for the expert and every policy, from the
-    same starts: WORKDIR/robustness.md, .csv and .png; skipped when the table is there."""
+    """The robustness suite (`evaluate.ROBUST_SUITE`) for the expert and the policies of
+    `suite_policies`, from the same starts: WORKDIR/robustness.md, .csv and .png; skipped when
+    the table is there."""
     out = os.path.join(workdir, "robustness.md")
     if os.path.exists(out):
         log(f"[report] {out} found: robustness suite skipped")
         return out
     actors = {n: load_policy(p, obs_dim=env.observation_size, act_dim=env.action_size)[:2]
-              for n, p in policies.items() if os.path.exists(p)}
+              for n, p in suite_policies(config, policies).items() if os.path.exists(p)}
     t0 = time.perf_counter()
     results = robustness.run(env, {"expert": evaluate.expert_spec(env, config.expert.policy)}, actors,
                              config.report.robust_episodes, seed=config.seed + 1000,
