@@ -4,6 +4,7 @@ the pipeline's conditions (noise off and on) or a named suite's (`--suite robust
 robustness suite's ten), timed with the compile and, unless `--reps 1`, compiled.
 
     python bench/evaluate.py [--episodes 1000] [--policies a.npz,b.npz,...] [--suite robust]
+                             [--env FIELD=VALUE,...]
 """
 
 from __future__ import annotations
@@ -16,7 +17,8 @@ import time
 import jax
 
 from dockjax import evaluate, policy
-from dockjax.sim import DockingEnv
+from dockjax.sim import DockingEnv, parse_overrides
+from dockjax.sim import config as env_config
 
 DEFAULT = "policies/td3bc.npz,policies/td3bc_ppo.npz"
 
@@ -38,11 +40,18 @@ def main() -> None:
                     help="a named suite's conditions instead of noise off and on")
     ap.add_argument("--reps", type=int, default=2, choices=(1, 2),
                     help="1: the call with its compile only; 2: then the compiled call too")
+    ap.add_argument("--env", default="", help="env config overrides, e.g. thrust_estimation_rate=20")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
+    cfg = env_config.default_config()
+    try:
+        cfg.update(parse_overrides(args.env))
+        env_config.validate(cfg)
+    except ValueError as e:
+        ap.error(f"--env={args.env}: {e}")
     card = jax.devices()[0].device_kind
     print(f"device: {jax.default_backend()} {card}")
-    env = DockingEnv()
+    env = DockingEnv(cfg)
     actors = {os.path.basename(p): policy.load_policy(p, obs_dim=env.observation_size,
                                                       act_dim=env.action_size)[:2]
               for p in args.policies.split(",")}
@@ -54,7 +63,7 @@ def main() -> None:
     kw = dict(episodes=args.episodes, seed=1000, num_steps=args.num_steps)
     first_s, results = _timed(env, actors, conds, **kw)
     compiled_s = _timed(env, actors, conds, **kw)[0] if args.reps == 2 else None
-    row = {"card": card, "policies": len(actors), "episodes": args.episodes,
+    row = {"card": card, "env": args.env, "policies": len(actors), "episodes": args.episodes,
            "seconds_with_compile": first_s, "seconds_compiled": compiled_s,
            "success": {n: [r["success_rate"] for r in res] for n, res in results.items()}}
     print(row)
