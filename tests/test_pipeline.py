@@ -653,6 +653,21 @@ def test_expert_stage_killed_between_chunks_resumes_to_the_same_dataset(tmp_path
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     offline.training_table(c, todo, cut, cut_table, logs.append)
     assert "dataset loaded" in logs[-1], logs
+    # AMP's expert pairs from the kept episodes are the ones read from the dataset, subsampled
+    # or whole; the resumed stage's table is not the whole dataset, so its pairs are read.
+    c.baselines.runs = ("amp_curriculum",)
+    for cap in (20, 10**6):
+        c.baselines.amp_max_transitions = cap
+        seed = _seed(c, tmp_path / "whole", dataset=whole)
+        seed.table = table
+        got = online.amp_pairs_from_table(seed)
+        want = online._amp_hook(c, env, whole)["hook_data"]
+        assert got.obs.shape == (min(cap, int(kept[0].observations.shape[0])), env.observation_size)
+        for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    seed = _seed(c, tmp_path / "cut", dataset=cut)
+    seed.table = cut_table
+    assert online.amp_pairs_from_table(seed) is None
     ta, na, ia = data.load_transitions(whole)
     tb, nb, ib = data.load_transitions(cut)
     for x, y in zip(jax.tree.leaves((ta, na)), jax.tree.leaves((tb, nb)), strict=True):

@@ -366,7 +366,9 @@ class _DeviceBlocks:
     def arrays(self) -> dict[str, jax.Array]:
         if self.fill:
             self._flush()
-        return {k: v[0] if len(v) == 1 else jnp.concatenate(v) for k, v in self.parts.items()}
+        # The blocks give way to one array a field, so that a second call copies nothing.
+        self.parts = {k: v if len(v) <= 1 else [jnp.concatenate(v)] for k, v in self.parts.items()}
+        return {k: v[0] for k, v in self.parts.items()}
 
 
 def _device_rows(arrays, observation: str, critic_observation: str | None) -> dict[str, np.ndarray]:

@@ -50,6 +50,8 @@ class Seed:
     table4: str | None = None
     # The expert stage's episodes on the device, for the offline stage (`offline.offline_table`).
     table: Any = None
+    # Its AMP runs' expert pairs, taken on the device from `table` (`online.amp_pairs_from_table`).
+    amp_pairs: Any = None
 
     def log(self, log, many: bool):
         """`log` with each line tagged by the seed, where a run has several."""

@@ -105,17 +105,40 @@ def stage_finetune(seeds: list[Seed], env, log, compiled=None) -> list[dict[str,
     return paths
 
 
-def _amp_hook(config, env, dataset_dir) -> dict:
-    """`train`'s hook arguments for AMP: the discriminator's hook, its fresh state and the
-    expert's clean transitions (subsampled to `baselines.amp_max_transitions`)."""
-    b = config.baselines
-    _, _, info = data.load_transitions(dataset_dir, observation="clean", keep=("clean",))
-    obs, nxt = info["clean_observations"], info["next_clean_observations"]
-    if len(obs) > b.amp_max_transitions:  # a uniform subsample bounds device memory
-        idx = np.random.default_rng(config.seed).choice(len(obs), b.amp_max_transitions, replace=False)
+def _expert_pairs(config, obs, nxt) -> amp.ExpertData:
+    """The expert's clean transitions (host or device arrays, in the dataset's row order),
+    subsampled to `baselines.amp_max_transitions`: a uniform subsample bounds device memory."""
+    if len(obs) > config.baselines.amp_max_transitions:
+        idx = np.random.default_rng(config.seed).choice(
+            len(obs), config.baselines.amp_max_transitions, replace=False)
         obs, nxt = obs[idx], nxt[idx]
-    return dict(reward_hook=amp.RewardHook(b.amp), hook_aux=_amp_start(config, env, dataset_dir),
-                hook_data=amp.make_expert(obs, nxt))
+    return amp.make_expert(obs, nxt)
+
+
+def amp_pairs_from_table(seed: Seed) -> amp.ExpertData | None:
+    """The expert pairs the seed's AMP runs learn from, gathered on the device from the expert
+    stage's episodes (`seed.table`, which holds the clean observations for the critics), the
+    same as `_amp_hook` reads from the dataset; None when no AMP run is left to train or the
+    table lacks them (the baselines stage then reads the dataset)."""
+    table = seed.table
+    if (table is None or table.critic_observation != "clean"
+            or not any(BASELINE_SPECS[n].amp for n in _baselines_todo(seed))):
+        return None
+    loaded = table.result(seed.dataset)
+    if loaded is None:
+        return None
+    rows = loaded[0]
+    return _expert_pairs(seed.config, rows.critic_observations, rows.next_critic_observations)
+
+
+def _amp_hook(config, env, dataset_dir, pairs: amp.ExpertData | None = None) -> dict:
+    """`train`'s hook arguments for AMP: the discriminator's hook, its fresh state and the
+    expert's clean transitions (`pairs`, else read from the dataset)."""
+    if pairs is None:
+        _, _, info = data.load_transitions(dataset_dir, observation="clean", keep=("clean",))
+        pairs = _expert_pairs(config, info["clean_observations"], info["next_clean_observations"])
+    return dict(reward_hook=amp.RewardHook(config.baselines.amp),
+                hook_aux=_amp_start(config, env, dataset_dir), hook_data=pairs)
 
 
 def _amp_start(config, env, dataset_dir) -> amp.DiscState:
@@ -261,7 +284,15 @@ def _train_baselines(pending: list[tuple[Seed, list[str]]], env, log, many: bool
     common = dict(seed=config.seed, chunk_rounds=config.finetune.chunk_rounds, print_fn=log)
     own = {s.index: None for s, _ in pending}
     if any(BASELINE_SPECS[n].amp for _, todo in pending for n in todo):
-        hooks = {s.index: _amp_hook(s.config, env, s.dataset) for s, _ in pending}
+        hooks = {}
+        for s, _ in pending:
+            t1, kept = time.perf_counter(), s.amp_pairs is not None
+            hooks[s.index] = _amp_hook(s.config, env, s.dataset, s.amp_pairs)
+            s.amp_pairs = None
+            where = ("taken from the expert stage's episodes on the device" if kept
+                     else f"read from {s.dataset}")
+            log(f"[baselines] AMP's expert pairs{_seed_suffix(s, many)}: {where} "
+                f"({time.perf_counter() - t1:.1f} s)")
         common["reward_hook"] = next(iter(hooks.values()))["reward_hook"]  # one config for all
         hooks = {i: {k: v for k, v in h.items() if k != "reward_hook"} for i, h in hooks.items()}
         if len(pending) == 1:  # one seed's pairs, for every run

@@ -19,6 +19,7 @@ from dockjax.pipeline.checks import parse_stages, validate
 from dockjax.pipeline.layout import Seed, open_seeds, write_json
 from dockjax.pipeline.offline import offline_table, stage_expert, stage_offline
 from dockjax.pipeline.online import (
+    amp_pairs_from_table,
     baselines_compile_job,
     finetune_compile_job,
     stage_baselines,
@@ -77,6 +78,8 @@ def _run_seed_stage(stage: str, seed: Seed, env, log, compiling: dict, later: li
     elif stage == "offline":
         seed.policies.update(stage_offline(c, env, w, seed.dataset, log, compiling, later=later,
                                            table=seed.table))
+        # AMP's share of the episodes stays on the device for the baselines stage.
+        seed.amp_pairs = amp_pairs_from_table(seed) if "baselines" in stages else None
         seed.table = None
     elif stage == "evaluate":
         present = {a: p for a, p in seed.policies.items() if os.path.exists(p)}
