@@ -48,6 +48,8 @@ _RANDOMIZATION_ONLY = frozenset({"randomization", "max_latency_steps", "wind_dra
                                  "drift_tau"})
 # The controller's thrust-scale estimator: off (rate 0), its fields change nothing.
 _ESTIMATOR_ONLY = frozenset({"thrust_estimation_rate", "thrust_scale_limits"})
+# The mixer: at the paper's ("clip", the default) the field changes nothing a policy saw.
+_PAPER_MIXER = "clip"
 
 
 class PolicyFileError(InputError):
@@ -119,6 +121,8 @@ def env_config_hash(env_config, nominal: bool = False) -> str:
     dropped = _NOT_HASHED if randomized else _NOT_HASHED | _RANDOMIZATION_ONLY
     if not d.get("thrust_estimation_rate"):
         dropped = dropped | _ESTIMATOR_ONLY
+    if d.get("mixer", _PAPER_MIXER) == _PAPER_MIXER:
+        dropped = dropped | {"mixer"}
     kept = {k: v for k, v in d.items() if k not in dropped}
     text = json.dumps(kept, sort_keys=True, separators=(",", ":"), default=list)
     return hashlib.sha256(text.encode()).hexdigest()

@@ -113,6 +113,11 @@ def test_env_hash_counts_physics_not_reward_or_the_noise_switch(tmp_path):
                                    if k not in ("thrust_estimation_rate", "thrust_scale_limits")}) == h
     est.thrust_estimation_rate = 20.0
     assert policy.env_config_hash(est) != h
+    # The paper's mixer is a config from before the field existed; the other one is not.
+    assert policy.env_config_hash({k: v for k, v in base.to_dict().items() if k != "mixer"}) == h
+    mixed = env_config.default_config()
+    mixed.mixer = "yaw_last"
+    assert policy.env_config_hash(mixed) != h
     other.randomization.enabled = True
     randomized = policy.env_config_hash(other)
     assert randomized != h

@@ -72,6 +72,11 @@ def _controller(c):
     # paper's controller. Its scale stays within thrust_scale_limits.
     c.thrust_estimation_rate = 0.0
     c.thrust_scale_limits = (0.5, 2.0)
+    # How rotor commands are made from [V_z; Omega_dot]: "clip" [P], eq. (6) inverted and each
+    # rotor clipped to [0, 1]; "yaw_last" [D], collective, roll and pitch first and the yaw
+    # share scaled down to the room the rotors have left, as flight stacks desaturate (a yaw
+    # torque that saturates the rotors then costs yaw, not attitude).
+    c.mixer = "clip"
 
 
 def _episode(c):
@@ -222,6 +227,7 @@ POSITIVE = (
     "success_lateral", "success_tilt_deg", "fail_tilt_deg",
     "predock_standoff", "predock_tolerance", "predock_max_speed",
 )
+MIXERS = ("clip", "yaw_last")
 NONNEGATIVE = ("rate_ki", "thrust_estimation_rate", "noise_pos_std", "noise_vel_std",
                "alpha_rot", "alpha_pos", "alpha_guide", "alpha_force", "force_target")
 COUNTS = ("substeps", "solver_iterations", "solver_ls_iterations", "max_steps",
@@ -251,6 +257,8 @@ def _check_quadrotor(c):
         raise ValueError(f"config.az_min/az_max = {c.az_min}/{c.az_max}: need az_min < az_max")
     if c.az_min < -1.0:
         raise ValueError(f"config.az_min = {c.az_min!r}: must be >= -1 (no negative thrust)")
+    if c.mixer not in MIXERS:
+        raise ValueError(f"config.mixer = {c.mixer!r}: one of {MIXERS}")
     lo, hi = _vector(c, "thrust_scale_limits", 2, positive=True)
     if not lo <= 1.0 <= hi:
         raise ValueError(f"config.thrust_scale_limits = {c.thrust_scale_limits!r}: must be "

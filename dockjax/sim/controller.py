@@ -12,6 +12,10 @@ force measured along the body z axis (an accelerometer's reading) into a factor 
 collective command, so that a vehicle heavier or weaker than the model it assumes flies the
 acceleration asked of it, as a flight stack's hover-thrust estimator does. At 0 (the paper's
 controller) the factor stays out of the computation.
+
+With `mixer` "yaw_last" [D] the rotor commands give collective, roll and pitch first and
+scale the yaw share down to the room the rotors have left (`yaw_last_mix`); "clip" is the
+paper's inverse of eq. (6), each rotor clipped.
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ class ControllerParams:
     # Static: the thrust-scale estimator's rate (1/s; 0: off) and the scale's bounds.
     thrust_rate: float = struct.field(pytree_node=False, default=0.0)
     thrust_scale_limits: tuple[float, float] = struct.field(pytree_node=False, default=(0.5, 2.0))
+    yaw_last: bool = struct.field(pytree_node=False, default=False)  # the mixer (config.mixer)
 
 
 @struct.dataclass
@@ -89,6 +94,7 @@ def make_params(config) -> ControllerParams:
         action_high=jnp.array([config.az_max, w, w, w], jnp.float32),
         thrust_rate=float(config.thrust_estimation_rate),
         thrust_scale_limits=tuple(float(x) for x in config.thrust_scale_limits),
+        yaw_last=config.mixer == "yaw_last",
     )
 
 
@@ -122,8 +128,23 @@ def normalized_command(
     v_z = params.g * (a[0] + 1.0)
     if params.thrust_rate > 0:
         v_z = v_z * state.thrust_scale
+    if params.yaw_last:
+        return yaw_last_mix(params.m_inv, v_z, omega_dot), integral
     f_hat = params.m_inv @ jnp.concatenate([v_z[None], omega_dot])
     return jnp.clip(f_hat, 0.0, 1.0), integral
+
+
+def yaw_last_mix(m_inv: jax.Array, v_z: jax.Array, omega_dot: jax.Array) -> jax.Array:
+    """Rotor commands in [0, 1] from the collective acceleration `v_z` and the angular
+    accelerations `omega_dot` (3,): the collective, roll and pitch share clipped, then as much
+    of the yaw share as fits every rotor (the same factor for all, so the yaw torque shrinks
+    and adds no roll or pitch). Unsaturated, it is M^-1 [v_z; omega_dot]."""
+    base = jnp.clip(m_inv[:, :3] @ jnp.concatenate([v_z[None], omega_dot[:2]]), 0.0, 1.0)
+    yaw = m_inv[:, 3] * omega_dot[2]
+    # Per rotor, the largest factor on its yaw share that keeps it in [0, 1].
+    room = jnp.where(yaw > 0, (1.0 - base) / jnp.where(yaw > 0, yaw, 1.0),
+                     jnp.where(yaw < 0, -base / jnp.where(yaw < 0, yaw, -1.0), jnp.inf))
+    return jnp.clip(base + jnp.clip(jnp.min(room), 0.0, 1.0) * yaw, 0.0, 1.0)
 
 
 def lag_alphas(params: ControllerParams, tau_scale: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -53,6 +53,9 @@ def make_config(overrides: dict | None = None) -> ml_collections.ConfigDict:
     if cfg.thrust_estimation_rate:
         raise ValueError(f"config.thrust_estimation_rate = {cfg.thrust_estimation_rate!r}: the host "
                          "simulator mirrors the paper's controller only; set it to 0")
+    if cfg.mixer != "clip":
+        raise ValueError(f"config.mixer = {cfg.mixer!r}: the host simulator mirrors the paper's "
+                         "mixer only; set it to 'clip'")
     return cfg
 
 

@@ -3,8 +3,9 @@ import math
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+import pytest
 
-from dockjax.sim import controller, model
+from dockjax.sim import config, controller, model
 
 from .conftest import OPEN_STEPS, row
 
@@ -53,6 +54,40 @@ def test_hover_command_and_clipping(env):
                                rtol=1e-6)
     f_hat, _ = controller.normalized_command(p, st, jnp.zeros(3), big)
     assert np.all((np.asarray(f_hat) >= 0) & (np.asarray(f_hat) <= 1))
+
+
+def test_yaw_last_mixer_gives_up_yaw_before_attitude():
+    """The "yaw_last" mixer: unsaturated, the paper's M^-1 [V_z; Omega_dot]; asked for more yaw
+    than the rotors have room for, it keeps the collective, roll and pitch asked for and
+    shrinks the yaw (same sign), where the paper's clip loses roll or pitch as well."""
+    c = config.default_config()
+    m_eq6 = controller.efficiency_matrix(c)
+    m_inv = jnp.asarray(np.linalg.inv(m_eq6), jnp.float32)
+    hover = c.gravity
+    small = jnp.array([2.0, -1.5, 0.3], jnp.float32)
+    mixed = controller.yaw_last_mix(m_inv, jnp.float32(hover), small)
+    plain = np.clip(np.asarray(m_inv) @ np.array([hover, *np.asarray(small)]), 0.0, 1.0)
+    np.testing.assert_allclose(mixed, plain, rtol=1e-5, atol=1e-6)
+    for yaw in (1e3, -1e3):  # far beyond the yaw authority, a roll and a pitch demand beside it
+        want = np.array([hover, 8.0, -6.0, yaw], np.float32)
+        f = np.asarray(controller.yaw_last_mix(m_inv, jnp.float32(want[0]), jnp.asarray(want[1:])))
+        assert np.all((f >= 0.0) & (f <= 1.0))
+        got = m_eq6 @ f
+        np.testing.assert_allclose(got[:3], want[:3], rtol=1e-4, atol=1e-4)
+        assert 0.0 < got[3] * np.sign(yaw) < abs(yaw)
+        assert np.isclose(f.min(), 0.0, atol=1e-6) or np.isclose(f.max(), 1.0, atol=1e-6)
+        clipped = m_eq6 @ np.clip(np.asarray(m_inv) @ want, 0.0, 1.0)
+        assert np.abs(clipped[1:3] - want[1:3]).max() > 1.0  # the paper's mixer loses attitude
+
+
+def test_mixer_field_reaches_the_controller_and_is_checked():
+    c = config.default_config()
+    assert not controller.make_params(c).yaw_last
+    c.mixer = "yaw_last"
+    assert controller.make_params(c).yaw_last
+    c.mixer = "airmode"
+    with pytest.raises(ValueError, match=r"config\.mixer = 'airmode': one of"):
+        config.validate(c)
 
 
 def test_motor_lag_time_constants(env):

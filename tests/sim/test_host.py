@@ -145,3 +145,5 @@ def test_host_refuses_what_it_does_not_mirror():
         host.make_config({"task": "predock"})
     with pytest.raises(ValueError, match=r"config\.thrust_estimation_rate.*set it to 0"):
         host.make_config({"thrust_estimation_rate": 20.0})
+    with pytest.raises(ValueError, match=r"config\.mixer.*set it to 'clip'"):
+        host.make_config({"mixer": "yaw_last"})
