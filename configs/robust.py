@@ -5,8 +5,9 @@ noise, wind, gusts, A's drifting station). Table 4 is still flown in the nominal
 robustness suite (`python -m dockjax.evaluate --suite=robust`) tells the policies apart.
 `--config.finetune.ppo.critic_privileged=True` also shows the fine-tune's critic the true
 dynamics of each env (its actor never sees them); `--config.env.thrust_estimation_rate=20`
-gives every stage's controller a hover-thrust estimator (docs/STUDIES.md, "The controller's
-thrust-scale estimator"; not yet trained with).
+gives every stage's controller a hover-thrust estimator and `--config.env.mixer=yaw_last` a
+mixer that gives up yaw before attitude (docs/STUDIES.md, "The controller's thrust-scale
+estimator", "The mixer under contact torques"; not yet trained with).
 
     python train.py --config=configs/robust.py
 """
