@@ -20,6 +20,7 @@ from dockjax.pipeline.ahead import run_all
 from dockjax.pipeline.layout import Seed, write_json
 from dockjax.pipeline.plan import ALGO_TYPE, BASELINES, DISPLAY, finetune_runs
 from dockjax.policy import load_policy
+from dockjax.sim import host
 
 
 def _tagged(stage: str, log):
@@ -305,8 +306,10 @@ def stage_report(config, env, workdir, results: dict, policies: dict[str, str], 
         for path in _figures(config, env, workdir, policies, log):
             log(f"[report] wrote {path}")
     ft = next(iter(finetune_runs(config)))  # the fine-tuned policy: the one a user takes out
-    check = None
-    if config.report.get("deploy", True) and ft in results and os.path.exists(policies.get(ft, "")):
+    check, unflown = None, host.unmirrored(env.config)
+    if unflown:
+        log(f"[report] no sim-to-sim check: {unflown}")
+    elif config.report.get("deploy", True) and ft in results and os.path.exists(policies.get(ft, "")):
         # The C engine's flights run on the host's cores while the suite's run on the device.
         # stage_evaluate's seed: the C engine replays the starts of MJX's noisy figure.
         pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="sim2sim")

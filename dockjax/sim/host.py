@@ -44,18 +44,27 @@ class Outcomes:
                 "timeout": self.timeout}
 
 
+def unmirrored(config) -> str | None:
+    """Why the host simulator cannot fly the env `config` (the field, what it mirrors, the
+    remedy), or None when it can."""
+    if config.task != "dock":
+        return f"config.task = {config.task!r}: the host simulator mirrors the docking task only"
+    if config.thrust_estimation_rate:
+        return (f"config.thrust_estimation_rate = {config.thrust_estimation_rate!r}: the host "
+                "simulator mirrors the paper's controller only; set it to 0")
+    if config.mixer != "clip":
+        return (f"config.mixer = {config.mixer!r}: the host simulator mirrors the paper's mixer "
+                "only; set it to 'clip'")
+    return None
+
+
 def make_config(overrides: dict | None = None) -> ml_collections.ConfigDict:
     cfg = env_config.default_config()
     cfg.update(overrides or {})
     env_config.validate(cfg)
-    if cfg.task != "dock":
-        raise ValueError(f"config.task = {cfg.task!r}: the host simulator mirrors the docking task only")
-    if cfg.thrust_estimation_rate:
-        raise ValueError(f"config.thrust_estimation_rate = {cfg.thrust_estimation_rate!r}: the host "
-                         "simulator mirrors the paper's controller only; set it to 0")
-    if cfg.mixer != "clip":
-        raise ValueError(f"config.mixer = {cfg.mixer!r}: the host simulator mirrors the paper's "
-                         "mixer only; set it to 'clip'")
+    why = unmirrored(cfg)
+    if why:
+        raise ValueError(why)
     return cfg
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from dockjax import flight
-from dockjax.sim import host
+from dockjax.sim import config, host
 from dockjax.sim.env import FAIL_NONE
 
 from .conftest import CLOSED_STEPS, OPEN_STEPS, closed_scenarios, row
@@ -147,3 +147,8 @@ def test_host_refuses_what_it_does_not_mirror():
         host.make_config({"thrust_estimation_rate": 20.0})
     with pytest.raises(ValueError, match=r"config\.mixer.*set it to 'clip'"):
         host.make_config({"mixer": "yaw_last"})
+    # What the report asks before its C-engine check: None for the paper's env, else the reason.
+    c = config.default_config()
+    assert host.unmirrored(c) is None
+    c.thrust_estimation_rate = 20.0
+    assert "thrust_estimation_rate" in host.unmirrored(c)
