@@ -571,10 +571,10 @@ def test_finetune_compile_job_compiles_the_program_the_stage_calls(tmp_path, mon
     assert online.finetune_compile_job(seeds, env) is None
 
 
-def test_later_stages_programs_are_compiled_during_the_stage_before(finished):
-    """The fine-tune's program compiles during the offline stage, the baselines' during the
-    fine-tune, and the evaluation programs of the evaluate stage and the report (the figures'
-    flight among them) during the baselines, so that neither stage compiles one itself."""
+def test_later_stages_programs_are_compiled_during_the_stages_before(finished):
+    """The fine-tune's and the baselines' programs compile during the offline stage, and the
+    evaluation programs of the evaluate stage and the report (the figures' flight among them)
+    from the fine-tune's start, so that no later stage compiles one itself."""
     _, _, logs = finished
 
     def at(prefix):
@@ -583,11 +583,17 @@ def test_later_stages_programs_are_compiled_during_the_stage_before(finished):
         return found[0]
 
     ahead = at("[finetune] chunk program compiled in")
+    assert "during the offline stage" in logs[ahead] or "started in the offline stage" in logs[ahead]
     assert at("[pipeline] offline:") < ahead < logs.index(next(m for m in logs if m.startswith("[ppo] ")))
     ahead = at("[baselines] chunk program compiled in")
+    assert "the offline stage" in logs[ahead]
     assert at("[pipeline] finetune:") < ahead < at("[pipeline] baselines:")
+    queued = at("[pipeline] compiling the evaluate stage's and the report's evaluation programs")
+    assert at("[pipeline] offline:") < queued < at("[finetune] chunk program compiled in")
     ahead = at("[evaluate] evaluation programs (the report's too) compiled in")
+    assert "the fine-tune stage" in logs[ahead]
     assert at("[pipeline] baselines:") < ahead < at("[pipeline] evaluate:")
+    assert not [m for m in logs if m.startswith("[pipeline] compiling the baselines' chunk program")]
     for stage in ("evaluate", "report"):
         assert not [m for m in logs if m.startswith(f"[{stage}] compiling the evaluation program (")]
     assert not [m for m in logs if m.startswith("[report] compiling the figures' expert flight")]

@@ -183,13 +183,17 @@ def _heatmap_conditions(config) -> list[evaluate.Condition]:
 
 def evaluation_compile_job(seeds: list[Seed], env, stages: list[str]):
     """A job that compiles the programs the evaluate stage, the report's heat-map and its
-    robustness suite will fly, for the pipeline to run during the baselines stage, whose host
-    idles (None when nothing is left to fly). The baselines' policies are not trained yet:
-    a fresh actor of their config stands in for each, of the shapes its export will have."""
+    robustness suite will fly, for the pipeline to run during the fine-tune and the baselines,
+    whose host idles (None when nothing is left to fly). For a policy not trained yet, one of
+    the shapes its export will have stands in: the actor a fine-tune starts from, a fresh
+    actor of the baselines' config."""
     s, c = seeds[0], seeds[0].config
     names = [*c.offline.algos, *finetune_runs(c), *c.baselines.runs]
     paths = {n: os.path.join(s.workdir, "policies", f"{n}.npz") for n in names}
     actors = {n: _load_actor(env, p) for n, p in paths.items() if os.path.exists(p)}
+    if c.finetune.init_from in actors:
+        for n in finetune_runs(c):
+            actors.setdefault(n, actors[c.finetune.init_from])
     stand_in = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), networks.actor_shapes(
         c.baselines.ppo.actor_hidden_sizes, env.observation_size, env.action_size))
     normalizer = data.read_normalizer(s.dataset)  # what a fresh baseline's export holds

@@ -119,10 +119,12 @@ def _run_stage(stage: str, seeds: list[Seed], env, stages: list[str], log, compi
 
     _compile_next_stage(stage, seeds, env, stages, compiling, log)
     if stage == "baselines" and "baselines" in compiling:
-        wait_for_compile(compiling["baselines"], log, "baselines", during="fine-tune")
+        wait_for_compile(compiling["baselines"], log, "baselines",
+                         during="offline" if "offline" in stages else "fine-tune")
     if stage in ("evaluate", "report") and "evaluate" in compiling:
         wait_for_compile(compiling.pop("evaluate"), log, "evaluate",
-                         "evaluation programs (the report's too)", during="baselines")
+                         "evaluation programs (the report's too)",
+                         during="fine-tune" if "finetune" in stages else "baselines")
     if stage in BATCHED_STAGES:
         if stage == "finetune":
             made = stage_finetune(seeds, env, log, compiling.get("finetune"))
@@ -135,32 +137,45 @@ def _run_stage(stage: str, seeds: list[Seed], env, stages: list[str], log, compi
             record(s, t, seconds)
         return seconds
     for s, t in zip(seeds, timings, strict=True):
-        t0, slog = time.perf_counter(), s.log(log, many)
-        # The fine-tune's program compiles while the last seed's learners train.
-        job = (finetune_compile_job(seeds, env) if stage == "offline" and s is seeds[-1]
-               and "finetune" in stages else None)
-        _run_seed_stage(stage, s, env, slog, compiling, [("finetune", job)] if job else [],
-                        stages)
+        # The first seed's time holds the waits for programs compiled ahead.
+        t0, slog = t_stage if s is seeds[0] else time.perf_counter(), s.log(log, many)
+        later = _compile_during_offline(seeds, env, stages) if (
+            stage == "offline" and s is seeds[-1]) else []
+        _run_seed_stage(stage, s, env, slog, compiling, later, stages)
         seconds = time.perf_counter() - t0
         slog(f"[pipeline] {stage}: {seconds:.1f} s")
         record(s, t, seconds)
     return time.perf_counter() - t_stage
 
 
+def _compile_during_offline(seeds: list[Seed], env, stages: list[str]) -> list:
+    """The fine-tune's and the baselines' programs, queued to compile while the last seed's
+    learners train, after their own programs: the offline stage's device work is the longest
+    of the pipeline, and both programs' shapes are known from the datasets' metadata."""
+    later = []
+    if "finetune" in stages and (job := finetune_compile_job(seeds, env)) is not None:
+        later.append(("finetune", job))
+    if "baselines" in stages and (job := baselines_compile_job(seeds, env)) is not None:
+        later.append(("baselines", job))
+    return later
+
+
 def _compile_next_stage(stage: str, seeds: list[Seed], env, stages: list[str],
                         compiling: dict, log) -> None:
-    """As the fine-tune starts, the baselines' program is queued to compile beside it; as the
-    baselines start, the evaluate stage's and the report's programs (the offline stage queues
-    its learners' and the fine-tune's itself)."""
-    job = None
-    if stage == "finetune" and "baselines" in stages:
-        name, what, job = "baselines", "the baselines' chunk program", baselines_compile_job(seeds, env)
-    if stage == "baselines" and ("evaluate" in stages or "report" in stages):
-        name, what = "evaluate", "the evaluate stage's and the report's evaluation programs"
-        job = evaluation_compile_job(seeds, env, stages)
-    if job is not None:
-        log(f"[pipeline] compiling {what} in the background while the {stage} stage trains")
-        queue_ahead(compiling, name, job)
+    """As the fine-tune starts (or the baselines, in a run without it), the evaluate stage's
+    and the report's programs are queued to compile beside its training, and the baselines'
+    program where the offline stage did not queue it."""
+    jobs = []
+    if stage == "finetune" and "baselines" in stages and "baselines" not in compiling:
+        jobs.append(("baselines", "the baselines' chunk program", baselines_compile_job(seeds, env)))
+    if stage in ("finetune", "baselines") and "evaluate" not in compiling and (
+            "evaluate" in stages or "report" in stages):
+        jobs.append(("evaluate", "the evaluate stage's and the report's evaluation programs",
+                     evaluation_compile_job(seeds, env, stages)))
+    for name, what, job in jobs:
+        if job is not None:
+            log(f"[pipeline] compiling {what} in the background while the {stage} stage trains")
+            queue_ahead(compiling, name, job)
 
 
 def run(config: ml_collections.ConfigDict, workdir: str, log=print) -> dict:
