@@ -11,6 +11,8 @@ import math
 import ml_collections
 import numpy as np
 
+PAPER_MIXER = "clip"  # the mixer of the paper's controller (config.mixer)
+
 
 def _world(c):
     c.gravity = 9.81  # [P]
@@ -76,7 +78,7 @@ def _controller(c):
     # rotor clipped to [0, 1]; "yaw_last" [D], collective, roll and pitch first and the yaw
     # share scaled down to the room the rotors have left, as flight stacks desaturate (a yaw
     # torque that saturates the rotors then costs yaw, not attitude).
-    c.mixer = "clip"
+    c.mixer = PAPER_MIXER
 
 
 def _episode(c):
@@ -227,7 +229,7 @@ POSITIVE = (
     "success_lateral", "success_tilt_deg", "fail_tilt_deg",
     "predock_standoff", "predock_tolerance", "predock_max_speed",
 )
-MIXERS = ("clip", "yaw_last")
+MIXERS = (PAPER_MIXER, "yaw_last")
 NONNEGATIVE = ("rate_ki", "thrust_estimation_rate", "noise_pos_std", "noise_vel_std",
                "alpha_rot", "alpha_pos", "alpha_guide", "alpha_force", "force_target")
 COUNTS = ("substeps", "solver_iterations", "solver_ls_iterations", "max_steps",

@@ -52,9 +52,9 @@ def unmirrored(config) -> str | None:
     if config.thrust_estimation_rate:
         return (f"config.thrust_estimation_rate = {config.thrust_estimation_rate!r}: the host "
                 "simulator mirrors the paper's controller only; set it to 0")
-    if config.mixer != "clip":
+    if config.mixer != env_config.PAPER_MIXER:
         return (f"config.mixer = {config.mixer!r}: the host simulator mirrors the paper's mixer "
-                "only; set it to 'clip'")
+                f"only; set it to {env_config.PAPER_MIXER!r}")
     return None
 
 
