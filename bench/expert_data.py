@@ -2,7 +2,11 @@
 to generate and write the 5000-episode dataset, its size on disk, the time to load it onto
 the device, peak host memory, and the expert's success over 1000 episodes, noise off and on.
 
-    python bench/expert_data.py [--episodes 5000] [--chunk 1000] [--eval 1000] [--out DIR]
+    python bench/expert_data.py [--episodes 5000] [--chunk 1000[,2500,...]] [--eval 1000]
+        [--no-load] [--out DIR]
+
+A comma list of chunk sizes times each in one run (episode i depends on its seed alone, so
+each size writes the same episodes).
 """
 
 from __future__ import annotations
@@ -52,82 +56,110 @@ class PeakRss:
         self.peak = max(self.peak, _rss_gb())
 
 
+def _generate(env, out: str, episodes: int, chunk: int, res: dict) -> dict:
+    """Compile the rollout of `chunk` episodes apart, time one compiled chunk, then generate and
+    write `episodes` into `out`; the figures go into `res`."""
+    t0 = time.perf_counter()
+    collect = expert_data.make_collect(env, noise_scale=0.0)
+    jax.block_until_ready(collect(expert_data.episode_seeds(99, chunk).astype("int32"))[1].reward)
+    res["compile_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(collect(expert_data.episode_seeds(98, chunk).astype("int32"))[1].reward)
+    res["expert_episodes_per_s"] = chunk / (time.perf_counter() - t0)
+    res["expert_env_steps_per_s"] = res["expert_episodes_per_s"] * env.config.max_steps
+    # The compiled `collect` is passed in, so the timed generation compiles nothing.
+    with PeakRss() as rss:
+        gen = expert_data.generate(env, out, episodes, chunk, seed=0, noise_scale=0.0,
+                                   collect=collect)
+    res.update({f"generate_{k}": v for k, v in gen.items()})
+    res["disk_gb"] = _du(out) / 1e9
+    res["write_rss_before_gb"], res["write_rss_peak_gb"] = rss.before, rss.peak
+    return gen
+
+
+def _chunk_table(args, runs: dict) -> None:
+    print("\n| chunk | compile | episodes/s (one chunk) | generate + write "
+          f"{args.episodes} episodes | device wait | write | host RSS peak |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
+    for chunk, r in runs.items():
+        print(f"| {chunk} | {r['compile_s']:.1f} s | {r['expert_episodes_per_s']:,.0f} | "
+              f"{r['generate_seconds']:.1f} s | {r['generate_rollout_wait_seconds']:.1f} s | "
+              f"{r['generate_write_seconds']:.1f} s | {r['write_rss_peak_gb']:.2f} GB |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--episodes", type=int, default=5000)
-    ap.add_argument("--chunk", type=int, default=1000)
-    ap.add_argument("--eval", type=int, default=1000)
+    ap.add_argument("--chunk", default="1000",
+                    help="episodes per jitted call; a comma list times each in turn, one run")
+    ap.add_argument("--eval", type=int, default=1000, help="expert episodes evaluated; 0: none")
+    ap.add_argument("--no-load", action="store_true", help="skip loading the dataset back")
     ap.add_argument("--out", default=None)
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
+    try:
+        chunks = [int(c) for c in args.chunk.split(",")]
+    except ValueError:
+        ap.error(f"--chunk={args.chunk}: give episode counts, e.g. 1000 or 1000,2500,5000")
+    if min(chunks) < 1 or args.episodes < 1:
+        ap.error(f"--chunk={args.chunk} and --episodes={args.episodes} must be >= 1")
     card = jax.devices()[0].device_kind
     print(f"device: {jax.default_backend()} {card}")
     env = DockingEnv()
-    out = args.out or tempfile.mkdtemp(prefix="dockjax-ds-")
-    res = {"card": card}
+    base = args.out or tempfile.mkdtemp(prefix="dockjax-ds-")
+    res = {"card": card, "chunks": {}}
 
-    def save(stage: str) -> None:
+    def save(stage: str, r: dict) -> None:
         # Written after every measure, so a command cut off mid-way keeps what it measured.
         print(f"[{stage}] " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
-                                        for k, v in res.items() if not isinstance(v, dict)),
+                                        for k, v in r.items() if not isinstance(v, dict)),
               flush=True)
         if args.json:
             with open(args.json, "w") as f:
                 json.dump(res, f, indent=2, default=float)
 
-    # Compile once on a chunk of the real shape, outside the timed generation.
-    t0 = time.perf_counter()
-    collect = expert_data.make_collect(env, noise_scale=0.0)
-    jax.block_until_ready(collect(expert_data.episode_seeds(99, args.chunk).astype("int32"))[1].reward)
-    res["compile_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    jax.block_until_ready(collect(expert_data.episode_seeds(98, args.chunk).astype("int32"))[1].reward)
-    res["expert_episodes_per_s"] = args.chunk / (time.perf_counter() - t0)
-    res["expert_env_steps_per_s"] = res["expert_episodes_per_s"] * env.config.max_steps
-    save("rollout")
-    # The compiled `collect` is passed in, so the timed generation compiles nothing.
-    with PeakRss() as rss:
-        gen = expert_data.generate(env, out, args.episodes, args.chunk, seed=0, noise_scale=0.0,
-                                   collect=collect)
-    res.update({f"generate_{k}": v for k, v in gen.items()})
-    res["disk_gb"] = _du(out) / 1e9
-    res["write_rss_before_gb"], res["write_rss_peak_gb"] = rss.before, rss.peak
-    save("write")
-    with PeakRss() as rss:
+    for chunk in chunks:
+        out = base if len(chunks) == 1 else os.path.join(base, f"chunk_{chunk}")
+        shutil.rmtree(out, ignore_errors=True)  # each chunk size writes its dataset afresh
+        r = res["chunks"][chunk] = {}
+        _generate(env, out, args.episodes, min(chunk, args.episodes), r)
+        save(f"write, chunk {chunk}", r)
+    if not args.no_load:
+        with PeakRss() as rss:
+            t0 = time.perf_counter()
+            # What the offline stage loads: the actor's noisy rows and the critics' clean ones.
+            ds = data.load_transitions_to_device(out, observation="noisy",
+                                                 critic_observation="clean")
+            jax.block_until_ready(ds[0].observations)
+            res["load_s"] = time.perf_counter() - t0
+        res["steps"] = int(ds[0].observations.shape[0])
+        res["load_rss_before_gb"], res["load_rss_peak_gb"] = rss.before, rss.peak
+        save("load", res)
+        del ds
+    rows = []
+    if args.eval > 0:
         t0 = time.perf_counter()
-        # What the offline stage loads: the actor's noisy rows and the critics' clean ones, streamed.
-        ds = data.load_transitions_to_device(out, observation="noisy", critic_observation="clean")
-        jax.block_until_ready(ds[0].observations)
-        res["load_s"] = time.perf_counter() - t0
-    res["steps"] = int(ds[0].observations.shape[0])
-    res["load_rss_before_gb"], res["load_rss_peak_gb"] = rss.before, rss.peak
-    save("load")
-    del ds
-
-    t0 = time.perf_counter()
-    spec = evaluate.expert_spec(env)
-    off, on = evaluate.sweep(env, spec, [evaluate.condition(0.0), evaluate.condition(1.0)],
-                             args.eval, seed=1)
-    res["eval_s"] = time.perf_counter() - t0
-    res["expert_noise_off"], res["expert_noise_on"] = off, on
+        spec = evaluate.expert_spec(env)
+        off, on = evaluate.sweep(env, spec, [evaluate.condition(0.0), evaluate.condition(1.0)],
+                                 args.eval, seed=1)
+        res["eval_s"] = time.perf_counter() - t0
+        res["expert_noise_off"], res["expert_noise_on"] = off, on
+        rows = [("expert, noise off", off), ("expert, noise on", on)]
     if not args.out:
-        shutil.rmtree(out, ignore_errors=True)
+        shutil.rmtree(base, ignore_errors=True)
 
-    print("\n| measure | value |\n|---|---:|")
-    eps = res["expert_episodes_per_s"]
-    print(f"| expert episodes/s (batch {args.chunk}, 2000 steps each) | {eps:,.0f} |")
-    print(f"| generate + write {args.episodes} episodes | {gen['seconds']:.1f} s "
-          f"(device wait {gen['rollout_wait_seconds']:.1f} s, write {gen['write_seconds']:.1f} s) |")
-    print(f"| dataset on disk | {res['disk_gb']:.2f} GB, {res['steps']:,} steps |")
-    print(f"| load onto device | {res['load_s']:.1f} s |")
-    for stage, doing in (("write", "generating and writing"), ("load", "loading")):
-        before, peak = res[f"{stage}_rss_before_gb"], res[f"{stage}_rss_peak_gb"]
-        print(f"| host RSS while {doing} | peak {peak:.2f} GB, "
-              f"{peak - before:+.2f} GB over {before:.2f} GB before "
-              f"({(peak - before) / res['disk_gb']:.2f}x the dataset) |")
-    print(f"| compile (first chunk) | {res['compile_s']:.1f} s |")
-    print("\n" + evaluate.format_table([("expert, noise off", off), ("expert, noise on", on)]))
-    save("evaluate")
+    _chunk_table(args, res["chunks"])
+    r = res["chunks"][chunks[-1]]
+    print(f"\n| measure (chunk {chunks[-1]}) | value |\n|---|---:|")
+    print(f"| dataset on disk | {r['disk_gb']:.2f} GB |")
+    if not args.no_load:
+        print(f"| load onto device | {res['load_s']:.1f} s ({res['steps']:,} steps) |")
+        before, peak = res["load_rss_before_gb"], res["load_rss_peak_gb"]
+        print(f"| host RSS while loading | peak {peak:.2f} GB, {peak - before:+.2f} GB over "
+              f"{before:.2f} GB before ({(peak - before) / r['disk_gb']:.2f}x the dataset) |")
+    if rows:
+        print("\n" + evaluate.format_table(rows))
+    save("done", res)
 
 
 if __name__ == "__main__":

@@ -312,6 +312,7 @@ def run(
     normalised with `critic_normalizer`; `bounds` are the (low, high) of any discounted return
     in raw reward units (the critics' target clip). Returns the final TrainState.
     """
+    t_call = time.perf_counter()
     name, module = _resolve(algo)
     config = freeze(config)
     chunk_updates = int(chunk_updates)
@@ -330,6 +331,7 @@ def run(
             sharding.check_divisible(int(config.batch_size), mesh)
             state = place(state, mesh)
         step = int(state.step)
+        print_fn(f"[{name}] table and state ready in {time.perf_counter() - t_call:.1f} s")
 
         def evaluates(step):
             due = math.ceil(step / chunk_updates) % eval_every == 0 or step >= total_updates

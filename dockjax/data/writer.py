@@ -64,18 +64,22 @@ class _Moments:
         self.lo = np.full(self.dim, np.inf)
         self.hi = np.full(self.dim, -np.inf)
 
-    def add(self, x: np.ndarray) -> None:
+    @staticmethod
+    def of(x: np.ndarray) -> tuple:
+        """One episode's (count, mean, m2, min, max), for `merge`: the costly part, which the
+        encoding threads compute so that the writing thread only merges."""
         x = x.astype(np.float64)
-        k = x.shape[0]
-        mean_k = x.mean(0)
-        m2_k = np.square(x - mean_k).sum(0)
+        mean = x.mean(0)
+        return x.shape[0], mean, np.square(x - mean).sum(0), x.min(0), x.max(0)
+
+    def merge(self, k: int, mean_k: np.ndarray, m2_k: np.ndarray, lo, hi) -> None:
         total = self.n + k
         delta = mean_k - self.mean
         self.mean = self.mean + delta * (k / total)
         self.m2 = self.m2 + m2_k + np.square(delta) * (self.n * k / total)
         self.n = total
-        self.lo = np.minimum(self.lo, x.min(0))
-        self.hi = np.maximum(self.hi, x.max(0))
+        self.lo = np.minimum(self.lo, lo)
+        self.hi = np.maximum(self.hi, hi)
 
     @property
     def std(self) -> np.ndarray:
@@ -152,12 +156,20 @@ def _shuffled_deflate(arr: np.ndarray) -> bytes:
     return zlib.compress(np.ascontiguousarray(b.T).tobytes(), _DEFLATE_LEVEL)
 
 
+# The statistics the writer keeps: name -> the stored array whose rows they cover. The last
+# observation of an episode has no action after it, so its statistics leave it out.
+_MOMENTS = {"noisy": ("observations/noisy", True), "clean": ("observations/clean", True),
+            "act": ("actions", False)}
+
+
 def _encode_episode(traj_np, i, length, truncate_at_end):
-    """One episode's arrays, their two digests and their compressed chunks."""
+    """One episode's arrays, their two digests, their compressed chunks and their moments."""
     arrays = _episode_arrays(traj_np, i, length, truncate_at_end)
     core, extra = split_infos(arrays)
     blobs = {k: _shuffled_deflate(a) for k, a in arrays.items()}
-    return arrays, hash_arrays(core), hash_arrays(extra), blobs
+    moments = {name: _Moments.of(arrays[key][:-1] if drop_last else arrays[key])
+               for name, (key, drop_last) in _MOMENTS.items()}
+    return arrays, hash_arrays(core), hash_arrays(extra), blobs, moments
 
 
 def _create(group: h5py.Group, name: str, data: np.ndarray, blob: bytes) -> None:
@@ -360,6 +372,14 @@ class DatasetWriter:
         # episodes ahead, and written here in order: HDF5 itself is serial.
         workers = max(1, min(16, os.cpu_count() or 1))
         pool = concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="dataset-encode")
+        # `on_episode` (a DeviceTable's copies) runs in a thread of its own, in episode order,
+        # beside the HDF5 writes of this one; all of it is done when `append` returns.
+        hook = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="dataset-hook")
+        hooked = []
+
+        def on_episode(arrays, seed):
+            if self._on_episode is not None:
+                hooked.append(hook.submit(self._on_episode, arrays, seed))
 
         def encode(i):
             return pool.submit(_encode_episode, t, i, int(lengths[i]), not last_ended[i])
@@ -367,16 +387,21 @@ class DatasetWriter:
         try:
             ahead = collections.deque(encode(i) for i in range(min(batch, 2 * workers)))
             for i in range(batch):
-                arrays, digest, info_digest, blobs = ahead.popleft().result()
+                arrays, digest, info_digest, blobs, moments = ahead.popleft().result()
                 if i + len(ahead) + 1 < batch:
                     ahead.append(encode(i + len(ahead) + 1))
-                self._write_episode(arrays, digest, info_digest, blobs, int(lengths[i]), int(seeds[i]),
-                                    not last_ended[i], t["success"][: int(lengths[i]), i])
+                self._write_episode(arrays, digest, info_digest, blobs, moments, int(lengths[i]),
+                                    int(seeds[i]), not last_ended[i],
+                                    t["success"][: int(lengths[i]), i], on_episode)
+            for done in hooked:
+                done.result()  # its exception, if it raised
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
+            hook.shutdown(wait=True, cancel_futures=True)
         self._save_state()
 
-    def _write_episode(self, arrays, digest, info_digest, blobs, length, seed, end_truncated, success):
+    def _write_episode(self, arrays, digest, info_digest, blobs, moments, length, seed,
+                       end_truncated, success, on_episode):
         eid = self._num_episodes
         group = self._file.create_group(f"episode_{eid}", track_order=True)
         group.attrs["id"] = eid
@@ -391,15 +416,13 @@ class DatasetWriter:
             _create(parents[parent], name, arr, blobs[key])
         self._digests.append(digest)
         self._info_digests.append(info_digest)
-        self._moments["noisy"].add(arrays["observations/noisy"][:-1])
-        self._moments["clean"].add(arrays["observations/clean"][:-1])
-        self._moments["act"].add(arrays["actions"])
+        for name, m in moments.items():
+            self._moments[name].merge(*m)
         self._lengths.append(length)
         self._seeds.append(seed)
         self._successes += int(np.any(success > 0))
         self._num_episodes += 1
-        if self._on_episode is not None:
-            self._on_episode(arrays, seed)
+        on_episode(arrays, seed)
 
     def close(self) -> dict[str, Any]:
         """Finish the files; returns the metadata written."""

@@ -158,8 +158,10 @@ def run_chunks(run_chunk: Callable, state, step: int, total: int, chunk: int,
     `checkpoint_every`-th chunk `to_saved(state)` (one state per run) is checkpointed. The
     last chunk is always logged and checkpointed. `evaluates(step)` says which chunks the
     caller evaluates in `to_records` (so that no queued chunk runs beside the evaluation).
-    Rates count `units_per_step` units (e.g. env steps) per step of `step`."""
-    rate, chunks_run = None, 0
+    Rates count `units_per_step` units (e.g. env steps) per step of `step`. Each record gets
+    `wall_seconds`, this process's seconds since the call: with the chunks' own seconds they
+    show where a run's time went."""
+    rate, chunks_run, t_start = None, 0, time.perf_counter()
     evaluates = evaluates or (lambda _: False)
     chunks = overlapped_chunks(run_chunk, state, step, total, chunk, evaluates)
     for state, metrics, n, step, dt, evaluate in chunks:  # noqa: B020 (the loop's own state)
@@ -173,6 +175,8 @@ def run_chunks(run_chunk: Callable, state, step: int, total: int, chunk: int,
         # Run by run, each one's record, line and checkpoint: a kill between two runs leaves
         # each with the records of its own checkpoint and beyond, which its resume truncates.
         recs = to_records(state, metrics, step, chunk_rate, evaluate)
+        for record in recs:
+            record["wall_seconds"] = time.perf_counter() - t_start
         for j, (run, record, ckpt) in enumerate(zip(runs, recs, saved, strict=True)):
             run.write(record)
             if logs:
