@@ -139,6 +139,23 @@ def compile_chunk(algo, config, obs_dim: int, act_dim: int, num_transitions: int
     return _train_chunk.lower(module.update, config, state, data, int(num_updates)).compile()
 
 
+def warm_up(algo, config, obs_dim: int, act_dim: int, num_transitions: int) -> None:
+    """Compile what `run` builds before its first chunk, on placeholders of the shapes it will
+    see: the learner's fresh state (its init's eager optimiser ops and jitted networks) and,
+    for a learner with critics, the data's returns at its gamma. A thread can do it while
+    another learner trains; `run` then finds them compiled (on a GPU the two took 3-6 s each
+    at paper scale, eager ops compiling one by one)."""
+    _, module = _resolve(algo)
+    config = freeze(config)
+    low, high = -jnp.ones(act_dim, jnp.float32), jnp.ones(act_dim, jnp.float32)
+    bounds = None if "gamma" not in config else (-1.0, 1.0)
+    jax.block_until_ready(module.init(config, jax.random.PRNGKey(0), obs_dim, act_dim, None,
+                                      low, high, bounds))
+    if _learner_fields(config)[1]:
+        z = jnp.zeros(int(num_transitions), jnp.float32)
+        jax.block_until_ready(table.discounted_returns(z, z, z, float(config.gamma)))
+
+
 def train_chunk(update_fn, config, state, transitions: table.Transitions, num_updates: int,
                 mesh=None):
     """`num_updates` calls of `update_fn(config, state, batch)` with batches drawn from

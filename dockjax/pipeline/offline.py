@@ -4,6 +4,7 @@ offline stage queues ahead."""
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import os
 import time
@@ -169,6 +170,20 @@ def _compile_in_background(config, dataset_dir, todo: list[str], later, compilin
         queue_ahead(compiling, name, job)
 
 
+def _warm_up_in_background(config, dataset_dir, todo: list[str]):
+    """The future of a thread that compiles the set-up of every learner after the first
+    (`offline_train.warm_up`) while the first one trains, beside the compile thread, whose
+    queue holds the chunk programs; None when one learner or none is left."""
+    if len(todo) < 2:
+        return None
+    n = int(data.read_metadata(dataset_dir)["total_steps"])
+    pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="offline-warm-up")
+    future = pool.submit(run_all, [functools.partial(
+        offline_train.warm_up, a, config.offline[a], OBS_SIZE, ACTION_SIZE, n) for a in todo[1:]])
+    pool.shutdown(wait=False)
+    return future
+
+
 def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
                   later=(), table: data.DeviceTable | None = None) -> dict[str, str]:
     """`compiling` (a dict, filled here): name -> future of each program compiled in the
@@ -187,6 +202,7 @@ def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
             env, config.offline.eval_episodes, config.seed + 17,
             1.0 if config.eval.noise_during_training else 0.0)
     _compile_in_background(config, dataset_dir, todo, later, compiling, compile_eval)
+    warming = _warm_up_in_background(config, dataset_dir, todo)
     for algo in (a for a in config.offline.algos if a not in todo):
         log(f"[{algo}] policy found at {paths[algo]}: skipped")
     for algo in todo:
@@ -196,6 +212,8 @@ def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
         transitions, normalizer, _ = loaded
         log(f"[{algo}] chunk program compiled in {compiling[algo].result():.1f} s, "
             f"{time.perf_counter() - t_stage:.1f} s into the stage")
+        if warming is not None and algo != todo[0]:
+            warming.result()  # done while the first learner trained; its errors are raised here
         eval_seconds = [0.0]
         t0 = time.perf_counter()
         state = offline_train.run(

@@ -207,6 +207,30 @@ def test_compile_chunk_builds_the_program_run_calls(linear_data, tmp_path, caplo
     assert any("XLA compilation of jit(_chunk)" in r.getMessage() for r in caplog.records)
 
 
+def _compiled_during(caplog, fn) -> list[str]:
+    caplog.clear()
+    with caplog.at_level(logging.WARNING), jax.log_compiles():
+        jax.block_until_ready(fn())
+    return [r.getMessage() for r in caplog.records if "compil" in r.getMessage().lower()]
+
+
+def test_warm_up_compiles_the_set_up_run_does_before_its_first_chunk(caplog):
+    # Layers and a table length no other test uses, so that only warm_up could have compiled.
+    config, n, obs_dim, act_dim = _config(hidden_sizes=(28, 20)), 1237, 6, 3
+    low, high = -np.ones(act_dim, np.float32), np.ones(act_dim, np.float32)
+
+    def set_up(rows):
+        z = jax.numpy.zeros(rows, jax.numpy.float32)
+        state = td3bc.init(config, jax.random.PRNGKey(3), obs_dim, act_dim, None, low, high,
+                           (-2.0, 2.0))
+        return state, table.discounted_returns(z, z, z, float(config.gamma))
+
+    offline_train.warm_up("td3bc", config, obs_dim, act_dim, n)
+    assert not _compiled_during(caplog, lambda: set_up(n))
+    # and a table of another length compiles its returns (so the log check can fail)
+    assert _compiled_during(caplog, lambda: set_up(n + 1))
+
+
 def test_overlapped_chunks_queues_ahead_except_after_an_evaluation():
     events, threads = [], []
 
