@@ -96,8 +96,6 @@ def critic_inputs(tr: Transitions) -> tuple[jnp.ndarray, jnp.ndarray]:
 # Jitted, so that a table's returns are one program, not the scan's dozens of eager ops
 # (each a compile of its own).
 @functools.partial(jax.jit, static_argnums=3)
-# One program: eager, each of the scan's few hundred ops compiles apart (seconds on a GPU).
-@functools.partial(jax.jit, static_argnames="gamma")
 def discounted_returns(rewards, terminated, truncated, gamma: float) -> jnp.ndarray:
     """G_t = r_t + gamma * G_{t+1} within an episode of a flat table whose episodes lie one
     after another, each ending on a terminated or truncated row (G = r there). One associative
