@@ -6,6 +6,7 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 
 import jax
 import numpy as np
@@ -15,6 +16,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from configs import quick  # noqa: E402
 from dockjax import data, policy, report  # noqa: E402
 from dockjax.pipeline import assess, checks, layout, offline, online, plan, runner  # noqa: E402
+from dockjax.pipeline.ahead import beside, queue_ahead  # noqa: E402
 from dockjax.sim import DockingEnv  # noqa: E402
 
 
@@ -728,3 +730,16 @@ def test_an_expert_that_rarely_docks_is_said_so():
     assert "randomized" not in line
     c.env.randomization.enabled = True
     assert "randomized dynamics" in checks.few_dockings(0, 16, c.env)
+
+
+def test_a_job_beside_the_queue_starts_at_once_and_the_queue_after_it_waits():
+    release, events = threading.Event(), []
+    compiling = {}
+    queue_ahead(compiling, "slow", lambda: (release.wait(5), events.append("slow")))
+    compiling["beside"] = beside(lambda: events.append("beside"))
+    compiling["beside"].result(timeout=5)  # done while the queue's first job still runs
+    queue_ahead(compiling, "later", lambda: events.append("later"))
+    assert events == ["beside"] and not compiling["later"].done()
+    release.set()
+    compiling["later"].result(timeout=5)
+    assert events == ["beside", "slow", "later"]

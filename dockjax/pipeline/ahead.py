@@ -17,6 +17,15 @@ def queue_ahead(compiling: dict, name: str, job) -> None:
     pool.shutdown(wait=False)
 
 
+def beside(job) -> concurrent.futures.Future:
+    """`job` in a thread of its own, at once (not behind the queue): the future of its seconds.
+    Put in `compiling`, the jobs queued after it wait for it as for any other."""
+    pool = concurrent.futures.ThreadPoolExecutor(1)
+    future = pool.submit(_timed, job)
+    pool.shutdown(wait=False)
+    return future
+
+
 def _after(earlier: list[concurrent.futures.Future], job) -> float:
     concurrent.futures.wait(earlier)
     return _timed(job)

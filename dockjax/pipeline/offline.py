@@ -4,7 +4,6 @@ offline stage queues ahead."""
 
 from __future__ import annotations
 
-import concurrent.futures
 import functools
 import os
 import time
@@ -13,7 +12,7 @@ import jax
 
 from dockjax import data, evaluate, expert_data
 from dockjax.agents import networks, offline_train
-from dockjax.pipeline.ahead import after_compile, queue_ahead, run_all
+from dockjax.pipeline.ahead import after_compile, beside, queue_ahead, run_all
 from dockjax.pipeline.checks import check_dataset_rewards, few_dockings
 from dockjax.pipeline.layout import commit, dataset_path, write_json
 from dockjax.policy import save_policy
@@ -151,8 +150,10 @@ def _compile_in_background(config, dataset_dir, todo: list[str], later, compilin
                            compile_eval=None) -> None:
     """Each learner's chunk program compiled in a thread while the dataset loads, if it must
     (and the next learner's while the first trains): a chunk's shapes are known from the
-    dataset's metadata alone; after the first, the progress evaluations' program
-    (`compile_eval`, for actors of each learner's layers). Then the later stages' jobs."""
+    dataset's metadata alone. The progress evaluations' program (`compile_eval`, for actors of
+    each learner's layers) compiles beside the first learner's, in a thread of its own: the
+    first learner evaluates before a queue behind its own program would reach it. Then the
+    later stages' jobs."""
     if todo:
         n = int(data.read_metadata(dataset_dir)["total_steps"])
         chunk = min(int(config.offline.chunk_updates), int(config.offline.updates))
@@ -163,7 +164,7 @@ def _compile_in_background(config, dataset_dir, todo: list[str], later, compilin
             if i == 0 and compile_eval is not None:
                 normalizer = data.read_normalizer(dataset_dir)
                 sizes = {tuple(config.offline[a].hidden_sizes) for a in todo}
-                queue_ahead(compiling, "offline evaluation", functools.partial(
+                compiling["offline evaluation"] = beside(functools.partial(
                     run_all, [functools.partial(compile_eval, networks.actor_shapes(
                         h, OBS_SIZE, ACTION_SIZE), normalizer) for h in sorted(sizes)]))
     for name, job in later:
@@ -177,11 +178,8 @@ def _warm_up_in_background(config, dataset_dir, todo: list[str]):
     if len(todo) < 2:
         return None
     n = int(data.read_metadata(dataset_dir)["total_steps"])
-    pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="offline-warm-up")
-    future = pool.submit(run_all, [functools.partial(
-        offline_train.warm_up, a, config.offline[a], OBS_SIZE, ACTION_SIZE, n) for a in todo[1:]])
-    pool.shutdown(wait=False)
-    return future
+    return beside(functools.partial(run_all, [functools.partial(
+        offline_train.warm_up, a, config.offline[a], OBS_SIZE, ACTION_SIZE, n) for a in todo[1:]]))
 
 
 def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
