@@ -15,6 +15,7 @@ import pytest
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from configs import quick  # noqa: E402
 from dockjax import data, policy, report  # noqa: E402
+from dockjax.agents import offline_train  # noqa: E402
 from dockjax.pipeline import assess, checks, layout, offline, online, plan, runner  # noqa: E402
 from dockjax.pipeline.ahead import beside, queue_ahead  # noqa: E402
 from dockjax.sim import DockingEnv  # noqa: E402
@@ -743,3 +744,30 @@ def test_a_job_beside_the_queue_starts_at_once_and_the_queue_after_it_waits():
     release.set()
     compiling["later"].result(timeout=5)
     assert events == ["beside", "slow", "later"]
+
+
+@pytest.mark.parametrize("warm_up_fails", [False, True])
+def test_offline_stage_of_two_learners_compiles_the_second_ones_set_up_ahead(
+        finished, tmp_path, monkeypatch, warm_up_fails):
+    _, out, _ = finished
+    c = _tiny()
+    c.offline.algos = ("bc", "td3bc")
+    c.offline.bc.hidden_sizes = tuple(c.offline.td3bc.hidden_sizes)
+    calls, warm_up = [], offline_train.warm_up
+
+    def counted(algo, *args):
+        calls.append(algo)
+        if warm_up_fails:
+            raise MemoryError("no room")
+        return warm_up(algo, *args)
+
+    monkeypatch.setattr(offline_train, "warm_up", counted)
+    logs = []
+    paths = offline.stage_offline(c, DockingEnv(c.env), str(tmp_path), out["dataset"], logs.append)
+    assert calls == ["td3bc"]  # the first learner's set-up is its own, before anything trains
+    assert all(os.path.exists(paths[a]) for a in c.offline.algos)
+    failed = [m for m in logs if "compiling the set-up ahead failed" in m]
+    assert bool(failed) == warm_up_fails, logs
+    if warm_up_fails:
+        assert failed == ["[td3bc] compiling the set-up ahead failed (MemoryError: no room); "
+                          "the learner compiles its own"]

@@ -182,6 +182,16 @@ def _warm_up_in_background(config, dataset_dir, todo: list[str]):
         offline_train.warm_up, a, config.offline[a], OBS_SIZE, ACTION_SIZE, n) for a in todo[1:]]))
 
 
+def _wait_for_warm_up(warming, algo: str, log) -> None:
+    # Done while the first learner trained. Like a compile ahead, one that failed leaves the
+    # learner to compile its own set-up: it costs seconds, not the run.
+    try:
+        warming.result()
+    except Exception as e:
+        log(f"[{algo}] compiling the set-up ahead failed ({type(e).__name__}: {e}); the learner "
+            "compiles its own")
+
+
 def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
                   later=(), table: data.DeviceTable | None = None) -> dict[str, str]:
     """`compiling` (a dict, filled here): name -> future of each program compiled in the
@@ -211,7 +221,8 @@ def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
         log(f"[{algo}] chunk program compiled in {compiling[algo].result():.1f} s, "
             f"{time.perf_counter() - t_stage:.1f} s into the stage")
         if warming is not None and algo != todo[0]:
-            warming.result()  # done while the first learner trained; its errors are raised here
+            _wait_for_warm_up(warming, algo, log)
+            warming = None
         eval_seconds = [0.0]
         t0 = time.perf_counter()
         state = offline_train.run(
