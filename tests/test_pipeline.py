@@ -762,10 +762,18 @@ def test_offline_stage_of_two_learners_compiles_the_second_ones_set_up_ahead(
         return warm_up(algo, *args)
 
     monkeypatch.setattr(offline_train, "warm_up", counted)
-    logs = []
-    paths = offline.stage_offline(c, DockingEnv(c.env), str(tmp_path), out["dataset"], logs.append)
+    if not warm_up_fails:  # and the progress evaluations, their program compiled beside BC's
+        c.offline.eval_every, c.offline.eval_episodes = 2, 2
+    logs, compiling = [], {}
+    paths = offline.stage_offline(c, DockingEnv(c.env), str(tmp_path), out["dataset"], logs.append,
+                                  compiling)
     assert calls == ["td3bc"]  # the first learner's set-up is its own, before anything trains
     assert all(os.path.exists(paths[a]) for a in c.offline.algos)
+    assert ("offline evaluation" in compiling) != warm_up_fails
+    for algo in c.offline.algos:
+        with open(tmp_path / "offline" / algo / "metrics.jsonl") as f:
+            last = json.loads(f.readlines()[-1])
+        assert ("eval/success" in last) != warm_up_fails and last["wall_seconds"] > 0
     failed = [m for m in logs if "compiling the set-up ahead failed" in m]
     assert bool(failed) == warm_up_fails, logs
     if warm_up_fails:
