@@ -87,7 +87,33 @@ def _chunk_table(args, runs: dict) -> None:
               f"{r['generate_write_seconds']:.1f} s | {r['write_rss_peak_gb']:.2f} GB |")
 
 
-def main() -> None:
+def _load(out: str, res: dict) -> None:
+    """Load the dataset in `out` as the offline stage does; its time and host memory into `res`."""
+    with PeakRss() as rss:
+        t0 = time.perf_counter()
+        # What the offline stage loads: the actor's noisy rows and the critics' clean ones.
+        ds = data.load_transitions_to_device(out, observation="noisy", critic_observation="clean")
+        jax.block_until_ready(ds[0].observations)
+        res["load_s"] = time.perf_counter() - t0
+    res["steps"] = int(ds[0].observations.shape[0])
+    res["load_rss_before_gb"], res["load_rss_peak_gb"] = rss.before, rss.peak
+
+
+def _print_summary(res: dict, last_chunk: int) -> None:
+    r = res["chunks"][last_chunk]
+    print(f"\n| measure (chunk {last_chunk}) | value |\n|---|---:|")
+    print(f"| dataset on disk | {r['disk_gb']:.2f} GB |")
+    if "load_s" in res:
+        print(f"| load onto device | {res['load_s']:.1f} s ({res['steps']:,} steps) |")
+        before, peak = res["load_rss_before_gb"], res["load_rss_peak_gb"]
+        print(f"| host RSS while loading | peak {peak:.2f} GB, {peak - before:+.2f} GB over "
+              f"{before:.2f} GB before ({(peak - before) / r['disk_gb']:.2f}x the dataset) |")
+    if "expert_noise_on" in res:
+        print("\n" + evaluate.format_table([("expert, noise off", res["expert_noise_off"]),
+                                             ("expert, noise on", res["expert_noise_on"])]))
+
+
+def _args():
     ap = argparse.ArgumentParser()
     ap.add_argument("--episodes", type=int, default=5000)
     ap.add_argument("--chunk", default="1000",
@@ -98,11 +124,16 @@ def main() -> None:
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     try:
-        chunks = [int(c) for c in args.chunk.split(",")]
+        args.chunks = [int(c) for c in args.chunk.split(",")]
     except ValueError:
         ap.error(f"--chunk={args.chunk}: give episode counts, e.g. 1000 or 1000,2500,5000")
-    if min(chunks) < 1 or args.episodes < 1:
+    if min(args.chunks) < 1 or args.episodes < 1:
         ap.error(f"--chunk={args.chunk} and --episodes={args.episodes} must be >= 1")
+    return args
+
+
+def main() -> None:
+    args = _args()
     card = jax.devices()[0].device_kind
     print(f"device: {jax.default_backend()} {card}")
     env = DockingEnv()
@@ -118,47 +149,25 @@ def main() -> None:
             with open(args.json, "w") as f:
                 json.dump(res, f, indent=2, default=float)
 
-    for chunk in chunks:
-        out = base if len(chunks) == 1 else os.path.join(base, f"chunk_{chunk}")
+    for chunk in args.chunks:
+        out = base if len(args.chunks) == 1 else os.path.join(base, f"chunk_{chunk}")
         shutil.rmtree(out, ignore_errors=True)  # each chunk size writes its dataset afresh
         r = res["chunks"][chunk] = {}
         _generate(env, out, args.episodes, min(chunk, args.episodes), r)
         save(f"write, chunk {chunk}", r)
     if not args.no_load:
-        with PeakRss() as rss:
-            t0 = time.perf_counter()
-            # What the offline stage loads: the actor's noisy rows and the critics' clean ones.
-            ds = data.load_transitions_to_device(out, observation="noisy",
-                                                 critic_observation="clean")
-            jax.block_until_ready(ds[0].observations)
-            res["load_s"] = time.perf_counter() - t0
-        res["steps"] = int(ds[0].observations.shape[0])
-        res["load_rss_before_gb"], res["load_rss_peak_gb"] = rss.before, rss.peak
+        _load(out, res)
         save("load", res)
-        del ds
-    rows = []
     if args.eval > 0:
         t0 = time.perf_counter()
-        spec = evaluate.expert_spec(env)
-        off, on = evaluate.sweep(env, spec, [evaluate.condition(0.0), evaluate.condition(1.0)],
-                                 args.eval, seed=1)
+        res["expert_noise_off"], res["expert_noise_on"] = evaluate.sweep(
+            env, evaluate.expert_spec(env), [evaluate.condition(0.0), evaluate.condition(1.0)],
+            args.eval, seed=1)
         res["eval_s"] = time.perf_counter() - t0
-        res["expert_noise_off"], res["expert_noise_on"] = off, on
-        rows = [("expert, noise off", off), ("expert, noise on", on)]
     if not args.out:
         shutil.rmtree(base, ignore_errors=True)
-
     _chunk_table(args, res["chunks"])
-    r = res["chunks"][chunks[-1]]
-    print(f"\n| measure (chunk {chunks[-1]}) | value |\n|---|---:|")
-    print(f"| dataset on disk | {r['disk_gb']:.2f} GB |")
-    if not args.no_load:
-        print(f"| load onto device | {res['load_s']:.1f} s ({res['steps']:,} steps) |")
-        before, peak = res["load_rss_before_gb"], res["load_rss_peak_gb"]
-        print(f"| host RSS while loading | peak {peak:.2f} GB, {peak - before:+.2f} GB over "
-              f"{before:.2f} GB before ({(peak - before) / r['disk_gb']:.2f}x the dataset) |")
-    if rows:
-        print("\n" + evaluate.format_table(rows))
+    _print_summary(res, args.chunks[-1])
     save("done", res)
 
 
