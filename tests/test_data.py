@@ -264,6 +264,24 @@ def test_table_of_a_resumed_writer_is_not_the_dataset(tmp_path):
     assert full.result(tmp_path / "whole") is not None
 
 
+def test_an_episode_hook_runs_in_order_and_its_error_reaches_append(tmp_path):
+    """`on_episode` runs beside the writing: in episode order, all of it done when `append`
+    returns, and an exception it raised is raised by `append`."""
+    rng = np.random.default_rng(8)
+    seen = []
+    with data.DatasetWriter(tmp_path / "ordered", on_episode=lambda a, s: seen.append(s)) as w:
+        w.append(make_traj(rng), SEEDS)
+        assert seen == SEEDS.tolist()
+
+    def failing(arrays, seed):
+        if seed == SEEDS[1]:
+            raise RuntimeError(f"episode {seed} refused")
+
+    with pytest.raises(RuntimeError, match=f"episode {SEEDS[1]} refused"):
+        with data.DatasetWriter(tmp_path / "failing", on_episode=failing) as w:
+            w.append(make_traj(rng), SEEDS)
+
+
 def test_table_rejects_a_bad_block():
     with pytest.raises(ValueError, match="block_steps"):
         data.DeviceTable(block_steps=0)
