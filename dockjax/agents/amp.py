@@ -17,6 +17,7 @@ separate traced argument, so they are neither checkpointed nor baked into the pr
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, ClassVar
 
 import chex
@@ -69,6 +70,13 @@ def _optimizer(config) -> optax.GradientTransformation:
     return optax.adam(config.lr, b1=config.adam_b1)
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1, 3))
+def _init_params(hidden_sizes, activation, key, obs_dim):
+    # Jitted and keyed on the architecture only, as the offline learners' inits: eager Flax
+    # init compiles every random op separately, seconds on a GPU in the baselines stage.
+    return MLP(hidden_sizes, 1, activation).init(key, jnp.zeros((1, 2 * obs_dim)))["params"]
+
+
 def init(config, key, obs_dim: int, obs_mean=None, obs_std=None) -> DiscState:
     """A fresh discriminator on (s, s') pairs of `obs_dim`-d observations, normalised with
     (obs_mean, obs_std) (default: none), e.g. the PPO normaliser's or the expert data's."""
@@ -76,7 +84,7 @@ def init(config, key, obs_dim: int, obs_mean=None, obs_std=None) -> DiscState:
     mean = jnp.zeros((obs_dim,), jnp.float32) if obs_mean is None else jnp.asarray(obs_mean, jnp.float32)
     std = jnp.ones((obs_dim,), jnp.float32) if obs_std is None else jnp.asarray(obs_std, jnp.float32)
     chex.assert_shape([mean, std], (obs_dim,))
-    params = _net(config).init(key, jnp.zeros((1, 2 * obs_dim)))["params"]
+    params = _init_params(tuple(config.hidden_sizes), config.activation, key, obs_dim)
     return DiscState(params=params, opt_state=_optimizer(config).init(params), obs_mean=mean,
                      obs_std=std, step=jnp.zeros((), jnp.int32))
 
