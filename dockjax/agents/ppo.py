@@ -830,8 +830,10 @@ def _starting_states(config, env, plan: _Plan, files, hook_aux, reward_hook, pri
     return states
 
 
-@functools.partial(jax.jit, static_argnums=1)
-def _take(stacked, j: int):
+@jax.jit
+def _take(stacked, j):
+    # `j` traced: one program for every run of a group, not one compile a run (each a gather
+    # over the whole state, env states included).
     return jax.tree.map(lambda x: x[j], stacked)
 
 
