@@ -1,6 +1,8 @@
 """Expert throughput and the offline dataset: episodes/s of the vectorized expert, the time
-to generate and write the 5000-episode dataset, its size on disk, the time to load it onto
-the device, peak host memory, and the expert's success over 1000 episodes, noise off and on.
+to generate and write the 5000-episode dataset, the time until the pipeline's expert stage
+hands its table to the learners (the files written in the background) and until those files
+are done, its size on disk, the time to load it onto the device, peak host memory, and the
+expert's success over 1000 episodes, noise off and on.
 
     python bench/expert_data.py [--episodes 5000] [--chunk 1000[,2500,...]] [--eval 1000]
         [--no-load] [--out DIR]
@@ -74,17 +76,38 @@ def _generate(env, out: str, episodes: int, chunk: int, res: dict) -> dict:
     res.update({f"generate_{k}": v for k, v in gen.items()})
     res["disk_gb"] = _du(out) / 1e9
     res["write_rss_before_gb"], res["write_rss_peak_gb"] = rss.before, rss.peak
+    _generate_into_table(env, out + "-table", episodes, chunk, collect, res)
     return gen
+
+
+def _generate_into_table(env, out: str, episodes: int, chunk: int, collect, res: dict) -> None:
+    """The pipeline's expert stage: the episodes gathered on the device for the learners (the
+    actor's noisy rows and the critics' clean ones) while the files are written in the
+    background; seconds until the table is handed over and until the files are done."""
+    table = data.DeviceTable(observation="noisy", critic_observation="clean")
+    with PeakRss() as rss:
+        t0 = time.perf_counter()
+        gen = expert_data.generate(env, out, episodes, chunk, seed=0, noise_scale=0.0,
+                                   collect=collect, table=table, background_writes=True)
+        jax.block_until_ready(table.result(out)[0].observations)
+        res["table_ready_s"] = time.perf_counter() - t0
+        gen["writer"].close()
+        res["files_done_s"] = time.perf_counter() - t0
+    res["table_rss_peak_gb"] = rss.peak
+    shutil.rmtree(out, ignore_errors=True)
 
 
 def _chunk_table(args, runs: dict) -> None:
     print("\n| chunk | compile | episodes/s (one chunk) | generate + write "
-          f"{args.episodes} episodes | device wait | write | host RSS peak |")
-    print("|---:|---:|---:|---:|---:|---:|---:|")
+          f"{args.episodes} episodes | device wait | write | host RSS peak | table handed over, "
+          "files in the background | files done | host RSS peak |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for chunk, r in runs.items():
         print(f"| {chunk} | {r['compile_s']:.1f} s | {r['expert_episodes_per_s']:,.0f} | "
               f"{r['generate_seconds']:.1f} s | {r['generate_rollout_wait_seconds']:.1f} s | "
-              f"{r['generate_write_seconds']:.1f} s | {r['write_rss_peak_gb']:.2f} GB |")
+              f"{r['generate_write_seconds']:.1f} s | {r['write_rss_peak_gb']:.2f} GB | "
+              f"{r['table_ready_s']:.1f} s | {r['files_done_s']:.1f} s | "
+              f"{r['table_rss_peak_gb']:.2f} GB |")
 
 
 def _load(out: str, res: dict) -> None:

@@ -107,7 +107,8 @@ def generate(
     noise_scale: float | None = None,
     progress=print,
     collect=None,
-    on_episode=None,
+    table: data.DeviceTable | None = None,
+    background_writes: bool = False,
 ) -> dict:
     """Roll out and write `episodes` expert episodes; returns timings and outcome counts.
 
@@ -115,8 +116,12 @@ def generate(
     that was written (the episodes are the same: each one's seed fixes it). `collect` is
     `make_collect(env, expert_config, noise_scale)` already compiled, for a caller that timed
     the compilation apart (bench/expert_data.py); it must be made with these same arguments.
-    `on_episode` is the writer's (`data.DatasetWriter`): called with each episode written.
-    A run of few chunks (a CPU's) rolls each one out in segments, with a line after each."""
+    `table` (a `data.DeviceTable`) gathers each episode as it is encoded, and is sealed with
+    the dataset's statistics at the end. With `background_writes` and a table that holds
+    every episode (a fresh dataset, not a continued one), the call returns before the HDF5
+    files are written: the result's `writer` is the open writer, for the caller to `close()`
+    (which waits for the writes) or `abandon()`. A run of few chunks (a CPU's) rolls each one
+    out in segments, with a line after each."""
     if episodes < 1 or chunk < 1:
         raise ValueError(f"episodes = {episodes}, chunk = {chunk}: both must be >= 1")
     seeds = episode_seeds(seed, episodes)
@@ -124,10 +129,11 @@ def generate(
     roll_s = write_s = 0.0
     # A partial dataset made under another key is started over, not continued.
     key = generation_key(episodes, chunk, seed, expert_config, noise_scale)
-    with data.DatasetWriter(out_dir, env_config=env.config.to_dict(), overwrite=True,
-                            resume_key=key, on_episode=on_episode,
-                            action_low=np.asarray(env.action_low),
-                            action_high=np.asarray(env.action_high)) as writer:
+    writer = data.DatasetWriter(out_dir, env_config=env.config.to_dict(), overwrite=True,
+                                resume_key=key, on_episode=None if table is None else table.add,
+                                action_low=np.asarray(env.action_low),
+                                action_high=np.asarray(env.action_high))
+    try:
         first = writer.episodes_written
         if not np.array_equal(writer.seeds, seeds[:first]):
             raise RuntimeError(f"{out_dir}: the partial dataset's seeds differ from this run's")
@@ -135,18 +141,30 @@ def generate(
             progress(f"  expert data: resumed after {first}/{episodes} episodes already written")
         else:
             progress(f"  expert data: no partial dataset in {out_dir} yet, starting fresh")
+        background = background_writes and table is not None and first == 0
         starts = list(range(first, episodes, chunk))
         if starts:
             roll = _chunk_roller(env, seeds, chunk, expert_config, noise_scale, collect, progress,
                                  chunks=-(-episodes // chunk))
-            roll_s, write_s = _write_chunks(writer, roll, seeds, starts, chunk, t0, progress)
-        return _finish(writer, episodes, t0, roll_s, write_s)
+            roll_s, write_s = _write_chunks(writer, roll, seeds, starts, chunk, t0, progress,
+                                            wait=not background)
+        if table is not None:
+            table.seal(out_dir, writer.stats(), writer.metadata())
+        if not background:
+            writer.close()
+    except BaseException:
+        writer.abandon()
+        raise
+    res = {"episodes": episodes, "successes": writer.successes, "seconds": time.perf_counter() - t0,
+           "rollout_wait_seconds": roll_s, "write_seconds": write_s}
+    return {**res, "writer": writer} if background else res
 
 
-def _write_chunks(writer, roll, seeds, starts, chunk, t0, progress) -> tuple[float, float]:
+def _write_chunks(writer, roll, seeds, starts, chunk, t0, progress,
+                  wait: bool = True) -> tuple[float, float]:
     """Roll out the chunks from `starts` (`roll(start)`) and append each to `writer`, the next
-    chunk rolling on the device while the host writes this one; (seconds waited for the
-    device, seconds writing)."""
+    chunk rolling on the device while the host writes this one (or, without `wait`, encodes
+    it and queues its writes); (seconds waited for the device, seconds in `append`)."""
     episodes, first = len(seeds), starts[0]
     roll_s = write_s = 0.0
     # The rollout is driven from its own thread: MJX's solver loops make the launching thread
@@ -166,7 +184,7 @@ def _write_chunks(writer, roll, seeds, starts, chunk, t0, progress) -> tuple[flo
             # Only this chunk comes to the host; the next one waits on the device.
             traj = jax.tree.map(lambda x, k=keep: np.asarray(x)[:, :k], on_device)
             del on_device
-            writer.append(traj, seeds[start : start + keep])
+            writer.append(traj, seeds[start : start + keep], wait=wait)
             write_s += time.perf_counter() - t1
             del traj
             done = start + keep
@@ -219,12 +237,6 @@ def _chunk_roller(env, seeds, chunk, expert_config, noise_scale, collect, progre
         return jax.tree.map(lambda *xs: np.concatenate(xs)[:steps], *parts)
 
     return roll
-
-
-def _finish(writer, episodes, t0, roll_s, write_s) -> dict:
-    writer.close()
-    return {"episodes": episodes, "successes": writer.successes, "seconds": time.perf_counter() - t0,
-            "rollout_wait_seconds": roll_s, "write_seconds": write_s}
 
 
 def _main(argv) -> int:

@@ -2,6 +2,7 @@
 
 import json
 import shutil
+import threading
 
 import h5py
 import jax
@@ -282,6 +283,107 @@ def test_an_episode_hook_runs_in_order_and_its_error_reaches_append(tmp_path):
             w.append(make_traj(rng), SEEDS)
 
 
+def _held_writes(monkeypatch) -> threading.Event:
+    """An event that the writers' HDF5 writes wait for (until it is set)."""
+    gate, real = threading.Event(), data.DatasetWriter._write_group
+
+    def held(self, *args):
+        assert gate.wait(30)
+        real(self, *args)
+
+    monkeypatch.setattr(data.DatasetWriter, "_write_group", held)
+    return gate
+
+
+def test_a_sealed_table_serves_before_the_files_are_written(tmp_path, monkeypatch):
+    """With `wait=False` a writer's appends return while its HDF5 writes are held: its table,
+    sealed with the writer's statistics and metadata, gives the rows, normalisers and info of
+    the dataset that the files hold once `close` has waited for them."""
+    gate = _held_writes(monkeypatch)
+    rng = np.random.default_rng(9)
+    batches = [make_traj(rng), make_traj(rng, [(3, 1, 0), (7, 0, 1)], num_t=7)]
+    kinds = {"observation": "noisy", "critic_observation": "clean"}
+    table, path = data.DeviceTable(block_steps=4, **kinds), tmp_path / "held"
+    w = data.DatasetWriter(path, on_episode=table.add)
+    w.append(batches[0], SEEDS, wait=False)
+    w.append(batches[1], np.array([5, 6]), wait=False)
+    assert table.stats is None
+    table.seal(path, w.stats(), w.metadata())
+    kept, knorm, kinfo = table.result(path)
+    assert not (path / data.PARTIAL_FILE).exists()  # not one write done yet
+    gate.set()
+    meta = w.close()
+    dev, dnorm, dinfo = data.load_transitions_to_device(path, **kinds)
+    for a, b in zip(jax.tree.leaves((dev, dnorm)), jax.tree.leaves((kept, knorm)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for k in ("seeds", "episode_lengths", "episode_starts", "action_min", "action_max"):
+        np.testing.assert_array_equal(kinfo[k], dinfo[k])
+    np.testing.assert_array_equal(np.asarray(kinfo["critic_normalizer"].obs_std),
+                                  np.asarray(dinfo["critic_normalizer"].obs_std))
+    assert kinfo["metadata"] == {k: v for k, v in meta.items() if k != "dataset_size"}
+    stats = data.read_stats(path)
+    assert stats.keys() == table.stats.keys()
+    for k in stats:
+        np.testing.assert_array_equal(stats[k], table.stats[k])
+
+
+def test_an_abandoned_writer_leaves_its_last_written_append_to_resume(tmp_path, monkeypatch):
+    """`abandon` with writes queued stops them after the one in progress: the partial dataset
+    is that of the last append whose writes were all done, and a writer opened again continues
+    it to the dataset of one that never stopped."""
+    rng = np.random.default_rng(10)
+    batches = [make_traj(rng), make_traj(rng)]
+    seeds = [SEEDS, SEEDS + 10]
+    with data.DatasetWriter(tmp_path / "whole", resume_key="k") as w:
+        for b, sd in zip(batches, seeds, strict=True):
+            w.append(b, sd)
+    gate = threading.Event()
+    gate.set()
+    real = data.DatasetWriter._write_group
+    writes = []
+
+    def counted(self, *args):
+        writes.append(args[0])
+        assert gate.wait(30)
+        real(self, *args)
+
+    monkeypatch.setattr(data.DatasetWriter, "_write_group", counted)
+    cut = tmp_path / "cut"
+    w = data.DatasetWriter(cut, resume_key="k")
+    w.append(batches[0], seeds[0])  # written and saved
+    gate.clear()
+    w.append(batches[1], seeds[1], wait=False)  # its first write is held
+    threading.Timer(0.2, gate.set).start()
+    w.abandon()
+    assert writes == list(range(len(SEEDS) + 1))  # the held write finished, the rest skipped
+    assert not (cut / data.DATA_DIR / data.METADATA_FILE).exists()
+    again = data.DatasetWriter(cut, resume_key="k")
+    assert again.episodes_written == len(SEEDS)
+    again.append(batches[1], seeds[1])
+    again.close()
+    _files_equal(tmp_path / "whole", cut)
+
+
+def test_a_failed_write_reaches_the_next_call(tmp_path, monkeypatch):
+    """An HDF5 write that fails in the write thread is raised by the writer's next call, and
+    the episodes queued after it are not written."""
+    rng = np.random.default_rng(11)
+    real = data.DatasetWriter._write_group
+
+    def failing(self, eid, *args):
+        if eid == 1:
+            raise OSError("disk full")
+        real(self, eid, *args)
+
+    monkeypatch.setattr(data.DatasetWriter, "_write_group", failing)
+    w = data.DatasetWriter(tmp_path / "failing")
+    w.append(make_traj(rng), SEEDS, wait=False)
+    with pytest.raises(OSError, match="disk full"):
+        w.close()
+    with h5py.File(tmp_path / "failing" / data.DATA_DIR / "main_data.hdf5", "r") as f:
+        assert list(f.keys()) == ["episode_0"]
+
+
 def test_table_rejects_a_bad_block():
     with pytest.raises(ValueError, match="block_steps"):
         data.DeviceTable(block_steps=0)
@@ -325,11 +427,11 @@ def test_writer_resumes_a_killed_dataset_exactly(tmp_path):
     real_save = data.DatasetWriter._save_state
     calls = []
 
-    def save_then_maybe_die(self):
-        calls.append(self.episodes_written)
+    def save_then_maybe_die(self, state):
+        calls.append(state["episodes"])
         if len(calls) == 3:  # the third batch is in the file, but its state is never saved
             raise _Kill
-        real_save(self)
+        real_save(self, state)
 
     data.DatasetWriter._save_state = save_then_maybe_die
     try:

@@ -137,6 +137,47 @@ def test_two_seeds_killed_in_each_stage_finish_with_the_same_tables(finished, tm
                             "seed 0's") for m in logs)
 
 
+def test_a_run_killed_while_its_dataset_is_written_continues_it(finished, tmp_path, monkeypatch):
+    """The offline stage trains while the expert stage's files are still being written; a run
+    killed then (the second chunk's writes held back) leaves the dataset of its first chunk,
+    and the next run continues it and ends with the uninterrupted run's dataset and policy."""
+    reference, _, _ = finished
+    c = _tiny()
+    c.stages = "expert,offline"
+    gate, real = threading.Event(), data.DatasetWriter._write_group
+
+    def held(self, eid, *args):
+        if eid >= c.expert.chunk:
+            assert gate.wait(60)
+        real(self, eid, *args)
+
+    def kill_in_the_learner(msg):
+        logs.append(msg)
+        if msg.startswith("[td3bc] "):
+            gate.set()  # the write in progress ends; those after it are dropped
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(data.DatasetWriter, "_write_group", held)
+    logs, run_dir = [], tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        runner.run(c, str(run_dir), log=kill_in_the_learner)
+    assert any("files go on being written while the learners train" in m for m in logs), logs
+    dataset = run_dir / "dataset"
+    assert (dataset / data.PARTIAL_FILE).exists()
+    assert not (dataset / data.DATA_DIR / data.METADATA_FILE).exists()
+    logs = []
+    runner.run(c, str(run_dir), log=logs.append)
+    assert any(f"resumed after {c.expert.chunk}/{c.expert.episodes}" in m for m in logs), logs
+    assert any(m.startswith("[offline] dataset loaded") for m in logs), logs
+    got, want = data.load_transitions(dataset), data.load_transitions(reference / "dataset")
+    for x, y in zip(jax.tree.leaves(got[:2]), jax.tree.leaves(want[:2]), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    a, b = (np.load(d / "policies" / "td3bc.npz") for d in (run_dir, reference))
+    assert a.files == b.files
+    for k in (k for k in a.files if k != "meta"):
+        np.testing.assert_array_equal(a[k], b[k])
+
+
 def test_summing_seconds_adds_each_calls_time(monkeypatch):
     clock = iter([10.0, 12.5, 20.0, 21.0])  # two calls: 2.5 s, then 1 s
     monkeypatch.setattr(offline.time, "perf_counter", lambda: next(clock))
@@ -639,7 +680,9 @@ def test_expert_stage_killed_between_chunks_resumes_to_the_same_dataset(tmp_path
     c = _tiny()
     env = DockingEnv(c.env)
     table = offline.offline_table(c, str(tmp_path / "whole"))
-    whole = offline.stage_expert(c, env, str(tmp_path / "whole"), log=lambda m: None, table=table)
+    whole, writer = offline.stage_expert(c, env, str(tmp_path / "whole"), log=lambda m: None,
+                                         table=table)
+    assert writer is not None  # a fresh dataset with its table: the files finish in the background
 
     def die_after_first_chunk(msg):
         if "episodes/s" in msg:  # the line after a chunk is written
@@ -648,14 +691,18 @@ def test_expert_stage_killed_between_chunks_resumes_to_the_same_dataset(tmp_path
     with pytest.raises(KeyboardInterrupt):
         offline.stage_expert(c, env, str(tmp_path / "cut"), log=die_after_first_chunk)
     logs, cut_table = [], offline.offline_table(c, str(tmp_path / "cut"))
-    cut = offline.stage_expert(c, env, str(tmp_path / "cut"), log=logs.append, table=cut_table)
+    cut, cut_writer = offline.stage_expert(c, env, str(tmp_path / "cut"), log=logs.append,
+                                           table=cut_table)
     assert any(f"resumed after {c.expert.chunk}/{c.expert.episodes}" in m for m in logs), logs
+    assert cut_writer is None  # a continued dataset: its table cannot serve, so it is written
     # What the offline stage trains on: the uninterrupted stage's episodes as they were written
     # are the dataset loaded back; the resumed stage's are not the whole dataset, so it loads.
     todo = offline.learners_to_train(c, str(tmp_path / "whole"))
     logs = []
     kept = offline.training_table(c, todo, whole, table, logs.append)
     assert "nothing to load" in logs[-1], logs
+    offline.finish_dataset(writer, logs.append)
+    assert "dataset files written" in logs[-1], logs
     loaded = offline.training_table(c, todo, whole, None, logs.append)
     assert "dataset loaded" in logs[-1], logs
     for x, y in zip(jax.tree.leaves(kept[:2]), jax.tree.leaves(loaded[:2]), strict=True):
@@ -670,7 +717,7 @@ def test_expert_stage_killed_between_chunks_resumes_to_the_same_dataset(tmp_path
         seed = _seed(c, tmp_path / "whole", dataset=whole)
         seed.table = table
         got = online.amp_pairs_from_table(seed)
-        want = online._amp_hook(c, env, whole)["hook_data"]
+        want = online._amp_hook(_seed(c, tmp_path / "whole", dataset=whole), env)["hook_data"]
         assert got.obs.shape == (min(cap, int(kept[0].observations.shape[0])), env.observation_size)
         for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

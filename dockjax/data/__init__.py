@@ -7,6 +7,7 @@ from dockjax.data.reader import (
     DeviceTable,
     load_transitions,
     load_transitions_to_device,
+    normalizer_of,
     read_metadata,
     read_normalizer,
     read_stats,
@@ -17,5 +18,6 @@ from dockjax.data.writer import DEFAULT_DATASET_ID, DatasetWriter, write_minari
 __all__ = [
     "DATA_DIR", "DEFAULT_DATASET_ID", "METADATA_FILE", "PARTIAL_FILE",
     "STATS_FILE", "DatasetError", "DatasetWriter", "DeviceTable", "Transitions", "load_transitions",
-    "load_transitions_to_device", "read_metadata", "read_normalizer", "read_stats", "write_minari",
+    "load_transitions_to_device", "normalizer_of", "read_metadata", "read_normalizer", "read_stats",
+    "write_minari",
 ]

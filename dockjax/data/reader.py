@@ -137,12 +137,18 @@ def _normalizer(stats: dict[str, np.ndarray], observation: str) -> Normalizer:
     )
 
 
+def normalizer_of(stats: dict[str, np.ndarray], observation: str = "noisy") -> Normalizer:
+    """The eq. (9) normaliser of a dataset's statistics (`read_stats`, or a writer's
+    `stats()`), for its noisy or clean observations."""
+    if observation not in OBS_KEYS:
+        raise ValueError(f"observation must be one of {OBS_KEYS}, got {observation!r}")
+    return _normalizer(stats, observation)
+
+
 def read_normalizer(path: str | os.PathLike, *, observation: str = "noisy") -> Normalizer:
     """The eq. (9) normaliser saved beside a dataset, for its noisy or clean observations,
     without loading the episodes."""
-    if observation not in OBS_KEYS:
-        raise ValueError(f"observation must be one of {OBS_KEYS}, got {observation!r}")
-    return _normalizer(read_stats(path), observation)
+    return normalizer_of(read_stats(path), observation)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -386,8 +392,10 @@ class DeviceTable:
     `DatasetWriter(on_episode=table.add)` writes them: a process that has just written a
     dataset trains on it without reading it back (the same rows, in the same blocks, from the
     arrays the writer stored and hashed). `result(path)` is `load_transitions_to_device(path,
-    ...)`'s result once the writer has closed; None when the dataset holds episodes this table
-    did not see (a writer that resumed a partial dataset), for the caller to load it."""
+    ...)`'s result once the writer has closed, or once `seal` gave it the writer's final
+    statistics and metadata (its files may still be being written; the info's metadata then
+    lacks `dataset_size`); None when the dataset holds episodes this table did not see (a
+    writer that resumed a partial dataset), for the caller to load it."""
 
     def __init__(self, *, observation: str = "noisy", critic_observation: str | None = None,
                  device: jax.Device | None = None, block_steps: int = 1 << 18,
@@ -406,6 +414,17 @@ class DeviceTable:
         self._blocks = _DeviceBlocks(fields, block_steps, device)
         self._seeds: list[int] = []
         self._lengths: list[int] = []
+        self._sealed: _Opened | None = None
+
+    def seal(self, path: str | os.PathLike, stats: dict[str, np.ndarray],
+             metadata: dict[str, Any]) -> None:
+        """The dataset at `path` is complete as its writer's `stats()` and `metadata()` say."""
+        self._sealed = _Opened(pathlib.Path(path), metadata, stats)
+
+    @property
+    def stats(self) -> dict[str, np.ndarray] | None:
+        """The sealed dataset's statistics (`read_stats`' arrays); None before `seal`."""
+        return None if self._sealed is None else self._sealed.stats
 
     def add(self, arrays: dict[str, np.ndarray], seed: int) -> None:
         """One episode's arrays as stored (`observations/<kind>` one row longer than the rest)."""
@@ -426,7 +445,8 @@ class DeviceTable:
         return transitions, jax.device_put(_normalizer(ds.stats, self.observation), self.device), info
 
     def result(self, path: str | os.PathLike) -> tuple[Transitions, Normalizer, dict[str, Any]] | None:
-        ds = _open_checked(path, self.obs_dim, self.act_dim)
+        sealed = self._sealed is not None and self._sealed.root == pathlib.Path(path)
+        ds = self._sealed if sealed else _open_checked(path, self.obs_dim, self.act_dim)
         if (len(self._seeds) != len(ds.lengths) or self._lengths != ds.lengths.tolist()
                 or self._seeds != ds.stats["seeds"].tolist()):
             return None

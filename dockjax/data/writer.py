@@ -6,6 +6,7 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import dataclasses
+import functools
 import json
 import os
 import pathlib
@@ -172,19 +173,19 @@ def _encode_episode(traj_np, i, length, truncate_at_end):
     return arrays, hash_arrays(core), hash_arrays(extra), blobs, moments
 
 
-def _create(group: h5py.Group, name: str, data: np.ndarray, blob: bytes) -> None:
-    """One array as one chunk, deflated already (`_shuffled_deflate`) and stored as it is:
-    readers (h5py, minari) undo the shuffle and deflate filters as usual. No fletcher32: the
-    sha256 covers it. Through h5py's low-level API: 5000 episodes x 16 arrays make 80,000
-    datasets, and the high-level path's per-dataset cost (~0.2 ms) was most of the write time."""
-    data = np.ascontiguousarray(data)
+def _create(group: h5py.Group, name: str, shape: tuple, dtype: np.dtype, blob: bytes) -> None:
+    """One array (of `shape` and `dtype`) as one chunk, deflated already (`_shuffled_deflate`)
+    and stored as it is: readers (h5py, minari) undo the shuffle and deflate filters as usual.
+    No fletcher32: the sha256 covers it. Through h5py's low-level API: 5000 episodes x 16
+    arrays make 80,000 datasets, and the high-level path's per-dataset cost (~0.2 ms) was most
+    of the write time."""
     dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
-    dcpl.set_chunk(data.shape)
+    dcpl.set_chunk(shape)
     dcpl.set_shuffle()
     dcpl.set_deflate(_DEFLATE_LEVEL)
-    dset = h5py.h5d.create(group.id, name.encode(), h5py.h5t.py_create(data.dtype),
-                           h5py.h5s.create_simple(data.shape), dcpl=dcpl)
-    dset.write_direct_chunk((0,) * data.ndim, blob)
+    dset = h5py.h5d.create(group.id, name.encode(), h5py.h5t.py_create(dtype),
+                           h5py.h5s.create_simple(shape), dcpl=dcpl)
+    dset.write_direct_chunk((0,) * len(shape), blob)
 
 
 def _check_trajectory(t: dict[str, Any], seeds, obs_dim: int, act_dim: int):
@@ -224,13 +225,22 @@ class DatasetWriter:
     host memory beyond the caller's trajectory is that of the episodes being encoded ahead
     (twice the encoding threads: 32 episodes, about 30 MB, at most).
 
-    `on_episode(arrays, seed)` is called with each episode's arrays as they are stored, once
-    written (`reader.DeviceTable.add` keeps them on the device for training).
+    `on_episode(arrays, seed)` is called with each episode's arrays as they are stored, in
+    episode order, once encoded (`reader.DeviceTable.add` keeps them on the device for
+    training).
 
-    After each `append` the file is flushed and the writer's state saved beside it, so that a
-    writer opened with `resume_key=K` on the same path continues a partial dataset started
-    with the same K (and the same format arguments) after the episodes of its last `append`;
-    anything else starts over. `episodes_written` says where it continues.
+    The HDF5 writes run in a thread of the writer's own, in episode order. `append` waits for
+    them unless `wait=False`: it then returns once the batch is encoded and its statistics,
+    digests and `on_episode` calls are done, its compressed chunks queued (held in memory
+    until written), so that a caller can go on while the files are written; `stats()` and
+    `metadata()` are then already final. `close()` waits for every write; `abandon()` stops
+    them after the episode being written and closes the file as a kill would leave it.
+
+    After each `append`'s writes the file is flushed and the writer's state saved beside it,
+    so that a writer opened with `resume_key=K` on the same path continues a partial dataset
+    started with the same K (and the same format arguments) after the episodes of its last
+    `append`; anything else starts over. `episodes_written` says where it continues (the
+    episodes appended, written or queued).
     """
 
     def __init__(
@@ -280,6 +290,10 @@ class DatasetWriter:
         })
         self._on_episode = on_episode
         self._file = None
+        self._io = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="dataset-write")
+        self._queued: list[concurrent.futures.Future] = []
+        self._write_error: BaseException | None = None
+        self._abandoned = False
         if resume_key is None or not self._try_resume():
             self._start(overwrite or resume_key is not None)
 
@@ -307,13 +321,18 @@ class DatasetWriter:
         """Episodes written that reached success at some step."""
         return self._successes
 
-    def _save_state(self) -> None:
-        self._file.flush()
+    def _state(self) -> dict[str, Any]:
+        """What `_save_state` records: the episodes appended so far (taken as a batch's writes
+        are queued, and saved once they are done)."""
         m = {k: {"n": v.n, "mean": v.mean.tolist(), "m2": v.m2.tolist(), "lo": v.lo.tolist(),
                  "hi": v.hi.tolist()} for k, v in self._moments.items()}
-        state = {"identity": self._identity, "episodes": self._num_episodes, "lengths": self._lengths,
-                 "seeds": self._seeds, "digests": self._digests, "info_digests": self._info_digests,
-                 "successes": self._successes, "moments": m}
+        return {"identity": self._identity, "episodes": self._num_episodes,
+                "lengths": list(self._lengths), "seeds": list(self._seeds),
+                "digests": list(self._digests), "info_digests": list(self._info_digests),
+                "successes": self._successes, "moments": m}
+
+    def _save_state(self, state: dict[str, Any]) -> None:
+        self._file.flush()
         tmp = self.path / (PARTIAL_FILE + ".tmp")
         with open(tmp, "w") as f:
             json.dump(state, f)
@@ -360,26 +379,57 @@ class DatasetWriter:
         if exc_type is None:
             if self._file is not None:  # the body may have closed it already
                 self.close()
-        elif self._file:
-            self._file.close()  # leave no metadata.json: the partial dataset cannot be loaded
+        else:
+            self.abandon()  # leave no metadata.json: the partial dataset cannot be loaded
 
-    def append(self, traj, seeds) -> None:
+    def _queue(self, job: Callable[[], None]) -> None:
+        """`job` run by the write thread after those queued before it; skipped once a write
+        has failed or the writer was abandoned (the episodes after a failed one must not be
+        written)."""
+        def run():
+            if self._write_error is not None or self._abandoned:
+                return
+            try:
+                job()
+            except BaseException as e:
+                self._write_error = e
+                raise
+
+        self._queued.append(self._io.submit(run))
+
+    def wait(self) -> None:
+        """Return once every queued write is done; raise the first write's error, if any."""
+        for done in self._queued:
+            done.result()
+        self._queued.clear()
+        if self._write_error is not None:
+            raise RuntimeError(f"{self.data_path / MAIN_FILE}: a write failed") from self._write_error
+
+    def abandon(self) -> None:
+        """Stop the queued writes after the one in progress and close the file, leaving the
+        partial dataset of the last `append` whose writes were all done (as a kill would)."""
+        self._abandoned = True
+        concurrent.futures.wait(self._queued)
+        self._queued.clear()
+        self._io.shutdown(wait=True)
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def append(self, traj, seeds, *, wait: bool = True) -> None:
         t = _traj_to_numpy(traj)
         seeds = np.asarray(seeds)
         lengths, last_ended = _check_trajectory(t, seeds, self.obs_dim, self.act_dim)
+        if self._write_error is not None:
+            self.wait()  # raises it
         batch = len(lengths)
         # Episodes are encoded (sliced, hashed and compressed) by a pool of threads a few
-        # episodes ahead, and written here in order: HDF5 itself is serial.
+        # episodes ahead, and taken here in order: HDF5 itself is serial.
         workers = max(1, min(16, os.cpu_count() or 1))
         pool = concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="dataset-encode")
-        # `on_episode` (a DeviceTable's copies) runs in a thread of its own, in episode order,
-        # beside the HDF5 writes of this one; all of it is done when `append` returns.
+        # `on_episode` (a DeviceTable's copies) runs in a thread of its own, in episode order.
         hook = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="dataset-hook")
         hooked = []
-
-        def on_episode(arrays, seed):
-            if self._on_episode is not None:
-                hooked.append(hook.submit(self._on_episode, arrays, seed))
 
         def encode(i):
             return pool.submit(_encode_episode, t, i, int(lengths[i]), not last_ended[i])
@@ -390,30 +440,27 @@ class DatasetWriter:
                 arrays, digest, info_digest, blobs, moments = ahead.popleft().result()
                 if i + len(ahead) + 1 < batch:
                     ahead.append(encode(i + len(ahead) + 1))
-                self._write_episode(arrays, digest, info_digest, blobs, moments, int(lengths[i]),
-                                    int(seeds[i]), not last_ended[i],
-                                    t["success"][: int(lengths[i]), i], on_episode)
+                self._take_episode(arrays, digest, info_digest, blobs, moments, int(lengths[i]),
+                                   int(seeds[i]), not last_ended[i],
+                                   t["success"][: int(lengths[i]), i])
+                if self._on_episode is not None:
+                    hooked.append(hook.submit(self._on_episode, arrays, int(seeds[i])))
             for done in hooked:
                 done.result()  # its exception, if it raised
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
             hook.shutdown(wait=True, cancel_futures=True)
-        self._save_state()
+        self._queue(functools.partial(self._save_state, self._state()))
+        if wait:
+            self.wait()
 
-    def _write_episode(self, arrays, digest, info_digest, blobs, moments, length, seed,
-                       end_truncated, success, on_episode):
+    def _take_episode(self, arrays, digest, info_digest, blobs, moments, length, seed,
+                      end_truncated, success) -> None:
+        """One encoded episode into the writer's state, its HDF5 writes queued."""
         eid = self._num_episodes
-        group = self._file.create_group(f"episode_{eid}", track_order=True)
-        group.attrs["id"] = eid
-        group.attrs["seed"] = seed
-        group.attrs["total_steps"] = length
-        group.attrs["buffer_end_truncated"] = bool(end_truncated)
-        parents = {"": group}
-        for key, arr in arrays.items():
-            parent, _, name = key.rpartition("/")
-            if parent not in parents:
-                parents[parent] = group.create_group(parent)
-            _create(parents[parent], name, arr, blobs[key])
+        shapes = {key: (arr.shape, arr.dtype) for key, arr in arrays.items()}
+        self._queue(functools.partial(self._write_group, eid, seed, length, end_truncated,
+                                      shapes, blobs))
         self._digests.append(digest)
         self._info_digests.append(info_digest)
         for name, m in moments.items():
@@ -422,18 +469,36 @@ class DatasetWriter:
         self._seeds.append(seed)
         self._successes += int(np.any(success > 0))
         self._num_episodes += 1
-        on_episode(arrays, seed)
+
+    def _write_group(self, eid, seed, length, end_truncated, shapes, blobs) -> None:
+        group = self._file.create_group(f"episode_{eid}", track_order=True)
+        group.attrs["id"] = eid
+        group.attrs["seed"] = seed
+        group.attrs["total_steps"] = length
+        group.attrs["buffer_end_truncated"] = bool(end_truncated)
+        parents = {"": group}
+        for key, (shape, dtype) in shapes.items():
+            parent, _, name = key.rpartition("/")
+            if parent not in parents:
+                parents[parent] = group.create_group(parent)
+            _create(parents[parent], name, shape, dtype, blobs[key])
 
     def close(self) -> dict[str, Any]:
-        """Finish the files; returns the metadata written."""
+        """Wait for the writes, then finish the files; returns the metadata written."""
         if self._file is None:
             raise ValueError("writer already closed")
+        try:
+            self.wait()
+        except BaseException:
+            self.abandon()
+            raise
+        self._io.shutdown(wait=True)
         self._file.close()
         self._file = None
         if self._num_episodes == 0:
             raise ValueError(f"{self.data_path / MAIN_FILE}: no episodes were appended")
-        self._write_stats()
-        metadata = self._metadata()
+        np.savez(self.path / STATS_FILE, **self.stats())
+        metadata = self.metadata()
         size = sum(p.stat().st_size for p in self.data_path.glob("**/*") if p.is_file()) / 1e6
         metadata["dataset_size"] = float(np.round(size, 1))
         tmp = self.data_path / (METADATA_FILE + ".tmp")
@@ -443,10 +508,10 @@ class DatasetWriter:
         (self.path / PARTIAL_FILE).unlink(missing_ok=True)
         return metadata
 
-    def _write_stats(self) -> None:
+    def stats(self) -> dict[str, np.ndarray]:
+        """The statistics file's arrays (`reader.read_stats`) of the episodes appended."""
         m = self._moments
-        np.savez(
-            self.path / STATS_FILE,
+        return dict(
             format_version=np.int64(FORMAT_VERSION),
             eps=np.float64(normalization.DEFAULT_EPS),
             obs_mean=m["noisy"].mean,
@@ -465,8 +530,9 @@ class DatasetWriter:
             episode_infos_sha256=np.asarray(self._info_digests, dtype="S64"),
         )
 
-    def _metadata(self) -> dict[str, Any]:
-        """Key order and content as minari's MinariStorage.new + update_metadata/update_episodes;
+    def metadata(self) -> dict[str, Any]:
+        """The metadata of the episodes appended, but for `dataset_size` (which `close` adds):
+        key order and content as minari's MinariStorage.new + update_metadata/update_episodes;
         env_spec is left out when there is none, as minari does."""
         import gymnasium as gym
         import minari

@@ -196,7 +196,7 @@ def evaluation_compile_job(seeds: list[Seed], env, stages: list[str]):
             actors.setdefault(n, actors[c.finetune.init_from])
     stand_in = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), networks.actor_shapes(
         c.baselines.ppo.actor_hidden_sizes, env.observation_size, env.action_size))
-    normalizer = data.read_normalizer(s.dataset)  # what a fresh baseline's export holds
+    normalizer = data.normalizer_of(s.dataset_stats())  # what a fresh baseline's export holds
     for n in c.baselines.runs:
         actors.setdefault(n, (stand_in, normalizer))
     expert_spec = evaluate.expert_spec(env, c.expert.policy)

@@ -11,6 +11,7 @@ from typing import Any
 
 import ml_collections
 
+from dockjax import data
 from dockjax.pipeline.plan import finetune_runs
 
 
@@ -36,6 +37,15 @@ def dataset_path(config, workdir: str) -> str:
     return config.expert.dataset_dir or os.path.join(workdir, "dataset")
 
 
+def dataset_stats(dataset_dir: str, table=None) -> dict:
+    """The dataset's statistics (`data.read_stats`): those the expert stage sealed its
+    `table` with, while the files may still be being written, else the files'."""
+    if table is not None and table.stats is not None:
+        return table.stats
+    data.read_metadata(dataset_dir)  # written last: a dataset without it is unfinished or cut
+    return data.read_stats(dataset_dir)
+
+
 @dataclasses.dataclass
 class Seed:
     """One training seed of a run: its config (`config.seed` the seed's own, `config.seeds` 1),
@@ -52,6 +62,11 @@ class Seed:
     table: Any = None
     # Its AMP runs' expert pairs, taken on the device from `table` (`online.amp_pairs_from_table`).
     amp_pairs: Any = None
+    # The dataset's writer while its files are still being written (`offline.stage_expert`).
+    writer: Any = None
+
+    def dataset_stats(self) -> dict:
+        return dataset_stats(self.dataset, self.table)
 
     def log(self, log, many: bool):
         """`log` with each line tagged by the seed, where a run has several."""

@@ -14,15 +14,18 @@ from dockjax import data, evaluate, expert_data
 from dockjax.agents import networks, offline_train
 from dockjax.pipeline.ahead import after_compile, beside, queue_ahead, run_all
 from dockjax.pipeline.checks import check_dataset_rewards, few_dockings
-from dockjax.pipeline.layout import commit, dataset_path, write_json
+from dockjax.pipeline.layout import commit, dataset_path, dataset_stats, write_json
 from dockjax.policy import save_policy
 from dockjax.sim import ACTION_SIZE, OBS_SIZE, reward
 from dockjax.sim import config as env_config
 
 
-def stage_expert(config, env, workdir, log, table: data.DeviceTable | None = None) -> str:
-    """The dataset's folder, its episodes generated unless found there; `table`
-    (`offline_table`) gathers the episodes generated as they are written."""
+def stage_expert(config, env, workdir, log, table: data.DeviceTable | None = None
+                 ) -> tuple[str, data.DatasetWriter | None]:
+    """(the dataset's folder, its writer while its files are still being written, else None):
+    the episodes generated unless found there. `table` (`offline_table`) gathers the episodes
+    as they are generated; the offline stage then trains on it while the writer finishes the
+    files in the background (its caller closes it)."""
     out = dataset_path(config, workdir)
     chunk = min(config.expert.chunk, config.expert.episodes)
     noise = 1.0 if config.expert.noise else 0.0
@@ -42,18 +45,29 @@ def stage_expert(config, env, workdir, log, table: data.DeviceTable | None = Non
                 "remove it or set config.expert.dataset_dir to another folder")
         check_dataset_rewards(out, meta, config.env)
         log(f"[expert] dataset found in {out}: skipped")
-        return out
+        return out, None
     log(f"[expert] {config.expert.episodes} episodes -> {out}")
     res = expert_data.generate(
         env, out, config.expert.episodes, chunk,
         seed=config.seed, expert_config=config.expert.policy, noise_scale=noise,
-        progress=log, on_episode=None if table is None else table.add,
+        progress=log, table=table, background_writes=table is not None,
     )
-    log(f"[expert] {res['successes']}/{res['episodes']} docked; {res['seconds']:.1f} s")
+    writer = res.get("writer")
+    log(f"[expert] {res['successes']}/{res['episodes']} docked; {res['seconds']:.1f} s"
+        + ("; its files go on being written while the learners train" if writer else ""))
     warning = few_dockings(res["successes"], res["episodes"], config.env)
     if warning:
         log(warning)
-    return out
+    return out, writer
+
+
+def finish_dataset(writer: data.DatasetWriter | None, log) -> None:
+    """Wait for the expert stage's background writes (`stage_expert`) and close the files."""
+    if writer is None:
+        return
+    t0 = time.perf_counter()
+    writer.close()
+    log(f"[expert] dataset files written: waited {time.perf_counter() - t0:.1f} s for them")
 
 
 def _actor_eval_fn(env, episodes: int, seed: int, noise: float):
@@ -146,23 +160,23 @@ def _return_bounds(config, learner) -> tuple[float, float] | None:
                                 float(learner.gamma))
 
 
-def _compile_in_background(config, dataset_dir, todo: list[str], later, compiling: dict,
+def _compile_in_background(config, stats, todo: list[str], later, compiling: dict,
                            compile_eval=None) -> None:
     """Each learner's chunk program compiled in a thread while the dataset loads, if it must
     (and the next learner's while the first trains): a chunk's shapes are known from the
-    dataset's metadata alone. The progress evaluations' program (`compile_eval`, for actors of
+    dataset's statistics (`stats`) alone. The progress evaluations' program (`compile_eval`, for actors of
     each learner's layers) compiles beside the first learner's, in a thread of its own: the
     first learner evaluates before a queue behind its own program would reach it. Then the
     later stages' jobs."""
     if todo:
-        n = int(data.read_metadata(dataset_dir)["total_steps"])
+        n = int(stats["total_steps"])
         chunk = min(int(config.offline.chunk_updates), int(config.offline.updates))
         for i, algo in enumerate(todo):
             queue_ahead(compiling, algo, functools.partial(
                 offline_train.compile_chunk, algo, config.offline[algo], OBS_SIZE, ACTION_SIZE,
                 n, chunk))
             if i == 0 and compile_eval is not None:
-                normalizer = data.read_normalizer(dataset_dir)
+                normalizer = data.normalizer_of(stats)
                 sizes = {tuple(config.offline[a].hidden_sizes) for a in todo}
                 compiling["offline evaluation"] = beside(functools.partial(
                     run_all, [functools.partial(compile_eval, networks.actor_shapes(
@@ -171,13 +185,13 @@ def _compile_in_background(config, dataset_dir, todo: list[str], later, compilin
         queue_ahead(compiling, name, job)
 
 
-def _warm_up_in_background(config, dataset_dir, todo: list[str]):
+def _warm_up_in_background(config, stats, todo: list[str]):
     """The future of a thread that compiles the set-up of every learner after the first
     (`offline_train.warm_up`) while the first one trains, beside the compile thread, whose
     queue holds the chunk programs; None when one learner or none is left."""
     if len(todo) < 2:
         return None
-    n = int(data.read_metadata(dataset_dir)["total_steps"])
+    n = int(stats["total_steps"])
     return beside(functools.partial(run_all, [functools.partial(
         offline_train.warm_up, a, config.offline[a], OBS_SIZE, ACTION_SIZE, n) for a in todo[1:]]))
 
@@ -209,8 +223,9 @@ def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
         eval_fn, compile_eval = _actor_eval_fn(
             env, config.offline.eval_episodes, config.seed + 17,
             1.0 if config.eval.noise_during_training else 0.0)
-    _compile_in_background(config, dataset_dir, todo, later, compiling, compile_eval)
-    warming = _warm_up_in_background(config, dataset_dir, todo)
+    stats = dataset_stats(dataset_dir, table) if todo else None
+    _compile_in_background(config, stats, todo, later, compiling, compile_eval)
+    warming = _warm_up_in_background(config, stats, todo)
     for algo in (a for a in config.offline.algos if a not in todo):
         log(f"[{algo}] policy found at {paths[algo]}: skipped")
     for algo in todo:

@@ -131,26 +131,27 @@ def amp_pairs_from_table(seed: Seed) -> amp.ExpertData | None:
     return _expert_pairs(seed.config, rows.critic_observations, rows.next_critic_observations)
 
 
-def _amp_hook(config, env, dataset_dir, pairs: amp.ExpertData | None = None) -> dict:
-    """`train`'s hook arguments for AMP: the discriminator's hook, its fresh state and the
-    expert's clean transitions (`pairs`, else read from the dataset)."""
+def _amp_hook(seed: Seed, env) -> dict:
+    """`train`'s hook arguments for the seed's AMP: the discriminator's hook, its fresh state
+    and the expert's clean transitions (`seed.amp_pairs`, else read from the dataset)."""
+    config, pairs = seed.config, seed.amp_pairs
     if pairs is None:
-        _, _, info = data.load_transitions(dataset_dir, observation="clean", keep=("clean",))
+        _, _, info = data.load_transitions(seed.dataset, observation="clean", keep=("clean",))
         pairs = _expert_pairs(config, info["clean_observations"], info["next_clean_observations"])
     return dict(reward_hook=amp.RewardHook(config.baselines.amp),
-                hook_aux=_amp_start(config, env, dataset_dir), hook_data=pairs)
+                hook_aux=_amp_start(seed, env), hook_data=pairs)
 
 
-def _amp_start(config, env, dataset_dir) -> amp.DiscState:
+def _amp_start(seed: Seed, env) -> amp.DiscState:
     # D sees clean observations in the dataset's own eq. (9) frame, eps included.
-    clean = data.read_normalizer(dataset_dir, observation="clean")
+    config, clean = seed.config, data.normalizer_of(seed.dataset_stats(), "clean")
     return amp.init(config.baselines.amp, jax.random.PRNGKey(config.seed + 5),
                     env.observation_size, clean.obs_mean, clean.obs_std + clean.eps)
 
 
 def _amp_pairs(seed: Seed) -> int:
-    """How many expert pairs the seed's AMP learns from, from its dataset's metadata alone."""
-    return min(int(data.read_metadata(seed.dataset)["total_steps"]),
+    """How many expert pairs the seed's AMP learns from, from its dataset's statistics alone."""
+    return min(int(seed.dataset_stats()["total_steps"]),
                int(seed.config.baselines.amp_max_transitions))
 
 
@@ -162,13 +163,13 @@ def _amp_side_by_side(pending: list[tuple[Seed, list[str]]]) -> bool:
 
 
 def _amp_hook_shapes(config, env, seed: Seed, runs: int | None = None) -> dict:
-    """`_amp_hook`'s arguments as shapes, from the dataset's metadata alone; with `runs`, the
+    """`_amp_hook`'s arguments as shapes, from the dataset's statistics alone; with `runs`, the
     expert pairs of that many runs' own, stacked (`ppo.PerRunHookData`)."""
     lead = () if runs is None else (runs,)
     pair = jax.ShapeDtypeStruct((*lead, _amp_pairs(seed), int(env.observation_size)), np.float32)
     pairs = amp.ExpertData(obs=pair, next_obs=pair)
     return dict(reward_hook=amp.RewardHook(config.baselines.amp),
-                hook_aux=jax.eval_shape(lambda: _amp_start(config, env, seed.dataset)),
+                hook_aux=jax.eval_shape(lambda: _amp_start(seed, env)),
                 hook_data=pairs if runs is None else ppo.PerRunHookData(pairs))
 
 
@@ -187,7 +188,7 @@ def baselines_compile_job(seeds: list[Seed], env):
     flagged = any(BASELINE_SPECS[n].curriculum for _, t in pending for n in t)
     runs = [r for s, t in pending for r in _baseline_run_specs(s, t, 2, flagged,
                                                                _seed_suffix(s, many))]
-    b, eps = config.baselines, float(data.read_normalizer(pending[0][0].dataset).eps)
+    b, eps = config.baselines, float(data.normalizer_of(pending[0][0].dataset_stats()).eps)
     hook = {}
     if any(r.hooked for r in runs):  # the AMP runs'
         own = len(runs) if len(pending) > 1 else None  # several seeds: each its own pairs
@@ -213,7 +214,7 @@ def _baseline_run_specs(seed: Seed, todo: list[str], half: int, flagged: bool,
     b = seed.config.baselines
     total, stage1 = int(b.ppo.rounds), predock_rounds(b)
     dock, predock = ("dock", "predock") if flagged else (None, None)
-    common = dict(seed=int(seed.config.seed), normalizer=data.read_normalizer(seed.dataset))
+    common = dict(seed=int(seed.config.seed), normalizer=data.normalizer_of(seed.dataset_stats()))
     runs = []
     for name in todo:
         spec, folder = BASELINE_SPECS[name], os.path.join(seed.workdir, "baselines", name)
@@ -287,7 +288,7 @@ def _train_baselines(pending: list[tuple[Seed, list[str]]], env, log, many: bool
         hooks = {}
         for s, _ in pending:
             t1, kept = time.perf_counter(), s.amp_pairs is not None
-            hooks[s.index] = _amp_hook(s.config, env, s.dataset, s.amp_pairs)
+            hooks[s.index] = _amp_hook(s, env)
             s.amp_pairs = None
             where = ("taken from the expert stage's episodes on the device" if kept
                      else f"read from {s.dataset}")

@@ -17,7 +17,7 @@ from dockjax.pipeline.ahead import queue_ahead, wait_for_compile
 from dockjax.pipeline.assess import evaluation_compile_job, stage_evaluate, stage_report, stage_report_seeds
 from dockjax.pipeline.checks import parse_stages, validate
 from dockjax.pipeline.layout import Seed, open_seeds, write_json
-from dockjax.pipeline.offline import offline_table, stage_expert, stage_offline
+from dockjax.pipeline.offline import finish_dataset, offline_table, stage_expert, stage_offline
 from dockjax.pipeline.online import (
     amp_pairs_from_table,
     baselines_compile_job,
@@ -72,15 +72,17 @@ def _run_seed_stage(stage: str, seed: Seed, env, log, compiling: dict, later: li
     """One seed's share of a stage the seeds take one by one."""
     c, w = seed.config, seed.workdir
     if stage == "expert":
-        # The episodes the offline stage trains on stay on the device as they are written.
+        # The episodes the offline stage trains on stay on the device as they are generated,
+        # and the dataset's files are written while it trains.
         seed.table = offline_table(c, w) if "offline" in stages else None
-        seed.dataset = stage_expert(c, env, w, log, table=seed.table)
+        seed.dataset, seed.writer = stage_expert(c, env, w, log, table=seed.table)
     elif stage == "offline":
         seed.policies.update(stage_offline(c, env, w, seed.dataset, log, compiling, later=later,
                                            table=seed.table))
         # AMP's share of the episodes stays on the device for the baselines stage.
         seed.amp_pairs = amp_pairs_from_table(seed) if "baselines" in stages else None
-        seed.table = None
+        finish_dataset(seed.writer, log)
+        seed.writer = seed.table = None
     elif stage == "evaluate":
         present = {a: p for a, p in seed.policies.items() if os.path.exists(p)}
         seed.results = stage_evaluate(c, env, w, present, log)
@@ -151,7 +153,7 @@ def _run_stage(stage: str, seeds: list[Seed], env, stages: list[str], log, compi
 def _compile_during_offline(seeds: list[Seed], env, stages: list[str]) -> list:
     """The fine-tune's and the baselines' programs, queued to compile while the last seed's
     learners train, after their own programs: the offline stage's device work is the longest
-    of the pipeline, and both programs' shapes are known from the datasets' metadata."""
+    of the pipeline, and both programs' shapes are known from the datasets' statistics."""
     later = []
     if "finetune" in stages and (job := finetune_compile_job(seeds, env)) is not None:
         later.append(("finetune", job))
@@ -193,12 +195,20 @@ def run(config: ml_collections.ConfigDict, workdir: str, log=print) -> dict:
     timings = [{} for _ in seeds]
     compiling: dict[str, concurrent.futures.Future] = {}  # programs compiled ahead, by stage
     total: dict[str, float] = {}
-    for stage in stages:
-        seconds = _run_stage(stage, seeds, env, stages, log, compiling, timings, workdir)
-        if many:
-            log(f"[pipeline] {stage}: {seconds:.1f} s over {len(seeds)} seeds")
-            total[stage] = seconds
-            write_json(os.path.join(workdir, "timings.json"), total)
+    try:
+        for stage in stages:
+            seconds = _run_stage(stage, seeds, env, stages, log, compiling, timings, workdir)
+            if many:
+                log(f"[pipeline] {stage}: {seconds:.1f} s over {len(seeds)} seeds")
+                total[stage] = seconds
+                write_json(os.path.join(workdir, "timings.json"), total)
+    except BaseException:
+        # The dataset files still being written stop as a kill would stop them: the expert
+        # stage of the next run continues them.
+        for s in seeds:
+            if s.writer is not None:
+                s.writer.abandon()
+        raise
     outs = [dict(dataset=s.dataset, policies=s.policies, results=s.results, timings=t,
                  **({"table4": s.table4} if s.table4 else {}))
             for s, t in zip(seeds, timings, strict=True)]
