@@ -9,6 +9,7 @@ reproduces one episode exactly.
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import functools
 import json
@@ -95,6 +96,25 @@ def generation_key(episodes, chunk, seed, expert_config=None, noise_scale=None) 
     cfg = expert_config.to_dict() if hasattr(expert_config, "to_dict") else expert_config
     return json.loads(json.dumps({"episodes": int(episodes), "chunk": int(chunk), "seed": int(seed),
                                   "noise_scale": noise_scale, "expert_config": cfg}, default=list))
+
+
+# The rollout programs made for an env and expert, so that the next dataset of a process (the
+# next training seed's) reuses them: `progress.compiled` keeps executables by function.
+_ROLLOUTS: collections.OrderedDict = collections.OrderedDict()
+
+
+def _rollout_programs(env: DockingEnv, segments: int, expert_config, noise_scale):
+    """`make_collect` (one segment) or `make_segments`, the same functions for the same env
+    (by identity) and the same arguments (by value)."""
+    cfg = expert_config.to_dict() if hasattr(expert_config, "to_dict") else expert_config
+    key = (env, segments, json.dumps(cfg, sort_keys=True, default=list), noise_scale)
+    if key not in _ROLLOUTS:
+        _ROLLOUTS[key] = (make_collect(env, expert_config, noise_scale) if segments == 1
+                          else make_segments(env, segments, expert_config, noise_scale))
+        while len(_ROLLOUTS) > 4:
+            _ROLLOUTS.popitem(last=False)
+    _ROLLOUTS.move_to_end(key)
+    return _ROLLOUTS[key]
 
 
 def generate(
@@ -214,10 +234,10 @@ def _chunk_roller(env, seeds, chunk, expert_config, noise_scale, collect, progre
     example = batch_of(0)
     what = f"the expert's rollout ({chunk} episodes of {steps} steps"
     if segments == 1:
-        collect = collect or make_collect(env, expert_config, noise_scale)
+        collect = collect or _rollout_programs(env, 1, expert_config, noise_scale)
         run = progress_lib.compiled(collect, (example,), what + ")", progress)
         return lambda start: jax.block_until_ready(run(batch_of(start))[1])
-    start_fn, advance = make_segments(env, segments, expert_config, noise_scale)
+    start_fn, advance = _rollout_programs(env, segments, expert_config, noise_scale)
     begin = progress_lib.compiled(start_fn, (example,), "the expert's episode starts", progress)
     first = jax.eval_shape(start_fn, example)
     step = progress_lib.compiled(advance, first, f"{what} in {segments} segments)", progress)

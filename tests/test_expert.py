@@ -96,3 +96,17 @@ def test_expert_data_writes_chunks_in_order_and_drops_the_padding(tmp_path):
     _, _, info = data.load_transitions(tmp_path / "d")
     np.testing.assert_array_equal(info["seeds"], seeds)
     np.testing.assert_array_equal(info["episode_lengths"], [12, 5, 8] * 2 + [12])
+
+
+def test_a_second_dataset_of_the_process_reuses_the_rollout_programs(expert_run):
+    """The next dataset of one process (the next training seed's) gets the rollout functions
+    made for the same env and arguments (equal configs, not the same object), and so their
+    compiled programs; other arguments get their own."""
+    env = expert_run["env"]
+    one = expert_data._rollout_programs(env, 2, expert.default_config(), 1.0)
+    assert expert_data._rollout_programs(env, 2, expert.default_config(), 1.0) is one
+    assert expert_data._rollout_programs(env, 2, expert.default_config(), 0.0) is not one
+    assert expert_data._rollout_programs(env, 1, None, 1.0) is not one
+    other = expert.default_config()
+    other.approach_speed = float(other.approach_speed) * 2
+    assert expert_data._rollout_programs(env, 2, other, 1.0) is not one
