@@ -217,6 +217,13 @@ def _check_trajectory(t: dict[str, Any], seeds, obs_dim: int, act_dim: int):
     return lengths, last_ended
 
 
+# The one thread that writes every writer's HDF5 files, in the order they were queued: h5py
+# serialises its calls under one lock anyway, and a thread per writer would only contend for
+# the interpreter with the work it was meant to leave room for (several training seeds' files
+# written while the first seed's learners train).
+_WRITES = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="dataset-write")
+
+
 class DatasetWriter:
     """Streams episodes into a Minari HDF5 dataset, a few episodes' arrays in memory at a time.
 
@@ -229,7 +236,7 @@ class DatasetWriter:
     episode order, once encoded (`reader.DeviceTable.add` keeps them on the device for
     training).
 
-    The HDF5 writes run in a thread of the writer's own, in episode order. `append` waits for
+    The HDF5 writes run in the process's one writing thread, in episode order. `append` waits for
     them unless `wait=False`: it then returns once the batch is encoded and its statistics,
     digests and `on_episode` calls are done, its compressed chunks queued (held in memory
     until written), so that a caller can go on while the files are written; `stats()` and
@@ -290,7 +297,7 @@ class DatasetWriter:
         })
         self._on_episode = on_episode
         self._file = None
-        self._io = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="dataset-write")
+        self._io = _WRITES
         self._queued: list[concurrent.futures.Future] = []
         self._write_error: BaseException | None = None
         self._abandoned = False
@@ -411,7 +418,6 @@ class DatasetWriter:
         self._abandoned = True
         concurrent.futures.wait(self._queued)
         self._queued.clear()
-        self._io.shutdown(wait=True)
         if self._file is not None:
             self._file.close()
             self._file = None
@@ -492,7 +498,6 @@ class DatasetWriter:
         except BaseException:
             self.abandon()
             raise
-        self._io.shutdown(wait=True)
         self._file.close()
         self._file = None
         if self._num_episodes == 0:
