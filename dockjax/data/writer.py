@@ -405,12 +405,11 @@ class DatasetWriter:
         self._queued.append(self._io.submit(run))
 
     def wait(self) -> None:
-        """Return once every queued write is done; raise the first write's error, if any."""
+        """Return once every queued write is done; raise the first write's error, if any (its
+        future stays queued, so that every later call raises it too)."""
         for done in self._queued:
             done.result()
         self._queued.clear()
-        if self._write_error is not None:
-            raise RuntimeError(f"{self.data_path / MAIN_FILE}: a write failed") from self._write_error
 
     def abandon(self) -> None:
         """Stop the queued writes after the one in progress and close the file, leaving the
