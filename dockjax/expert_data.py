@@ -91,11 +91,16 @@ def sub_chunks(chunks: int, target: int = 8) -> int:
     return 1 if chunks >= target else -(-target // chunks)
 
 
+def _as_dict(expert_config):
+    """An expert config (a ConfigDict, a dict or None) as plain data."""
+    return expert_config.to_dict() if hasattr(expert_config, "to_dict") else expert_config
+
+
 def generation_key(episodes, chunk, seed, expert_config=None, noise_scale=None) -> dict:
     """Everything that decides a generated dataset's contents, as JSON (stored in its metadata)."""
-    cfg = expert_config.to_dict() if hasattr(expert_config, "to_dict") else expert_config
     return json.loads(json.dumps({"episodes": int(episodes), "chunk": int(chunk), "seed": int(seed),
-                                  "noise_scale": noise_scale, "expert_config": cfg}, default=list))
+                                  "noise_scale": noise_scale, "expert_config": _as_dict(expert_config)},
+                                 default=list))
 
 
 # The rollout programs made for an env and expert, so that the next dataset of a process (the
@@ -106,8 +111,8 @@ _ROLLOUTS: collections.OrderedDict = collections.OrderedDict()
 def _rollout_programs(env: DockingEnv, segments: int, expert_config, noise_scale):
     """`make_collect` (one segment) or `make_segments`, the same functions for the same env
     (by identity) and the same arguments (by value)."""
-    cfg = expert_config.to_dict() if hasattr(expert_config, "to_dict") else expert_config
-    key = (env, segments, json.dumps(cfg, sort_keys=True, default=list), noise_scale)
+    key = (env, segments, json.dumps(_as_dict(expert_config), sort_keys=True, default=list),
+           noise_scale)
     if key not in _ROLLOUTS:
         _ROLLOUTS[key] = (make_collect(env, expert_config, noise_scale) if segments == 1
                           else make_segments(env, segments, expert_config, noise_scale))
