@@ -3,6 +3,7 @@
 import json
 import shutil
 import threading
+import time
 
 import h5py
 import jax
@@ -283,6 +284,14 @@ def test_an_episode_hook_runs_in_order_and_its_error_reaches_append(tmp_path):
             w.append(make_traj(rng), SEEDS)
 
 
+def until(condition, what: str, seconds: float = 60.0) -> None:
+    """Return once `condition()` holds (a guard against hanging, not a timing)."""
+    deadline = time.monotonic() + seconds
+    while not condition():
+        assert time.monotonic() < deadline, f"never {what}"
+        time.sleep(0.002)
+
+
 def _held_writes(monkeypatch) -> threading.Event:
     """An event that the writers' HDF5 writes wait for (until it is set)."""
     gate, real = threading.Event(), data.DatasetWriter._write_group
@@ -337,23 +346,20 @@ def test_an_abandoned_writer_leaves_its_last_written_append_to_resume(tmp_path, 
     with data.DatasetWriter(tmp_path / "whole", resume_key="k") as w:
         for b, sd in zip(batches, seeds, strict=True):
             w.append(b, sd)
-    gate = threading.Event()
-    gate.set()
     real = data.DatasetWriter._write_group
     writes = []
 
-    def counted(self, *args):
-        writes.append(args[0])
-        assert gate.wait(30)
-        real(self, *args)
+    def counted(self, eid, *args):
+        writes.append(eid)
+        if eid >= len(SEEDS) and self is w:  # the second append's, held until the abandon
+            until(lambda: self.abandoned, "abandoned")
+        real(self, eid, *args)
 
     monkeypatch.setattr(data.DatasetWriter, "_write_group", counted)
     cut = tmp_path / "cut"
     w = data.DatasetWriter(cut, resume_key="k")
     w.append(batches[0], seeds[0])  # written and saved
-    gate.clear()
-    w.append(batches[1], seeds[1], wait=False)  # its first write is held
-    threading.Timer(0.2, gate.set).start()
+    w.append(batches[1], seeds[1], wait=False)
     w.abandon()
     assert writes == list(range(len(SEEDS) + 1))  # the held write finished, the rest skipped
     assert not (cut / data.DATA_DIR / data.METADATA_FILE).exists()

@@ -19,6 +19,7 @@ from dockjax.agents import offline_train  # noqa: E402
 from dockjax.pipeline import assess, checks, layout, offline, online, plan, runner  # noqa: E402
 from dockjax.pipeline.ahead import beside, queue_ahead  # noqa: E402
 from dockjax.sim import DockingEnv  # noqa: E402
+from tests.test_data import until  # noqa: E402
 
 
 def _tiny():
@@ -144,23 +145,26 @@ def test_a_run_killed_while_its_dataset_is_written_continues_it(finished, tmp_pa
     reference, _, _ = finished
     c = _tiny()
     c.stages = "expert,offline"
-    gate, real = threading.Event(), data.DatasetWriter._write_group
+    real, killed_run = data.DatasetWriter._write_group, [True]
 
     def held(self, eid, *args):
-        if eid >= c.expert.chunk:
-            assert gate.wait(60)
+        if eid >= c.expert.chunk and killed_run[0]:
+            # Held until the kill abandons the writer: this write ends, those after it drop.
+            until(lambda: self.abandoned, "abandoned")
         real(self, eid, *args)
 
     def kill_in_the_learner(msg):
         logs.append(msg)
         if msg.startswith("[td3bc] "):
-            gate.set()  # the write in progress ends; those after it are dropped
+            # Once the first chunk's writes and state are on disk, as they soon are.
+            until(lambda: (run_dir / "dataset" / data.PARTIAL_FILE).exists(), "saved")
             raise KeyboardInterrupt
 
     monkeypatch.setattr(data.DatasetWriter, "_write_group", held)
     logs, run_dir = [], tmp_path / "run"
     with pytest.raises(KeyboardInterrupt):
         runner.run(c, str(run_dir), log=kill_in_the_learner)
+    killed_run[0] = False
     assert any("files go on being written while the learners train" in m for m in logs), logs
     dataset = run_dir / "dataset"
     assert (dataset / data.PARTIAL_FILE).exists()

@@ -411,6 +411,11 @@ class DatasetWriter:
             done.result()
         self._queued.clear()
 
+    @property
+    def abandoned(self) -> bool:
+        """Whether `abandon` was called: its queued writes are then dropped."""
+        return self._abandoned
+
     def abandon(self) -> None:
         """Stop the queued writes after the one in progress and close the file, leaving the
         partial dataset of the last `append` whose writes were all done (as a kill would)."""
