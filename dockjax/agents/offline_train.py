@@ -16,10 +16,11 @@ device, so N devices give one device's numbers up to the order of float summatio
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from types import ModuleType
 
 import jax
@@ -30,7 +31,7 @@ from dockjax.agents import bc, iql, td3bc
 from dockjax.agents.critics import reduce_metric
 from dockjax.data import transitions as table
 from dockjax.normalization import Normalizer
-from dockjax.training import loop, records
+from dockjax.training import loop, records, side_by_side
 from dockjax.training.config import check_matmul_precision, freeze, matmul_precision_scope
 
 ALGOS: dict[str, ModuleType] = {"bc": bc, "td3bc": td3bc, "iql": iql}
@@ -41,10 +42,10 @@ def _chunk(update_fn, config, state, transitions, num_updates, mesh=None):
         return _chunk_scans(update_fn, config, state, transitions, num_updates, mesh)
 
 
-def _chunk_scans(update_fn, config, state, transitions, num_updates, mesh):
+def _chunk_scans(update_fn, config, state, transitions, num_updates, mesh, rows=None):
     def draw(s):
         rng, k_batch = jax.random.split(s.rng)
-        batch = table.sample(transitions, k_batch, config.batch_size)
+        batch = table.sample(transitions, k_batch, config.batch_size, rows)
         if mesh is not None:
             batch = jax.lax.with_sharding_constraint(batch, sharding.batch_sharding(mesh))
         return s.replace(rng=rng), batch
@@ -72,6 +73,21 @@ def _chunk_scans(update_fn, config, state, transitions, num_updates, mesh):
 
 
 _train_chunk = jax.jit(_chunk, static_argnums=(0, 1, 4))
+
+
+def _side_by_side(update_fn, config, states, transitions, rows, active, num_updates):
+    """Runs side by side: a chunk of each run on its own table (padded to the longest: `rows`
+    are each one's real rows), vmapped. A run not `active` keeps its state (a run ahead of the
+    others after a kill between two runs' saves waits while they catch up)."""
+    def one(state, data, n, on):
+        new, metrics = _chunk_scans(update_fn, config, state, data, num_updates, None, n)
+        return jax.tree.map(lambda a, b: jnp.where(on, a, b), new, state), metrics
+
+    with matmul_precision_scope(config):
+        return jax.vmap(one)(states, transitions, rows, active)
+
+
+_train_chunks = jax.jit(_side_by_side, static_argnums=(0, 1, 6))
 
 
 @functools.cache
@@ -113,11 +129,13 @@ def fit_to_learner(config, data: table.Transitions) -> table.Transitions:
 
 
 def compile_chunk(algo, config, obs_dim: int, act_dim: int, num_transitions: int,
-                  num_updates: int) -> jax.stages.Compiled:
-    """Compile the program of a `num_updates` chunk that `run` will call (one device), from
+                  num_updates: int, runs: int = 1) -> jax.stages.Compiled:
+    """Compile the program of a `num_updates` chunk that `train` will call (one device), from
     shapes alone, before the dataset exists on the device. XLA compiles outside the GIL, so a
-    thread can do it while the dataset loads; `run`'s first chunk then finds it compiled.
-    Returns the compiled program (its `as_text()` names the kernels a profile shows)."""
+    thread can do it while the dataset loads; `train`'s first chunk then finds it compiled.
+    `runs` > 1: the program of that many runs side by side, their tables padded to
+    `num_transitions` rows (the longest). Returns the compiled program (its `as_text()` names
+    the kernels a profile shows)."""
     _, module = _resolve(algo)
     config = freeze(config)
     check_matmul_precision(config)
@@ -136,23 +154,33 @@ def compile_chunk(algo, config, obs_dim: int, act_dim: int, num_transitions: int
         lambda low, high: module.init(config, jax.random.PRNGKey(0), obs_dim, act_dim, None,
                                       low, high),
         f32(act_dim), f32(act_dim))
-    return _train_chunk.lower(module.update, config, state, data, int(num_updates)).compile()
+    if int(runs) == 1:
+        return _train_chunk.lower(module.update, config, state, data, int(num_updates)).compile()
+    k = int(runs)
+    states = jax.eval_shape(lambda s: side_by_side.stack([s] * k), state)
+    data = jax.tree.map(lambda x: jax.ShapeDtypeStruct((k,) + x.shape, x.dtype), data)
+    rows, active = jax.ShapeDtypeStruct((k,), jnp.int32), jax.ShapeDtypeStruct((k,), jnp.bool_)
+    return _train_chunks.lower(module.update, config, states, data, rows, active,
+                               int(num_updates)).compile()
 
 
-def warm_up(algo, config, obs_dim: int, act_dim: int, num_transitions: int) -> None:
-    """Compile what `run` builds before its first chunk, on placeholders of the shapes it will
-    see: the learner's fresh state (its init's eager optimiser ops and jitted networks) and,
-    for a learner with critics, the data's returns at its gamma. A thread can do it while
-    another learner trains; `run` then finds them compiled (on an H200 with nothing beside
-    them, IQL's state took 5.6 s on its first call and the returns of 5.1 M rows 5.4 s)."""
+def warm_up(algo, config, obs_dim: int, act_dim: int, num_transitions: int | Sequence[int]
+            ) -> None:
+    """Compile what `train` builds before its first chunk, on placeholders of the shapes it
+    will see: the learner's fresh state (its init's eager optimiser ops and jitted networks)
+    and, for a learner with critics, the data's returns at its gamma, for each table's length
+    in `num_transitions`. A thread can do it while another learner trains; `train` then finds
+    them compiled (on an H200 with nothing beside them, IQL's state took 5.6 s on its first
+    call and the returns of 5.1 M rows 5.4 s)."""
     _, module = _resolve(algo)
     config = freeze(config)
     low, high = -jnp.ones(act_dim, jnp.float32), jnp.ones(act_dim, jnp.float32)
     bounds = None if "gamma" not in config else (-1.0, 1.0)
     jax.block_until_ready(module.init(config, jax.random.PRNGKey(0), obs_dim, act_dim, None,
                                       low, high, bounds))
-    if _learner_fields(config)[1]:
-        z = jnp.zeros(int(num_transitions), jnp.float32)
+    sizes = [num_transitions] if isinstance(num_transitions, int) else num_transitions
+    for n in sorted({int(n) for n in sizes}) if _learner_fields(config)[1] else ():
+        z = jnp.zeros(n, jnp.float32)
         jax.block_until_ready(table.discounted_returns(z, z, z, float(config.gamma)))
 
 
@@ -238,29 +266,30 @@ def value_diagnostics(record: dict, bounds) -> dict:
 CALIBRATION_SLACK = 0.3
 
 
-def calibration_warning(name: str, record: dict, total: int) -> str | None:
-    """The warning line for a critic whose last record (step >= total) is off calibration by
-    more than CALIBRATION_SLACK; None otherwise (or before the end)."""
+def calibration_warning(tag: str, record: dict, total: int) -> str | None:
+    """The warning line (starting with `tag`, e.g. "[td3bc]") for a critic whose last record
+    (step >= total) is off calibration by more than CALIBRATION_SLACK; None otherwise (or
+    before the end)."""
     cal = record.get("q_calibration")
     if cal is None or record["step"] < total or abs(cal) <= CALIBRATION_SLACK:
         return None
     side = "above" if cal > 0 else "below"
-    return (f"[{name}] warning: at the end of training the critic's mean Q on the data lies "
+    return (f"{tag} warning: at the end of training the critic's mean Q on the data lies "
             f"{abs(cal):.0%} of the mean |return| {side} the data's Monte-Carlo return "
             f"(q_calibration {cal:+.2f}): its values are not the returns of the data")
 
 
-def _progress_line(name: str, total: int):
+def _progress_line(tag: str, total: int):
     def line(_, record, left):
         shown = " ".join(f"{k}={v:.4g}" for k, v in record.items() if k in _SHOWN and v is not None)
         step = record["step"]
-        return (f"[{name}] {progress.bar(step, total)} {step}/{total} "
+        return (f"{tag} {progress.bar(step, total)} {step}/{total} "
                 f"{record['updates_per_s']:.0f} upd/s ETA {progress.eta(left)} {shown}")
 
     return line
 
 
-def _record_fn(name: str, normalizer: Normalizer, bounds, eval_fn, print_fn, total: int):
+def _record_fn(tag: str, normalizer: Normalizer, bounds, eval_fn, print_fn, total: int):
     """A chunk's metrics -> its one record, with the critic's diagnostics and, when due, the
     evaluation (whose seconds the learner's own wall clock leaves out)."""
     def to_records(state, metrics, step, chunk_rate, evaluate):
@@ -272,14 +301,14 @@ def _record_fn(name: str, normalizer: Normalizer, bounds, eval_fn, print_fn, tot
             record["eval/success"] = float(eval_fn(state.actor_params, normalizer))
             record["eval/seconds"] = time.perf_counter() - t_eval
         if record.get("q_out_of_bounds"):
-            print_fn(f"[{name}] warning: the critic left its bounds at update {step}: Q in "
+            print_fn(f"{tag} warning: the critic left its bounds at update {step}: Q in "
                      f"[{record['q_min']:.4g}, {record['q_max']:.4g}], returns in "
                      f"[{bounds[0]:.4g}, {bounds[1]:.4g}]")
         if record.get("q_fit_diverged"):
-            print_fn(f"[{name}] warning: the critic's fit diverged at update {step}: "
+            print_fn(f"{tag} warning: the critic's fit diverged at update {step}: "
                      f"the fit in [{record['q_fit_min']:.4g}, {record['q_fit_max']:.4g}] behind "
                      f"outputs capped to [{bounds[0]:.4g}, {bounds[1]:.4g}]")
-        warning = calibration_warning(name, record, total)
+        warning = calibration_warning(tag, record, total)
         if warning:
             print_fn(warning)
         return [record]
@@ -287,21 +316,90 @@ def _record_fn(name: str, normalizer: Normalizer, bounds, eval_fn, print_fn, tot
     return to_records
 
 
-def _table(config, transitions, normalizer, critic_normalizer, data_normalized, mesh):
-    data = (transitions if data_normalized
-            else table.normalize(transitions, normalizer, critic_normalizer))
+def _table(config, run: Run, data_normalized, mesh):
+    data = (run.transitions if data_normalized
+            else table.normalize(run.transitions, run.normalizer, run.critic_normalizer))
     data = fit_to_learner(config, data)
     data = jax.device_put(data) if mesh is None else place(data, mesh)
-    table.check(data, obs_dim=normalizer.obs_dim, act_dim=normalizer.act_dim)
+    table.check(data, obs_dim=run.normalizer.obs_dim, act_dim=run.normalizer.act_dim)
     return data
 
 
-def run(
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """One run of a learner: its table (raw units unless `train`'s `data_normalized`), its
+    normaliser (and the critics' own, for clean critic observations), its folder, its seed,
+    and the tag its lines start with (default `[ALGO]`)."""
+
+    transitions: table.Transitions
+    normalizer: Normalizer
+    workdir: str
+    seed: int = 0
+    critic_normalizer: Normalizer | None = None
+    tag: str | None = None
+
+
+def _tables(config, runs: Sequence[Run], data_normalized: bool, mesh):
+    """(the table a chunk takes, each run's real rows or None for one run, each run's action
+    range): one run's table, or the runs' tables side by side, each padded to the longest
+    and placed as it is made, so the device holds one unpadded table beside the stack."""
+    ranges = []
+
+    def each():
+        for r in runs:
+            data = _table(config, r, data_normalized, mesh)
+            ranges.append(action_range(data.actions))
+            yield data
+
+    if len(runs) == 1:
+        return next(each()), None, ranges
+    data, rows = table.stack_padded(each(), [r.transitions.size for r in runs])
+    return data, rows, ranges
+
+
+def _chunk_fn(module, config, data, rows, active: list[int], k: int, mesh):
+    """run_chunks' `run_chunk(state, n)`: one run's plain chunk, or the runs' side by side
+    with those not in `active` held."""
+    if rows is None:
+        return lambda s, n: train_chunk(module.update, config, s, data, n, mesh)
+    on = jnp.asarray([i in active for i in range(k)])
+    return lambda s, n: _train_chunks(module.update, config, s, data, rows, on, int(n))
+
+
+def _group_fns(name, runs, normalizers, bounds, eval_fn, print_fn, total, active, base,
+               chunk_updates, eval_every, stacked: bool):
+    """run_chunks' per-chunk functions for the runs `active`, standing at updates `base`."""
+    def due(step):
+        return eval_fn is not None and (
+            math.ceil(step / chunk_updates) % eval_every == 0 or step >= total)
+
+    records_of = [_record_fn(runs[i].tag, normalizers[i], bounds, eval_fn, print_fn, total)
+                  for i in active]
+
+    def own(state, i):
+        return side_by_side.take(state, i) if stacked else state
+
+    def to_records(state, metrics, done, chunk_rate, evaluate):
+        out = []
+        for j, i in enumerate(active):
+            m = {k: v[i] for k, v in metrics.items()} if stacked else metrics
+            step = base[j] + done
+            evaluating = evaluate and due(step)
+            out += records_of[j](own(state, i) if evaluating else None, m, step, chunk_rate,
+                                 evaluating)
+        return out
+
+    def line(j, record, left):
+        return _progress_line(runs[active[j]].tag, total)(j, record, left)
+
+    return (to_records, line, lambda state: [own(state, i) for i in active],
+            lambda done: any(due(b + done) for b in base))
+
+
+def train(
     algo,
     config,
-    transitions: table.Transitions,
-    normalizer: Normalizer,
-    workdir: str,
+    runs: Sequence[Run],
     total_updates: int,
     chunk_updates: int,
     eval_fn: Callable | None = None,
@@ -309,25 +407,27 @@ def run(
     eval_every: int = 10,
     checkpoint_every: int = 1,
     max_to_keep: int = 3,
-    seed: int = 0,
     data_normalized: bool = False,
     print_fn: Callable = print,
     mesh=None,
-    critic_normalizer: Normalizer | None = None,
     bounds: tuple[float, float] | None = None,
-):
-    """Train `algo` ('bc' | 'td3bc' | 'iql' or a module with init/update) until the state has
-    applied `total_updates` updates, resuming from the latest checkpoint in `workdir`.
+) -> list:
+    """Train `algo` ('bc' | 'td3bc' | 'iql' or a module with init/update) in each of `runs`
+    (`Run`) until its state has applied `total_updates` updates, each resuming from the
+    latest checkpoint in its folder. Several runs train side by side in one vmapped program,
+    each on its own table (the seeds of a pipeline); a run is the one it would be alone, up
+    to the order of float summation.
 
-    `transitions` are in raw units unless `data_normalized`; they are normalised here with
-    `normalizer`. `log_every`, `eval_every` and `checkpoint_every` count chunks of
-    `chunk_updates` updates; the last chunk is always logged, evaluated and checkpointed.
-    `eval_fn(actor_params, normalizer) -> float` (success rate) is logged as `eval/success`.
-    With `mesh` (`dockjax.sharding.data_mesh()`), every chunk runs data-parallel over its
+    The tables are normalised here with each run's normaliser unless `data_normalized`.
+    `log_every`, `eval_every` and `checkpoint_every` count chunks of `chunk_updates` updates;
+    the last chunk is always logged, evaluated and checkpointed. `eval_fn(actor_params,
+    normalizer) -> float` (success rate) is logged as `eval/success`. With `mesh`
+    (`dockjax.sharding.data_mesh()`, one run only), every chunk runs data-parallel over its
     devices (`train_chunk`); checkpoints hold plain arrays, so a run may resume on another
-    device count. The critics' own (clean) observations, when `transitions` holds them, are
-    normalised with `critic_normalizer`; `bounds` are the (low, high) of any discounted return
-    in raw reward units (the critics' target clip). Returns the final TrainState.
+    device count. `bounds` are the (low, high) of any discounted return in raw reward units
+    (the critics' target clip). Runs that stand at different updates (a kill between two runs'
+    saves) advance together until the first is done, then the rest go on. Returns the final
+    TrainStates, one a run.
     """
     t_call = time.perf_counter()
     name, module = _resolve(algo)
@@ -335,31 +435,54 @@ def run(
     chunk_updates = int(chunk_updates)
     if chunk_updates <= 0:
         raise ValueError("chunk_updates must be positive")
-    data = _table(config, transitions, normalizer, critic_normalizer, data_normalized, mesh)
-    low, high = action_range(data.actions)
-    make = lambda: [loop.RunFiles(workdir, name, config, normalizer, seed, f"[{name}]",  # noqa: E731
-                                  max_to_keep)]
-    with loop.opened(make) as (files,):
-        files.check()  # fail fast, before building (and compiling) anything
-        state = module.init(config, jax.random.PRNGKey(seed), data.obs_dim, data.act_dim,
-                            normalizer, low, high, bounds)
-        state = files.resume(state, total_updates, "update", print_fn)
+    if mesh is not None and len(runs) != 1:
+        raise ValueError(f"train: {len(runs)} runs with a mesh; data parallelism takes one run")
+    runs = [r if r.tag else dataclasses.replace(r, tag=f"[{name}]") for r in runs]
+    make = lambda: (loop.RunFiles(r.workdir, name, config, r.normalizer, r.seed, r.tag,  # noqa: E731
+                                  max_to_keep) for r in runs)
+    with loop.opened(make) as files:
+        for f in files:  # fail fast, before building (and compiling) anything
+            f.check()
+        data, rows, ranges = _tables(config, runs, data_normalized, mesh)
+        states = []
+        for r, f, (low, high) in zip(runs, files, ranges, strict=True):
+            state = module.init(config, jax.random.PRNGKey(r.seed), data.obs_dim, data.act_dim,
+                                r.normalizer, low, high, bounds)
+            states.append(f.resume(state, total_updates, "update", print_fn))
         if mesh is not None:
             sharding.check_divisible(int(config.batch_size), mesh)
-            state = place(state, mesh)
-        step = int(state.step)
-        print_fn(f"[{name}] table and state ready in {time.perf_counter() - t_call:.1f} s")
+            states = [place(states[0], mesh)]
+        steps = [int(s.step) for s in states]
+        start = list(steps)
+        seconds = time.perf_counter() - t_call
+        print_fn(f"{runs[0].tag} table and state ready in {seconds:.1f} s" if len(runs) == 1
+                 else f"[{name}] {len(runs)} runs' tables and states ready in {seconds:.1f} s: "
+                      "side by side in one program")
+        state = states[0] if rows is None else side_by_side.stack(states)
+        norms, value_bounds = [r.normalizer for r in runs], _bounds_in_units(states[0])
+        while active := [i for i in range(len(runs)) if steps[i] < total_updates]:
+            todo, base = total_updates - max(steps[i] for i in active), [steps[i] for i in active]
+            to_records, line, to_saved, evaluates = _group_fns(
+                name, runs, norms, value_bounds, eval_fn, print_fn, total_updates, active,
+                base, chunk_updates, eval_every, rows is not None)
+            state = loop.run_chunks(
+                _chunk_fn(module, config, data, rows, active, len(runs), mesh), state, 0, todo,
+                chunk_updates, [files[i] for i in active], to_records, line, to_saved,
+                print_fn=print_fn, log_every=log_every, checkpoint_every=checkpoint_every,
+                evaluates=evaluates)
+            for i, b in zip(active, base, strict=True):
+                steps[i] = b + todo
+    out = [state] if rows is None else [side_by_side.take(state, i) for i in range(len(runs))]
+    for r, s, first in zip(runs, out, start, strict=True):
+        if int(s.step) != max(first, total_updates):  # the host counted chunks blind
+            raise RuntimeError(f"{r.tag} state.step {int(s.step)} != {total_updates} counted "
+                               "on the host")
+    return out
 
-        def evaluates(step):
-            due = math.ceil(step / chunk_updates) % eval_every == 0 or step >= total_updates
-            return eval_fn is not None and due
 
-        state = loop.run_chunks(
-            lambda s, n: train_chunk(module.update, config, s, data, n, mesh), state, step,
-            total_updates, chunk_updates, [files],
-            _record_fn(name, normalizer, _bounds_in_units(state), eval_fn, print_fn, total_updates),
-            _progress_line(name, total_updates), lambda s: [s], print_fn=print_fn,
-            log_every=log_every, checkpoint_every=checkpoint_every, evaluates=evaluates)
-        if int(state.step) != max(step, total_updates):  # the host counted chunks blind
-            raise RuntimeError(f"state.step {int(state.step)} != {total_updates} counted on the host")
-    return state
+def run(algo, config, transitions: table.Transitions, normalizer: Normalizer, workdir: str,
+        total_updates: int, chunk_updates: int, seed: int = 0,
+        critic_normalizer: Normalizer | None = None, **kw):
+    """One run of `train` (its other arguments as there): the final TrainState."""
+    return train(algo, config, [Run(transitions, normalizer, workdir, seed, critic_normalizer)],
+                 total_updates, chunk_updates, **kw)[0]

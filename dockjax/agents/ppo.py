@@ -54,6 +54,7 @@ from dockjax.training.config import (
     matmul_precision_field,
     matmul_precision_scope,
 )
+from dockjax.training.side_by_side import stack, take
 
 ALGO = "ppo"
 TASKS = ("dock", "predock")
@@ -582,12 +583,6 @@ def _sharded_train_chunk(mesh):
 
 
 @jax.jit
-def stack(states: Sequence[TrainState]) -> TrainState:
-    """Runs' states side by side: the (K, ...) TrainState a chunk takes (one program for the
-    whole tree: leaf by leaf, each leaf's shape would compile an op of its own)."""
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *states)
-
-
 def _chunk_length(num_rounds: int, capacity: int | None) -> tuple[int, int]:
     n, cap = int(num_rounds), int(capacity or num_rounds)
     if not 1 <= n <= cap:
@@ -830,16 +825,9 @@ def _starting_states(config, env, plan: _Plan, files, hook_aux, reward_hook, pri
     return states
 
 
-@jax.jit
-def _take(stacked, j):
-    # `j` traced: one program for every run of a group, not one compile a run (each a gather
-    # over the whole state, env states included).
-    return jax.tree.map(lambda x: x[j], stacked)
-
-
 def _run_state(stacked: TrainState, j: int, hooked: bool) -> TrainState:
     """Run j of a stacked group; a run without the hook loses the stand-in hook state."""
-    state = _take(stacked, j)
+    state = take(stacked, j)
     return state if hooked else state.replace(aux=None)
 
 

@@ -132,8 +132,32 @@ def normalize(tr: Transitions, normalizer: Normalizer,
     )
 
 
-def sample(transitions: Transitions, key: jax.Array, batch_size: int) -> Transitions:
-    """Uniform minibatch with replacement; `batch_size` must be static under jit."""
-    n = transitions.rewards.shape[0]
+def sample(transitions: Transitions, key: jax.Array, batch_size: int,
+           rows: jax.Array | None = None) -> Transitions:
+    """Uniform minibatch with replacement; `batch_size` must be static under jit. `rows` (may
+    be traced): draw from the table's first `rows` rows only, the real ones of a table padded
+    to another's length (`stack_padded`); the same draws as from the unpadded table."""
+    n = transitions.rewards.shape[0] if rows is None else rows
     idx = jax.random.randint(key, (batch_size,), 0, n)
     return jax.tree_util.tree_map(lambda x: jnp.take(x, idx, axis=0), transitions)
+
+
+@functools.partial(jax.jit, donate_argnums=0)
+def _put(stacked: Transitions, one: Transitions, i) -> Transitions:
+    return jax.tree.map(
+        lambda s, x: jax.lax.dynamic_update_slice(s, x[None], (i,) + (0,) * x.ndim), stacked, one)
+
+
+def stack_padded(tables, rows) -> tuple[Transitions, jax.Array]:
+    """Tables of one structure side by side, (K, max(rows), ...), each padded with zero rows
+    to the longest, and their row counts (int32, (K,)); `tables` an iterable yielding them one
+    at a time (each may be dropped once placed, so the device holds one beside the stack)."""
+    rows = [int(r) for r in rows]
+    stacked = None
+    for i, one in enumerate(tables):
+        chex.assert_equal(one.size, rows[i])
+        if stacked is None:
+            stacked = jax.tree.map(
+                lambda x: jnp.zeros((len(rows), max(rows)) + x.shape[1:], x.dtype), one)
+        stacked = _put(stacked, one, i)
+    return stacked, jnp.asarray(rows, jnp.int32)

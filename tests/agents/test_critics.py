@@ -280,9 +280,10 @@ def test_value_diagnostics_flag_a_fit_diverging_under_its_cap():
 def test_calibration_warning_only_at_the_end_and_only_past_the_slack():
     slack, total = offline_train.CALIBRATION_SLACK, 1000
     off = {"step": total, "q_calibration": slack + 0.05}
-    line = offline_train.calibration_warning("td3bc", off, total)
+    line = offline_train.calibration_warning("[td3bc]", off, total)
     assert line.startswith("[td3bc] warning:") and "above" in line and f"{slack + 0.05:+.2f}" in line
-    assert "below" in offline_train.calibration_warning("iql", {**off, "q_calibration": -slack - 0.1}, total)
-    assert offline_train.calibration_warning("td3bc", {**off, "step": total - 1}, total) is None
-    assert offline_train.calibration_warning("td3bc", {**off, "q_calibration": slack - 0.01}, total) is None
-    assert offline_train.calibration_warning("bc", {"step": total}, total) is None  # no critic
+    below = {**off, "q_calibration": -slack - 0.1}
+    assert "below" in offline_train.calibration_warning("[iql]", below, total)
+    assert offline_train.calibration_warning("[td3bc]", {**off, "step": total - 1}, total) is None
+    assert offline_train.calibration_warning("[td3bc]", {**off, "q_calibration": slack - 0.01}, total) is None
+    assert offline_train.calibration_warning("[bc]", {"step": total}, total) is None  # no critic

@@ -207,6 +207,82 @@ def test_compile_chunk_builds_the_program_run_calls(linear_data, tmp_path, caplo
     assert any("XLA compilation of jit(_chunk)" in r.getMessage() for r in caplog.records)
 
 
+@pytest.fixture(scope="module")
+def second_data():
+    """Another dataset, shorter than linear_data: its table is padded beside that one."""
+    from tests.agents.conftest import LinearPolicyData
+
+    return LinearPolicyData(n=3000, seed=5)
+
+
+def _run_of(workdir, data, seed=0, tag=None):
+    nz = normalization.from_data(data.observations, data.actions)
+    return offline_train.Run(data.transitions(), nz, str(workdir), seed, tag=tag)
+
+
+@pytest.fixture(scope="module")
+def alone(second_data, tmp_path_factory):
+    """The second dataset's run, at seed 7, alone."""
+    workdir = tmp_path_factory.mktemp("alone")
+    return offline_train.train("td3bc", _config(), [_run_of(workdir, second_data, 7)], TOTAL,
+                               CHUNK, print_fn=_quiet)[0]
+
+
+def _assert_states_close(a, b):
+    # Side by side, the sums of a batch's rows may run in another order than alone.
+    for x, y in zip(_leaves(a), _leaves(b), strict=True):
+        np.testing.assert_allclose(x, y, rtol=2e-4, atol=2e-5)
+
+
+def test_runs_side_by_side_are_the_runs_alone(reference, alone, linear_data, second_data,
+                                              tmp_path):
+    """Two runs on tables of different lengths and seeds, trained in one vmapped program,
+    end where each ends alone; each has its own records, evaluations and checkpoints."""
+    evals, lines = [], []
+    runs = [_run_of(tmp_path / "a", linear_data, 0, "[a]"),
+            _run_of(tmp_path / "b", second_data, 7, "[b]")]
+    states = offline_train.train("td3bc", _config(), runs, TOTAL, CHUNK, eval_every=2,
+                                 eval_fn=lambda p, nz: evals.append(nz) or 0.5,
+                                 print_fn=lines.append)
+    _assert_states_close(states[0], reference[1])
+    _assert_states_close(states[1], alone)
+    assert not np.allclose(_leaves(states[0])[-1], _leaves(states[1])[-1])
+    for d in ("a", "b"):
+        assert _steps(tmp_path / d) == [20, 40, 60, 80, 100]
+    assert [nz for nz in evals[:2]] == [runs[0].normalizer, runs[1].normalizer]
+    assert len(evals) == 2 * 3  # every 2nd chunk and the last, each run with its normaliser
+    assert any(m.startswith("[td3bc] 2 runs' tables and states ready") for m in lines)
+    assert sum(m.startswith("[b] [") and "100/100" in m for m in lines) == 1
+
+
+def test_runs_at_different_updates_catch_up_to_the_runs_alone(reference, alone, linear_data,
+                                                              second_data, tmp_path):
+    """A run killed ahead of the other (its checkpoint at update 40, the other's none) goes
+    on beside it: both advance together, then the one behind alone, each ending as alone."""
+    offline_train.train("td3bc", _config(), [_run_of(tmp_path / "b", second_data, 7)],
+                        2 * CHUNK, CHUNK, print_fn=_quiet)
+    lines = []
+    runs = [_run_of(tmp_path / "a", linear_data, 0), _run_of(tmp_path / "b", second_data, 7)]
+    states = offline_train.train("td3bc", _config(), runs, TOTAL, CHUNK, print_fn=lines.append)
+    assert any("resuming from update 40" in m for m in lines)
+    _assert_states_close(states[0], reference[1])
+    _assert_states_close(states[1], alone)
+    assert _steps(tmp_path / "a") == _steps(tmp_path / "b") == [20, 40, 60, 80, 100]
+
+
+def test_compile_chunk_builds_the_side_by_side_program_train_calls(linear_data, second_data,
+                                                                   tmp_path, caplog):
+    config = _config(hidden_sizes=(20, 12))  # layers no other test compiles
+    n = max(linear_data.transitions().size, second_data.transitions().size)
+    offline_train.compile_chunk("td3bc", config, 6, 3, n, CHUNK, runs=2)
+    runs = [_run_of(tmp_path / "a", linear_data), _run_of(tmp_path / "b", second_data, 1)]
+    with caplog.at_level(logging.WARNING), jax.log_compiles():
+        offline_train.train("td3bc", config, runs, 2 * CHUNK, CHUNK, print_fn=_quiet)
+    compiles = [r.getMessage() for r in caplog.records
+                if "XLA compilation of jit(_side_by_side)" in r.getMessage()]
+    assert not compiles, compiles[0]
+
+
 def _compiled_during(caplog, fn) -> list[str]:
     caplog.clear()
     with caplog.at_level(logging.WARNING), jax.log_compiles():
