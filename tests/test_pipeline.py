@@ -64,6 +64,16 @@ def finished(tmp_path_factory):
     return tmp_path, out, logs
 
 
+@pytest.fixture(scope="module")
+def seed_one(tmp_path_factory):
+    """The same tiny pipeline at config.seed = 1, uninterrupted: what a run's seed 1 must end as."""
+    tmp_path = tmp_path_factory.mktemp("seed_one")
+    one = _tiny()
+    one.seed = 1
+    runner.run(one, str(tmp_path), log=lambda m: None)
+    return tmp_path
+
+
 def _without_seconds(results):
     return {name: {k: v for k, v in r.items() if k != "seconds"} for name, r in results.items()}
 
@@ -85,18 +95,15 @@ def _killer(targets, logs):
     return log
 
 
-def test_two_seeds_killed_in_each_stage_finish_with_the_same_tables(finished, tmp_path):
+def test_two_seeds_killed_in_each_stage_finish_with_the_same_tables(finished, seed_one, tmp_path):
     """A two-seed run whose seed 0 is the one-seed run (copied in: seed 0 is that run, and
     each of its stages finds its output) and whose seed 1 is killed mid-way through the
     offline learner, the fine-tune, the baseline and the evaluation in turn (each time after a
     checkpoint, so each restart resumes inside the stage) ends with seed 1's tables those of
     an uninterrupted one-seed run at config.seed = 1, and Table 4 across the two seeds."""
     reference, _, _ = finished
-    run_dir, ref1 = tmp_path / "run", tmp_path / "ref1"
+    run_dir, ref1 = tmp_path / "run", seed_one
     shutil.copytree(reference, run_dir / "seed_0")
-    one = _tiny()
-    one.seed = 1
-    runner.run(one, str(ref1), log=lambda m: None)
     targets = [("[seed 1] [td3bc] ", "60/60", 1), ("[ppo td3bc_ppo seed 1] ", "round 2/2", 1),
                ("[ppo ppo_scratch seed 1] ", "round 2/2", 1), ("[seed 1] [evaluate] ", "noise off", 2)]
     logs = []
@@ -113,7 +120,8 @@ def test_two_seeds_killed_in_each_stage_finish_with_the_same_tables(finished, tm
     assert kills == 4 and not targets
     for line in ("[seed 1] [td3bc] resuming from update 30", "[ppo td3bc_ppo seed 1] resuming from round 1",
                  "[ppo ppo_scratch seed 1] resuming from round 1", "[seed 1] [evaluate] expert: found",
-                 "[pipeline] 2 seeds: resuming at stage offline, seed 1 (3 of 12",
+                 "[pipeline] 2 seeds: resuming at stage offline, every seed's runs side by side "
+                 "(2 of 12",
                  "[pipeline] 2 seeds: resuming at stage finetune, every seed's runs side by side",
                  "[pipeline] 2 seeds: resuming at stage baselines, every seed's runs side by side",
                  "[pipeline] 2 seeds: resuming at stage evaluate, seed 1 (9 of 12"):
@@ -137,6 +145,26 @@ def test_two_seeds_killed_in_each_stage_finish_with_the_same_tables(finished, tm
     assert any(m.startswith("[seed 1] [report] figures, robustness suite and sim-to-sim check: "
                             "seed 0's") for m in logs)
 
+
+
+def test_two_seeds_offline_learners_side_by_side_end_as_each_seed_alone(finished, seed_one,
+                                                                       tmp_path):
+    """A two-seed run's offline learners train both seeds in one program, each on its own
+    dataset, and export what each seed's run alone exports, up to the order of float
+    summation (tables of different lengths side by side: tests/agents/test_offline_train.py)."""
+    c = _tiny()
+    c.seeds, c.stages = 2, "expert,offline"
+    logs = []
+    runner.run(c, str(tmp_path), log=logs.append)
+    assert any(m.startswith("[td3bc] 2 runs' tables and states ready") for m in logs), logs
+    assert any(m.startswith("[seed 1] [td3bc] [") and "60/60" in m for m in logs)
+    for i, ref in enumerate((finished[0], seed_one)):
+        got, _, meta = policy.load_policy(str(tmp_path / f"seed_{i}" / "policies" / "td3bc.npz"))
+        want, _, alone = policy.load_policy(str(ref / "policies" / "td3bc.npz"))
+        assert meta["runs_side_by_side"] == 2 and alone["runs_side_by_side"] == 1
+        assert meta["seed"] == alone["seed"] == i
+        for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=2e-4, atol=2e-5)
 
 def test_a_run_killed_while_its_dataset_is_written_continues_it(finished, tmp_path, monkeypatch):
     """The offline stage trains while the expert stage's files are still being written; a run
@@ -816,8 +844,9 @@ def test_offline_stage_of_two_learners_compiles_the_second_ones_set_up_ahead(
     if not warm_up_fails:  # and the progress evaluations, their program compiled beside BC's
         c.offline.eval_every, c.offline.eval_episodes = 2, 2
     logs, compiling = [], {}
-    paths = offline.stage_offline(c, DockingEnv(c.env), str(tmp_path), out["dataset"], logs.append,
-                                  compiling)
+    seed = _seed(c, tmp_path, out["dataset"])
+    offline.stage_offline([seed], DockingEnv(c.env), logs.append, compiling)
+    paths = seed.policies
     assert calls == ["td3bc"]  # the first learner's set-up is its own, before anything trains
     assert all(os.path.exists(paths[a]) for a in c.offline.algos)
     assert ("offline evaluation" in compiling) != warm_up_fails

@@ -329,7 +329,8 @@ def _table(config, run: Run, data_normalized, mesh):
 class Run:
     """One run of a learner: its table (raw units unless `train`'s `data_normalized`), its
     normaliser (and the critics' own, for clean critic observations), its folder, its seed,
-    and the tag its lines start with (default `[ALGO]`)."""
+    the tag its lines start with (default `[ALGO]`) and its own progress evaluation (default:
+    `train`'s `eval_fn`)."""
 
     transitions: table.Transitions
     normalizer: Normalizer
@@ -337,6 +338,7 @@ class Run:
     seed: int = 0
     critic_normalizer: Normalizer | None = None
     tag: str | None = None
+    eval_fn: Callable | None = None
 
 
 def _tables(config, runs: Sequence[Run], data_normalized: bool, mesh):
@@ -366,15 +368,16 @@ def _chunk_fn(module, config, data, rows, active: list[int], k: int, mesh):
     return lambda s, n: _train_chunks(module.update, config, s, data, rows, on, int(n))
 
 
-def _group_fns(name, runs, normalizers, bounds, eval_fn, print_fn, total, active, base,
-               chunk_updates, eval_every, stacked: bool):
+def _group_fns(runs, bounds, print_fn, total, active, base, chunk_updates, eval_every,
+               stacked: bool):
     """run_chunks' per-chunk functions for the runs `active`, standing at updates `base`."""
-    def due(step):
-        return eval_fn is not None and (
-            math.ceil(step / chunk_updates) % eval_every == 0 or step >= total)
+    evaluated = any(runs[i].eval_fn is not None for i in active)
 
-    records_of = [_record_fn(runs[i].tag, normalizers[i], bounds, eval_fn, print_fn, total)
-                  for i in active]
+    def due(step):
+        return evaluated and (math.ceil(step / chunk_updates) % eval_every == 0 or step >= total)
+
+    records_of = [_record_fn(runs[i].tag, runs[i].normalizer, bounds, runs[i].eval_fn,
+                             print_fn, total) for i in active]
 
     def own(state, i):
         return side_by_side.take(state, i) if stacked else state
@@ -384,7 +387,7 @@ def _group_fns(name, runs, normalizers, bounds, eval_fn, print_fn, total, active
         for j, i in enumerate(active):
             m = {k: v[i] for k, v in metrics.items()} if stacked else metrics
             step = base[j] + done
-            evaluating = evaluate and due(step)
+            evaluating = evaluate and due(step) and runs[i].eval_fn is not None
             out += records_of[j](own(state, i) if evaluating else None, m, step, chunk_rate,
                                  evaluating)
         return out
@@ -437,7 +440,8 @@ def train(
         raise ValueError("chunk_updates must be positive")
     if mesh is not None and len(runs) != 1:
         raise ValueError(f"train: {len(runs)} runs with a mesh; data parallelism takes one run")
-    runs = [r if r.tag else dataclasses.replace(r, tag=f"[{name}]") for r in runs]
+    runs = [dataclasses.replace(r, tag=r.tag or f"[{name}]", eval_fn=r.eval_fn or eval_fn)
+            for r in runs]
     make = lambda: (loop.RunFiles(r.workdir, name, config, r.normalizer, r.seed, r.tag,  # noqa: E731
                                   max_to_keep) for r in runs)
     with loop.opened(make) as files:
@@ -459,12 +463,12 @@ def train(
                  else f"[{name}] {len(runs)} runs' tables and states ready in {seconds:.1f} s: "
                       "side by side in one program")
         state = states[0] if rows is None else side_by_side.stack(states)
-        norms, value_bounds = [r.normalizer for r in runs], _bounds_in_units(states[0])
+        value_bounds = _bounds_in_units(states[0])
         while active := [i for i in range(len(runs)) if steps[i] < total_updates]:
             todo, base = total_updates - max(steps[i] for i in active), [steps[i] for i in active]
             to_records, line, to_saved, evaluates = _group_fns(
-                name, runs, norms, value_bounds, eval_fn, print_fn, total_updates, active,
-                base, chunk_updates, eval_every, rows is not None)
+                runs, value_bounds, print_fn, total_updates, active, base, chunk_updates,
+                eval_every, rows is not None)
             state = loop.run_chunks(
                 _chunk_fn(module, config, data, rows, active, len(runs), mesh), state, 0, todo,
                 chunk_updates, [files[i] for i in active], to_records, line, to_saved,

@@ -582,7 +582,6 @@ def _sharded_train_chunk(mesh):
                    in_shardings=(rep, st, rep, rep, rep, rep, rep), out_shardings=(st, rep))
 
 
-@jax.jit
 def _chunk_length(num_rounds: int, capacity: int | None) -> tuple[int, int]:
     n, cap = int(num_rounds), int(capacity or num_rounds)
     if not 1 <= n <= cap:

@@ -14,7 +14,7 @@ from dockjax import data, evaluate, expert_data
 from dockjax.agents import networks, offline_train
 from dockjax.pipeline.ahead import after_compile, beside, queue_ahead, run_all
 from dockjax.pipeline.checks import check_dataset_rewards, few_dockings
-from dockjax.pipeline.layout import commit, dataset_path, dataset_stats, write_json
+from dockjax.pipeline.layout import commit, dataset_path, write_json
 from dockjax.policy import save_policy
 from dockjax.sim import ACTION_SIZE, OBS_SIZE, reward
 from dockjax.sim import config as env_config
@@ -109,14 +109,16 @@ def _clean_critics(config, algos) -> bool:
                and config.offline[a].critic.observation == "clean" for a in algos)
 
 
+_ORDER = {"bc": 0, "iql": 1, "td3bc": 2}
+
+
 def learners_to_train(config, workdir) -> list[str]:
     """The offline learners whose policy is not exported yet, in the order they train: the
     quickest program to compile first, so that the others compile while it trains (on an H200:
     BC 3.7 s, IQL 8.5 s, TD3BC 14.0 s)."""
-    order = {"bc": 0, "iql": 1, "td3bc": 2}
     todo = [a for a in config.offline.algos
             if not os.path.exists(os.path.join(workdir, "policies", f"{a}.npz"))]
-    return sorted(todo, key=order.__getitem__)
+    return sorted(todo, key=_ORDER.__getitem__)
 
 
 def _observations(config, todo) -> dict:
@@ -160,40 +162,41 @@ def _return_bounds(config, learner) -> tuple[float, float] | None:
                                 float(learner.gamma))
 
 
-def _compile_in_background(config, stats, todo: list[str], later, compiling: dict,
+def _compile_in_background(config, groups: dict, sizes: dict, stats, later, compiling: dict,
                            compile_eval=None) -> None:
     """Each learner's chunk program compiled in a thread while the dataset loads, if it must
     (and the next learner's while the first trains): a chunk's shapes are known from the
-    dataset's statistics (`stats`) alone. The progress evaluations' program (`compile_eval`, for actors of
-    each learner's layers) compiles beside the first learner's, in a thread of its own: the
-    first learner evaluates before a queue behind its own program would reach it. Then the
-    later stages' jobs."""
-    if todo:
-        n = int(stats["total_steps"])
-        chunk = min(int(config.offline.chunk_updates), int(config.offline.updates))
-        for i, algo in enumerate(todo):
-            queue_ahead(compiling, algo, functools.partial(
-                offline_train.compile_chunk, algo, config.offline[algo], OBS_SIZE, ACTION_SIZE,
-                n, chunk))
-            if i == 0 and compile_eval is not None:
-                normalizer = data.normalizer_of(stats)
-                sizes = {tuple(config.offline[a].hidden_sizes) for a in todo}
-                compiling["offline evaluation"] = beside(functools.partial(
-                    run_all, [functools.partial(compile_eval, networks.actor_shapes(
-                        h, OBS_SIZE, ACTION_SIZE), normalizer) for h in sorted(sizes)]))
+    datasets' statistics alone. `groups`: each learner's seeds, side by side in one program
+    when several (their tables padded to the longest of `sizes`); `stats`: one dataset's.
+    The progress evaluations' program (`compile_eval`, for actors of each learner's layers)
+    compiles beside the first learner's, in a thread of its own: the first learner evaluates
+    before a queue behind its own program would reach it. Then the later stages' jobs."""
+    chunk = min(int(config.offline.chunk_updates), int(config.offline.updates))
+    for i, (algo, group) in enumerate(groups.items()):
+        n = max(sizes[s.index] for s in group)
+        queue_ahead(compiling, algo, functools.partial(
+            offline_train.compile_chunk, algo, config.offline[algo], OBS_SIZE, ACTION_SIZE, n,
+            chunk, runs=len(group)))
+        if i == 0 and compile_eval is not None:
+            normalizer = data.normalizer_of(stats)
+            hidden = {tuple(config.offline[a].hidden_sizes) for a in groups}
+            compiling["offline evaluation"] = beside(functools.partial(
+                run_all, [functools.partial(compile_eval, networks.actor_shapes(
+                    h, OBS_SIZE, ACTION_SIZE), normalizer) for h in sorted(hidden)]))
     for name, job in later:
         queue_ahead(compiling, name, job)
 
 
-def _warm_up_in_background(config, stats, todo: list[str]):
+def _warm_up_in_background(config, groups: dict, sizes: dict):
     """The future of a thread that compiles the set-up of every learner after the first
-    (`offline_train.warm_up`) while the first one trains, beside the compile thread, whose
-    queue holds the chunk programs; None when one learner or none is left."""
-    if len(todo) < 2:
+    (`offline_train.warm_up`, for each of its seeds' table lengths) while the first one
+    trains, beside the compile thread, whose queue holds the chunk programs; None when one
+    learner or none is left."""
+    if len(groups) < 2:
         return None
-    n = int(stats["total_steps"])
     return beside(functools.partial(run_all, [functools.partial(
-        offline_train.warm_up, a, config.offline[a], OBS_SIZE, ACTION_SIZE, n) for a in todo[1:]]))
+        offline_train.warm_up, a, config.offline[a], OBS_SIZE, ACTION_SIZE,
+        [sizes[s.index] for s in group]) for a, group in list(groups.items())[1:]]))
 
 
 def _wait_for_warm_up(warming, algo: str, log) -> None:
@@ -206,58 +209,99 @@ def _wait_for_warm_up(warming, algo: str, log) -> None:
             "compiles its own")
 
 
-def stage_offline(config, env, workdir, dataset_dir, log, compiling=None,
-                  later=(), table: data.DeviceTable | None = None) -> dict[str, str]:
-    """`compiling` (a dict, filled here): name -> future of each program compiled in the
-    background; `later`: (name, fn) compile jobs of later stages, queued after the learners'
-    own, so that they run while the device trains and the host would idle; `table`: the
-    expert stage's `offline_table`, filled."""
-    t_stage = time.perf_counter()
-    os.makedirs(os.path.join(workdir, "policies"), exist_ok=True)
-    paths = {a: os.path.join(workdir, "policies", f"{a}.npz") for a in config.offline.algos}
-    loaded = None
-    todo = learners_to_train(config, workdir)
+def _learner_groups(seeds) -> tuple[dict, dict]:
+    """(each learner left to train, in `learners_to_train`'s order -> the seeds it trains
+    for; each seed's index -> its learners left)."""
+    todo = {s.index: learners_to_train(s.config, s.workdir) for s in seeds}
+    order = sorted({a for t in todo.values() for a in t}, key=_ORDER.__getitem__)
+    return {a: [s for s in seeds if a in todo[s.index]] for a in order}, todo
+
+
+def _export(seed, algo, state, loaded, group_size: int, seconds: float, eval_seconds: float,
+            env, log) -> str:
+    config = seed.config
+    path = os.path.join(seed.workdir, "policies", f"{algo}.npz")
+    meta = {"algo": algo, "config": config.offline[algo].to_dict(), "commit": commit(),
+            "seed": int(config.seed), "updates": int(state.step),
+            "dataset": os.path.abspath(seed.dataset),
+            "dataset_episodes": int(len(loaded[2]["episode_lengths"])),
+            "dataset_transitions": int(loaded[0].observations.shape[0]),
+            "train_seconds": seconds, "eval_seconds": eval_seconds,
+            "runs_side_by_side": group_size, "device": jax.devices()[0].device_kind}
+    save_policy(path, state.actor_params, loaded[1], meta, env_config=env.config)
+    write_json(path[:-4] + ".json", meta)
+    log(f"[{algo}] exported {path}")
+    return path
+
+
+def stage_offline(seeds, env, log, compiling=None, later=(), many: bool = False) -> None:
+    """Every seed's offline learners (`seeds`: `layout.Seed`s, their datasets made), each
+    exported as it would be alone into its seed's `policies`: the learners one after another,
+    each learner's seeds side by side in one program. `compiling` (a dict, filled here):
+    name -> future of each program compiled in the background; `later`: (name, fn) compile
+    jobs of later stages, queued after the learners' own, so that they run while the device
+    trains and the host would idle; `many`: the lines name each seed. A seed's `table` (the
+    expert stage's `offline_table`, filled) serves its learners without a read."""
+    t_stage, config = time.perf_counter(), seeds[0].config
     compiling = {} if compiling is None else compiling
-    eval_fn = compile_eval = None
-    if config.offline.eval_every > 0:
-        eval_fn, compile_eval = _actor_eval_fn(
-            env, config.offline.eval_episodes, config.seed + 17,
-            1.0 if config.eval.noise_during_training else 0.0)
-    stats = dataset_stats(dataset_dir, table) if todo else None
-    _compile_in_background(config, stats, todo, later, compiling, compile_eval)
-    warming = _warm_up_in_background(config, stats, todo)
-    for algo in (a for a in config.offline.algos if a not in todo):
-        log(f"[{algo}] policy found at {paths[algo]}: skipped")
-    for algo in todo:
-        policy_path = paths[algo]
-        if loaded is None:
-            loaded = training_table(config, todo, dataset_dir, table, log)
-        transitions, normalizer, _ = loaded
-        log(f"[{algo}] chunk program compiled in {compiling[algo].result():.1f} s, "
-            f"{time.perf_counter() - t_stage:.1f} s into the stage")
-        if warming is not None and algo != todo[0]:
-            _wait_for_warm_up(warming, algo, log)
+    groups, todo = _learner_groups(seeds)
+    for s in seeds:
+        os.makedirs(os.path.join(s.workdir, "policies"), exist_ok=True)
+        for algo in (a for a in s.config.offline.algos if a not in todo[s.index]):
+            path = os.path.join(s.workdir, "policies", f"{algo}.npz")
+            s.log(log, many)(f"[{algo}] policy found at {path}: skipped")
+            s.policies[algo] = path
+    stats = {s.index: s.dataset_stats() for s in seeds if todo[s.index]}
+    sizes = {i: int(st["total_steps"]) for i, st in stats.items()}
+    evals = compile_eval = None
+    if config.offline.eval_every > 0 and groups:
+        noise = 1.0 if config.eval.noise_during_training else 0.0
+        evals = {s.index: _actor_eval_fn(env, config.offline.eval_episodes,
+                                         s.config.seed + 17, noise)
+                 for s in seeds if s.index in stats}
+        compile_eval = next(iter(evals.values()))[1]
+    _compile_in_background(config, groups, sizes, next(iter(stats.values()), None), later,
+                           compiling, compile_eval)
+    warming = _warm_up_in_background(config, groups, sizes)
+    loaded = {}
+    for algo, group in groups.items():
+        glog = group[0].log(log, many) if len(group) == 1 else log
+        for s in group:
+            if s.index not in loaded:
+                loaded[s.index] = training_table(s.config, todo[s.index], s.dataset, s.table,
+                                                 s.log(log, many))
+        glog(f"[{algo}] chunk program compiled in {compiling[algo].result():.1f} s, "
+             f"{time.perf_counter() - t_stage:.1f} s into the stage"
+             + (f" ({len(group)} seeds side by side)" if len(group) > 1 else ""))
+        if warming is not None and algo != next(iter(groups)):
+            _wait_for_warm_up(warming, algo, glog)
             warming = None
-        eval_seconds = [0.0]
-        t0 = time.perf_counter()
-        state = offline_train.run(
-            algo, config.offline[algo], transitions, normalizer,
-            os.path.join(workdir, "offline", algo), config.offline.updates,
-            config.offline.chunk_updates,
-            eval_fn=eval_fn and _summing_seconds(after_compile(
-                eval_fn, compiling.get("offline evaluation")), eval_seconds),
-            eval_every=max(1, config.offline.eval_every), seed=config.seed, print_fn=log,
-            critic_normalizer=loaded[2].get("critic_normalizer"),
-            bounds=_return_bounds(config, config.offline[algo]),
-        )
-        meta = {"algo": algo, "config": config.offline[algo].to_dict(), "commit": commit(),
-                "seed": int(config.seed), "updates": int(state.step),
-                "dataset": os.path.abspath(dataset_dir),
-                "dataset_episodes": int(len(loaded[2]["episode_lengths"])),
-                "dataset_transitions": int(loaded[0].observations.shape[0]),
-                "train_seconds": time.perf_counter() - t0, "eval_seconds": eval_seconds[0],
-                "device": jax.devices()[0].device_kind}
-        save_policy(policy_path, state.actor_params, normalizer, meta, env_config=env.config)
-        write_json(policy_path[:-4] + ".json", meta)
-        log(f"[{algo}] exported {policy_path}")
-    return paths
+        _train_group(algo, group, loaded, evals, compiling, env, log, many)
+
+
+def _train_group(algo, group, loaded, evals, compiling, env, log, many: bool) -> None:
+    """One learner for its seeds `group`, side by side, each exported."""
+    config = group[0].config
+    eval_seconds = {s.index: [0.0] for s in group}
+
+    def eval_fn_of(s):
+        if evals is None:
+            return None
+        return _summing_seconds(after_compile(evals[s.index][0],
+                                              compiling.get("offline evaluation")),
+                                eval_seconds[s.index])
+
+    runs = [offline_train.Run(loaded[s.index][0], loaded[s.index][1],
+                              os.path.join(s.workdir, "offline", algo), int(s.config.seed),
+                              loaded[s.index][2].get("critic_normalizer"),
+                              tag=f"[seed {s.index}] [{algo}]" if many else None,
+                              eval_fn=eval_fn_of(s)) for s in group]
+    t0 = time.perf_counter()
+    states = offline_train.train(
+        algo, config.offline[algo], runs, config.offline.updates, config.offline.chunk_updates,
+        eval_every=max(1, config.offline.eval_every), print_fn=log,
+        bounds=_return_bounds(config, config.offline[algo]))
+    seconds = time.perf_counter() - t0
+    for s, state in zip(group, states, strict=True):
+        s.policies[algo] = _export(s, algo, state, loaded[s.index], len(group), seconds,
+                                   eval_seconds[s.index][0], env, s.log(log, many))

@@ -8,8 +8,8 @@ import dataclasses
 
 STAGES = ("expert", "offline", "finetune", "baselines", "evaluate", "report")
 OFFLINE_ALGOS = ("bc", "td3bc", "iql")
-# The stages that train every seed's runs side by side in one program (PPO's vmapped runs).
-BATCHED_STAGES = ("finetune", "baselines")
+# The stages that train every seed's runs side by side in one program (vmapped runs).
+BATCHED_STAGES = ("offline", "finetune", "baselines")
 
 BASELINES = ("ppo_scratch", "ppo_curriculum", "amp_curriculum")
 

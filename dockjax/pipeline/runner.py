@@ -67,8 +67,20 @@ def resume_point(workdir: str, stages: list[str], n_seeds: int) -> tuple[int, tu
     return len(order) - len(left), (left[0] if left else None)
 
 
-def _run_seed_stage(stage: str, seed: Seed, env, log, compiling: dict, later: list,
-                    stages: list[str]) -> None:
+def _offline_stage(seeds: list[Seed], env, stages: list[str], log, compiling: dict,
+                   many: bool) -> None:
+    """Every seed's offline learners (each learner's seeds side by side), then each seed's
+    dataset files finished; AMP's share of each seed's episodes stays on the device for the
+    baselines stage. The fine-tune's and the baselines' programs compile behind the learners'."""
+    stage_offline(seeds, env, log, compiling, later=_compile_during_offline(seeds, env, stages),
+                  many=many)
+    for s in seeds:
+        s.amp_pairs = amp_pairs_from_table(s) if "baselines" in stages else None
+        finish_dataset(s.writer, s.log(log, many))
+        s.writer = s.table = None
+
+
+def _run_seed_stage(stage: str, seed: Seed, env, log, stages: list[str]) -> None:
     """One seed's share of a stage the seeds take one by one."""
     c, w = seed.config, seed.workdir
     if stage == "expert":
@@ -76,13 +88,6 @@ def _run_seed_stage(stage: str, seed: Seed, env, log, compiling: dict, later: li
         # and the dataset's files are written while it trains.
         seed.table = offline_table(c, w) if "offline" in stages else None
         seed.dataset, seed.writer = stage_expert(c, env, w, log, table=seed.table)
-    elif stage == "offline":
-        seed.policies.update(stage_offline(c, env, w, seed.dataset, log, compiling, later=later,
-                                           table=seed.table))
-        # AMP's share of the episodes stays on the device for the baselines stage.
-        seed.amp_pairs = amp_pairs_from_table(seed) if "baselines" in stages else None
-        finish_dataset(seed.writer, log)
-        seed.writer = seed.table = None
     elif stage == "evaluate":
         present = {a: p for a, p in seed.policies.items() if os.path.exists(p)}
         seed.results = stage_evaluate(c, env, w, present, log)
@@ -107,10 +112,10 @@ def _make_room_for_programs(compiling: dict, log) -> None:
 
 def _run_stage(stage: str, seeds: list[Seed], env, stages: list[str], log, compiling: dict,
                timings: list[dict], top: str) -> float:
-    """A stage over every seed: the fine-tune and the baselines as one program for all,
-    the others seed by seed; returns its seconds. Each seed's time goes to its own timings,
-    and with several seeds a line a seed to WORKDIR `top`'s timings.jsonl, as each seed's
-    part ends (what `resume_point` reads)."""
+    """A stage over every seed: the offline learners, the fine-tune and the baselines with
+    every seed's runs side by side, the others seed by seed; returns its seconds. Each
+    seed's time goes to its own timings, and with several seeds a line a seed to WORKDIR
+    `top`'s timings.jsonl, as each seed's part ends (what `resume_point` reads)."""
     many, t_stage = len(seeds) > 1, time.perf_counter()
     _make_room_for_programs(compiling, log)
 
@@ -128,7 +133,10 @@ def _run_stage(stage: str, seeds: list[Seed], env, stages: list[str], log, compi
                          "evaluation programs (the report's too)",
                          during="fine-tune" if "finetune" in stages else "baselines")
     if stage in BATCHED_STAGES:
-        if stage == "finetune":
+        if stage == "offline":
+            _offline_stage(seeds, env, stages, log, compiling, many)
+            made = [{} for _ in seeds]
+        elif stage == "finetune":
             made = stage_finetune(seeds, env, log, compiling.get("finetune"))
         else:
             made = stage_baselines(seeds, env, log)
@@ -141,9 +149,7 @@ def _run_stage(stage: str, seeds: list[Seed], env, stages: list[str], log, compi
     for s, t in zip(seeds, timings, strict=True):
         # The first seed's time holds the waits for programs compiled ahead.
         t0, slog = t_stage if s is seeds[0] else time.perf_counter(), s.log(log, many)
-        later = _compile_during_offline(seeds, env, stages) if (
-            stage == "offline" and s is seeds[-1]) else []
-        _run_seed_stage(stage, s, env, slog, compiling, later, stages)
+        _run_seed_stage(stage, s, env, slog, stages)
         seconds = time.perf_counter() - t0
         slog(f"[pipeline] {stage}: {seconds:.1f} s")
         record(s, t, seconds)
@@ -151,7 +157,7 @@ def _run_stage(stage: str, seeds: list[Seed], env, stages: list[str], log, compi
 
 
 def _compile_during_offline(seeds: list[Seed], env, stages: list[str]) -> list:
-    """The fine-tune's and the baselines' programs, queued to compile while the last seed's
+    """The fine-tune's and the baselines' programs, queued to compile while the offline
     learners train, after their own programs: the offline stage's device work is the longest
     of the pipeline, and both programs' shapes are known from the datasets' statistics."""
     later = []

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 
 
+@jax.jit
 def stack(states: Sequence):
     """The runs' states (pytrees of one structure) as one pytree of (K, ...) leaves (one
     program for the whole tree: leaf by leaf, each leaf's shape would compile an op of its
