@@ -1,7 +1,8 @@
 """Offline learners' speed: updates/s at each learner's batch (TD3BC and BC 4096, IQL 1024), the
-projected time of a full 1 M-update run, and several seeds trained at once with `vmap` (the cost of each extra
-seed). The data are synthetic, of the dataset's shapes, made on the device: update speed
-does not depend on their values.
+projected time of a full 1 M-update run, and several seeds trained side by side in one vmapped
+program, each on its own table, as the pipeline trains them (the cost of each extra seed). The
+data are synthetic, of the dataset's shapes, made on the device: update speed does not depend
+on their values.
 
     python bench/offline.py [--algos td3bc,iql,bc] [--size 10000000] [--chunk 10000] [--seeds 1,4]
                             [--paths block,per-update] [--batch 1024,4096]
@@ -25,6 +26,7 @@ import ml_collections
 from dockjax.agents import bc, iql, td3bc
 from dockjax.agents import offline_train as ot
 from dockjax.data import transitions as table
+from dockjax.training import side_by_side
 from dockjax.training.config import freeze
 
 MODULES = {"td3bc": td3bc, "iql": iql, "bc": bc}
@@ -93,15 +95,18 @@ def time_algo(name: str, tr: table.Transitions, chunk: int, reps: int, seeds: in
     keys = jax.random.split(jax.random.PRNGKey(1), seeds)
     low, high = jnp.min(tr.actions, 0), jnp.max(tr.actions, 0)
     init = lambda k: mod.init(cfg, k, tr.obs_dim, tr.act_dim, action_low=low, action_high=high)  # noqa: E731
-    chunk_fn = lambda s, t: ot.train_chunk(update, cfg, s, t, chunk)  # noqa: E731
-    # Every seed samples its own minibatches from the same on-device table. The table is an
-    # argument: closed over, jit would bake gigabytes into the program as constants. One seed
-    # runs the pipeline's own program, not a vmap over one seed: on an H100 that vmap ran 2,867
-    # updates/s against 3,220 for the plain chunk.
+    # The pipeline's own programs: one seed's plain chunk (a vmap over one seed ran 2,867
+    # updates/s on an H100 against 3,220 for the plain chunk), or the seeds side by side, each
+    # sampling its own table (here copies of one, stacked as `offline_train.train` stacks the
+    # seeds' datasets). The tables are arguments: closed over, jit would bake gigabytes into
+    # the program as constants.
     if seeds == 1:
-        state, run = init(keys[0]), jax.jit(chunk_fn)
+        state = init(keys[0])
+        run = lambda s, t: ot.train_chunk(update, cfg, s, t, chunk)  # noqa: E731
     else:
-        state, run = jax.vmap(init)(keys), jax.jit(jax.vmap(chunk_fn, in_axes=(0, None)))
+        state = side_by_side.stack([init(k) for k in keys])
+        tr, n = table.stack_padded(iter([tr] * seeds), [tr.size] * seeds)
+        run = lambda s, t: ot.train_chunks(update, cfg, s, t, n, chunk)  # noqa: E731
     t0 = time.perf_counter()
     state, m = run(state, tr)
     jax.block_until_ready(state)

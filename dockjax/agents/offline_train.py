@@ -204,6 +204,20 @@ def train_chunk(update_fn, config, state, transitions: table.Transitions, num_up
                                       place(transitions, mesh), int(num_updates))
 
 
+def train_chunks(update_fn, config, states, transitions: table.Transitions, rows,
+                 num_updates: int, active=None):
+    """`train_chunk` for K runs side by side (`train`'s program): `states` and `transitions`
+    stacked on a leading axis (`side_by_side.stack`, `table.stack_padded`), `rows` (K,) each
+    table's real rows; `active` (K,) bool, default all: a run not active keeps its state.
+    Returns (states, each run's metrics averaged over the chunk, (K,) leaves)."""
+    config = freeze(config)
+    check_matmul_precision(config)
+    k = int(rows.shape[0])
+    active = jnp.ones(k, jnp.bool_) if active is None else jnp.asarray(active, jnp.bool_)
+    return _train_chunks(update_fn, config, states, transitions, jnp.asarray(rows, jnp.int32),
+                         active, int(num_updates))
+
+
 def _resolve(algo) -> tuple[str, ModuleType]:
     if isinstance(algo, str):
         if algo not in ALGOS:
@@ -365,7 +379,7 @@ def _chunk_fn(module, config, data, rows, active: list[int], k: int, mesh):
     if rows is None:
         return lambda s, n: train_chunk(module.update, config, s, data, n, mesh)
     on = jnp.asarray([i in active for i in range(k)])
-    return lambda s, n: _train_chunks(module.update, config, s, data, rows, on, int(n))
+    return lambda s, n: train_chunks(module.update, config, s, data, rows, n, on)
 
 
 def _group_fns(runs, bounds, print_fn, total, active, base, chunk_updates, eval_every,
