@@ -413,6 +413,16 @@ def _group_fns(runs, bounds, print_fn, total, active, base, chunk_updates, eval_
             lambda done: any(due(b + done) for b in base))
 
 
+def _starting_states(module, config, runs, files, data, ranges, bounds, total, print_fn):
+    """Each run's state: restored from its checkpoint, or fresh from its seed."""
+    states = []
+    for r, f, (low, high) in zip(runs, files, ranges, strict=True):
+        state = module.init(config, jax.random.PRNGKey(r.seed), data.obs_dim, data.act_dim,
+                            r.normalizer, low, high, bounds)
+        states.append(f.resume(state, total, "update", print_fn))
+    return states
+
+
 def train(
     algo,
     config,
@@ -462,11 +472,8 @@ def train(
         for f in files:  # fail fast, before building (and compiling) anything
             f.check()
         data, rows, ranges = _tables(config, runs, data_normalized, mesh)
-        states = []
-        for r, f, (low, high) in zip(runs, files, ranges, strict=True):
-            state = module.init(config, jax.random.PRNGKey(r.seed), data.obs_dim, data.act_dim,
-                                r.normalizer, low, high, bounds)
-            states.append(f.resume(state, total_updates, "update", print_fn))
+        states = _starting_states(module, config, runs, files, data, ranges, bounds,
+                                  total_updates, print_fn)
         if mesh is not None:
             sharding.check_divisible(int(config.batch_size), mesh)
             states = [place(states[0], mesh)]
