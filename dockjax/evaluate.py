@@ -228,6 +228,7 @@ def make_run(env: DockingEnv, spec: PolicySpec, num_steps: int | None = None, me
     if memory_maps.crowded():  # a long-lived CPU process (a notebook kernel) lets old programs go
         _make_run.cache_clear()
         _actors_run.cache_clear()
+        actors_on_own_episodes.cache_clear()
     return _make_run(env, spec.fn, spec.init_carry, int(num_steps or env.config.max_steps), mesh)
 
 
@@ -445,6 +446,14 @@ def _architecture(tree):
 def _actors_run(run):
     """`run` over a leading axis of actors' params (sweep_actors), memoized as `_make_run` is."""
     return jax.jit(jax.vmap(run, in_axes=(0, None, None)))
+
+
+@functools.lru_cache(maxsize=8)
+def actors_on_own_episodes(run):
+    """`run` (`make_run`'s) over a leading axis of actors' params, keys and conditions: in one
+    call, each actor flies the episodes its own call would give it (seeds side by side, each
+    with its own starts). Memoized as `make_run` is."""
+    return jax.jit(jax.vmap(run))
 
 
 def format_table(rows: list[tuple[str, dict[str, Any]]]) -> str:

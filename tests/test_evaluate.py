@@ -266,6 +266,34 @@ def test_actors_in_one_call_are_their_own_sweeps(env):
             conds, episodes=1)
 
 
+def test_actors_on_their_own_episodes_in_one_call_fly_what_each_flies_alone(env):
+    """Two actors side by side, each on the starts of its own seed (a pipeline's seeds):
+    each one's episodes are those of its own call (one tips B over, the other hovers to the
+    horizon)."""
+    nz = normalization.identity(env.observation_size, env.action_size)
+    actor = Actor(action_dim=env.action_size, hidden_sizes=(16, 16))
+    params = actor.init(jax.random.PRNGKey(0), jnp.zeros((1, env.observation_size)))["params"]
+    spinner = jax.tree.map(lambda x: 1e-3 * x, params)
+    spinner["out"]["bias"] = spinner["out"]["bias"].at[5].set(1.6)
+    hover = jax.tree.map(jnp.zeros_like, params)
+    run = evaluate.make_run(env, evaluate.actor_spec(spinner, nz), STEPS)
+    def episodes_of(seed):  # as the offline stage's progress evaluations draw them
+        keys = jax.random.split(jax.random.PRNGKey(seed), 6)
+        cond = evaluate.repeated(evaluate.env_condition(env, 1.0), 6)
+        return keys, evaluate.draw_airframes(env, keys, cond)
+
+    episodes = [episodes_of(seed) for seed in (2, 5)]
+    stack = lambda trees: jax.tree.map(lambda *xs: jnp.stack(xs), *trees)  # noqa: E731
+    together = evaluate.actors_on_own_episodes(run)(
+        stack([(spinner, nz), (hover, nz)]), *stack(episodes))
+    for j, actor_params in enumerate((spinner, hover)):
+        alone = run((actor_params, nz), *episodes[j])
+        for k in alone:
+            np.testing.assert_array_equal(np.asarray(together[k][j]), np.asarray(alone[k]), k)
+    assert np.all(np.asarray(together["failure"][0]) > 0)
+    assert np.all(np.asarray(together["timeout"][1]))
+
+
 def test_a_policy_of_another_env_is_run_with_a_warning(env, tmp_path, capsys):
     other = env.config.copy_and_resolve_references()
     other.mass = 3.0

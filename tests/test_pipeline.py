@@ -154,17 +154,26 @@ def test_two_seeds_offline_learners_side_by_side_end_as_each_seed_alone(finished
     summation (tables of different lengths side by side: tests/agents/test_offline_train.py)."""
     c = _tiny()
     c.seeds, c.stages = 2, "expert,offline"
+    # Progress evaluations (they read the actors, so the learners train as without them):
+    # both seeds' in one call, each on its own starts.
+    c.offline.eval_every, c.offline.eval_episodes = 2, 2
     logs = []
     runner.run(c, str(tmp_path), log=logs.append)
     assert any(m.startswith("[td3bc] 2 runs' tables and states ready") for m in logs), logs
     assert any(m.startswith("[seed 1] [td3bc] [") and "60/60" in m for m in logs)
+    noise = 1.0 if c.eval.noise_during_training else 0.0
+    env = DockingEnv(c.env)
     for i, ref in enumerate((finished[0], seed_one)):
-        got, _, meta = policy.load_policy(str(tmp_path / f"seed_{i}" / "policies" / "td3bc.npz"))
+        got, nz, meta = policy.load_policy(str(tmp_path / f"seed_{i}" / "policies" / "td3bc.npz"))
         want, _, alone = policy.load_policy(str(ref / "policies" / "td3bc.npz"))
         assert meta["runs_side_by_side"] == 2 and alone["runs_side_by_side"] == 1
         assert meta["seed"] == alone["seed"] == i
         for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=2e-4, atol=2e-5)
+        with open(tmp_path / f"seed_{i}" / "offline" / "td3bc" / "metrics.jsonl") as f:
+            last = json.loads(f.readlines()[-1])
+        eval_alone, _ = offline._progress_evaluations(env, 2, [c.seed + i + 17], noise)
+        assert last["eval/success"] == eval_alone([0], [got], [nz])[0]
 
 def test_a_run_killed_while_its_dataset_is_written_continues_it(finished, tmp_path, monkeypatch):
     """The offline stage trains while the expert stage's files are still being written; a run
@@ -214,8 +223,8 @@ def test_summing_seconds_adds_each_calls_time(monkeypatch):
     clock = iter([10.0, 12.5, 20.0, 21.0])  # two calls: 2.5 s, then 1 s
     monkeypatch.setattr(offline.time, "perf_counter", lambda: next(clock))
     total = [0.0]
-    timed = offline._summing_seconds(lambda x: x / 2, total)
-    assert timed(1) == 0.5 and timed(3) == 1.5
+    timed = offline._summing_seconds(lambda x: [x / 2], total)
+    assert timed(1) == [0.5] and timed(3) == [1.5]
     assert total == [3.5]
 
 

@@ -303,17 +303,16 @@ def _progress_line(tag: str, total: int):
     return line
 
 
-def _record_fn(tag: str, normalizer: Normalizer, bounds, eval_fn, print_fn, total: int):
-    """A chunk's metrics -> its one record, with the critic's diagnostics and, when due, the
-    evaluation (whose seconds the learner's own wall clock leaves out)."""
-    def to_records(state, metrics, step, chunk_rate, evaluate):
+def _record_fn(tag: str, bounds, print_fn, total: int):
+    """A chunk's metrics -> its one record, with the critic's diagnostics and the chunk's
+    evaluation if it had one ((success rate, seconds), which the learner's own wall clock
+    leaves out)."""
+    def to_records(metrics, step, chunk_rate, evaluation):
         record = {"step": step, **{k: records.json_value(v) for k, v in metrics.items()}}
         record.update(value_diagnostics(record, bounds))
         record["updates_per_s"] = chunk_rate
-        if evaluate:
-            t_eval = time.perf_counter()
-            record["eval/success"] = float(eval_fn(state.actor_params, normalizer))
-            record["eval/seconds"] = time.perf_counter() - t_eval
+        if evaluation is not None:
+            record["eval/success"], record["eval/seconds"] = evaluation
         if record.get("q_out_of_bounds"):
             print_fn(f"{tag} warning: the critic left its bounds at update {step}: Q in "
                      f"[{record['q_min']:.4g}, {record['q_max']:.4g}], returns in "
@@ -325,9 +324,27 @@ def _record_fn(tag: str, normalizer: Normalizer, bounds, eval_fn, print_fn, tota
         warning = calibration_warning(tag, record, total)
         if warning:
             print_fn(warning)
-        return [record]
+        return record
 
     return to_records
+
+
+def _evaluations(runs, due: list[int], actor_params, eval_runs) -> dict:
+    """Run index -> (success rate, seconds) of each run in `due`: all in one call of
+    `eval_runs(indices, actor_params)`, or run by run with each one's `eval_fn`."""
+    if not due:
+        return {}
+    if eval_runs is not None:
+        t0 = time.perf_counter()
+        rates = [float(x) for x in eval_runs(due, [actor_params(i) for i in due])]
+        seconds = time.perf_counter() - t0
+        return {i: (r, seconds) for i, r in zip(due, rates, strict=True)}
+    out = {}
+    for i in due:
+        t0 = time.perf_counter()
+        rate = float(runs[i].eval_fn(actor_params(i), runs[i].normalizer))
+        out[i] = (rate, time.perf_counter() - t0)
+    return out
 
 
 def _table(config, run: Run, data_normalized, mesh):
@@ -383,34 +400,32 @@ def _chunk_fn(module, config, data, rows, active: list[int], k: int, mesh):
 
 
 def _group_fns(runs, bounds, print_fn, total, active, base, chunk_updates, eval_every,
-               stacked: bool):
+               stacked: bool, eval_runs):
     """run_chunks' per-chunk functions for the runs `active`, standing at updates `base`."""
-    evaluated = any(runs[i].eval_fn is not None for i in active)
+    def evaluated(i):
+        return eval_runs is not None or runs[i].eval_fn is not None
 
     def due(step):
-        return evaluated and (math.ceil(step / chunk_updates) % eval_every == 0 or step >= total)
+        return math.ceil(step / chunk_updates) % eval_every == 0 or step >= total
 
-    records_of = [_record_fn(runs[i].tag, runs[i].normalizer, bounds, runs[i].eval_fn,
-                             print_fn, total) for i in active]
+    records_of = [_record_fn(runs[i].tag, bounds, print_fn, total) for i in active]
 
     def own(state, i):
         return side_by_side.take(state, i) if stacked else state
 
     def to_records(state, metrics, done, chunk_rate, evaluate):
-        out = []
-        for j, i in enumerate(active):
-            m = {k: v[i] for k, v in metrics.items()} if stacked else metrics
-            step = base[j] + done
-            evaluating = evaluate and due(step) and runs[i].eval_fn is not None
-            out += records_of[j](own(state, i) if evaluating else None, m, step, chunk_rate,
-                                 evaluating)
-        return out
+        now = [i for j, i in enumerate(active) if evaluate and evaluated(i) and due(base[j] + done)]
+        evals = _evaluations(runs, now, lambda i: own(state, i).actor_params, eval_runs)
+        return [records_of[j]({k: v[i] for k, v in metrics.items()} if stacked else metrics,
+                              base[j] + done, chunk_rate, evals.get(i))
+                for j, i in enumerate(active)]
 
     def line(j, record, left):
         return _progress_line(runs[active[j]].tag, total)(j, record, left)
 
     return (to_records, line, lambda state: [own(state, i) for i in active],
-            lambda done: any(due(b + done) for b in base))
+            lambda done: any(evaluated(i) and due(b + done)
+                             for i, b in zip(active, base, strict=True)))
 
 
 def _starting_states(module, config, runs, files, data, ranges, bounds, total, print_fn):
@@ -438,6 +453,7 @@ def train(
     print_fn: Callable = print,
     mesh=None,
     bounds: tuple[float, float] | None = None,
+    eval_runs: Callable | None = None,
 ) -> list:
     """Train `algo` ('bc' | 'td3bc' | 'iql' or a module with init/update) in each of `runs`
     (`Run`) until its state has applied `total_updates` updates, each resuming from the
@@ -448,7 +464,9 @@ def train(
     The tables are normalised here with each run's normaliser unless `data_normalized`.
     `log_every`, `eval_every` and `checkpoint_every` count chunks of `chunk_updates` updates;
     the last chunk is always logged, evaluated and checkpointed. `eval_fn(actor_params,
-    normalizer) -> float` (success rate) is logged as `eval/success`. With `mesh`
+    normalizer) -> float` (success rate; a run's own `eval_fn` in its place) is logged as
+    `eval/success`; `eval_runs(indices, actor_params) -> success rates`, when given, evaluates
+    the runs due at a chunk in one call instead (runs side by side, one program). With `mesh`
     (`dockjax.sharding.data_mesh()`, one run only), every chunk runs data-parallel over its
     devices (`train_chunk`); checkpoints hold plain arrays, so a run may resume on another
     device count. `bounds` are the (low, high) of any discounted return in raw reward units
@@ -489,7 +507,7 @@ def train(
             todo, base = total_updates - max(steps[i] for i in active), [steps[i] for i in active]
             to_records, line, to_saved, evaluates = _group_fns(
                 runs, value_bounds, print_fn, total_updates, active, base, chunk_updates,
-                eval_every, rows is not None)
+                eval_every, rows is not None, eval_runs)
             state = loop.run_chunks(
                 _chunk_fn(module, config, data, rows, active, len(runs), mesh), state, 0, todo,
                 chunk_updates, [files[i] for i in active], to_records, line, to_saved,

@@ -9,6 +9,7 @@ import os
 import time
 
 import jax
+import jax.numpy as jnp
 
 from dockjax import data, evaluate, expert_data
 from dockjax.agents import networks, offline_train
@@ -70,34 +71,55 @@ def finish_dataset(writer: data.DatasetWriter | None, log) -> None:
     log(f"[expert] dataset files written: waited {time.perf_counter() - t0:.1f} s for them")
 
 
-def _actor_eval_fn(env, episodes: int, seed: int, noise: float):
-    """(eval_fn(actor_params, normalizer) -> success rate of the progress evaluations,
-    compile(actor_params, normalizer) of their program for actors of those shapes)."""
-    spec = evaluate.actor_spec(None, None)
-    run = evaluate.make_run(env, spec)
+def _eval_episodes(env, episodes: int, seed: int, noise: float):
+    """(keys, conditions) of a seed's progress evaluations."""
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
     # Under randomized dynamics (configs/robust.py) the progress evaluations fly drawn
     # airframes too, as the training does.
     cond = evaluate.draw_airframes(env, keys,
                                    evaluate.repeated(evaluate.env_condition(env, noise), episodes))
+    return keys, cond
 
-    def eval_fn(actor_params, normalizer):
-        return evaluate.summarize(run((actor_params, normalizer), keys, cond))["success_rate"]
 
-    def compile_for(actor_params, normalizer) -> None:
-        run.lower((actor_params, normalizer), keys, cond).compile()
+def _progress_evaluations(env, episodes: int, seeds: list[int], noise: float):
+    """(eval_runs(indices, actor_params, normalizers) -> success rates of the progress
+    evaluations of the runs at `indices` (their seeds' episodes), in one call; compile(
+    actor_params, normalizer, k) of their program for k actors of those shapes)."""
+    run = evaluate.make_run(env, evaluate.actor_spec(None, None))
+    episodes_of = [_eval_episodes(env, episodes, s, noise) for s in seeds]
 
-    return eval_fn, compile_for
+    def stacked(trees):
+        return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+    def eval_runs(indices, actor_params, normalizers):
+        if len(indices) == 1:
+            out = [run((actor_params[0], normalizers[0]), *episodes_of[indices[0]])]
+        else:
+            both = stacked([episodes_of[i] for i in indices])
+            out = evaluate.actors_on_own_episodes(run)(
+                stacked(list(zip(actor_params, normalizers, strict=True))), *both)
+            out = [jax.tree.map(lambda x, j=j: x[j], out) for j in range(len(indices))]
+        return [evaluate.summarize(o)["success_rate"] for o in out]
+
+    def compile_for(actor_params, normalizer, k: int = 1) -> None:
+        if k == 1:
+            run.lower((actor_params, normalizer), *episodes_of[0]).compile()
+            return
+        lead = jax.tree.map(lambda x: jax.ShapeDtypeStruct((k,) + tuple(x.shape), x.dtype),
+                            ((actor_params, normalizer), episodes_of[0]))
+        evaluate.actors_on_own_episodes(run).lower(lead[0], *lead[1]).compile()
+
+    return eval_runs, compile_for
 
 
 def _summing_seconds(fn, total: list):
-    """`fn` that adds each call's seconds to total[0]; its result is read back as a float, so
-    the seconds include the device work (progress evaluations are timed apart with this, so
+    """`fn` that adds each call's seconds to total[0]; its results are read back as floats,
+    so the seconds include the device work (progress evaluations are timed apart with this, so
     that train_seconds less eval_seconds is the learner's own). The rows' `eval/seconds` of
     metrics.jsonl cannot give this sum: after a resume they hold the killed process's too."""
     def timed(*args):
         t0 = time.perf_counter()
-        out = float(fn(*args))
+        out = [float(x) for x in fn(*args)]
         total[0] += time.perf_counter() - t0
         return out
     return timed
@@ -168,7 +190,7 @@ def _compile_in_background(config, groups: dict, sizes: dict, stats, later, comp
     (and the next learner's while the first trains): a chunk's shapes are known from the
     datasets' statistics alone. `groups`: each learner's seeds, side by side in one program
     when several (their tables padded to the longest of `sizes`); `stats`: one dataset's.
-    The progress evaluations' program (`compile_eval`, for actors of each learner's layers)
+    The progress evaluations' program (`compile_eval`, for each learner's layers and seeds)
     compiles beside the first learner's, in a thread of its own: the first learner evaluates
     before a queue behind its own program would reach it. Then the later stages' jobs."""
     chunk = min(int(config.offline.chunk_updates), int(config.offline.updates))
@@ -179,10 +201,10 @@ def _compile_in_background(config, groups: dict, sizes: dict, stats, later, comp
             chunk, runs=len(group)))
         if i == 0 and compile_eval is not None:
             normalizer = data.normalizer_of(stats)
-            hidden = {tuple(config.offline[a].hidden_sizes) for a in groups}
+            shapes = {(tuple(config.offline[a].hidden_sizes), len(g)) for a, g in groups.items()}
             compiling["offline evaluation"] = beside(functools.partial(
                 run_all, [functools.partial(compile_eval, networks.actor_shapes(
-                    h, OBS_SIZE, ACTION_SIZE), normalizer) for h in sorted(hidden)]))
+                    h, OBS_SIZE, ACTION_SIZE), normalizer, k) for h, k in sorted(shapes)]))
     for name, job in later:
         queue_ahead(compiling, name, job)
 
@@ -256,9 +278,9 @@ def stage_offline(seeds, env, log, compiling=None, later=(), many: bool = False)
     evals = compile_eval = None
     if config.offline.eval_every > 0 and groups:
         noise = 1.0 if config.eval.noise_during_training else 0.0
-        evals = {s.index: _actor_eval_fn(env, config.offline.eval_episodes,
-                                         s.config.seed + 17, noise)
-                 for s in seeds if s.index in stats}
+        evals = {a: _progress_evaluations(env, config.offline.eval_episodes,
+                                          [s.config.seed + 17 for s in g], noise)
+                 for a, g in groups.items()}
         compile_eval = next(iter(evals.values()))[1]
     _compile_in_background(config, groups, sizes, next(iter(stats.values()), None), later,
                            compiling, compile_eval)
@@ -280,28 +302,26 @@ def stage_offline(seeds, env, log, compiling=None, later=(), many: bool = False)
 
 
 def _train_group(algo, group, loaded, evals, compiling, env, log, many: bool) -> None:
-    """One learner for its seeds `group`, side by side, each exported."""
+    """One learner for its seeds `group`, side by side, each exported; `evals`: each
+    learner's progress evaluations (`_progress_evaluations`), or None."""
     config = group[0].config
-    eval_seconds = {s.index: [0.0] for s in group}
-
-    def eval_fn_of(s):
-        if evals is None:
-            return None
-        return _summing_seconds(after_compile(evals[s.index][0],
-                                              compiling.get("offline evaluation")),
-                                eval_seconds[s.index])
-
+    eval_seconds = [0.0]
+    eval_runs = None
+    if evals is not None:
+        normalizers = [loaded[s.index][1] for s in group]
+        eval_runs = _summing_seconds(after_compile(
+            lambda idx, params: evals[algo][0](idx, params, [normalizers[i] for i in idx]),
+            compiling.get("offline evaluation")), eval_seconds)
     runs = [offline_train.Run(loaded[s.index][0], loaded[s.index][1],
                               os.path.join(s.workdir, "offline", algo), int(s.config.seed),
                               loaded[s.index][2].get("critic_normalizer"),
-                              tag=f"[seed {s.index}] [{algo}]" if many else None,
-                              eval_fn=eval_fn_of(s)) for s in group]
+                              tag=f"[seed {s.index}] [{algo}]" if many else None) for s in group]
     t0 = time.perf_counter()
     states = offline_train.train(
         algo, config.offline[algo], runs, config.offline.updates, config.offline.chunk_updates,
-        eval_every=max(1, config.offline.eval_every), print_fn=log,
+        eval_every=max(1, config.offline.eval_every), print_fn=log, eval_runs=eval_runs,
         bounds=_return_bounds(config, config.offline[algo]))
     seconds = time.perf_counter() - t0
     for s, state in zip(group, states, strict=True):
         s.policies[algo] = _export(s, algo, state, loaded[s.index], len(group), seconds,
-                                   eval_seconds[s.index][0], env, s.log(log, many))
+                                   eval_seconds[0], env, s.log(log, many))
