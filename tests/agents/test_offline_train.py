@@ -270,6 +270,25 @@ def test_runs_at_different_updates_catch_up_to_the_runs_alone(reference, alone, 
     assert _steps(tmp_path / "a") == _steps(tmp_path / "b") == [20, 40, 60, 80, 100]
 
 
+def test_runs_side_by_side_are_evaluated_in_one_call(linear_data, second_data, tmp_path):
+    """With `eval_runs`, the runs due at a chunk are evaluated together, and each record
+    keeps its own run's result."""
+    calls = []
+
+    def eval_runs(indices, actor_params):
+        calls.append((list(indices), len(actor_params)))
+        return [0.25 * (i + 1) for i in indices]
+
+    runs = [_run_of(tmp_path / "a", linear_data), _run_of(tmp_path / "b", second_data, 7)]
+    offline_train.train("td3bc", _config(), runs, TOTAL, CHUNK, eval_every=2,
+                        eval_runs=eval_runs, print_fn=_quiet)
+    assert calls == [([0, 1], 2)] * 3  # every 2nd chunk and the last
+    for d, want in (("a", 0.25), ("b", 0.5)):
+        with open(tmp_path / d / "metrics.jsonl") as f:
+            got = [json.loads(line).get("eval/success") for line in f]
+        assert got == [None, want, None, want, want]
+
+
 def test_compile_chunk_builds_the_side_by_side_program_train_calls(linear_data, second_data,
                                                                    tmp_path, caplog):
     config = _config(hidden_sizes=(20, 12))  # layers no other test compiles
