@@ -10,6 +10,7 @@ import pytest
 from dockjax import evaluate, memory_maps, normalization, policy, robustness, rollout
 from dockjax.agents.networks import Actor
 from dockjax.sim import FAILURE_NAMES, DockingEnv
+from dockjax.training import side_by_side
 
 STEPS = 150
 # test_counts_match_python_loop's batch, the sweep test's (2 x 5) and the suite test's (10 x 1):
@@ -283,9 +284,8 @@ def test_actors_on_their_own_episodes_in_one_call_fly_what_each_flies_alone(env)
         return keys, evaluate.draw_airframes(env, keys, cond)
 
     episodes = [episodes_of(seed) for seed in (2, 5)]
-    stack = lambda trees: jax.tree.map(lambda *xs: jnp.stack(xs), *trees)  # noqa: E731
     together = evaluate.actors_on_own_episodes(run)(
-        stack([(spinner, nz), (hover, nz)]), *stack(episodes))
+        side_by_side.stack([(spinner, nz), (hover, nz)]), *side_by_side.stack(episodes))
     for j, actor_params in enumerate((spinner, hover)):
         alone = run((actor_params, nz), *episodes[j])
         for k in alone:

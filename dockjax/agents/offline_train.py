@@ -329,9 +329,9 @@ def _record_fn(tag: str, bounds, print_fn, total: int):
     return to_records
 
 
-def _evaluations(runs, due: list[int], actor_params, eval_runs) -> dict:
+def _evaluations(runs, due: list[int], actor_params, eval_fn, eval_runs) -> dict:
     """Run index -> (success rate, seconds) of each run in `due`: all in one call of
-    `eval_runs(indices, actor_params)`, or run by run with each one's `eval_fn`."""
+    `eval_runs(indices, actor_params)`, or run by run with `eval_fn`."""
     if not due:
         return {}
     if eval_runs is not None:
@@ -342,7 +342,7 @@ def _evaluations(runs, due: list[int], actor_params, eval_runs) -> dict:
     out = {}
     for i in due:
         t0 = time.perf_counter()
-        rate = float(runs[i].eval_fn(actor_params(i), runs[i].normalizer))
+        rate = float(eval_fn(actor_params(i), runs[i].normalizer))
         out[i] = (rate, time.perf_counter() - t0)
     return out
 
@@ -359,9 +359,8 @@ def _table(config, run: Run, data_normalized, mesh):
 @dataclasses.dataclass(frozen=True)
 class Run:
     """One run of a learner: its table (raw units unless `train`'s `data_normalized`), its
-    normaliser (and the critics' own, for clean critic observations), its folder, its seed,
-    the tag its lines start with (default `[ALGO]`) and its own progress evaluation (default:
-    `train`'s `eval_fn`)."""
+    normaliser (and the critics' own, for clean critic observations), its folder, its seed
+    and the tag its lines start with (default `[ALGO]`)."""
 
     transitions: table.Transitions
     normalizer: Normalizer
@@ -369,7 +368,6 @@ class Run:
     seed: int = 0
     critic_normalizer: Normalizer | None = None
     tag: str | None = None
-    eval_fn: Callable | None = None
 
 
 def _tables(config, runs: Sequence[Run], data_normalized: bool, mesh):
@@ -400,13 +398,12 @@ def _chunk_fn(module, config, data, rows, active: list[int], k: int, mesh):
 
 
 def _group_fns(runs, bounds, print_fn, total, active, base, chunk_updates, eval_every,
-               stacked: bool, eval_runs):
+               stacked: bool, eval_fn, eval_runs):
     """run_chunks' per-chunk functions for the runs `active`, standing at updates `base`."""
-    def evaluated(i):
-        return eval_runs is not None or runs[i].eval_fn is not None
+    evaluated = eval_fn is not None or eval_runs is not None
 
     def due(step):
-        return math.ceil(step / chunk_updates) % eval_every == 0 or step >= total
+        return evaluated and (math.ceil(step / chunk_updates) % eval_every == 0 or step >= total)
 
     records_of = [_record_fn(runs[i].tag, bounds, print_fn, total) for i in active]
 
@@ -414,8 +411,8 @@ def _group_fns(runs, bounds, print_fn, total, active, base, chunk_updates, eval_
         return side_by_side.take(state, i) if stacked else state
 
     def to_records(state, metrics, done, chunk_rate, evaluate):
-        now = [i for j, i in enumerate(active) if evaluate and evaluated(i) and due(base[j] + done)]
-        evals = _evaluations(runs, now, lambda i: own(state, i).actor_params, eval_runs)
+        now = [i for j, i in enumerate(active) if evaluate and due(base[j] + done)]
+        evals = _evaluations(runs, now, lambda i: own(state, i).actor_params, eval_fn, eval_runs)
         return [records_of[j]({k: v[i] for k, v in metrics.items()} if stacked else metrics,
                               base[j] + done, chunk_rate, evals.get(i))
                 for j, i in enumerate(active)]
@@ -424,8 +421,7 @@ def _group_fns(runs, bounds, print_fn, total, active, base, chunk_updates, eval_
         return _progress_line(runs[active[j]].tag, total)(j, record, left)
 
     return (to_records, line, lambda state: [own(state, i) for i in active],
-            lambda done: any(evaluated(i) and due(b + done)
-                             for i, b in zip(active, base, strict=True)))
+            lambda done: any(due(b + done) for b in base))
 
 
 def _starting_states(module, config, runs, files, data, ranges, bounds, total, print_fn):
@@ -464,9 +460,9 @@ def train(
     The tables are normalised here with each run's normaliser unless `data_normalized`.
     `log_every`, `eval_every` and `checkpoint_every` count chunks of `chunk_updates` updates;
     the last chunk is always logged, evaluated and checkpointed. `eval_fn(actor_params,
-    normalizer) -> float` (success rate; a run's own `eval_fn` in its place) is logged as
-    `eval/success`; `eval_runs(indices, actor_params) -> success rates`, when given, evaluates
-    the runs due at a chunk in one call instead (runs side by side, one program). With `mesh`
+    normalizer) -> float` (success rate) is logged as `eval/success`; `eval_runs(indices,
+    actor_params) -> success rates`, when given, evaluates the runs due at a chunk in one call
+    instead (runs side by side, one program). With `mesh`
     (`dockjax.sharding.data_mesh()`, one run only), every chunk runs data-parallel over its
     devices (`train_chunk`); checkpoints hold plain arrays, so a run may resume on another
     device count. `bounds` are the (low, high) of any discounted return in raw reward units
@@ -482,8 +478,7 @@ def train(
         raise ValueError("chunk_updates must be positive")
     if mesh is not None and len(runs) != 1:
         raise ValueError(f"train: {len(runs)} runs with a mesh; data parallelism takes one run")
-    runs = [dataclasses.replace(r, tag=r.tag or f"[{name}]", eval_fn=r.eval_fn or eval_fn)
-            for r in runs]
+    runs = [dataclasses.replace(r, tag=r.tag or f"[{name}]") for r in runs]
     make = lambda: (loop.RunFiles(r.workdir, name, config, r.normalizer, r.seed, r.tag,  # noqa: E731
                                   max_to_keep) for r in runs)
     with loop.opened(make) as files:
@@ -507,7 +502,7 @@ def train(
             todo, base = total_updates - max(steps[i] for i in active), [steps[i] for i in active]
             to_records, line, to_saved, evaluates = _group_fns(
                 runs, value_bounds, print_fn, total_updates, active, base, chunk_updates,
-                eval_every, rows is not None, eval_runs)
+                eval_every, rows is not None, eval_fn, eval_runs)
             state = loop.run_chunks(
                 _chunk_fn(module, config, data, rows, active, len(runs), mesh), state, 0, todo,
                 chunk_updates, [files[i] for i in active], to_records, line, to_saved,

@@ -9,7 +9,6 @@ import os
 import time
 
 import jax
-import jax.numpy as jnp
 
 from dockjax import data, evaluate, expert_data
 from dockjax.agents import networks, offline_train
@@ -19,6 +18,7 @@ from dockjax.pipeline.layout import commit, dataset_path, write_json
 from dockjax.policy import save_policy
 from dockjax.sim import ACTION_SIZE, OBS_SIZE, reward
 from dockjax.sim import config as env_config
+from dockjax.training import side_by_side
 
 
 def stage_expert(config, env, workdir, log, table: data.DeviceTable | None = None
@@ -88,16 +88,13 @@ def _progress_evaluations(env, episodes: int, seeds: list[int], noise: float):
     run = evaluate.make_run(env, evaluate.actor_spec(None, None))
     episodes_of = [_eval_episodes(env, episodes, s, noise) for s in seeds]
 
-    def stacked(trees):
-        return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
-
     def eval_runs(indices, actor_params, normalizers):
         if len(indices) == 1:
             out = [run((actor_params[0], normalizers[0]), *episodes_of[indices[0]])]
         else:
-            both = stacked([episodes_of[i] for i in indices])
-            out = evaluate.actors_on_own_episodes(run)(
-                stacked(list(zip(actor_params, normalizers, strict=True))), *both)
+            both = side_by_side.stack([episodes_of[i] for i in indices])
+            out = jax.device_get(evaluate.actors_on_own_episodes(run)(
+                side_by_side.stack(list(zip(actor_params, normalizers, strict=True))), *both))
             out = [jax.tree.map(lambda x, j=j: x[j], out) for j in range(len(indices))]
         return [evaluate.summarize(o)["success_rate"] for o in out]
 
