@@ -853,9 +853,8 @@ def test_offline_stage_of_two_learners_compiles_the_second_ones_set_up_ahead(
     if not warm_up_fails:  # and the progress evaluations, their program compiled beside BC's
         c.offline.eval_every, c.offline.eval_episodes = 2, 2
     logs, compiling = [], {}
-    seed = _seed(c, tmp_path, out["dataset"])
-    offline.stage_offline([seed], DockingEnv(c.env), logs.append, compiling)
-    paths = seed.policies
+    [paths] = offline.stage_offline([_seed(c, tmp_path, out["dataset"])], DockingEnv(c.env),
+                                    logs.append, compiling)
     assert calls == ["td3bc"]  # the first learner's set-up is its own, before anything trains
     assert all(os.path.exists(paths[a]) for a in c.offline.algos)
     assert ("offline evaluation" in compiling) != warm_up_fails

@@ -253,10 +253,10 @@ def _export(seed, algo, state, loaded, group_size: int, seconds: float, eval_sec
     return path
 
 
-def stage_offline(seeds, env, log, compiling=None, later=(), many: bool = False) -> None:
+def stage_offline(seeds, env, log, compiling=None, later=(), many: bool = False) -> list[dict]:
     """Every seed's offline learners (`seeds`: `layout.Seed`s, their datasets made), each
-    exported as it would be alone into its seed's `policies`: the learners one after another,
-    each learner's seeds side by side in one program. `compiling` (a dict, filled here):
+    exported as it would be alone; per seed, {learner: its policy file}. The learners train
+    one after another, each learner's seeds side by side in one program. `compiling` (a dict, filled here):
     name -> future of each program compiled in the background; `later`: (name, fn) compile
     jobs of later stages, queued after the learners' own, so that they run while the device
     trains and the host would idle; `many`: the lines name each seed. A seed's `table` (the
@@ -264,12 +264,13 @@ def stage_offline(seeds, env, log, compiling=None, later=(), many: bool = False)
     t_stage, config = time.perf_counter(), seeds[0].config
     compiling = {} if compiling is None else compiling
     groups, todo = _learner_groups(seeds)
+    paths = {s.index: {} for s in seeds}
     for s in seeds:
         os.makedirs(os.path.join(s.workdir, "policies"), exist_ok=True)
         for algo in (a for a in s.config.offline.algos if a not in todo[s.index]):
             path = os.path.join(s.workdir, "policies", f"{algo}.npz")
             s.log(log, many)(f"[{algo}] policy found at {path}: skipped")
-            s.policies[algo] = path
+            paths[s.index][algo] = path
     stats = {s.index: s.dataset_stats() for s in seeds if todo[s.index]}
     sizes = {i: int(st["total_steps"]) for i, st in stats.items()}
     evals = compile_eval = None
@@ -295,12 +296,15 @@ def stage_offline(seeds, env, log, compiling=None, later=(), many: bool = False)
         if warming is not None and algo != next(iter(groups)):
             _wait_for_warm_up(warming, algo, glog)
             warming = None
-        _train_group(algo, group, loaded, evals, compiling, env, log, many)
+        for s, path in zip(group, _train_group(algo, group, loaded, evals, compiling, env,
+                                               log, many), strict=True):
+            paths[s.index][algo] = path
+    return [paths[s.index] for s in seeds]
 
 
-def _train_group(algo, group, loaded, evals, compiling, env, log, many: bool) -> None:
-    """One learner for its seeds `group`, side by side, each exported; `evals`: each
-    learner's progress evaluations (`_progress_evaluations`), or None."""
+def _train_group(algo, group, loaded, evals, compiling, env, log, many: bool) -> list[str]:
+    """One learner for its seeds `group`, side by side, each exported (its policy files);
+    `evals`: each learner's progress evaluations (`_progress_evaluations`), or None."""
     config = group[0].config
     eval_seconds = [0.0]
     eval_runs = None
@@ -319,6 +323,5 @@ def _train_group(algo, group, loaded, evals, compiling, env, log, many: bool) ->
         eval_every=max(1, config.offline.eval_every), print_fn=log, eval_runs=eval_runs,
         bounds=_return_bounds(config, config.offline[algo]))
     seconds = time.perf_counter() - t0
-    for s, state in zip(group, states, strict=True):
-        s.policies[algo] = _export(s, algo, state, loaded[s.index], len(group), seconds,
-                                   eval_seconds[0], env, s.log(log, many))
+    return [_export(s, algo, state, loaded[s.index], len(group), seconds, eval_seconds[0], env,
+                    s.log(log, many)) for s, state in zip(group, states, strict=True)]

@@ -68,16 +68,18 @@ def resume_point(workdir: str, stages: list[str], n_seeds: int) -> tuple[int, tu
 
 
 def _offline_stage(seeds: list[Seed], env, stages: list[str], log, compiling: dict,
-                   many: bool) -> None:
-    """Every seed's offline learners (each learner's seeds side by side), then each seed's
+                   many: bool) -> list[dict]:
+    """Every seed's offline learners (each learner's seeds side by side; per seed, its policy
+    files), then each seed's
     dataset files finished; AMP's share of each seed's episodes stays on the device for the
     baselines stage. The fine-tune's and the baselines' programs compile behind the learners'."""
-    stage_offline(seeds, env, log, compiling, later=_compile_during_offline(seeds, env, stages),
-                  many=many)
+    made = stage_offline(seeds, env, log, compiling,
+                         later=_compile_during_offline(seeds, env, stages), many=many)
     for s in seeds:
         s.amp_pairs = amp_pairs_from_table(s) if "baselines" in stages else None
         finish_dataset(s.writer, s.log(log, many))
         s.writer = s.table = None
+    return made
 
 
 def _run_seed_stage(stage: str, seed: Seed, env, log, stages: list[str]) -> None:
@@ -134,8 +136,7 @@ def _run_stage(stage: str, seeds: list[Seed], env, stages: list[str], log, compi
                          during="fine-tune" if "finetune" in stages else "baselines")
     if stage in BATCHED_STAGES:
         if stage == "offline":
-            _offline_stage(seeds, env, stages, log, compiling, many)
-            made = [{} for _ in seeds]
+            made = _offline_stage(seeds, env, stages, log, compiling, many)
         elif stage == "finetune":
             made = stage_finetune(seeds, env, log, compiling.get("finetune"))
         else:
