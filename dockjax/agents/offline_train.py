@@ -511,11 +511,16 @@ def train(
             for i, b in zip(active, base, strict=True):
                 steps[i] = b + todo
     out = [state] if rows is None else [side_by_side.take(state, i) for i in range(len(runs))]
-    for r, s, first in zip(runs, out, start, strict=True):
-        if int(s.step) != max(first, total_updates):  # the host counted chunks blind
+    _check_steps(runs, out, start, total_updates)
+    return out
+
+
+def _check_steps(runs, states, start, total_updates: int) -> None:
+    """Each final state's own step count against what the host counted, blind, in chunks."""
+    for r, s, first in zip(runs, states, start, strict=True):
+        if int(s.step) != max(first, total_updates):
             raise RuntimeError(f"{r.tag} state.step {int(s.step)} != {total_updates} counted "
                                "on the host")
-    return out
 
 
 def run(algo, config, transitions: table.Transitions, normalizer: Normalizer, workdir: str,
