@@ -10,7 +10,7 @@ import pytest
 
 from dockjax import data, expert, expert_data, rollout
 from dockjax.sim import DockingEnv
-from tests.test_data import make_traj
+from tests.data.synthetic import make_traj
 
 STEPS = 1500
 

@@ -19,7 +19,7 @@ from dockjax.agents import offline_train  # noqa: E402
 from dockjax.pipeline import assess, checks, layout, offline, online, plan, runner  # noqa: E402
 from dockjax.pipeline.ahead import beside, queue_ahead  # noqa: E402
 from dockjax.sim import DockingEnv  # noqa: E402
-from tests.test_data import until  # noqa: E402
+from tests.data.synthetic import until  # noqa: E402
 
 
 def _tiny():
@@ -292,7 +292,7 @@ def _baselines_case(tmp_path, monkeypatch):
 
     from dockjax import data
     from dockjax.agents import ppo
-    from tests.test_data import SEEDS, make_traj
+    from tests.data.synthetic import SEEDS, make_traj
 
     ds = tmp_path / "dataset"
     data.write_minari(ds, make_traj(np.random.default_rng(0)), SEEDS)
@@ -489,7 +489,7 @@ def test_finetune_warmup_ablation(tmp_path, monkeypatch):
 
 def _two_seeds(tmp_path, c) -> list:
     """config c at two seeds, laid out as pipeline.run does, each with its own dataset."""
-    from tests.test_data import SEEDS, make_traj
+    from tests.data.synthetic import SEEDS, make_traj
 
     c.seeds = 2
     seeds = []
