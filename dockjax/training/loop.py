@@ -125,10 +125,12 @@ class RunFiles:
                                    self.seed)
 
     def close(self) -> None:
-        self.mngr.wait_until_finished()
-        self.mngr.close()
-        if self._close_tb is not None:
-            self._close_tb()
+        try:
+            self.mngr.wait_until_finished()
+        finally:
+            self.mngr.close()
+            if self._close_tb is not None:
+                self._close_tb()
 
 
 @contextlib.contextmanager
@@ -141,8 +143,20 @@ def opened(make: Callable[[], Iterable[RunFiles]]):
             files.append(f)
         yield files
     finally:
-        for f in files:
+        _close_all(files)
+
+
+def _close_all(files: list[RunFiles]) -> None:
+    """Close every run's files, each even when one before it fails; the first failure then
+    goes on (a failed save surfaces here)."""
+    error = None
+    for f in files:
+        try:
             f.close()
+        except Exception as e:  # noqa: BLE001 - re-raised below, after the others are closed
+            error = error or e
+    if error is not None:
+        raise error
 
 
 def run_chunks(run_chunk: Callable, state, step: int, total: int, chunk: int,

@@ -32,12 +32,24 @@ def json_value(v):
 
 
 def truncate_metrics(path: str, step: int) -> None:
-    """Drop records a killed run wrote after its last checkpoint; they will be recomputed."""
+    """Drop records a killed run wrote after its last checkpoint; they will be recomputed. A
+    last line cut short (the kill came while it was written) goes too; a broken line before
+    it is not a kill's and stops the run, naming the file and the line."""
     if not os.path.exists(path):
         return
     with open(path) as f:
         lines = [ln for ln in f if ln.strip()]
-    kept = [ln for ln in lines if json.loads(ln).get("step", 0) <= step]
+    kept = []
+    for i, ln in enumerate(lines):
+        try:
+            record = json.loads(ln)
+        except json.JSONDecodeError:
+            if i == len(lines) - 1:
+                break
+            raise ValueError(f"{path}, line {i + 1}: not a JSON record; remove the line or "
+                             "the file (its records are rewritten from the checkpoints)") from None
+        if record.get("step", 0) <= step:
+            kept.append(ln)
     if len(kept) != len(lines):
         tmp = path + ".tmp"
         with open(tmp, "w") as f:

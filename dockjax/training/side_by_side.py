@@ -20,5 +20,6 @@ def stack(states: Sequence):
 @jax.jit
 def take(stacked, j):
     """Run `j` of a stack. `j` is traced: one program for every run, not one compile a run
-    (each a gather over the whole state)."""
+    (each a gather over the whole state); being traced, it is not checked: a `j` past the
+    stack gives its last run, as JAX clamps indices."""
     return jax.tree.map(lambda x: x[j], stacked)
