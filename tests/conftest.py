@@ -103,7 +103,7 @@ def _room_for_programs():
 
 # Files whose compiles take minutes on a CPU go to the workers first, so that the run does not
 # end waiting on one of them started last.
-SLOW_FIRST = ("test_pipeline.py", "test_notebook.py", "test_sharding.py", "test_brax_contract.py",
+SLOW_FIRST = ("test_runner.py", "test_notebook.py", "test_sharding.py", "test_brax_contract.py",
               "test_evaluate.py", "test_ppo.py")
 
 
