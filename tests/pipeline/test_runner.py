@@ -110,21 +110,34 @@ def test_two_seeds_killed_in_each_stage_finish_with_the_same_tables(finished, se
 
 
 def test_two_seeds_offline_learners_side_by_side_end_as_each_seed_alone(finished, seed_one,
-                                                                       tmp_path):
+                                                                       tmp_path, monkeypatch):
     """A two-seed run's offline learners train both seeds in one program, each on its own
     dataset, and export what each seed's run alone exports, up to the order of float
-    summation (tables of different lengths side by side: tests/agents/test_offline_train.py)."""
+    summation (tables of different lengths side by side: tests/agents/test_offline_train.py).
+    Their progress evaluations take both seeds in one call, each seed's actor with its own
+    normaliser on its own starts, and each seed's record keeps its own result (the program
+    that flies them: tests/test_evaluate.py, actors on their own episodes)."""
     c = tiny()
     c.seeds, c.stages = 2, "expert,offline"
-    # Progress evaluations (they read the actors, so the learners train as without them):
-    # both seeds' in one call, each on its own starts.
     c.offline.eval_every, c.offline.eval_episodes = 2, 2
+    made, calls = [], []
+
+    def progress_evaluations(env, episodes, seeds, noise):
+        made.append((episodes, list(seeds)))
+
+        def eval_runs(indices, actor_params, normalizers):
+            calls.append((list(indices), actor_params, normalizers))
+            return [0.25 + 0.5 * i for i in indices]  # a result each seed's record must keep
+        return eval_runs, lambda *args, **kw: None
+
+    monkeypatch.setattr(offline, "_progress_evaluations", progress_evaluations)
     logs = []
     runner.run(c, str(tmp_path), log=logs.append)
     assert any(m.startswith("[td3bc] 2 runs' tables and states ready") for m in logs), logs
     assert any(m.startswith("[seed 1] [td3bc] [") and "60/60" in m for m in logs)
-    noise = 1.0 if c.eval.noise_during_training else 0.0
-    env = DockingEnv(c.env)
+    assert made == [(2, [c.seed + 17, c.seed + 1 + 17])]  # each seed's own starts
+    assert [idx for idx, _, _ in calls] == [[0, 1]]  # at the last chunk, both seeds at once
+    _, last_params, last_normalizers = calls[-1]
     for i, ref in enumerate((finished[0], seed_one)):
         got, nz, meta = policy.load_policy(str(tmp_path / f"seed_{i}" / "policies" / "td3bc.npz"))
         want, _, alone = policy.load_policy(str(ref / "policies" / "td3bc.npz"))
@@ -132,10 +145,12 @@ def test_two_seeds_offline_learners_side_by_side_end_as_each_seed_alone(finished
         assert meta["seed"] == alone["seed"] == i
         for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=2e-4, atol=2e-5)
+        for x, y in zip(jax.tree.leaves((last_params[i], last_normalizers[i])),
+                        jax.tree.leaves((got, nz)), strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
         with open(tmp_path / f"seed_{i}" / "offline" / "td3bc" / "metrics.jsonl") as f:
             last = json.loads(f.readlines()[-1])
-        eval_alone, _ = offline._progress_evaluations(env, 2, [c.seed + i + 17], noise)
-        assert last["eval/success"] == eval_alone([0], [got], [nz])[0]
+        assert last["eval/success"] == 0.25 + 0.5 * i
 
 
 def test_a_run_killed_while_its_dataset_is_written_continues_it(finished, tmp_path, monkeypatch):
