@@ -33,12 +33,13 @@ def json_value(v):
 
 def truncate_metrics(path: str, step: int) -> None:
     """Drop records a killed run wrote after its last checkpoint; they will be recomputed. A
-    last line cut short (the kill came while it was written) goes too; a broken line before
-    it is not a kill's and stops the run, naming the file and the line."""
+    last line cut short (the kill came while it was written) goes too, or gets its line end
+    back; a broken line before it is not a kill's and stops the run, naming the file and line."""
     if not os.path.exists(path):
         return
     with open(path) as f:
-        lines = [ln for ln in f if ln.strip()]
+        text = f.read()
+    lines = [ln for ln in text.splitlines() if ln.strip()]
     kept = []
     for i, ln in enumerate(lines):
         try:
@@ -46,11 +47,11 @@ def truncate_metrics(path: str, step: int) -> None:
         except json.JSONDecodeError:
             if i == len(lines) - 1:
                 break
-            raise ValueError(f"{path}, line {i + 1}: not a JSON record; remove the line or "
-                             "the file (its records are rewritten from the checkpoints)") from None
+            raise ValueError(f"{path}, line {i + 1}: not a JSON record; remove that line (the "
+                             "run's other records stay)") from None
         if record.get("step", 0) <= step:
-            kept.append(ln)
-    if len(kept) != len(lines):
+            kept.append(ln + "\n")
+    if len(kept) != len(lines) or (text and not text.endswith("\n")):
         tmp = path + ".tmp"
         with open(tmp, "w") as f:
             f.writelines(kept)

@@ -75,6 +75,16 @@ def test_truncate_drops_a_last_line_a_kill_cut_short(tmp_path):
     assert _steps(path) == [10, 20, 30]
 
 
+def test_truncate_gives_a_whole_last_record_cut_before_its_line_end_its_line_end(tmp_path):
+    path = str(tmp_path / "metrics.jsonl")
+    _write_lines(path, [10])
+    with open(path, "a") as f:
+        f.write('{"step": 20}')  # the kill came between the record and its newline
+    records.truncate_metrics(path, 20)
+    records.write_record(path, None, "toy", {"step": 30})
+    assert _steps(path) == [10, 20, 30]
+
+
 def test_truncate_refuses_a_broken_line_before_the_last_naming_it(tmp_path):
     path = str(tmp_path / "metrics.jsonl")
     _write_lines(path, [10])
