@@ -7,6 +7,8 @@ import json
 import math
 import os
 
+from dockjax.errors import InputError
+
 
 def open_tensorboard(logdir: str):
     """TensorBoard is optional: use whichever writer imports, else log JSON lines only."""
@@ -47,7 +49,7 @@ def truncate_metrics(path: str, step: int) -> None:
         except json.JSONDecodeError:
             if i == len(lines) - 1:
                 break
-            raise ValueError(f"{path}, line {i + 1}: not a JSON record; remove that line (the "
+            raise InputError(f"{path}, line {i + 1}: not a JSON record; remove that line (the "
                              "run's other records stay)") from None
         if record.get("step", 0) <= step:
             kept.append(ln + "\n")

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from dockjax.errors import InputError
 from dockjax.training import records
 
 
@@ -91,7 +92,7 @@ def test_truncate_refuses_a_broken_line_before_the_last_naming_it(tmp_path):
     with open(path, "a") as f:
         f.write("not json\n")
     _write_lines(path, [20], mode="a")
-    with pytest.raises(ValueError, match=r"metrics.jsonl, line 2: not a JSON record"):
+    with pytest.raises(InputError, match=r"metrics.jsonl, line 2: not a JSON record"):
         records.truncate_metrics(path, 10)
 
 
