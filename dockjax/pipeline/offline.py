@@ -256,11 +256,12 @@ def _export(seed, algo, state, loaded, group_size: int, seconds: float, eval_sec
 def stage_offline(seeds, env, log, compiling=None, later=(), many: bool = False) -> list[dict]:
     """Every seed's offline learners (`seeds`: `layout.Seed`s, their datasets made), each
     exported as it would be alone; per seed, {learner: its policy file}. The learners train
-    one after another, each learner's seeds side by side in one program. `compiling` (a dict, filled here):
-    name -> future of each program compiled in the background; `later`: (name, fn) compile
-    jobs of later stages, queued after the learners' own, so that they run while the device
-    trains and the host would idle; `many`: the lines name each seed. A seed's `table` (the
-    expert stage's `offline_table`, filled) serves its learners without a read."""
+    one after another, each learner's seeds side by side in one program. `compiling` (a
+    dict, filled here): name -> future of each program compiled in the background; `later`:
+    (name, fn) compile jobs of later stages, queued after the learners' own, so that they run
+    while the device trains and the host would idle; `many`: the lines name each seed. A
+    seed's `table` (the expert stage's `offline_table`, filled) serves its learners without a
+    read."""
     t_stage, config = time.perf_counter(), seeds[0].config
     compiling = {} if compiling is None else compiling
     groups, todo = _learner_groups(seeds)

@@ -70,9 +70,9 @@ def resume_point(workdir: str, stages: list[str], n_seeds: int) -> tuple[int, tu
 def _offline_stage(seeds: list[Seed], env, stages: list[str], log, compiling: dict,
                    many: bool) -> list[dict]:
     """Every seed's offline learners (each learner's seeds side by side; per seed, its policy
-    files), then each seed's
-    dataset files finished; AMP's share of each seed's episodes stays on the device for the
-    baselines stage. The fine-tune's and the baselines' programs compile behind the learners'."""
+    files), then each seed's dataset files finished; AMP's share of each seed's episodes
+    stays on the device for the baselines stage. The fine-tune's and the baselines' programs
+    compile behind the learners'."""
     made = stage_offline(seeds, env, log, compiling,
                          later=_compile_during_offline(seeds, env, stages), many=many)
     for s in seeds:
