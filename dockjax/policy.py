@@ -45,7 +45,7 @@ _NOT_HASHED = frozenset({
 # The randomized-dynamics section and the static fields only it uses: with randomization off, a
 # nominal episode is the same whatever they hold, so they count only when it is on.
 _RANDOMIZATION_ONLY = frozenset({"randomization", "max_latency_steps", "wind_drag", "gust_tau",
-                                 "drift_tau"})
+                                 "gust_length_scale", "drift_tau"})
 # The controller's thrust-scale estimator: off (rate 0), its fields change nothing.
 _ESTIMATOR_ONLY = frozenset({"thrust_estimation_rate", "thrust_scale_limits"})
 # The mixer: at the paper's ("clip", the default) the field changes nothing a policy saw.

@@ -103,7 +103,8 @@ def test_env_hash_counts_physics_not_reward_or_the_noise_switch(tmp_path):
     other.wind_drag, other.randomization.mass_b = 0.5, (0.5, 2.0)
     assert policy.env_config_hash(other) == h
     without = {k: v for k, v in base.to_dict().items()
-               if k not in ("randomization", "max_latency_steps", "wind_drag", "gust_tau", "drift_tau")}
+               if k not in ("randomization", "max_latency_steps", "wind_drag", "gust_tau",
+                            "gust_length_scale", "drift_tau")}
     assert policy.env_config_hash(without) == h  # a config from before they existed
     # So do the thrust estimator's: off (rate 0), its bounds change nothing.
     est = env_config.default_config()

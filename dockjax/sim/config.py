@@ -157,6 +157,13 @@ def _randomization(c):
     # randomization would change the nominal flight, not just disturb it.
     c.wind_drag = 0.3
     c.gust_tau = 0.5  # [D] s, correlation time of the OU gusts
+    # [D] m per axis (x, y, z): gusts at two points d apart correlate as exp(-d / L) per axis,
+    # so two vehicles 0.7-1.5 m apart feel nearly one gust, as they do outdoors: Dryden's
+    # low-altitude scales (MIL-HDBK-1797) at the 5 m the pair flies at are L_u = L_v = h /
+    # (0.177 + 0.000823 h)^1.2 = 36.6 m and L_w = h = 5 m (h in ft in the formula), which give
+    # correlations of 0.98 horizontally and 0.87 vertically when docked. 0 on an axis: A's and
+    # B's gusts are independent there (all zeros: each body its own OU process).
+    c.gust_length_scale = (36.6, 36.6, 5.0)
     c.drift_tau = 2.0  # [D] s, correlation time of the OU drift of A's target
     r = ml_collections.ConfigDict()
     r.enabled = False
@@ -364,6 +371,9 @@ def _check_randomization(c):
         raise ValueError(f"config.max_latency_steps = {cap!r}: must be an integer >= 0")
     _nonneg(c, "wind_drag")
     _positive(c, "gust_tau")
+    if any(x < 0 for x in _vector(c, "gust_length_scale", 3)):
+        raise ValueError(f"config.gust_length_scale = {c.gust_length_scale!r}: every entry must be >= 0 "
+                         "(0: A's and B's gusts independent on that axis)")
     _positive(c, "drift_tau")
     r = c.randomization
     if not isinstance(r, ml_collections.ConfigDict):

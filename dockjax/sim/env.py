@@ -137,7 +137,8 @@ class DockingEnv:
     controller's lag), an action latency (the action applied is the one `latency` steps old,
     at most `max_latency_steps`; the queue starts full of hover actions, zeros), a
     sensor-noise scale, and wind: each body is pushed by `wind_drag` (wind + gust), wind
-    steady, gust an OU process per body (`gust_tau`) from calm air at reset. A's target
+    steady, gust an OU process per body (`gust_tau`) from calm air at reset, A's and B's
+    correlated by their distance (`gust_length_scale`). A's target
     drifts by an OU offset (`drift_tau`, zero at reset): A's observation, B's docked pose, the
     goals and the reward all move with it; the flight box and the ground do not.
     """
@@ -166,6 +167,7 @@ class DockingEnv:
         self._start_high = jnp.asarray(cfg.b_start_high, jnp.float32)
         self._gust_ou = dynamics_lib.ou_coefficients(cfg.ctrl_dt, cfg.gust_tau)
         self._drift_ou = dynamics_lib.ou_coefficients(cfg.ctrl_dt, cfg.drift_tau)
+        self._gust_inverse_scale = dynamics_lib.inverse_length_scales(cfg.gust_length_scale)
         # How far the drawn dynamics reach toward their ranges' ends: None (all the way) here;
         # `with_severity` makes it a traced number.
         self._severity = None
@@ -508,8 +510,12 @@ class DockingEnv:
         queue = jnp.concatenate([action[None], ps.action_queue[:-1]])
         key, sub = jax.random.split(ps.dynamics_key)
         normal = jax.random.normal(sub, (9,), jnp.float32)  # one draw drives both processes
-        gust = dynamics_lib.ou_step(ps.gust, normal[:6].reshape(2, 3), ps.dynamics.gust_std,
-                                    self._gust_ou)
+        kick = normal[:6].reshape(2, 3)
+        if self._gust_inverse_scale is not None:
+            separation = jnp.linalg.norm(ps.data.qpos[0:3] - ps.data.qpos[7:10])
+            common = jax.random.normal(jax.random.fold_in(sub, 1), (3,), jnp.float32)
+            kick = dynamics_lib.correlated_kicks(kick, common, separation, self._gust_inverse_scale)
+        gust = dynamics_lib.ou_step(ps.gust, kick, ps.dynamics.gust_std, self._gust_ou)
         drift = dynamics_lib.ou_step(ps.drift, normal[6:], ps.dynamics.drift_std, self._drift_ou)
         return queue, gust, drift, key
 

@@ -237,6 +237,33 @@ def test_gusts_push_each_body_with_their_ou_velocity(flights, dyn_env):
         np.testing.assert_allclose(tr["qvel"][:, v] - ref["qvel"][:, v], dv[:, body], atol=2e-5)
 
 
+def test_a_and_b_feel_gusts_correlated_by_their_distance(flights, dyn_env):
+    """A's and B's gust draws correlate per axis as exp(-d / L) at their 1.4 m: nearly one
+    gust on the horizontal axes (L 36.6 m), less on the vertical one (L 5 m)."""
+    c = dyn_env.config
+    tr = _row(flights, "gust")
+    start = flights["initial"].pipeline_state.gust[flights["names"].index("gust")]
+    eps = _ou_residuals(tr["gust"], start, 0.4, c.gust_tau, c.ctrl_dt)
+    d = np.linalg.norm(tr["qpos"][:, 0:3] - tr["qpos"][:, 7:10], axis=1)
+    expected = np.exp(-d.mean() / np.asarray(c.gust_length_scale))
+    r = [np.corrcoef(eps[:, 0, k], eps[:, 1, k])[0, 1] for k in range(3)]
+    assert min(r[0], r[1]) > 0.9 and min(expected[:2]) > 0.95
+    assert 0.4 < r[2] < min(r[0], r[1]) and expected[2] == pytest.approx(0.76, abs=0.01)
+
+
+def test_correlated_kicks_keep_unit_variance_at_the_given_correlation():
+    own = jax.random.normal(jax.random.PRNGKey(0), (20000, 2, 3))
+    common = jax.random.normal(jax.random.PRNGKey(1), (20000, 3))
+    inverse = dynamics.inverse_length_scales((10.0, 0.0, 2.0))
+    kicks = np.asarray(jax.vmap(dynamics.correlated_kicks, in_axes=(0, 0, None, None))(
+        own, common, jnp.float32(1.0), inverse))
+    np.testing.assert_allclose(kicks.std(axis=0), 1.0, atol=0.02)
+    r = [np.corrcoef(kicks[:, 0, k], kicks[:, 1, k])[0, 1] for k in range(3)]
+    np.testing.assert_allclose(r, [math.exp(-0.1), 0.0, math.exp(-0.5)], atol=0.02)
+    np.testing.assert_array_equal(kicks[:, :, 1], np.asarray(own)[:, :, 1])  # L = 0: its own draw
+    assert dynamics.inverse_length_scales((0.0, 0.0, 0.0)) is None
+
+
 def test_privileged_vector_holds_the_true_dynamics(flights):
     tr = _row(flights, "gust")
     priv = tr["privileged"]
@@ -334,7 +361,9 @@ def test_bad_ranges_fail_at_config_time(field, value, needle):
 
 
 @pytest.mark.parametrize("field,value", [("max_latency_steps", -1), ("wind_drag", -0.1),
-                                         ("gust_tau", 0.0), ("drift_tau", math.inf)])
+                                         ("gust_tau", 0.0), ("drift_tau", math.inf),
+                                         ("gust_length_scale", (1.0, -1.0, 1.0)),
+                                         ("gust_length_scale", (1.0, 1.0))])
 def test_bad_world_fields_fail_at_config_time(field, value):
     c = config.default_config()
     c[field] = value
