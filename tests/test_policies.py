@@ -16,6 +16,7 @@ from dockjax.sim.env import ACTION_SIZE, OBS_SIZE
 FOLDER = pathlib.Path(__file__).parents[1] / "policies"
 POLICIES = sorted(FOLDER.glob("*.npz"))
 MANIFEST = FOLDER / "MANIFEST.json"
+CONTROLLER_OPTIONS = ("thrust_estimation_rate", "thrust_scale_limits", "mixer")
 REQUIRED = ("algo", "command", "commit", "seed", "config", "dataset", "device", "sha256",
             "evaluation", "env", "env_config_sha256")
 
@@ -54,10 +55,21 @@ def test_policy_was_trained_in_todays_env(path):
     policy trained under randomized airframes matches in its nominal world."""
     trained = json.loads(path.with_suffix(".json").read_text())["env"]
     today = env_config.default_config()
+    for option in CONTROLLER_OPTIONS:  # the config's choice of controller, not the physics
+        if option in trained:
+            today[option] = type(today[option])(trained[option])
     assert policy.env_config_hash(trained, nominal=True) == policy.env_config_hash(today, nominal=True), (
         f"{path.name} was trained in another env: retrain it or take it out of policies/")
     if not trained["randomization"]["enabled"]:
         assert policy.env_config_hash(trained) == policy.env_config_hash(today)
+
+
+def test_the_randomized_fine_tune_was_trained_in_configs_robust_env():
+    from configs import robust
+    meta = json.loads((FOLDER / "td3bc_ppo_robust.json").read_text())
+    env = env_config.merge(env_config.default_config(), robust.get_config().env)
+    assert policy.env_config_hash(meta["env"]) == policy.env_config_hash(env), (
+        "policies/td3bc_ppo_robust.npz was trained in another env than configs/robust.py's: retrain it")
 
 
 def test_manifest_lists_every_file_with_its_digest():
