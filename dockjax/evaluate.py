@@ -524,8 +524,22 @@ def env_mismatch(path: str, meta: dict, env: DockingEnv) -> str | None:
     if policy.recorded_env_hash(path, meta, nominal=True) == policy.env_config_hash(env.config, nominal=True):
         return (f"note: {path} was trained in this world with other airframe ranges "
                 "(env.randomization); here it flies this env's airframes")
-    return (f"warning: {path} was trained in another env config (hash {recorded[:12]}, this "
+    line = (f"warning: {path} was trained in another env config (hash {recorded[:12]}, this "
             f"env's {here[:12]}): its results here may not be those it was trained for")
+    trained = policy.sidecar(path).get("env")
+    return line if not isinstance(trained, dict) else line + _differences(trained, env)
+
+
+def _differences(trained: dict, env: DockingEnv) -> str:
+    """'; it differs in ...' and, where every difference is a plain value, the --env flag that
+    flies the policy in its own world."""
+    diff = policy.nominal_world_differences(trained, env.config)
+    if not diff:
+        return ""
+    text = "; it differs in " + ", ".join(f"{k} ({a!r} there, {b!r} here)" for k, (a, b) in diff.items())
+    plain = all(isinstance(a, (bool, int, float, str)) for a, _ in diff.values())
+    flag = ",".join(f"{k}={a}" for k, (a, _) in diff.items())
+    return text + (f"; --env={flag} flies it in its own" if plain else "")
 
 
 def _spec(args, env):

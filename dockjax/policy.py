@@ -20,6 +20,7 @@ import zipfile
 import zlib
 from collections import Counter
 from collections.abc import Mapping
+from typing import Any
 
 import chex
 import jax
@@ -116,6 +117,12 @@ def env_config_hash(env_config, nominal: bool = False) -> str:
     fields unless randomization is on, the thrust estimator's unless it is on) as canonical
     JSON (sorted keys, tuples as lists); a ConfigDict or a plain dict. `nominal`: as if
     randomization were off, the world whose airframes a randomized training drew around."""
+    text = json.dumps(_hashed_fields(env_config, nominal), sort_keys=True, separators=(",", ":"),
+                      default=list)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _hashed_fields(env_config, nominal: bool) -> dict:
     d = env_config.to_dict() if hasattr(env_config, "to_dict") else dict(env_config)
     randomized = bool((d.get("randomization") or {}).get("enabled", False)) and not nominal
     dropped = _NOT_HASHED if randomized else _NOT_HASHED | _RANDOMIZATION_ONLY
@@ -123,9 +130,19 @@ def env_config_hash(env_config, nominal: bool = False) -> str:
         dropped = dropped | _ESTIMATOR_ONLY
     if d.get("mixer", _PAPER_MIXER) == _PAPER_MIXER:
         dropped = dropped | {"mixer"}
-    kept = {k: v for k, v in d.items() if k not in dropped}
-    text = json.dumps(kept, sort_keys=True, separators=(",", ":"), default=list)
-    return hashlib.sha256(text.encode()).hexdigest()
+    return {k: v for k, v in d.items() if k not in dropped}
+
+
+def nominal_world_differences(trained, env_config) -> dict[str, tuple[Any, Any]]:
+    """{field: (trained value, this value)} of the top-level fields in which two env configs'
+    nominal worlds hash differently (None where a config lacks the field); `trained` as a
+    policy's JSON records it."""
+    a, b = _hashed_fields(trained, True), _hashed_fields(env_config, True)
+    raw_a = trained.to_dict() if hasattr(trained, "to_dict") else dict(trained)
+    raw_b = env_config.to_dict() if hasattr(env_config, "to_dict") else dict(env_config)
+    text = lambda x: json.dumps(x, sort_keys=True, default=list)  # noqa: E731  tuples as lists
+    return {k: (raw_a.get(k), raw_b.get(k)) for k in sorted(set(a) | set(b))
+            if text(a.get(k)) != text(b.get(k)) and text(raw_a.get(k)) != text(raw_b.get(k))}
 
 
 def sidecar(path: str) -> dict:

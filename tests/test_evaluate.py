@@ -9,7 +9,7 @@ import pytest
 
 from dockjax import evaluate, memory_maps, normalization, policy, robustness, rollout
 from dockjax.agents.networks import Actor
-from dockjax.sim import FAILURE_NAMES, DockingEnv
+from dockjax.sim import FAILURE_NAMES, DockingEnv, parse_overrides
 from dockjax.training import side_by_side
 
 STEPS = 150
@@ -320,6 +320,22 @@ def test_a_policy_trained_under_randomized_airframes_gets_a_note_not_a_warning(e
     path, *_ = _policy_file(env, tmp_path, {"algo": "td3bc"}, env_config=heavier)
     _, _, meta = policy.load_policy(path)
     assert evaluate.env_mismatch(path, meta, env).startswith("warning:")
+
+
+def test_the_warning_names_the_fields_a_sidecar_env_differs_in(env, tmp_path):
+    """With the trained env config in the JSON beside the file, the warning names what differs
+    and the --env flag that flies the policy in its own world, which parses."""
+    other = env.config.copy_and_resolve_references()
+    other.mixer, other.thrust_estimation_rate = "yaw_last", 20.0
+    path, *_ = _policy_file(env, tmp_path, {"algo": "td3bc"}, env_config=other)
+    _, _, meta = policy.load_policy(path)
+    assert "differs in" not in evaluate.env_mismatch(path, meta, env)  # no JSON beside it yet
+    with open(path[:-len(".npz")] + ".json", "w") as f:
+        json.dump({"env": other.to_dict()}, f)
+    line = evaluate.env_mismatch(path, meta, env)
+    assert "mixer ('yaw_last' there, 'clip' here)" in line and "thrust_scale_limits" not in line
+    flag = line.split("--env=")[1].split(" ")[0]
+    assert parse_overrides(flag) == {"mixer": "yaw_last", "thrust_estimation_rate": 20.0}
 
 
 def test_policies_are_grouped_by_architecture(env, monkeypatch):
