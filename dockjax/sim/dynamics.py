@@ -170,20 +170,22 @@ def ou_step(x: jax.Array, normal: jax.Array, std: jax.Array,
 
 
 def inverse_length_scales(length_scale) -> np.ndarray | None:
-    """1 / L per axis of the gusts' spatial correlation, 0 where L is 0 (independent); None
-    where every axis is independent, so the env draws no common part at all."""
+    """1 / L per axis of the gusts' spatial correlation, 0 where L is 0 (independent there);
+    None where every axis is independent, so the env draws no shared part at all."""
     scale = np.asarray(length_scale, np.float64)
     if not np.any(scale > 0):
         return None
-    return np.where(scale > 0, 1.0 / np.where(scale > 0, scale, 1.0), np.inf).astype(np.float32)
+    return np.where(scale > 0, 1.0 / np.where(scale > 0, scale, 1.0), 0.0).astype(np.float32)
 
 
 def correlated_kicks(own: jax.Array, common: jax.Array, separation: jax.Array,
                      inverse_scale: np.ndarray) -> jax.Array:
     """A's and B's OU kicks (2, 3) with correlation exp(-separation / L) per axis: each body's
-    own standard normal draw mixed with one draw they share, each still standard normal."""
+    own standard normal draw mixed with one draw they share, each still standard normal. An
+    axis of `inverse_scale` 0 (`inverse_length_scales`) stays uncorrelated."""
     chex.assert_shape((own, common), ((2, 3), (3,)))
-    rho = jnp.exp(-separation * jnp.asarray(inverse_scale))
+    inverse = jnp.asarray(inverse_scale)
+    rho = jnp.where(inverse > 0, jnp.exp(-separation * inverse), 0.0)
     return jnp.sqrt(rho) * common[None] + jnp.sqrt(1.0 - rho) * own
 
 

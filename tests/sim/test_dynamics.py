@@ -262,6 +262,9 @@ def test_correlated_kicks_keep_unit_variance_at_the_given_correlation():
     np.testing.assert_allclose(r, [math.exp(-0.1), 0.0, math.exp(-0.5)], atol=0.02)
     np.testing.assert_array_equal(kicks[:, :, 1], np.asarray(own)[:, :, 1])  # L = 0: its own draw
     assert dynamics.inverse_length_scales((0.0, 0.0, 0.0)) is None
+    touching = dynamics.correlated_kicks(own[0], common[0], jnp.float32(0.0), inverse)
+    np.testing.assert_array_equal(touching[:, 1], own[0][:, 1])  # finite at zero distance
+    np.testing.assert_allclose(touching[:, 0], common[0][0], rtol=1e-6)
 
 
 def test_privileged_vector_holds_the_true_dynamics(flights):
