@@ -138,9 +138,9 @@ class DockingEnv:
     at most `max_latency_steps`; the queue starts full of hover actions, zeros), a
     sensor-noise scale, and wind: each body is pushed by `wind_drag` (wind + gust), wind
     steady, gust an OU process per body (`gust_tau`) from calm air at reset, A's and B's
-    correlated by their distance (`gust_length_scale`). A's target
-    drifts by an OU offset (`drift_tau`, zero at reset): A's observation, B's docked pose, the
-    goals and the reward all move with it; the flight box and the ground do not.
+    correlated by their distance (`gust_length_scale`). A's target drifts by an OU offset
+    (`drift_tau`, zero at reset): A's observation, B's docked pose, the goals and the reward
+    all move with it; the flight box and the ground do not.
     """
 
     def __init__(self, config: ml_collections.ConfigDict | None = None):
