@@ -9,6 +9,10 @@ same substeps, one thread per core, physics only (no controller, reward or obser
 the C engine's best case).
 
     python bench/sim_throughput.py [--batches 1024,4096,...] [--steps 200] [--json out.json]
+                                   [--variants 'FIELD=VALUE,...;...' --variant-batch N]
+
+`--variants` times the nominal env and each variant env at `--variant-batch`, their runs taken
+in turn, and gives each as a ratio to the nominal: an on-against-off comparison in one run.
 """
 
 from __future__ import annotations
@@ -72,6 +76,31 @@ def time_scan(fn, states, reps: int) -> dict:
             "spread": float((max(times) - min(times)) / med)}
 
 
+def interleaved_rates(envs: list[DockingEnv], batch: int, steps: int, reps: int) -> list[dict]:
+    """`mjx_rate` for several envs at one batch, their timed runs taken in turn (one of each,
+    `reps` times), so a drift of the machine's speed during the run falls on all of them alike."""
+    fns = [jax.jit(jax.vmap(hover_scan(env, steps))) for env in envs]
+    states = [docked_states(env, batch) for env in envs]
+    outs, compile_s = [], []
+    for fn, st in zip(fns, states, strict=True):
+        t0 = time.perf_counter()
+        outs.append(jax.block_until_ready(fn(st)))
+        compile_s.append(time.perf_counter() - t0)
+    times = [[] for _ in envs]
+    for _ in range(reps):
+        for i, (fn, st) in enumerate(zip(fns, states, strict=True)):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(st))
+            times[i].append(time.perf_counter() - t0)
+    rows = []
+    for t, c, out in zip(times, compile_s, outs, strict=True):
+        med = float(np.median(t))
+        rows.append({"batch": batch, "env_steps_per_s": batch * steps / med, "seconds": med,
+                     "compile_s": c, "contact_fraction": float((np.asarray(out[1]) != 0).mean()),
+                     "spread": float((max(t) - min(t)) / med)})
+    return rows
+
+
 def mjx_rate(env: DockingEnv, batch: int, steps: int, reps: int) -> dict:
     r = time_scan(jax.jit(jax.vmap(hover_scan(env, steps))), docked_states(env, batch), reps)
     return {"batch": batch, "env_steps_per_s": batch * steps / r["seconds"], **r}
@@ -103,6 +132,24 @@ def c_engine_rate(env: DockingEnv, batch: int, steps: int, nthread: int) -> dict
     # The docking contact stays active over the rollout if B is still in the barrel.
     return {"batch": batch, "threads": nthread, "seconds": sec,
             "env_steps_per_s": batch * steps / sec, "final_ncon_proxy": float(st[:, -1, 0].mean())}
+
+
+def _variants(env: DockingEnv, args) -> list[dict]:
+    """The nominal env and each `--variants` env at `--variant-batch`, timed in turn."""
+    specs = [v for v in args.variants.split(";") if v.strip()]
+    if not specs:
+        return []
+    envs = [env] + [DockingEnv(ml_collections.ConfigDict(parse_overrides(v))) for v in specs]
+    try:
+        rows = interleaved_rates(envs, args.variant_batch, args.steps, args.reps)
+    except Exception as e:  # out of device memory
+        print(f"  variants: stopped ({type(e).__name__}: {str(e).splitlines()[0][:100]})")
+        return []
+    for r, spec in zip(rows, ["nominal"] + specs, strict=True):
+        r["variant"] = spec
+        print(f"  MJX {spec} batch {args.variant_batch}, timed in turn: {r['env_steps_per_s']:,.0f} "
+              f"env-steps/s (compile {r['compile_s']:.1f}s, spread {r['spread']:.1%})", flush=True)
+    return rows
 
 
 def main() -> None:
@@ -141,19 +188,7 @@ def main() -> None:
         print(f"  MJX batch {b:7d}: {r['env_steps_per_s']:14,.0f} env-steps/s  "
               f"(compile {r['compile_s']:.1f}s, contact {r['contact_fraction']:.0%}, "
               f"spread {r['spread']:.1%})", flush=True)
-    variants = []
-    for spec in [v for v in args.variants.split(";") if v.strip()]:
-        over = parse_overrides(spec)
-        venv = DockingEnv(ml_collections.ConfigDict(over))
-        try:
-            r = mjx_rate(venv, args.variant_batch, args.steps, args.reps)
-        except Exception as e:
-            print(f"  variant {spec}: stopped ({type(e).__name__})")
-            continue
-        r["variant"] = spec
-        variants.append(r)
-        print(f"  MJX variant {spec} batch {args.variant_batch}: {r['env_steps_per_s']:,.0f} env-steps/s "
-              f"(compile {r['compile_s']:.1f}s)", flush=True)
+    variants = _variants(env, args)
     cpu = None
     if not args.skip_cpu:
         cpu = c_engine_rate(env, args.cpu_batch, args.cpu_steps, cores)
@@ -169,6 +204,12 @@ def main() -> None:
     for r in variants:
         ratio = f"{r['env_steps_per_s'] / cpu['env_steps_per_s']:.2f}x" if cpu else "-"
         print(f"| MJX {r['variant']} | {r['batch']} | {r['env_steps_per_s']:,.0f} | {ratio} |")
+    if variants:
+        print("\n| env, timed in turn | batch | env-steps/s | vs nominal | spread |")
+        print("|---|---:|---:|---:|---:|")
+        for r in variants:
+            print(f"| {r['variant']} | {r['batch']} | {r['env_steps_per_s']:,.0f} | "
+                  f"{r['env_steps_per_s'] / variants[0]['env_steps_per_s']:.3f} | {r['spread']:.1%} |")
     if cpu:
         print(f"| MuJoCo C ({cores} cores) | {cpu['batch']} | {cpu['env_steps_per_s']:,.0f} | 1.00x |")
     if best and cpu:
