@@ -60,50 +60,44 @@ def hover_scan(env: DockingEnv, steps: int):
     return run
 
 
-def time_scan(fn, states, reps: int) -> dict:
-    """Compile-and-run once, then the median of `reps` timed runs of `fn(states)`."""
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(states))
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(states))
-        times.append(time.perf_counter() - t0)
-    med = float(np.median(times))
-    return {"seconds": med, "compile_s": compile_s,
-            "contact_fraction": float((np.asarray(out[1]) != 0).mean()),
-            "spread": float((max(times) - min(times)) / med)}
-
-
-def interleaved_rates(envs: list[DockingEnv], batch: int, steps: int, reps: int) -> list[dict]:
-    """`mjx_rate` for several envs at one batch, their timed runs taken in turn (one of each,
-    `reps` times), so a drift of the machine's speed during the run falls on all of them alike."""
-    fns = [jax.jit(jax.vmap(hover_scan(env, steps))) for env in envs]
-    states = [docked_states(env, batch) for env in envs]
+def time_scans(runs: list, reps: int) -> list[dict]:
+    """For each (fn, states) of `runs`: compile-and-run once, then the median of `reps` timed
+    runs of `fn(states)`, the runs of all of them taken in turn (one of each, `reps` times), so
+    a drift of the machine's speed during the run falls on all of them alike."""
     outs, compile_s = [], []
-    for fn, st in zip(fns, states, strict=True):
+    for fn, states in runs:
         t0 = time.perf_counter()
-        outs.append(jax.block_until_ready(fn(st)))
+        outs.append(jax.block_until_ready(fn(states)))
         compile_s.append(time.perf_counter() - t0)
-    times = [[] for _ in envs]
+    times = [[] for _ in runs]
     for _ in range(reps):
-        for i, (fn, st) in enumerate(zip(fns, states, strict=True)):
+        for t, (fn, states) in zip(times, runs, strict=True):
             t0 = time.perf_counter()
-            jax.block_until_ready(fn(st))
-            times[i].append(time.perf_counter() - t0)
+            jax.block_until_ready(fn(states))
+            t.append(time.perf_counter() - t0)
     rows = []
     for t, c, out in zip(times, compile_s, outs, strict=True):
         med = float(np.median(t))
-        rows.append({"batch": batch, "env_steps_per_s": batch * steps / med, "seconds": med,
-                     "compile_s": c, "contact_fraction": float((np.asarray(out[1]) != 0).mean()),
+        rows.append({"seconds": med, "compile_s": c,
+                     "contact_fraction": float((np.asarray(out[1]) != 0).mean()),
                      "spread": float((max(t) - min(t)) / med)})
     return rows
 
 
+def time_scan(fn, states, reps: int) -> dict:
+    """`time_scans` of one (fn, states)."""
+    return time_scans([(fn, states)], reps)[0]
+
+
+def mjx_rates(envs: list[DockingEnv], batch: int, steps: int, reps: int) -> list[dict]:
+    """Env-steps per second of each env at `batch`, timed in turn (`time_scans`)."""
+    runs = [(jax.jit(jax.vmap(hover_scan(env, steps))), docked_states(env, batch)) for env in envs]
+    return [{"batch": batch, "env_steps_per_s": batch * steps / r["seconds"], **r}
+            for r in time_scans(runs, reps)]
+
+
 def mjx_rate(env: DockingEnv, batch: int, steps: int, reps: int) -> dict:
-    r = time_scan(jax.jit(jax.vmap(hover_scan(env, steps))), docked_states(env, batch), reps)
-    return {"batch": batch, "env_steps_per_s": batch * steps / r["seconds"], **r}
+    return mjx_rates([env], batch, steps, reps)[0]
 
 
 def c_engine_rate(env: DockingEnv, batch: int, steps: int, nthread: int) -> dict:
@@ -141,7 +135,7 @@ def _variants(env: DockingEnv, args) -> list[dict]:
         return []
     envs = [env] + [DockingEnv(ml_collections.ConfigDict(parse_overrides(v))) for v in specs]
     try:
-        rows = interleaved_rates(envs, args.variant_batch, args.steps, args.reps)
+        rows = mjx_rates(envs, args.variant_batch, args.steps, args.reps)
     except Exception as e:  # out of device memory
         print(f"  variants: stopped ({type(e).__name__}: {str(e).splitlines()[0][:100]})")
         return []
