@@ -122,8 +122,12 @@ def env_config_hash(env_config, nominal: bool = False) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+def _as_dict(env_config) -> dict:
+    return env_config.to_dict() if hasattr(env_config, "to_dict") else dict(env_config)
+
+
 def _hashed_fields(env_config, nominal: bool) -> dict:
-    d = env_config.to_dict() if hasattr(env_config, "to_dict") else dict(env_config)
+    d = _as_dict(env_config)
     randomized = bool((d.get("randomization") or {}).get("enabled", False)) and not nominal
     dropped = _NOT_HASHED if randomized else _NOT_HASHED | _RANDOMIZATION_ONLY
     if not d.get("thrust_estimation_rate"):
@@ -138,8 +142,7 @@ def nominal_world_differences(trained, env_config) -> dict[str, tuple[Any, Any]]
     nominal worlds hash differently (None where a config lacks the field); `trained` as a
     policy's JSON records it."""
     a, b = _hashed_fields(trained, True), _hashed_fields(env_config, True)
-    raw_a = trained.to_dict() if hasattr(trained, "to_dict") else dict(trained)
-    raw_b = env_config.to_dict() if hasattr(env_config, "to_dict") else dict(env_config)
+    raw_a, raw_b = _as_dict(trained), _as_dict(env_config)
     text = lambda x: json.dumps(x, sort_keys=True, default=list)  # noqa: E731  tuples as lists
     return {k: (raw_a.get(k), raw_b.get(k)) for k in sorted(set(a) | set(b))
             if text(a.get(k)) != text(b.get(k)) and text(raw_a.get(k)) != text(raw_b.get(k))}
